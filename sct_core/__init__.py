@@ -1,0 +1,1 @@
+"""sct_core: Sample, Crop, Track."""

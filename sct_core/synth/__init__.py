@@ -1,0 +1,1 @@
+"""Synthetic KITTI tracking sequences (the embedded default)."""

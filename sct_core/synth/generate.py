@@ -1,0 +1,389 @@
+"""Writing synthetic sequences as a real KITTI tracking folder (the embedded default data set).
+
+``generate(root, seqs, cfg)`` writes, per sequence ``SSSS``, exactly what KITTI ships (velodyne, image_02, calib in
+the original tracking key style, oxts, label_02) plus the generator's exact ground truth (flow_02, depth_02, and
+``synth/SSSS.json`` with the true ego poses and object tracks); see docs/conventions.md for the layout.
+
+A sequence is finished when its ``synth/SSSS.json`` exists (it is written last, atomically); an interrupted
+sequence is regenerated from scratch on the next call, finished ones are never touched again. Output is a pure
+function of (seed, sequence, number of frames): frames may be rendered by several worker processes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sct_core import kitti
+from sct_core.depth import write_depth_png
+from sct_core.flow import write_flow_png
+from sct_core.geometry import box_corners_cam, boxes_cam_to_image
+from sct_core.synth.raycast import cast
+from sct_core.synth.render import (
+    IMAGE_H,
+    IMAGE_W,
+    KITTI_P,
+    KITTI_R_RECT,
+    KITTI_TR_IMU_VELO,
+    KITTI_TR_VELO_CAM,
+    CameraLayout,
+    LidarLayout,
+    Rig,
+    render_frame,
+)
+from sct_core.synth.scene import Scene, make_scene
+
+FORMAT_VERSION = 1
+
+#: Frame counts of the KITTI tracking training sequences 0000-0011 (0010 and 0011 are the paper's test split).
+KITTI_TRACKING_FRAMES = {
+    "0000": 154,
+    "0001": 447,
+    "0002": 233,
+    "0003": 144,
+    "0004": 314,
+    "0005": 297,
+    "0006": 270,
+    "0007": 800,
+    "0008": 390,
+    "0009": 803,
+    "0010": 294,
+    "0011": 373,
+}
+TRAIN_SEQS = [f"{i:04d}" for i in range(10)]
+TEST_SEQS = ["0010", "0011"]
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """How the synthetic sequences are made."""
+
+    seed: int = 0
+    """Master seed: the same seed, sequence and frame count give byte-identical files."""
+    frames: int | None = None
+    """Frames per sequence; None scales KITTI's own lengths by ``length_scale`` (at least ``min_frames``)."""
+    length_scale: float = 0.1
+    """Fraction of KITTI's sequence lengths used when ``frames`` is None (keeps disk and time moderate)."""
+    min_frames: int = 20
+    """Shortest sequence made when scaling KITTI's lengths."""
+    workers: int = 0
+    """Worker processes rendering frames; 0 uses every CPU core."""
+    azimuth_steps: int = 4000
+    """LiDAR columns per sweep (4000 = 0.09 degrees, as the HDL-64E at 10 Hz)."""
+
+    def n_frames(self, seq: str) -> int:
+        if self.frames is not None:
+            if self.frames < 2:
+                raise ValueError(
+                    f"--frames must be at least 2 (the method tracks to the next frame), got {self.frames}"
+                )
+            return int(self.frames)
+        base = KITTI_TRACKING_FRAMES.get(seq, 300)
+        return max(self.min_frames, int(round(base * self.length_scale)))
+
+
+def parse_seqs(spec: str) -> list[str]:
+    """'0000-0011', '0010,0011', '3' or a mix ('0000-0002,0010') -> sorted 4-digit names."""
+    out: set[int] = set()
+    for part in spec.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                lo, hi = part.split("-", 1)
+                a, b = int(lo), int(hi)
+                if b < a:
+                    raise ValueError
+                out.update(range(a, b + 1))
+            else:
+                out.add(int(part))
+        except ValueError:
+            raise ValueError(f"bad sequence list {spec!r}: use e.g. 0000-0011, 0010,0011 or 3") from None
+    if not out or min(out) < 0 or max(out) > 9999:
+        raise ValueError(f"bad sequence list {spec!r}: sequences are 0000-9999")
+    return [f"{i:04d}" for i in sorted(out)]
+
+
+def is_complete(root: Path, seq: str) -> bool:
+    """Whether ``seq`` under ``root`` was generated to the end."""
+    return (Path(root) / "training" / "synth" / f"{seq}.json").is_file()
+
+
+def kitti_calib() -> kitti.Calib:
+    """KITTI's real tracking calibration (sequence 0000), the rig the generator simulates."""
+    return kitti.Calib(
+        P={k: np.asarray(v).reshape(3, 4) for k, v in KITTI_P.items()},
+        R_rect=np.asarray(KITTI_R_RECT).reshape(3, 3),
+        Tr_velo_cam=np.asarray(KITTI_TR_VELO_CAM).reshape(3, 4),
+        Tr_imu_velo=np.asarray(KITTI_TR_IMU_VELO).reshape(3, 4),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------- workers
+_WORKER: dict[str, object] = {}
+
+
+def _init_worker(scene: Scene, root: str, n_az: int) -> None:
+    rig = Rig.kitti()
+    _WORKER.update(
+        scene=scene,
+        root=Path(root),
+        rig=rig,
+        lidar=LidarLayout.hdl64(n_az),
+        camera=CameraLayout.from_P2(rig.P2),
+    )
+
+
+def _frame_job(frame: int) -> dict:
+    scene: Scene = _WORKER["scene"]  # type: ignore[assignment]
+    root: Path = _WORKER["root"]  # type: ignore[assignment]
+    rig: Rig = _WORKER["rig"]  # type: ignore[assignment]
+    camera: CameraLayout = _WORKER["camera"]  # type: ignore[assignment]
+    rng = np.random.default_rng([scene.seed, int(scene.seq), frame, 11])
+    t0 = time.perf_counter()
+    fr = render_frame(scene, frame, rig, _WORKER["lidar"], camera, rng)  # type: ignore[arg-type]
+    name = f"{frame:06d}"
+    split = root / "training"
+    kitti.write_velodyne(split / "velodyne" / scene.seq / f"{name}.bin", fr.points_velo)
+    img_path = split / "image_02" / scene.seq / f"{name}.png"
+    img_path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(img_path), cv2.cvtColor(fr.image, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {img_path}")
+    write_depth_png(split / "depth_02" / scene.seq / f"{name}.png", fr.depth)
+    if frame + 1 < scene.n_frames:
+        write_flow_png(split / "flow_02" / scene.seq / f"{name}.png", fr.flow, fr.flow_valid)
+    rows = frame_labels(scene, frame, rig, camera, fr.owner, fr.T_w_cam)
+    return {
+        "frame": frame,
+        "rows": rows,
+        "n_points": int(fr.points_velo.shape[0]),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def frame_labels(
+    scene: Scene, frame: int, rig: Rig, camera: CameraLayout, owner: np.ndarray, T_w_cam: np.ndarray
+) -> list[dict]:
+    """KITTI label_02 rows of one frame, as annotators would write them.
+
+    Objects in view get their 3D box in the rectified camera frame, the 2D box of its projected corners clipped to
+    the image, a truncation level (0: < 5 % of the projected box outside the image, 1: < 50 %, 2: more) and an
+    occlusion level from the fraction of the object's own silhouette hidden by nearer surfaces (0: < 20 %,
+    1: < 60 %, 2: more). Objects that are far (> 60 m), tiny (2D box under 20 px tall) or mostly hidden (under
+    10 % or 40 pixels visible) become DontCare regions; objects with no visible pixel are not labelled at all.
+    """
+    T_cam_w = np.linalg.inv(T_w_cam)
+    counts = np.bincount(owner[owner >= 0].ravel(), minlength=len(scene.agents))
+    rows: list[dict] = []
+    for agent in scene.agents:
+        visible = int(counts[agent.id])
+        if visible == 0:
+            continue
+        T = scene.agent_pose_world(agent, frame)
+        bottom_cam = T_cam_w[:3, :3] @ T[:3, 3] + T_cam_w[:3, 3]
+        heading_cam = T_cam_w[:3, :3] @ T[:3, 0]
+        ry = float(np.arctan2(-heading_cam[2], heading_cam[0]))
+        l, w, h = (float(v) for v in agent.dims)
+        box = np.array([[*bottom_cam, h, w, l, ry]])
+        bbox, valid = boxes_cam_to_image(box, camera.P2, (IMAGE_W, IMAGE_H))
+        if not valid[0]:
+            continue
+        corners = box_corners_cam(box)[0]
+        uvw = corners @ camera.P2[:, :3].T + camera.P2[:, 3]
+        if np.all(uvw[:, 2] > 0.1):
+            uv = uvw[:, :2] / uvw[:, 2:3]
+            full = (uv[:, 0].max() - uv[:, 0].min()) * (uv[:, 1].max() - uv[:, 1].min())
+            clipped = (bbox[0, 2] - bbox[0, 0]) * (bbox[0, 3] - bbox[0, 1])
+            trunc = 1.0 - clipped / max(full, 1e-9)
+        else:
+            trunc = 1.0
+        silhouette = _silhouette_pixels(scene, frame, agent.id, camera, T_w_cam, bbox[0])
+        vis_frac = min(1.0, visible / max(silhouette, 1))
+        box_h = float(bbox[0, 3] - bbox[0, 1])
+        dontcare = bottom_cam[2] > 60.0 or box_h < 20.0 or vis_frac < 0.1 or visible < 40
+        rows.append(
+            {
+                "agent": agent.id,
+                "type": "DontCare" if dontcare else agent.type,
+                "truncated": -1 if dontcare else int(0 if trunc < 0.05 else 1 if trunc < 0.5 else 2),
+                "occluded": -1 if dontcare else int(0 if vis_frac > 0.8 else 1 if vis_frac > 0.4 else 2),
+                "bbox": [float(v) for v in bbox[0]],
+                "box_cam": [float(v) for v in box[0]],
+            }
+        )
+    return rows
+
+
+def _silhouette_pixels(
+    scene: Scene, frame: int, agent_id: int, camera: CameraLayout, T_w_cam: np.ndarray, bbox: np.ndarray
+) -> int:
+    """Pixels the object would cover with nothing in front of it (its parts alone, inside its 2D box)."""
+    prims = scene.agent_primitives(frame).arrays()
+    mine = prims.owner == agent_id
+    if not np.any(mine):
+        return 0
+    from sct_core.synth.raycast import PrimitiveArrays
+
+    sub = PrimitiveArrays(
+        kind=prims.kind[mine],
+        centre=prims.centre[mine],
+        half=prims.half[mine],
+        yaw=prims.yaw[mine],
+        material=prims.material[mine],
+        owner=prims.owner[mine],
+    )
+    u0, v0, u1, v1 = (int(round(x)) for x in bbox)
+    rows = np.arange(max(v0 - 1, 0), min(v1 + 2, IMAGE_H))
+    cols = np.arange(max(u0 - 1, 0), min(u1 + 2, IMAGE_W))
+    idx = (rows[:, None] * IMAGE_W + cols[None, :]).ravel()
+    dirs_w = camera.dirs_cam[idx] @ T_w_cam[:3, :3].T
+    origin = T_w_cam[:3, :3] @ camera.origin_cam + T_w_cam[:3, 3]
+    hits = cast(origin, dirs_w, sub, None, lambda corners: None, 400.0)
+    return int(np.count_nonzero(np.isfinite(hits.t)))
+
+
+# ----------------------------------------------------------------------------------------------- sequences
+def generate_sequence(root: Path, seq: str, cfg: SynthConfig, on_frame: Callable[[int], None] | None = None) -> dict:
+    """Generate one sequence under ``root`` (KITTI tracking layout). Returns its summary (also in the JSON)."""
+    root = Path(root)
+    seq_index = int(seq)
+    n_frames = cfg.n_frames(seq)
+    t_start = time.perf_counter()
+    scene = make_scene(seq, seq_index, n_frames, cfg.seed)
+    rig = Rig.kitti()
+    split = root / "training"
+    calib = kitti_calib()
+    kitti.write_calib(split / "calib" / f"{seq}.txt", calib, style="tracking")
+    T_w_imu = rig.T_w_imu(scene.ego_ground)
+    kitti.write_oxts(split / "oxts" / f"{seq}.txt", kitti.poses_to_oxts(T_w_imu))
+
+    workers = cfg.workers or (os.cpu_count() or 1)
+    workers = max(1, min(workers, n_frames))
+    results: list[dict] = []
+    if workers == 1:
+        _init_worker(scene, str(root), cfg.azimuth_steps)
+        for f in range(n_frames):
+            results.append(_frame_job(f))
+            if on_frame:
+                on_frame(f)
+    else:
+        with ProcessPoolExecutor(
+            workers, initializer=_init_worker, initargs=(scene, str(root), cfg.azimuth_steps)
+        ) as pool:
+            for res in pool.map(_frame_job, range(n_frames)):
+                results.append(res)
+                if on_frame:
+                    on_frame(res["frame"])
+
+    # Track ids are numbered by first appearance, as in KITTI's label_02.
+    track_of: dict[int, int] = {}
+    label_rows = []
+    for res in sorted(results, key=lambda r: r["frame"]):
+        for row in res["rows"]:
+            if row["type"] != "DontCare" and row["agent"] not in track_of:
+                track_of[row["agent"]] = len(track_of)
+            label_rows.append((res["frame"], row))
+    _write_label_file(split / "label_02" / f"{seq}.txt", label_rows, track_of)
+
+    T0_inv = np.linalg.inv(T_w_imu[0])
+    agents_meta = []
+    for agent in scene.agents:
+        centres = np.stack([(T0_inv @ scene.agent_pose_world(agent, f))[:3, 3] for f in range(n_frames)])
+        agents_meta.append(
+            {
+                "id": agent.id,
+                "track_id": track_of.get(agent.id, -1),
+                "type": agent.type,
+                "parked": agent.parked,
+                "dims_lwh": [round(float(v), 4) for v in agent.dims],
+                "centre_bottom_world": np.round(centres, 4).tolist(),
+                "speed_mps": np.round(agent.speed_mps(), 4).tolist(),
+            }
+        )
+    summary = {
+        "format_version": FORMAT_VERSION,
+        "seq": seq,
+        "n_frames": n_frames,
+        "config": asdict(cfg),
+        "world": "IMU frame of frame 0 (the KITTI devkit's pose origin)",
+        "T_w_imu": np.round(np.einsum("ij,tjk->tik", T0_inv, T_w_imu)[:, :3, :], 7).reshape(n_frames, 12).tolist(),
+        "ego_speed_mps": np.round(scene.ego_speed_mps, 4).tolist(),
+        "agents": agents_meta,
+        "points_per_frame_mean": float(np.mean([r["n_points"] for r in results])),
+        "seconds_per_frame_mean": float(np.mean([r["seconds"] for r in results])),
+        "seconds_total": time.perf_counter() - t_start,
+    }
+    out = split / "synth" / f"{seq}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(summary))
+    os.replace(tmp, out)
+    return summary
+
+
+def _write_label_file(path: Path, rows: list[tuple[int, dict]], track_of: dict[int, int]) -> None:
+    n = len(rows)
+    frame = np.array([f for f, _ in rows], dtype=np.int64)
+    types = np.array([r["type"] for _, r in rows], dtype="<U16")
+    dc = types == "DontCare"
+    boxes = np.array([r["box_cam"] for _, r in rows], dtype=np.float64).reshape(n, 7)
+    labels = kitti.Labels.from_boxes_cam(
+        frame,
+        boxes,
+        types,
+        track_id=np.array([-1 if r["type"] == "DontCare" else track_of[r["agent"]] for _, r in rows], dtype=np.int64),
+        bbox=np.array([r["bbox"] for _, r in rows], dtype=np.float64).reshape(n, 4),
+        truncated=np.array([r["truncated"] for _, r in rows], dtype=np.float64),
+        occluded=np.array([r["occluded"] for _, r in rows], dtype=np.int64),
+    )
+    # DontCare rows carry only their 2D region, with KITTI's placeholder values.
+    alpha = np.where(dc, -10.0, labels.alpha)
+    dims = np.where(dc[:, None], -1.0, labels.dims_hwl)
+    loc = np.where(dc[:, None], -1000.0, labels.loc_cam)
+    rot = np.where(dc, -10.0, labels.rot_y)
+    labels = kitti.Labels(
+        frame=labels.frame,
+        track_id=labels.track_id,
+        type=labels.type,
+        truncated=labels.truncated,
+        occluded=labels.occluded,
+        alpha=alpha,
+        bbox=labels.bbox,
+        dims_hwl=dims,
+        loc_cam=loc,
+        rot_y=rot,
+        score=labels.score,
+    )
+    kitti.write_labels(path, labels)
+
+
+def generate(
+    root: Path,
+    seqs: Iterable[str],
+    cfg: SynthConfig = SynthConfig(),
+    progress: bool = True,
+    force: bool = False,
+) -> list[str]:
+    """Generate the sequences that are not complete yet; returns the ones generated. Ctrl-C keeps finished ones."""
+    from tqdm import tqdm
+
+    root = Path(root)
+    todo = [s for s in seqs if force or not is_complete(root, s)]
+    if not todo:
+        return []
+    total = sum(cfg.n_frames(s) for s in todo)
+    with tqdm(total=total, desc="synthesising KITTI sequences", unit="frame", disable=not progress) as bar:
+        for seq in todo:
+            bar.set_postfix_str(seq)
+            (root / "training" / "synth" / f"{seq}.json").unlink(missing_ok=True)
+            generate_sequence(root, seq, cfg, on_frame=lambda _f: bar.update(1))
+    return todo
