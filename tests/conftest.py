@@ -15,3 +15,17 @@ def kitti_samples() -> Path:
     if not KITTI_SAMPLES.is_dir():
         pytest.skip(f"real KITTI samples not found at {KITTI_SAMPLES} (they live outside the repository)")
     return KITTI_SAMPLES
+
+
+SYNTH_SEQ = "0010"
+SYNTH_FRAMES = 4
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short synthetic KITTI tracking folder (sequence 0010, 4 frames), written once per test session."""
+    from sct_core.synth.generate import SynthConfig, generate
+
+    root = tmp_path_factory.mktemp("kitti_synth")
+    generate(root, [SYNTH_SEQ], SynthConfig(seed=0, frames=SYNTH_FRAMES, workers=2), progress=False)
+    return root

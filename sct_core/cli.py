@@ -1,0 +1,164 @@
+"""``sct-core``: the command line of the method (data, preparation; training and evaluation build on these).
+
+Each subcommand is a plain function whose docstring is its ``--help``; ``entrypoint`` turns the expected failures
+(bad files, unknown sequences, bad arguments) into one clear line on stderr and exit status 2, and Ctrl-C into
+exit status 130 after the finished work has been kept.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from sct_core import kitti
+from sct_core.data import cache_dir, ensure_sequences, resolve_root
+
+RootArg = Annotated[
+    Path | None,
+    tyro.conf.arg(
+        help="KITTI tracking root (holds training/); default: $SCT_KITTI_ROOT, else the embedded "
+        "synthetic data set, generated on first use."
+    ),
+]
+
+
+def _seq_name(seq: str) -> str:
+    try:
+        return f"{int(seq):04d}"
+    except ValueError:
+        raise ValueError(f"--seq must be a sequence number such as 0010, got {seq!r}") from None
+
+
+def info(
+    root: RootArg = None,
+    seq: str | None = None,
+    json_out: Annotated[bool, tyro.conf.arg(name="json")] = False,
+    split: str = "training",
+) -> None:
+    """Describe a KITTI tracking folder: sequences, frames per modality, missing frames, labels per type.
+
+    Args:
+        root: KITTI tracking root.
+        seq: only this sequence (e.g. 0010); with the embedded default it is generated if needed.
+        json_out: print JSON instead of a table.
+        split: training or testing.
+    """
+    data_root = resolve_root(root)
+    if seq is not None:
+        seq = _seq_name(seq)
+        ensure_sequences(data_root, [seq])
+    elif data_root.origin == "default" and not data_root.path.is_dir():
+        raise FileNotFoundError(
+            f"the embedded default data set has not been generated yet ({data_root.path}); "
+            "run `sct-core info --seq 0010` or `sct-core synth` first, or pass --root"
+        )
+    report = kitti.info(data_root.path, seq, split)
+    report["root_origin"] = data_root.origin
+    if json_out:
+        print(json.dumps(report, indent=2))
+        return
+    print(f"KITTI tracking root: {data_root.path} ({data_root.origin}{', synthetic' if data_root.synthetic else ''})")
+    for name, s in report["sequences"].items():
+        counts = ", ".join(f"{k} {v}" for k, v in s["frames"].items())
+        print(f"  {name}: {counts}")
+        missing = {k: v for k, v in s.get("missing_frames", {}).items() if v}
+        for k, v in missing.items():
+            shown = ", ".join(map(str, v[:10])) + (" ..." if len(v) > 10 else "")
+            print(f"    missing {k}: {len(v)} frames ({shown})")
+        if s.get("label_counts"):
+            labels = ", ".join(f"{t} {n}" for t, n in sorted(s["label_counts"].items()))
+            print(f"    labels: {labels}; tracks {s.get('num_tracks', 0)}")
+
+
+def synth(
+    out: Path,
+    seqs: str = "0000-0011",
+    frames: int | None = None,
+    seed: int = 0,
+    workers: int = 0,
+    force: bool = False,
+) -> None:
+    """Write synthetic sequences in the exact KITTI tracking layout (the embedded default data set).
+
+    A street with buildings, trees, poles, parked and moving cars, cyclists and pedestrians, seen by an
+    HDL-64E-like LiDAR and KITTI's left camera, with exact flow (flow_02/) and depth (depth_02/) beside the KITTI
+    files. Finished sequences are skipped unless --force.
+
+    Args:
+        out: output root (training/ is created inside).
+        seqs: sequences, e.g. 0000-0011 or 0010,0011.
+        frames: frames per sequence; default: KITTI's own lengths scaled by 0.1 (at least 20).
+        seed: random seed; the same seed gives the same files.
+        workers: worker processes; 0 = all CPU cores.
+        force: regenerate sequences that are already complete.
+    """
+    from sct_core.synth.generate import SynthConfig, generate, parse_seqs
+
+    names = parse_seqs(seqs)
+    cfg = SynthConfig(seed=seed, frames=frames, workers=workers)
+    for name in names:
+        cfg.n_frames(name)  # validates --frames before anything is written
+    done = generate(out, names, cfg, progress=True, force=force)
+    skipped = [s for s in names if s not in done]
+    print(f"wrote {len(done)} sequence(s) to {out}" + (f"; already complete: {', '.join(skipped)}" if skipped else ""))
+
+
+def prepare(
+    seq: str,
+    root: RootArg = None,
+    flow: str | None = None,
+    workers: int = 1,
+    split: str = "training",
+) -> None:
+    """Cache the sparse depth images, optic flow and poses of a sequence for training and the viewer.
+
+    Resumable: frames already prepared are skipped; an interrupted run keeps every finished frame.
+
+    Args:
+        seq: sequence, e.g. 0010.
+        root: KITTI tracking root.
+        flow: 'synthetic' (the generator's exact flow), 'dis' / 'dis:fast' / 'dis:ultrafast' / 'dis:medium'
+            (OpenCV DIS), or a folder of NNNNNN.npy / .png flow files (e.g. RAFT output); default: synthetic
+            where available, else dis.
+        workers: worker processes.
+        split: training or testing.
+    """
+    from sct_core.prepare import prepare_sequence
+
+    name = _seq_name(seq)
+    data_root = ensure_sequences(resolve_root(root), [name])
+    sequence = kitti.KittiTracking(data_root.path, split).sequence(name)
+    meta = prepare_sequence(sequence, cache_dir(data_root.path) / split / name, flow, workers=workers)
+    print(
+        f"prepared {meta['seq']}: {meta['frames']} frames (flow {meta['flow']}), "
+        f"{meta['prepared_now']} now, {meta['prepared_before']} already; cache {meta['cache']}"
+    )
+
+
+COMMANDS = {"info": info, "synth": synth, "prepare": prepare}
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Run one command; returns the exit status."""
+    try:
+        tyro.extras.subcommand_cli_from_dict(
+            COMMANDS,
+            prog="sct-core",
+            description="Sample, Crop, Track: self-supervised mobile 3D object detection.",
+            args=argv,
+        )
+    except KeyboardInterrupt:
+        print("sct-core: interrupted; finished work is kept", file=sys.stderr)
+        return 130
+    except (kitti.KittiFormatError, kitti.UnknownSequenceError, FileNotFoundError, ValueError) as exc:
+        print(f"sct-core: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def entrypoint() -> None:
+    sys.exit(run())

@@ -1,0 +1,88 @@
+"""Where the data lives: the user's KITTI folder, or the embedded synthetic default.
+
+Resolution order for the KITTI tracking root (every command that reads data uses it):
+
+1. ``--root R`` on the command line;
+2. the environment variable ``SCT_KITTI_ROOT``;
+3. the embedded default: ``<data dir>/kitti_synth``, a synthetic KITTI tracking folder written by
+   :mod:`sct_core.synth` on first use, only the sequences a command needs.
+
+The data dir is ``$SCT_DATA``, else ``$XDG_CACHE_HOME/sct``, else ``~/.cache/sct``. Prepared caches (depth, flow,
+poses) go under ``<data dir>/prepared`` unless ``SCT_CACHE`` says otherwise.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from sct_core import kitti
+
+
+def data_dir() -> Path:
+    """The user data folder of sct (created on demand by the writers)."""
+    if os.environ.get("SCT_DATA"):
+        return Path(os.environ["SCT_DATA"]).expanduser()
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache).expanduser() / "sct"
+
+
+def default_synthetic_root() -> Path:
+    return data_dir() / "kitti_synth"
+
+
+def cache_dir(root: Path) -> Path:
+    """Prepared-data folder for a given KITTI root (one per root, so several roots never mix)."""
+    base = Path(os.environ["SCT_CACHE"]).expanduser() if os.environ.get("SCT_CACHE") else data_dir() / "prepared"
+    digest = hashlib.sha1(str(Path(root).resolve()).encode()).hexdigest()[:10]
+    return base / f"{Path(root).resolve().name}-{digest}"
+
+
+@dataclass(frozen=True)
+class DataRoot:
+    """A resolved KITTI tracking root and whether it is the embedded synthetic default."""
+
+    path: Path
+    synthetic: bool
+    origin: str  # "--root", "SCT_KITTI_ROOT" or "default"
+
+    def dataset(self, split: str = "training") -> kitti.KittiTracking:
+        return kitti.KittiTracking(self.path, split)
+
+
+def resolve_root(root: Path | str | None) -> DataRoot:
+    """Apply the resolution order above; a given root must exist (the error says which setting named it)."""
+    if root is not None:
+        path, origin = Path(root).expanduser(), "--root"
+    elif os.environ.get("SCT_KITTI_ROOT"):
+        path, origin = Path(os.environ["SCT_KITTI_ROOT"]).expanduser(), "SCT_KITTI_ROOT"
+    else:
+        return DataRoot(default_synthetic_root(), synthetic=True, origin="default")
+    if not path.is_dir():
+        raise FileNotFoundError(f"KITTI root {path} (from {origin}) is not a directory")
+    synthetic = (path / "training" / "synth").is_dir()
+    return DataRoot(path, synthetic=synthetic, origin=origin)
+
+
+def ensure_sequences(data_root: DataRoot, seqs: Iterable[str], progress: bool = True) -> DataRoot:
+    """For the embedded default, generate the missing sequences (with a progress bar); for a user root, check.
+
+    A user root is never written to: a missing sequence there is an error listing the ones it has.
+    """
+    seqs = list(seqs)
+    if data_root.origin == "default":
+        from sct_core.synth.generate import SynthConfig, generate
+
+        generate(data_root.path, seqs, SynthConfig(), progress=progress)
+        return data_root
+    ds = data_root.dataset()
+    available = ds.sequences()
+    for s in seqs:
+        if s not in available:
+            raise kitti.UnknownSequenceError(
+                f"sequence {s} not found under {ds.split_dir}; available: {', '.join(available) or 'none'}"
+            )
+    return data_root

@@ -1,0 +1,222 @@
+"""Prepared inputs of the tracking stage, cached per sequence (paper: Overview footnotes; Tracking).
+
+Training and the viewer need, for every frame t, the sparse depth image D^(t) from the scan, the optic flow
+Phi^(t) from image t to t+1, and the camera poses T_w_cam. ``prepare_sequence`` computes what is missing and caches
+it; :class:`PreparedSequence` reads it back (computing on the fly whatever was not prepared, so nothing depends on
+having run ``prepare`` first; it is only faster).
+
+Cache layout, under ``cache_dir(root)/<split>/<seq>/`` (see :mod:`sct_core.data`):
+
+    poses.npy                    (T, 4, 4) float64 T_w_cam
+    depth/NNNNNN.png             D^(t), KITTI depth PNG (metres * 256, 0 = no return)
+    flow-<name>/NNNNNN.png       Phi^(t) for computed flows (DIS), KITTI flow PNG; exact synthetic flow and
+                                 user flow folders are read where they are and never copied
+    meta.json                    what was prepared, with which settings
+
+Every file is written to a temporary name and renamed, so an interrupted ``prepare`` leaves only whole files
+and the next run continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from sct_core import kitti
+from sct_core.depth import DepthLookup, read_depth_png, sparse_depth, write_depth_png
+from sct_core.flow import FlowProvider, make_flow_provider, read_flow_png, write_flow_png
+
+IMAGE_SIZE = (1242, 375)  # (W, H) of KITTI's image_02
+
+
+def default_flow_spec(seq: kitti.TrackingSequence) -> str:
+    """'synthetic' where the generator wrote exact flow, else OpenCV DIS."""
+    return "synthetic" if (seq.split_dir / "flow_02" / seq.name).is_dir() else "dis"
+
+
+def flow_cache_name(spec: str) -> str | None:
+    """Cache folder name of a flow spec, or None when the flow is read from where it already is."""
+    if spec == "dis" or spec.startswith("dis:"):
+        preset = spec.partition(":")[2] or "medium"
+        return f"flow-dis-{preset}"
+    return None
+
+
+def _atomic_write(path: Path, writer: Callable[[Path], None]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    writer(tmp)
+    os.replace(tmp, path)
+
+
+def _image_size(seq: kitti.TrackingSequence) -> tuple[int, int]:
+    """(W, H) of the sequence's images (KITTI's 1242 x 375 when there are none to look at)."""
+    frames = seq.frames("image_02")
+    if not frames:
+        return IMAGE_SIZE
+    img = seq.image(frames[0])
+    return int(img.shape[1]), int(img.shape[0])
+
+
+class PreparedSequence:
+    """Depth, flow and poses of one sequence, from the cache when present, computed otherwise.
+
+    Args:
+        seq: the sequence.
+        cache: its cache folder (``cache_dir(root) / split / seq``).
+        flow_spec: ``"synthetic"``, ``"dis"``, ``"dis:<preset>"`` or a folder of flow files; None picks
+            :func:`default_flow_spec`.
+    """
+
+    def __init__(self, seq: kitti.TrackingSequence, cache: Path, flow_spec: str | None = None) -> None:
+        self.seq = seq
+        self.cache = Path(cache)
+        self.flow_spec = flow_spec or default_flow_spec(seq)
+        self._provider: FlowProvider | None = None
+        self._image_size: tuple[int, int] | None = None
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        if self._image_size is None:
+            self._image_size = _image_size(self.seq)
+        return self._image_size
+
+    def depth_path(self, t: int) -> Path:
+        return self.cache / "depth" / f"{t:06d}.png"
+
+    def flow_path(self, t: int) -> Path | None:
+        name = flow_cache_name(self.flow_spec)
+        return None if name is None else self.cache / name / f"{t:06d}.png"
+
+    def compute_depth(self, t: int) -> np.ndarray:
+        """(H, W) float32 sparse depth D^(t) from scan t: nearest return per pixel, 0 elsewhere."""
+        calib = self.seq.calib
+        points = self.seq.velodyne(t).points
+        return sparse_depth(points[:, :3], calib.T_cam_velo, calib.P2, self.image_size)
+
+    def depth(self, t: int) -> np.ndarray:
+        """(H, W) float32 D^(t) (P2 projective depth in metres, 0 = no return)."""
+        path = self.depth_path(t)
+        if path.is_file():
+            return read_depth_png(path)
+        return self.compute_depth(t)
+
+    def depth_lookup(self, t: int) -> DepthLookup:
+        """Nearest-valid-depth index of D^(t) (built in O(HW); look-ups are O(1))."""
+        return DepthLookup.build(self.depth(t))
+
+    @property
+    def provider(self) -> FlowProvider:
+        if self._provider is None:
+            self._provider = make_flow_provider(
+                self.flow_spec,
+                flow_dir_exact=self.seq.split_dir / "flow_02" / self.seq.name,
+                image_loader=self.seq.image,
+            )
+        return self._provider
+
+    def flow(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """Phi^(t): (H, W, 2) float32 flow from image t to t+1 and (H, W) bool valid mask."""
+        path = self.flow_path(t)
+        if path is not None and path.is_file():
+            return read_flow_png(path)
+        return self.provider.flow(t)
+
+    @property
+    def T_w_cam(self) -> np.ndarray:
+        """(T, 4, 4) camera-to-world poses (from the cache, else from OxTS / poses.txt)."""
+        path = self.cache / "poses.npy"
+        if path.is_file():
+            return np.load(path)
+        return self.seq.T_w_cam
+
+    def T_t_tk(self, t: int, k: int) -> np.ndarray:
+        """(4, 4) camera t+k -> camera t (the paper's T_{t+k}^t)."""
+        return kitti.relative_pose(self.T_w_cam, t, k)
+
+
+# ------------------------------------------------------------------------------------------------ prepare
+_STATE: dict[str, PreparedSequence] = {}
+
+
+def _init(split_dir: str, name: str, cache: str, flow_spec: str) -> None:
+    _STATE["p"] = PreparedSequence(kitti.TrackingSequence(Path(split_dir), name), Path(cache), flow_spec)
+
+
+def _job(t: int) -> int:
+    p = _STATE["p"]
+    dpath = p.depth_path(t)
+    if not dpath.is_file():
+        depth = p.compute_depth(t)
+        _atomic_write(dpath, lambda tmp: write_depth_png(tmp, depth))
+    fpath = p.flow_path(t)
+    if fpath is not None and t + 1 < p.seq.num_frames and not fpath.is_file():
+        flow, valid = p.provider.flow(t)
+        _atomic_write(fpath, lambda tmp: write_flow_png(tmp, flow, valid))
+    return t
+
+
+def prepare_sequence(
+    seq: kitti.TrackingSequence,
+    cache: Path,
+    flow_spec: str | None = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> dict:
+    """Cache poses, D^(t) for every scan and (for computed flows) Phi^(t); skip whatever is already there.
+
+    Returns the summary also written to ``cache/meta.json``: frames, flow spec, counts done now and before.
+    """
+    from tqdm import tqdm
+
+    cache = Path(cache)
+    prepared = PreparedSequence(seq, cache, flow_spec)
+    spec = prepared.flow_spec
+    _ = prepared.provider  # validate the flow spec before any work
+    frames = seq.frames("velodyne")
+    if not frames:
+        raise FileNotFoundError(f"sequence {seq.name} has no velodyne scans under {seq.split_dir / 'velodyne'}")
+    poses_path = cache / "poses.npy"
+    if not poses_path.is_file():
+        T_w_cam = seq.T_w_cam
+        _atomic_write(poses_path, lambda tmp: np.save(tmp, T_w_cam))
+
+    def done(t: int) -> bool:
+        f = prepared.flow_path(t)
+        return prepared.depth_path(t).is_file() and (f is None or t + 1 >= seq.num_frames or f.is_file())
+
+    todo = [t for t in frames if not done(t)]
+    with tqdm(
+        total=len(frames),
+        initial=len(frames) - len(todo),
+        desc=f"prepare {seq.name}",
+        unit="frame",
+        disable=not progress,
+    ) as bar:
+        if workers <= 1 or len(todo) <= 1:
+            _STATE["p"] = prepared
+            for t in todo:
+                _job(t)
+                bar.update(1)
+        else:
+            with ProcessPoolExecutor(
+                workers, initializer=_init, initargs=(str(seq.split_dir), seq.name, str(cache), spec)
+            ) as pool:
+                for _ in pool.map(_job, todo):
+                    bar.update(1)
+    meta = {
+        "seq": seq.name,
+        "frames": len(frames),
+        "flow": spec,
+        "flow_cache": flow_cache_name(spec),
+        "prepared_now": len(todo),
+        "prepared_before": len(frames) - len(todo),
+        "cache": str(cache),
+    }
+    _atomic_write(cache / "meta.json", lambda tmp: tmp.write_text(json.dumps(meta, indent=2)))
+    return meta

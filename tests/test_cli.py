@@ -1,0 +1,89 @@
+"""`sct-core` commands end to end on a synthetic root: output, resumability and clear errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sct_core.cli import run
+from sct_core.data import cache_dir, resolve_root
+
+from .conftest import SYNTH_FRAMES, SYNTH_SEQ
+
+
+def test_info_json(synth_root: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert run(["info", "--root", str(synth_root), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    s = report["sequences"][SYNTH_SEQ]
+    assert s["frames"]["velodyne"] == SYNTH_FRAMES and s["frames"]["image_02"] == SYNTH_FRAMES
+    assert s["label_counts"]["Car"] > 0 and report["root_origin"] == "--root"
+
+
+def test_info_table_and_unknown_sequence(synth_root: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert run(["info", "--root", str(synth_root)]) == 0
+    out = capsys.readouterr().out
+    assert f"{SYNTH_SEQ}: velodyne {SYNTH_FRAMES}" in out and "labels: Car" in out
+    assert run(["info", "--root", str(synth_root), "--seq", "0004"]) == 2
+    err = capsys.readouterr().err
+    assert "0004" in err and f"available: {SYNTH_SEQ}" in err
+
+
+def test_missing_root_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nowhere"
+    assert run(["info", "--root", str(missing)]) == 2
+    assert str(missing) in capsys.readouterr().err
+
+
+def test_prepare_is_resumable(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    assert run(["prepare", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--flow", "dis:ultrafast"]) == 0
+    assert f"{SYNTH_FRAMES} now" in capsys.readouterr().out
+    cache = cache_dir(synth_root) / "training" / SYNTH_SEQ
+    assert len(list((cache / "depth").glob("*.png"))) == SYNTH_FRAMES
+    assert len(list((cache / "flow-dis-ultrafast").glob("*.png"))) == SYNTH_FRAMES - 1
+    (cache / "depth" / "000002.png").unlink()  # as if interrupted
+    assert run(["prepare", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--flow", "dis:ultrafast"]) == 0
+    assert "1 now" in capsys.readouterr().out
+    assert run(["prepare", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--flow", "dis:slow"]) == 2
+    assert "dis:slow" in capsys.readouterr().err
+
+
+def test_synth_rejects_bad_frames(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert run(["synth", "--out", str(tmp_path), "--seqs", "0000", "--frames", "1"]) == 2
+    assert "--frames" in capsys.readouterr().err
+    assert not (tmp_path / "training").exists()
+
+
+def test_root_resolution_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SCT_DATA", str(tmp_path / "data"))
+    monkeypatch.delenv("SCT_KITTI_ROOT", raising=False)
+    default = resolve_root(None)
+    assert default.origin == "default" and default.path == tmp_path / "data" / "kitti_synth"
+    env_root = tmp_path / "kitti"
+    env_root.mkdir()
+    monkeypatch.setenv("SCT_KITTI_ROOT", str(env_root))
+    assert resolve_root(None).path == env_root and resolve_root(None).origin == "SCT_KITTI_ROOT"
+    assert resolve_root(tmp_path).origin == "--root"
+
+
+def test_help_for_every_command() -> None:
+    for cmd in ("info", "synth", "prepare"):
+        out = subprocess.run([sys.executable, "-m", "sct_core", cmd, "--help"], capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        assert "--root" in out.stdout or "--out" in out.stdout
+
+
+def test_core_does_not_import_the_viewer_stack() -> None:
+    code = (
+        "import sys, sct_core.cli, sct_core.synth.generate, sct_core.prepare, sct_core.bev;"
+        "bad = [m for m in ('viser', 'open3d', 'trimesh', 'matplotlib', 'sct_viz') if m in sys.modules];"
+        "print(','.join(bad))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
