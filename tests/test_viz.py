@@ -1,0 +1,80 @@
+"""sct_viz: the scene description (known geometry) and the viser app in-process."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sct_core import kitti
+from sct_core.geometry import box_corners_velo, boxes_cam_to_velo
+from sct_core.synth.generate import kitti_calib
+from sct_viz.scene import BOX_EDGES, TYPE_COLOURS, frame_scene, gt_boxes, height_colours
+
+from .conftest import SYNTH_SEQ
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_gt_box_edges_are_where_the_label_says() -> None:
+    calib = kitti_calib()
+    labels = kitti.Labels.from_boxes_cam(0, np.array([[1.0, 1.6, 12.0, 1.5, 1.7, 4.2, 0.3]]), ["Car"])
+    boxes = gt_boxes(labels, calib)
+    expected = box_corners_velo(boxes_cam_to_velo(labels.boxes_cam, calib.T_velo_cam))
+    np.testing.assert_allclose(boxes.corners, expected)
+    seg, col = boxes.segments()
+    assert seg.shape == (len(BOX_EDGES), 2, 3)
+    np.testing.assert_allclose(seg[0], expected[0, [0, 1]])  # first edge: front-left to front-right, bottom
+    assert tuple(col[0, 0]) == TYPE_COLOURS["Car"]
+    # 12 m ahead of the camera is about 12.3 m ahead of the LiDAR; the calibration tilts heights by ~0.6 deg.
+    centre = expected[0].mean(axis=0)
+    assert centre[0] == pytest.approx(12.0 + 0.27, abs=0.1) and centre[2] == pytest.approx(-0.08 - 1.6 + 0.75, abs=0.2)
+
+
+def test_dontcare_has_no_3d_box() -> None:
+    labels = kitti.Labels.from_boxes_cam(0, np.zeros((1, 7)) + [0, 0, 10, 1, 1, 1, 0], ["DontCare"])
+    assert len(gt_boxes(labels, kitti_calib()).corners) == 0
+
+
+def test_height_colours_run_blue_to_red() -> None:
+    c = height_colours(np.array([[0, 0, -2.5], [0, 0, 1.5]], np.float32))
+    assert c[0, 2] > c[0, 0] and c[1, 0] > c[1, 2]
+
+
+def test_frame_scene_of_a_synthetic_frame(synth_root: Path) -> None:
+    seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
+    fs = frame_scene(seq, 1)
+    assert len(fs.points_velo) == len(seq.velodyne(1).points)
+    assert len(fs.gt.corners) == int(np.sum(~seq.labels.at_frame(1).dontcare))
+    assert fs.image is not None and fs.image.shape == (375, 1242, 3) and not fs.notes
+
+
+def test_app_serves_frames_and_refuses_a_taken_port(synth_root: Path) -> None:
+    from sct_viz.app import App, PortInUseError
+
+    seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
+    port = _free_port()
+    app = App(seq, port=port)
+    try:
+        assert app.url == f"http://127.0.0.1:{port}"
+        assert app.update() is not None and app.shown is not None and app.shown.frame == 0
+        assert app.update() is None  # nothing requested, nothing done
+        app._request(2, move_slider=True)
+        assert app.update() is not None and app.shown.frame == 2 and int(app.slider.value) == 2
+        with pytest.raises(PortInUseError, match=str(port)):
+            App(seq, port=port)
+    finally:
+        app.stop()
+
+
+def test_serve_unknown_sequence_lists_available(synth_root: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from sct_viz.cli import run
+
+    assert run(["serve", "--root", str(synth_root), "--seq", "0003", "--port", str(_free_port())]) == 2
+    assert f"available: {SYNTH_SEQ}" in capsys.readouterr().err
