@@ -59,6 +59,9 @@ class App:
         self.lock = threading.Lock()
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.scene.set_up_direction("+z")
+        # Start behind and above the car, looking down the road (velo frame: x forward, z up).
+        self.server.initial_camera.position = (-18.0, 0.0, 14.0)
+        self.server.initial_camera.look_at = (12.0, 0.0, 0.0)
         self.shown: FrameScene | None = None
         self._build_gui()
 
@@ -132,7 +135,7 @@ class App:
         seg, col = fs.gt.segments()
         with self.server.atomic():
             self.server.scene.add_point_cloud(
-                "/points", fs.points_velo, fs.point_colours, point_size=0.04, precision="float32", visible=show_points
+                "/points", fs.points_velo, fs.point_colours, point_size=0.025, precision="float32", visible=show_points
             )
             self.server.scene.add_line_segments(
                 "/gt",
