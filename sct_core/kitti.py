@@ -112,6 +112,9 @@ def read_velodyne(path: str | Path) -> Scan:
     if size % 16:
         raise KittiFormatError(f"{path}: size {size} bytes is not a multiple of 16 (4 float32 per point)")
     raw = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    # One whole-array test first: a per-row reduction costs ~2 ms per scan, and almost every scan is clean.
+    if np.isfinite(raw).all():
+        return Scan(points=raw.astype(np.float32, copy=False), n_dropped=0, path=path)
     finite = np.isfinite(raw).all(axis=1)
     points = np.ascontiguousarray(raw[finite], dtype=np.float32)
     return Scan(points=points, n_dropped=int(np.count_nonzero(~finite)), path=path)

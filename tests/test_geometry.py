@@ -510,15 +510,24 @@ def test_bev_iou_monte_carlo() -> None:
         assert iou[k] == pytest.approx(estimate, abs=0.02)
 
 
-def test_bev_iou_against_shapely() -> None:
-    shapely_geometry = pytest.importorskip("shapely.geometry")
+def test_bev_iou_against_opencv() -> None:
+    # An independent implementation: OpenCV's rotated-rectangle intersection (float32 inside, hence the tolerance).
+    import cv2
+
     rng = np.random.default_rng(4)
     ra = np.column_stack([rng.uniform(-1, 1, (30, 2)), rng.uniform(0.5, 4, (30, 2)), rng.uniform(-3, 3, 30)])
     rb = np.column_stack([rng.uniform(-1, 1, (30, 2)), rng.uniform(0.5, 4, (30, 2)), rng.uniform(-3, 3, 30)])
-    pa = [shapely_geometry.Polygon(c) for c in g.rect_corners(ra)]
-    pb = [shapely_geometry.Polygon(c) for c in g.rect_corners(rb)]
-    expected = np.array([[p.intersection(q).area / p.union(q).area for q in pb] for p in pa])
-    np.testing.assert_allclose(g.bev_iou(ra, rb), expected, atol=1e-8)
+
+    def cv_rect(r: np.ndarray) -> tuple:
+        return ((float(r[0]), float(r[1])), (float(r[2]), float(r[3])), float(np.degrees(r[4])))
+
+    expected = np.zeros((30, 30))
+    for i, p in enumerate(ra):
+        for j, q in enumerate(rb):
+            _, pts = cv2.rotatedRectangleIntersection(cv_rect(p), cv_rect(q))
+            inter = 0.0 if pts is None else cv2.contourArea(cv2.convexHull(pts))
+            expected[i, j] = inter / (p[2] * p[3] + q[2] * q[3] - inter)
+    np.testing.assert_allclose(g.bev_iou(ra, rb), expected, atol=5e-4)
 
 
 def test_bev_iou_large_chunked() -> None:

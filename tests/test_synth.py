@@ -196,3 +196,20 @@ def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="bad sequence list"):
         parse_seqs("0011-0010")
     assert parse_seqs("0000-0002,0010") == ["0000", "0001", "0002", "0010"]
+
+
+def test_synthetic_scans_look_like_real_kitti(seq: kitti.TrackingSequence, kitti_samples: Path) -> None:
+    """BEV occupancy and image depth density of synthetic scans fall where the real HDL-64E scans do."""
+    from sct_core.bev import encode_bev
+    from sct_core.depth import sparse_depth
+
+    def stats(points: np.ndarray, calib: kitti.Calib) -> tuple[float, float]:
+        occupancy = float((encode_bev(points)[2] > 0).mean())
+        density = float((sparse_depth(points[:, :3], calib.T_cam_velo, calib.P2, (1242, 375)) > 0).mean())
+        return occupancy, density
+
+    obj = kitti.KittiObject(kitti_samples / "object")
+    real = np.array([stats(obj.velodyne(i).points, obj.calib(i)) for i in obj.frames()])
+    synth = np.array([stats(seq.velodyne(t).points, seq.calib) for t in range(2)])
+    lo, hi = real.min(axis=0), real.max(axis=0)
+    assert np.all(synth >= 0.6 * lo) and np.all(synth <= 1.5 * hi), (real, synth)
