@@ -11,10 +11,12 @@ function of (seed, sequence, number of frames): frames may be rendered by severa
 
 from __future__ import annotations
 
+import contextlib
 import json
+import multiprocessing
 import os
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,7 +28,7 @@ from sct_core import kitti
 from sct_core.depth import write_depth_png
 from sct_core.flow import write_flow_png
 from sct_core.geometry import box_corners_cam, boxes_cam_to_image
-from sct_core.synth.raycast import cast
+from sct_core.synth.raycast import PrimitiveArrays, cast
 from sct_core.synth.render import (
     IMAGE_H,
     IMAGE_W,
@@ -132,7 +134,24 @@ def kitti_calib() -> kitti.Calib:
 _WORKER: dict[str, object] = {}
 
 
-def _init_worker(scene: Scene, root: str, n_az: int) -> None:
+@contextlib.contextmanager
+def _single_threaded_env() -> Iterator[None]:
+    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {k: os.environ.get(k) for k in keys}
+    os.environ.update({k: "1" for k in keys})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _init_worker(scene: Scene, root: str, n_az: int, single_thread: bool = False) -> None:
+    if single_thread:
+        cv2.setNumThreads(1)
     rig = Rig.kitti()
     _WORKER.update(
         scene=scene,
@@ -183,6 +202,7 @@ def frame_labels(
     """
     T_cam_w = np.linalg.inv(T_w_cam)
     counts = np.bincount(owner[owner >= 0].ravel(), minlength=len(scene.agents))
+    prims = scene.agent_primitives(frame).arrays()
     rows: list[dict] = []
     for agent in scene.agents:
         visible = int(counts[agent.id])
@@ -206,7 +226,7 @@ def frame_labels(
             trunc = 1.0 - clipped / max(full, 1e-9)
         else:
             trunc = 1.0
-        silhouette = _silhouette_pixels(scene, frame, agent.id, camera, T_w_cam, bbox[0])
+        silhouette = _silhouette_pixels(prims, agent.id, camera, T_w_cam, bbox[0])
         vis_frac = min(1.0, visible / max(silhouette, 1))
         box_h = float(bbox[0, 3] - bbox[0, 1])
         dontcare = bottom_cam[2] > 60.0 or box_h < 20.0 or vis_frac < 0.1 or visible < 40
@@ -224,15 +244,12 @@ def frame_labels(
 
 
 def _silhouette_pixels(
-    scene: Scene, frame: int, agent_id: int, camera: CameraLayout, T_w_cam: np.ndarray, bbox: np.ndarray
+    prims: PrimitiveArrays, agent_id: int, camera: CameraLayout, T_w_cam: np.ndarray, bbox: np.ndarray
 ) -> int:
     """Pixels the object would cover with nothing in front of it (its parts alone, inside its 2D box)."""
-    prims = scene.agent_primitives(frame).arrays()
     mine = prims.owner == agent_id
     if not np.any(mine):
         return 0
-    from sct_core.synth.raycast import PrimitiveArrays
-
     sub = PrimitiveArrays(
         kind=prims.kind[mine],
         centre=prims.centre[mine],
@@ -276,9 +293,17 @@ def generate_sequence(root: Path, seq: str, cfg: SynthConfig, on_frame: Callable
             if on_frame:
                 on_frame(f)
     else:
-        with ProcessPoolExecutor(
-            workers, initializer=_init_worker, initargs=(scene, str(root), cfg.azimuth_steps)
-        ) as pool:
+        # Each worker renders whole frames: one BLAS/OpenCV thread per process, or the workers fight for the cores.
+        # Spawned (not forked) workers read the thread limits from the environment when numpy loads.
+        with (
+            _single_threaded_env(),
+            ProcessPoolExecutor(
+                workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(scene, str(root), cfg.azimuth_steps, True),
+            ) as pool,
+        ):
             for res in pool.map(_frame_job, range(n_frames)):
                 results.append(res)
                 if on_frame:
