@@ -114,16 +114,10 @@ def kitti_calib(frame: str = "000001") -> tuple[np.ndarray, np.ndarray, str]:
     """``(P2 (3, 4), T_cam_velo (4, 4), source)`` of a real KITTI frame, else a typical KITTI calibration."""
     path = KITTI_SAMPLES / "object" / "training" / "calib" / f"{frame}.txt"
     if path.is_file():
-        values = {}
-        for line in path.read_text().splitlines():
-            key, _, rest = line.partition(":")
-            if rest.strip():
-                values[key.strip()] = np.array(rest.split(), float)
-        R_rect = np.eye(4)
-        R_rect[:3, :3] = values["R0_rect"].reshape(3, 3)
-        Tr = np.eye(4)
-        Tr[:3] = values["Tr_velo_to_cam"].reshape(3, 4)
-        return values["P2"].reshape(3, 4), R_rect @ Tr, f"KITTI object calib {frame}"
+        from sct_core.kitti import read_calib
+
+        calib = read_calib(path)
+        return calib.P2, calib.T_cam_velo, f"KITTI object calib {frame}"
     P2 = np.array([[707.05, 0, 604.08, 45.76], [0, 707.05, 180.51, -0.35], [0, 0, 1, 0.005]])
     T = np.array([[0, -1, 0, 0], [0, 0, -1, -0.08], [1, 0, 0, -0.27], [0, 0, 0, 1]], float)
     return P2, T, "typical KITTI calibration (samples absent)"

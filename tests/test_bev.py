@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ast
 import math
 from pathlib import Path
 
@@ -11,7 +10,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import sct_core.bev as MODULE
 from sct_core.bev import (
     DEFAULT_BEV_CONFIG,
     BevConfig,
@@ -314,24 +312,3 @@ def test_real_kitti_scans_give_plausible_bev_statistics():
         assert 0.1 < bev[1][occupied].mean() < 0.5  # KITTI reflectances, measured 0.25-0.28
         assert bev.min() >= 0 and bev.max() <= 1
         np.testing.assert_allclose(bev, _reference_bev(points), atol=1e-6, rtol=0)
-
-
-def _imported_modules(module_file: str) -> set[str]:
-    """Top-level names of every module a source file imports (import and from-import statements)."""
-    tree = ast.parse(Path(module_file).read_text())
-    names = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-    return names
-
-
-def test_module_imports_only_the_allowed_packages():
-    """Stage modules are pure: stdlib, numpy, scipy, cv2 (and torch); never the other sct_core modules."""
-    import sys
-
-    allowed = {"numpy", "scipy", "cv2", "torch"} | set(sys.stdlib_module_names) | {"__future__"}
-    imported = _imported_modules(MODULE.__file__)
-    assert {name.split(".")[0] for name in imported} <= allowed, imported

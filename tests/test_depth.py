@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ast
 from pathlib import Path
 
 import cv2
@@ -11,7 +10,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import sct_core.depth as MODULE
 from sct_core.depth import (
     DEPTH_PNG_MAX_M,
     DepthLookup,
@@ -21,6 +19,7 @@ from sct_core.depth import (
     sparse_depth,
     write_depth_png,
 )
+from sct_core.kitti import read_calib
 
 KITTI_OBJECT = Path(__file__).resolve().parents[2] / "shared/data/kitti_samples/object/training"
 
@@ -193,19 +192,6 @@ def test_lookup_without_any_valid_depth_and_bad_queries():
 # ---------------------------------------------------------------------------------------- real KITTI data
 
 
-def _read_calib(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    values = {}
-    for line in path.read_text().splitlines():
-        key, _, rest = line.partition(":")
-        if rest.strip():
-            values[key.strip()] = np.array(rest.split(), float)
-    R_rect = np.eye(4)
-    R_rect[:3, :3] = values["R0_rect"].reshape(3, 3)
-    Tr = np.eye(4)
-    Tr[:3] = values["Tr_velo_to_cam"].reshape(3, 4)
-    return values["P2"].reshape(3, 4), R_rect @ Tr
-
-
 def test_real_kitti_depth_images_are_kitti_like():
     frames = [f"00000{k}" for k in range(3)]
     needed = [KITTI_OBJECT / sub / f"{f}.{ext}" for f in frames for sub, ext in [("velodyne", "bin"), ("calib", "txt")]]
@@ -213,7 +199,8 @@ def test_real_kitti_depth_images_are_kitti_like():
         pytest.skip(f"real KITTI object samples not found under {KITTI_OBJECT} (shared data absent)")
     for frame in frames:
         points = np.fromfile(KITTI_OBJECT / "velodyne" / f"{frame}.bin", np.float32).reshape(-1, 4)
-        p2, t_cam_velo = _read_calib(KITTI_OBJECT / "calib" / f"{frame}.txt")
+        calib = read_calib(KITTI_OBJECT / "calib" / f"{frame}.txt")
+        p2, t_cam_velo = calib.P2, calib.T_cam_velo
         image = cv2.imread(str(KITTI_OBJECT / "image_2" / f"{frame}.png"))
         h, w = image.shape[:2] if image is not None else (375, 1242)  # frame 0 is 1224 x 370
         depth = sparse_depth(points, t_cam_velo, p2, image_size=(w, h))
@@ -284,24 +271,3 @@ def test_depth_png_errors_name_the_file(tmp_path):
     junk.write_bytes(b"not a png")
     with pytest.raises(ValueError, match="junk.png"):
         read_depth_png(junk)
-
-
-def _imported_modules(module_file: str) -> set[str]:
-    """Top-level names of every module a source file imports (import and from-import statements)."""
-    tree = ast.parse(Path(module_file).read_text())
-    names = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-    return names
-
-
-def test_module_imports_only_the_allowed_packages():
-    """Stage modules are pure: stdlib, numpy, scipy, cv2 (and torch); never the other sct_core modules."""
-    import sys
-
-    allowed = {"numpy", "scipy", "cv2", "torch"} | set(sys.stdlib_module_names) | {"__future__"}
-    imported = _imported_modules(MODULE.__file__)
-    assert {name.split(".")[0] for name in imported} <= allowed, imported

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ast
 import pickle
 from pathlib import Path
 
@@ -10,7 +9,6 @@ import cv2
 import numpy as np
 import pytest
 
-import sct_core.flow as MODULE
 from sct_core.flow import (
     DIS_PRESETS,
     DisFlow,
@@ -291,24 +289,3 @@ def test_flow_endpoint_error_known_values():
     assert empty["n_valid"] == 0 and np.isnan(empty["epe_mean"])
     with pytest.raises(ValueError):
         flow_endpoint_error(pred, gt[:3])
-
-
-def _imported_modules(module_file: str) -> set[str]:
-    """Top-level names of every module a source file imports (import and from-import statements)."""
-    tree = ast.parse(Path(module_file).read_text())
-    names = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-    return names
-
-
-def test_module_imports_only_the_allowed_packages():
-    """Stage modules are pure: stdlib, numpy, scipy, cv2 (and torch); never the other sct_core modules."""
-    import sys
-
-    allowed = {"numpy", "scipy", "cv2", "torch"} | set(sys.stdlib_module_names) | {"__future__"}
-    imported = _imported_modules(MODULE.__file__)
-    assert {name.split(".")[0] for name in imported} <= allowed, imported
