@@ -1,0 +1,119 @@
+"""Oriented box fitting to cropped point sets, for every set and every tracked frame (paper: "Box Fitting and
+Selection", first paragraph).
+
+For each point set Q (rectified camera frame: x right, y down, z forward):
+
+- centre c = mean of the points (``centre="mean"``, the paper) or the middle of the fitted extents (``"extent"``);
+- yaw from the first principal axis e: the paper's r = arctan(e_z / e_x). With ``pca="ground"`` (default) the
+  principal axis is taken in the ground (x-z) plane, closed form, so that tall objects (pedestrians) still get the
+  yaw of their footprint rather than that of a vertical axis; ``pca="3d"`` uses the full 3x3 covariance as written;
+- dims = extents of the points after translating c to the origin and rotating by -r about y.
+
+Yaw is reported in KITTI's convention, ``ry = -r`` (the box's length axis is (cos ry, 0, -sin ry)), in
+(-pi/2, pi/2]; dims are (length along the principal axis, height, width) = (d_x, d_y, d_z) of the paper.
+
+Batched over all sets (segment reductions over the sorted (set, point) pairs of :mod:`sct_core.crop`) and all K+1
+frames at once, on whatever device the inputs are. Sets with 0 points get the crop centre and zero dims, 1 point
+zero dims and yaw 0, collinear or coincident points a defined yaw (atan2(0, 0) = 0): never NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+
+@dataclass(frozen=True)
+class FittedBoxes:
+    """Boxes of S sets over K+1 frames: ``centre`` (S, K+1, 3), ``dims`` (S, K+1, 3) = (length, height, width),
+    ``ry`` (S, K+1) KITTI yaw, ``n_points`` (S,) int64; all in the rectified camera frame of t."""
+
+    centre: torch.Tensor
+    dims: torch.Tensor
+    ry: torch.Tensor
+    n_points: torch.Tensor
+
+
+def _segment_sum(values: torch.Tensor, set_id: torch.Tensor, n_sets: int) -> torch.Tensor:
+    """Sum of ``values`` (P, ...) over each set -> (n_sets, ...)."""
+    out = torch.zeros((n_sets, *values.shape[1:]), dtype=values.dtype, device=values.device)
+    return out.index_add_(0, set_id, values)
+
+
+def _segment_extreme(values: torch.Tensor, set_id: torch.Tensor, n_sets: int, reduce: str) -> torch.Tensor:
+    idx = set_id.view(-1, *([1] * (values.dim() - 1))).expand_as(values)
+    out = torch.zeros((n_sets, *values.shape[1:]), dtype=values.dtype, device=values.device)
+    return out.scatter_reduce_(0, idx, values, reduce=reduce, include_self=False)
+
+
+def fit_boxes(
+    positions: torch.Tensor,
+    set_id: torch.Tensor,
+    point: torch.Tensor,
+    n_sets: int,
+    fallback_centre: torch.Tensor,
+    pca: Literal["ground", "3d"] = "ground",
+    centre: Literal["mean", "extent"] = "mean",
+) -> FittedBoxes:
+    """Fit one oriented box per set and frame.
+
+    Args:
+        positions: (K+1, M, 3) tracked positions Q^(t~>k) of the candidate points, camera frame of t.
+        set_id, point: (P,) membership pairs (set, point), e.g. from :func:`sct_core.crop.crop_cylinders`.
+        n_sets: number of sets S.
+        fallback_centre: (S, 3) centre reported for empty sets (the crop centre).
+        pca: principal axis in the ground plane ("ground") or in 3D ("3d", the paper's text).
+        centre: box centre as the points' mean ("mean", the paper) or the middle of the extents ("extent").
+
+    Returns:
+        :class:`FittedBoxes`.
+    """
+    k1 = positions.shape[0]
+    dev = positions.device
+    # (P, K+1, 3); float32 is enough: moments are taken about each set's mean (two passes), never raw squares.
+    q = positions[:, point].permute(1, 0, 2).to(torch.float32)
+    n = torch.bincount(set_id, minlength=n_sets).to(torch.float32)  # (S,)
+    n_safe = n.clamp(min=1.0)[:, None, None]
+    mean = _segment_sum(q, set_id, n_sets) / n_safe  # (S, K+1, 3)
+    d = q - mean[set_id]
+    if pca == "ground":
+        sxx = _segment_sum(d[..., 0] * d[..., 0], set_id, n_sets)
+        szz = _segment_sum(d[..., 2] * d[..., 2], set_id, n_sets)
+        sxz = _segment_sum(d[..., 0] * d[..., 2], set_id, n_sets)
+        # Angle of the first principal axis in the x-z plane; atan2(0, 0) = 0 for degenerate sets.
+        phi = 0.5 * torch.atan2(2.0 * sxz, sxx - szz)
+    elif pca == "3d":
+        outer = d[..., :, None] * d[..., None, :]  # (P, K+1, 3, 3)
+        cov = _segment_sum(outer.reshape(outer.shape[0], k1, 9), set_id, n_sets).reshape(n_sets, k1, 3, 3)
+        cov = cov + torch.eye(3, dtype=cov.dtype, device=dev) * 1e-12
+        _, vecs = torch.linalg.eigh(cov)
+        e = vecs[..., :, 2]  # eigenvector of the largest eigenvalue
+        ex = torch.where(e[..., 0] < 0, -e[..., 0], e[..., 0])
+        ez = torch.where(e[..., 0] < 0, -e[..., 2], e[..., 2])
+        phi = torch.atan2(ez, ex)
+        phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
+        phi = torch.where(phi <= -torch.pi / 2, phi + torch.pi, phi)
+    else:
+        raise ValueError(f"pca must be 'ground' or '3d', got {pca!r}")
+    # Keep yaw in (-pi/2, pi/2]: a box is the same under a half turn.
+    phi = torch.where(phi <= -torch.pi / 2, phi + torch.pi, phi)
+    c, s = torch.cos(phi)[set_id], torch.sin(phi)[set_id]  # (P, K+1)
+    # Rotate by -r about y: the principal axis maps onto +x.
+    local = torch.stack([c * d[..., 0] + s * d[..., 2], d[..., 1], -s * d[..., 0] + c * d[..., 2]], dim=-1)
+    hi = _segment_extreme(local, set_id, n_sets, "amax")
+    lo = _segment_extreme(local, set_id, n_sets, "amin")
+    dims = hi - lo
+    ctr = mean
+    if centre == "extent":
+        mid = (hi + lo) / 2  # in the rotated frame: rotate back and add to the mean
+        cphi, sphi = torch.cos(phi), torch.sin(phi)
+        ctr = mean + torch.stack(
+            [cphi * mid[..., 0] - sphi * mid[..., 2], mid[..., 1], sphi * mid[..., 0] + cphi * mid[..., 2]], dim=-1
+        )
+    elif centre != "mean":
+        raise ValueError(f"centre must be 'mean' or 'extent', got {centre!r}")
+    empty = n == 0
+    ctr = torch.where(empty[:, None, None], fallback_centre.to(ctr.dtype)[:, None, :].expand_as(ctr), ctr)
+    return FittedBoxes(centre=ctr.float(), dims=dims.float(), ry=(-phi).float(), n_points=n.long())

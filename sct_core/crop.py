@@ -1,0 +1,131 @@
+"""Cropping vertical cylinders of points around predicted centres, one per anchor (paper: "Cropping", equation 1).
+
+For a centre c = (c_x, c_y, c_z) and an anchor a = (a_x, a_y, a_z) (rectified camera axes: x right, y down,
+z forward), the crop keeps the points p with
+
+    |p_y - c_y| < a_y / 2   and   ||(p_x - c_x, p_z - c_z)||_2 < ||(a_x, a_z)||_2 / 2,
+
+a cylinder, so the object's yaw need not be known. Sets are indexed ``s * A + a`` for centre s and anchor a.
+
+Membership is returned as pairs (set, point) sorted by set, found through a uniform grid over the camera x-z plane
+so that the cost grows with the number of pairs, not with sets x points: the dense mode (every output pixel, every
+anchor) crops 23,104 x 3 cylinders per frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class Crops:
+    """Members of S * A cylinders: ``set_id`` (P,) int64 sorted, ``point`` (P,) int64 index into the points.
+
+    ``n_sets`` = S * A; ``counts`` (n_sets,) number of points in each set.
+    """
+
+    set_id: torch.Tensor
+    point: torch.Tensor
+    n_sets: int
+
+    @property
+    def counts(self) -> torch.Tensor:
+        return torch.bincount(self.set_id, minlength=self.n_sets)
+
+    def members(self, s: int) -> torch.Tensor:
+        """Point indices of set ``s`` (for the viewer and tests)."""
+        return self.point[self.set_id == s]
+
+
+def crop_cylinders(
+    points_cam: torch.Tensor,
+    centres_cam: torch.Tensor,
+    anchors: torch.Tensor,
+    cell_m: float = 0.5,
+    max_pairs_per_chunk: int = 4_000_000,
+) -> Crops:
+    """All (set, point) memberships of equation 1.
+
+    Args:
+        points_cam: (N, 3) points, rectified camera frame of t.
+        centres_cam: (S, 3) predicted box centres, same frame.
+        anchors: (A, 3) anchor sizes (a_x, a_y, a_z) in metres, camera axes.
+        cell_m: grid cell of the candidate search (any positive value gives the same result).
+        max_pairs_per_chunk: bound on the candidate pairs materialised at once (memory).
+
+    Returns:
+        :class:`Crops` with set ids ``s * A + a``.
+    """
+    device = points_cam.device
+    n_sets = centres_cam.shape[0] * anchors.shape[0]
+    empty = torch.zeros(0, dtype=torch.long, device=device)
+    if points_cam.shape[0] == 0 or n_sets == 0:
+        return Crops(empty, empty.clone(), n_sets)
+    pts = points_cam.to(torch.float32)
+    cen = centres_cam.to(torch.float32)
+    anc = anchors.to(device=device, dtype=torch.float32)
+    half_h = anc[:, 1] / 2
+    radius = torch.linalg.norm(anc[:, [0, 2]], dim=1) / 2
+
+    # Points sorted by grid cell over (x, z): each cell's points are one contiguous run.
+    origin = pts[:, [0, 2]].min(dim=0).values - 1.0
+    cells = torch.floor((pts[:, [0, 2]] - origin) / cell_m).long()
+    n_cz = int(cells[:, 1].max()) + 3
+    n_cx = int(cells[:, 0].max()) + 3
+    key = cells[:, 0] * n_cz + cells[:, 1]
+    order = torch.argsort(key)
+    key_sorted = key[order]
+    starts = torch.searchsorted(key_sorted, torch.arange(n_cx * n_cz + 1, device=device))
+
+    set_chunks, point_chunks = [], []
+    for a in range(anc.shape[0]):
+        r = float(radius[a])
+        w = int(torch.ceil(torch.tensor(2 * r / cell_m)).item()) + 1  # cells spanned by the disc, any offset
+        base = torch.floor((cen[:, [0, 2]] - r - origin) / cell_m).long()  # (S, 2) lowest cell touched
+        off = torch.stack(
+            torch.meshgrid(torch.arange(w + 1, device=device), torch.arange(w + 1, device=device), indexing="ij"),
+            dim=-1,
+        ).reshape(-1, 2)
+        s_per_chunk = max(1, max_pairs_per_chunk // max(1, off.shape[0] * 8))
+        for s0 in range(0, cen.shape[0], s_per_chunk):
+            s_idx = torch.arange(s0, min(s0 + s_per_chunk, cen.shape[0]), device=device)
+            cxz = base[s_idx, None, :] + off[None]  # (s, w^2, 2)
+            ok = (cxz[..., 0] >= 0) & (cxz[..., 0] < n_cx) & (cxz[..., 1] >= 0) & (cxz[..., 1] < n_cz)
+            cell_id = torch.where(ok, cxz[..., 0] * n_cz + cxz[..., 1], torch.zeros_like(cxz[..., 0]))
+            lo = starts[cell_id]
+            cnt = torch.where(ok, starts[cell_id + 1] - lo, torch.zeros_like(lo))
+            flat_cnt = cnt.reshape(-1)
+            total = int(flat_cnt.sum())
+            if total == 0:
+                continue
+            owner = torch.repeat_interleave(s_idx.repeat_interleave(off.shape[0]), flat_cnt)
+            # Position of each candidate within its cell's run: a running index minus the run's start offset.
+            run_start = torch.cumsum(flat_cnt, 0) - flat_cnt
+            within = torch.arange(total, device=device) - torch.repeat_interleave(run_start, flat_cnt)
+            cand = order[torch.repeat_interleave(lo.reshape(-1), flat_cnt) + within]
+            d = pts[cand] - cen[owner]
+            inside = (d[:, 1].abs() < half_h[a]) & (d[:, 0] ** 2 + d[:, 2] ** 2 < r * r)
+            set_chunks.append(owner[inside] * anc.shape[0] + a)
+            point_chunks.append(cand[inside])
+    if not set_chunks:
+        return Crops(empty, empty.clone(), n_sets)
+    set_id = torch.cat(set_chunks)
+    point = torch.cat(point_chunks)
+    perm = torch.argsort(set_id * (pts.shape[0] + 1) + point)  # by set, then point: deterministic order
+    return Crops(set_id[perm], point[perm], n_sets)
+
+
+def crop_cylinders_bruteforce(points_cam: torch.Tensor, centres_cam: torch.Tensor, anchors: torch.Tensor) -> Crops:
+    """Reference implementation of equation 1 by an (S, A, N) mask (tests; small inputs only)."""
+    d = points_cam[None, :, :].float() - centres_cam[:, None, :].float()  # (S, N, 3)
+    half_h = anchors[:, 1].float() / 2
+    r = torch.linalg.norm(anchors[:, [0, 2]].float(), dim=1) / 2
+    inside = (d[None, :, :, 1].abs() < half_h[:, None, None]) & (
+        d[None, :, :, 0] ** 2 + d[None, :, :, 2] ** 2 < (r**2)[:, None, None]
+    )  # (A, S, N)
+    a_idx, s_idx, p_idx = torch.nonzero(inside, as_tuple=True)
+    set_id = s_idx * anchors.shape[0] + a_idx
+    perm = torch.argsort(set_id * (points_cam.shape[0] + 1) + p_idx)
+    return Crops(set_id[perm], p_idx[perm], centres_cam.shape[0] * anchors.shape[0])

@@ -1,0 +1,337 @@
+"""The training loss (paper ``../shared/paper/sct_paper.tex``, "Loss Formulation").
+
+For the sampled pixels ``U = U+ ∪ U-`` of a frame (section "Sampling"; ``U+``: those with a pseudo-ground-truth box)
+the paper's loss is
+
+    L = sum_{u in U+} [ BL1(c~_u, c_u) + BL1(d~_u, d_u) + BL1(r~_u, r_u) + ||kappa~_u - kappa_u|| ]
+      + sum_{u in U-} ||kappa~_u - kappa_u||,
+
+with ``BL1`` the balanced L1 loss of Libra R-CNN (Pang et al., CVPR 2019), summed over the components of a vector.
+
+Inputs (:func:`sct_loss`), gathered at the ``P`` sampled pixels (of one frame or a batch) by :func:`gather_pixels`:
+
+- ``pred``: ``centre`` (P, 3) velo-frame box centre (pillar centre + predicted offset), ``dims`` (P, 3) (l, w, h),
+  ``yaw`` (P,) rad, ``kappa`` (P,) in [0, 1]; as decoded by ``sct_core.model.decode``.
+- ``target``: the same keys; the pseudo-ground truth (velo frame). Box values of ``U-`` pixels are never read
+  (they may be NaN); ``kappa`` is read for every pixel.
+- ``positive``: (P,) bool, ``True`` for ``U+``.
+
+Choices that the paper leaves open, and what this module does:
+
+- **Normalisation.** The paper sums over pixels (``normalise="sum"``). The default ``"mean_per_pixel"`` divides
+  every term by the number of sampled pixels ``P = |U+| + |U-|`` (1 when ``P = 0``), so the loss scale, and hence
+  the learning rate, does not depend on ``N`` or the batch size. Per pixel, the terms keep the paper's relative
+  weights.
+- **Confidence term.** ``||.||_2`` of a scalar is read as the L2 (squared-error) loss ``(kappa~ - kappa)^2``, smooth
+  at 0 (``kappa_loss="squared"``, default); ``kappa_loss="abs"`` gives the literal norm ``|kappa~ - kappa|``.
+- **Yaw.** The pseudo-ground-truth yaw comes from PCA (``r = arctan(e_z / e_x)``), whose first eigenvector has no
+  sign: the yaw is defined modulo pi, and already lives in (-pi/2, pi/2). A box is also unchanged by a half turn
+  (it is symmetric under ``yaw -> yaw + pi``). So the yaw term is ``BL1`` of the difference wrapped to
+  ``[-pi/2, pi/2)``: predictions 1.5 and -1.6 rad (about pi apart) are nearly the same box and cost little. The
+  gradient is that of the plain difference (the wrap is piecewise a constant shift).
+
+Everything is NaN-free for ``P = 0`` or no positives: empty sums are 0, still connected to ``pred`` so that
+``.backward()`` works.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "BalancedL1Loss",
+    "LossWeights",
+    "SCTLoss",
+    "balanced_l1_loss",
+    "gather_pixels",
+    "sct_loss",
+    "wrap_half_turn",
+]
+
+Reduction = Literal["none", "mean", "sum"]
+Normalise = Literal["sum", "mean_per_pixel"]
+KappaLoss = Literal["squared", "abs"]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Balanced L1
+
+
+def _check_bl1_params(alpha: float, gamma: float, beta: float) -> None:
+    if not (alpha > 0 and gamma > 0 and beta > 0):
+        raise ValueError(f"balanced L1 needs alpha, gamma, beta > 0, got {alpha=}, {gamma=}, {beta=}")
+
+
+def _balanced_l1_of_diff(diff: Tensor, alpha: float, gamma: float, beta: float) -> Tensor:
+    """Element-wise balanced L1 of a difference ``x`` (see :func:`balanced_l1_loss`)."""
+    x = diff.abs()
+    b = math.exp(gamma / alpha) - 1.0
+    inner = alpha / b * (b * x + 1.0) * torch.log1p(b * x / beta) - alpha * x
+    outer = gamma * x + (gamma / b - alpha * beta)
+    # Both branches are finite for every x >= 0, so torch.where's gradient has no NaN from the unused branch.
+    return torch.where(x < beta, inner, outer)
+
+
+def _reduce(loss: Tensor, reduction: str) -> Tensor:
+    if reduction == "none":
+        return loss
+    if reduction == "sum":
+        return loss.sum()
+    if reduction == "mean":
+        # An empty mean is 0 (not NaN), still connected to the inputs.
+        return loss.sum() / max(loss.numel(), 1)
+    raise ValueError(f"reduction must be 'none', 'mean' or 'sum', got {reduction!r}")
+
+
+def balanced_l1_loss(
+    pred: Tensor,
+    target: Tensor,
+    alpha: float = 0.5,
+    gamma: float = 1.5,
+    beta: float = 1.0,
+    reduction: Reduction = "none",
+) -> Tensor:
+    """Balanced L1 loss of Libra R-CNN (Pang et al. 2019), element-wise then reduced.
+
+    With ``x = pred - target`` and ``b = exp(gamma / alpha) - 1`` (so that ``alpha * ln(b + 1) = gamma``)::
+
+        L(x) = alpha / b * (b |x| + 1) * ln(b |x| / beta + 1) - alpha |x|     if |x| < beta
+        L(x) = gamma |x| + gamma / b - alpha * beta                            otherwise
+
+    exactly as mmdetection's ``balanced_l1_loss`` (which generalises the paper's ``beta = 1`` form with the
+    ``/ beta`` inside the log). ``L(0) = 0``; ``L`` is continuous at ``|x| = beta`` for every ``beta`` (both
+    branches give ``gamma beta + gamma / b - alpha beta``). For ``beta = 1`` (the default, the paper's form) the
+    gradient is ``dL/d|x| = alpha ln(b |x| + 1)`` inside, reaching ``gamma`` at ``|x| = 1`` where it meets the
+    outer slope, so ``L`` is C^1; for other ``beta`` mmdetection's form is continuous but its slope jumps at beta.
+
+    Args:
+        pred, target: tensors of the same shape.
+        alpha: gradient-promotion factor of small errors (0.5).
+        gamma: slope of the linear part, the upper bound of the gradient (1.5).
+        beta: the switch point (1.0).
+        reduction: ``"none"`` (element-wise, same shape), ``"mean"`` (0 for empty inputs) or ``"sum"``.
+
+    Returns:
+        The loss tensor (same shape for ``"none"``, else a scalar), in the promoted dtype of the inputs.
+    """
+    if pred.shape != target.shape:
+        raise ValueError(f"pred and target shapes differ: {tuple(pred.shape)} vs {tuple(target.shape)}")
+    _check_bl1_params(alpha, gamma, beta)
+    return _reduce(_balanced_l1_of_diff(pred - target, alpha, gamma, beta), reduction)
+
+
+class BalancedL1Loss(nn.Module):
+    """Module form of :func:`balanced_l1_loss` (same arguments, fixed at construction)."""
+
+    def __init__(self, alpha: float = 0.5, gamma: float = 1.5, beta: float = 1.0, reduction: Reduction = "mean"):
+        super().__init__()
+        _check_bl1_params(alpha, gamma, beta)
+        _reduce(torch.zeros(0), reduction)  # validate early
+        self.alpha, self.gamma, self.beta, self.reduction = alpha, gamma, beta, reduction
+
+    def forward(self, pred: Tensor, target: Tensor) -> Tensor:
+        return balanced_l1_loss(pred, target, self.alpha, self.gamma, self.beta, self.reduction)
+
+    def extra_repr(self) -> str:
+        return f"alpha={self.alpha}, gamma={self.gamma}, beta={self.beta}, reduction={self.reduction!r}"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The SCT loss
+
+
+def wrap_half_turn(angle_rad: Tensor) -> Tensor:
+    """``angle`` wrapped to ``[-pi/2, pi/2)`` (angles modulo pi); gradient 1 almost everywhere."""
+    return angle_rad - math.pi * torch.floor((angle_rad + math.pi / 2) / math.pi)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the terms of :func:`sct_loss` (all 1 in the paper)."""
+
+    centre: float = 1.0
+    """Weight of the BL1 on the box centre (3 values) over U+."""
+
+    dims: float = 1.0
+    """Weight of the BL1 on the box dimensions (l, w, h) over U+."""
+
+    yaw: float = 1.0
+    """Weight of the BL1 on the half-turn-wrapped yaw difference over U+."""
+
+    kappa: float = 1.0
+    """Weight of the confidence term, on U+ and U- alike."""
+
+
+PRED_KEYS = {"centre": 3, "dims": 3, "yaw": 0, "kappa": 0}
+"""Keys of the ``pred`` / ``target`` dicts of :func:`sct_loss` and their trailing size (0: a (P,) vector)."""
+
+
+def _check_inputs(pred: dict[str, Tensor], target: dict[str, Tensor], positive: Tensor) -> int:
+    if positive.ndim != 1 or positive.dtype != torch.bool:
+        raise ValueError(f"positive must be a (P,) bool tensor, got {positive.dtype} {tuple(positive.shape)}")
+    n = positive.shape[0]
+    for name, d in (("pred", pred), ("target", target)):
+        for key, size in PRED_KEYS.items():
+            if key not in d:
+                raise KeyError(f"{name} lacks {key!r} (needs {sorted(PRED_KEYS)})")
+            want = (n, size) if size else (n,)
+            if tuple(d[key].shape) != want:
+                raise ValueError(f"{name}[{key!r}] must have shape {want}, got {tuple(d[key].shape)}")
+    return n
+
+
+def sct_loss(
+    pred: dict[str, Tensor],
+    target: dict[str, Tensor],
+    positive: Tensor,
+    weights: LossWeights | None = None,
+    normalise: Normalise = "mean_per_pixel",
+    *,
+    kappa_loss: KappaLoss = "squared",
+    alpha: float = 0.5,
+    gamma: float = 1.5,
+    beta: float = 1.0,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """The paper's loss over the sampled pixels of one frame or a batch (module docstring).
+
+    Args:
+        pred: ``centre`` (P, 3), ``dims`` (P, 3), ``yaw`` (P,), ``kappa`` (P,): predictions at the sampled pixels
+            (:func:`gather_pixels`).
+        target: the same keys: pseudo-ground truth. Only ``kappa`` is read for ``U-`` pixels.
+        positive: (P,) bool, ``U+`` membership.
+        weights: term weights (default all 1).
+        normalise: ``"sum"`` (the paper) or ``"mean_per_pixel"`` (every term divided by ``max(P, 1)``).
+        kappa_loss: ``"squared"`` ``(kappa~ - kappa)^2`` (default) or ``"abs"`` ``|kappa~ - kappa|``.
+        alpha, gamma, beta: the balanced L1's parameters.
+
+    Returns:
+        ``(total, parts)``: ``total`` a scalar, ``sum_k weight_k * parts[k]`` over the loss terms; ``parts``:
+        ``centre``, ``dims``, ``yaw`` (BL1 sums over U+, components summed), ``kappa_pos`` (confidence term over
+        U+), ``kappa_neg`` (over U-), each unweighted and normalised like ``total``; ``n_pos``, ``n_neg`` (int64
+        counts). Loss parts are float32 or the inputs' dtype if wider.
+    """
+    weights = weights if weights is not None else LossWeights()
+    if normalise not in ("sum", "mean_per_pixel"):
+        raise ValueError(f"normalise must be 'sum' or 'mean_per_pixel', got {normalise!r}")
+    if kappa_loss not in ("squared", "abs"):
+        raise ValueError(f"kappa_loss must be 'squared' or 'abs', got {kappa_loss!r}")
+    _check_bl1_params(alpha, gamma, beta)
+    n = _check_inputs(pred, target, positive)
+    positive = positive.to(pred["kappa"].device)
+    negative = ~positive
+    dtype = torch.promote_types(pred["kappa"].dtype, torch.float32)
+
+    def bl1_sum(diff: Tensor) -> Tensor:
+        return _balanced_l1_of_diff(diff.to(dtype), alpha, gamma, beta).sum()
+
+    # Boolean indexing (not multiplying by the mask): U- targets may be NaN and must not reach the graph.
+    centre = bl1_sum(pred["centre"][positive] - target["centre"][positive])
+    dims = bl1_sum(pred["dims"][positive] - target["dims"][positive])
+    yaw = bl1_sum(wrap_half_turn(pred["yaw"][positive] - target["yaw"][positive]))
+    dk = (pred["kappa"] - target["kappa"]).to(dtype)  # (P,)
+    dk = dk.square() if kappa_loss == "squared" else dk.abs()
+    kappa_pos, kappa_neg = dk[positive].sum(), dk[negative].sum()
+
+    scale = 1.0 / max(n, 1) if normalise == "mean_per_pixel" else 1.0
+    parts = {
+        "centre": centre * scale,
+        "dims": dims * scale,
+        "yaw": yaw * scale,
+        "kappa_pos": kappa_pos * scale,
+        "kappa_neg": kappa_neg * scale,
+    }
+    total = (
+        weights.centre * parts["centre"]
+        + weights.dims * parts["dims"]
+        + weights.yaw * parts["yaw"]
+        + weights.kappa * (parts["kappa_pos"] + parts["kappa_neg"])
+    )
+    n_pos = positive.sum()
+    parts["n_pos"] = n_pos
+    parts["n_neg"] = n - n_pos
+    return total, parts
+
+
+class SCTLoss(nn.Module):
+    """Module form of :func:`sct_loss` (weights, normalisation and BL1 parameters fixed at construction)."""
+
+    def __init__(
+        self,
+        weights: LossWeights | None = None,
+        normalise: Normalise = "mean_per_pixel",
+        kappa_loss: KappaLoss = "squared",
+        alpha: float = 0.5,
+        gamma: float = 1.5,
+        beta: float = 1.0,
+    ) -> None:
+        super().__init__()
+        if normalise not in ("sum", "mean_per_pixel"):
+            raise ValueError(f"normalise must be 'sum' or 'mean_per_pixel', got {normalise!r}")
+        if kappa_loss not in ("squared", "abs"):
+            raise ValueError(f"kappa_loss must be 'squared' or 'abs', got {kappa_loss!r}")
+        _check_bl1_params(alpha, gamma, beta)
+        self.weights = weights if weights is not None else LossWeights()
+        self.normalise, self.kappa_loss = normalise, kappa_loss
+        self.alpha, self.gamma, self.beta = alpha, gamma, beta
+
+    def forward(
+        self, pred: dict[str, Tensor], target: dict[str, Tensor], positive: Tensor
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        return sct_loss(
+            pred,
+            target,
+            positive,
+            self.weights,
+            self.normalise,
+            kappa_loss=self.kappa_loss,
+            alpha=self.alpha,
+            gamma=self.gamma,
+            beta=self.beta,
+        )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Picking predictions at the sampled pixels
+
+
+def gather_pixels(
+    out: Tensor, decoded: dict[str, Tensor], batch_idx: Tensor, rows: Tensor, cols: Tensor
+) -> dict[str, Tensor]:
+    """Predictions at the sampled output pixels, in the form :func:`sct_loss` consumes.
+
+    It lives here, beside the loss, because it defines the loss's input (the model only produces images, and the
+    sampler only chooses pixels).
+
+    Args:
+        out: (B, 8, h, w) raw output of ``sct_core.model.SCTNet``.
+        decoded: ``sct_core.model.decode(out, ...)``: ``centre_velo`` (B, h, w, 3), ``dims_lwh`` (B, h, w, 3),
+            ``yaw`` (B, h, w), ``kappa`` (B, h, w).
+        batch_idx, rows, cols: (P,) integer indices of the sampled pixels (frame in the batch, output row, column).
+
+    Returns:
+        ``centre`` (P, 3), ``dims`` (P, 3), ``yaw`` (P,), ``kappa`` (P,) (float32, from ``decoded``) and ``raw``
+        (P, 8) (the raw channels, e.g. for a logit-space confidence loss); all differentiable w.r.t. ``out``.
+    """
+    if out.ndim != 4:
+        raise ValueError(f"out must be (B, C, h, w), got {tuple(out.shape)}")
+    if not (batch_idx.shape == rows.shape == cols.shape and batch_idx.ndim == 1):
+        raise ValueError(
+            f"batch_idx, rows, cols must be (P,) alike, got {tuple(batch_idx.shape)}, {tuple(rows.shape)}, "
+            f"{tuple(cols.shape)}"
+        )
+    for name, idx in (("batch_idx", batch_idx), ("rows", rows), ("cols", cols)):
+        if idx.dtype.is_floating_point or idx.dtype == torch.bool:
+            raise ValueError(f"{name} must be an integer tensor, got {idx.dtype}")
+    b, r, c = (t.to(device=out.device, dtype=torch.long) for t in (batch_idx, rows, cols))
+    return {
+        "centre": decoded["centre_velo"][b, r, c],  # (P, 3)
+        "dims": decoded["dims_lwh"][b, r, c],  # (P, 3)
+        "yaw": decoded["yaw"][b, r, c],  # (P,)
+        "kappa": decoded["kappa"][b, r, c],  # (P,)
+        "raw": out.permute(0, 2, 3, 1)[b, r, c],  # (P, 8)
+    }

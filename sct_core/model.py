@@ -1,0 +1,359 @@
+"""The detector ``F``: BEV image ``I`` -> box image ``B~`` (paper ``../shared/paper/sct_paper.tex``, "Overview").
+
+Architecture (the Overview's first footnote): an encoder-decoder with no pre-trained weights. The encoder is a
+ResNet-18 (BasicBlock x [2, 2, 2, 2], BatchNorm, ReLU, Kaiming init) under a Feature Pyramid Network (lateral 1x1
+convs, top-down nearest upsampling, a 3x3 smoothing conv) whose stride-4 level ``P2`` feeds a CenterNet-style
+decoder: per output group a 3x3 conv -> ReLU -> 1x1 conv.
+
+Inputs and outputs:
+
+- ``bev``: (B, 3, H, W) float BEV image (channels height, intensity, density, each in [0, 1]; ``sct_core.bev``),
+  ``H = W = 608`` for the paper's grid (any multiple of 32 works).
+- ``SCTNet.forward`` -> (B, 8, H/4, W/4) **raw** outputs (152 x 152 for the paper's grid). The forward pass stops
+  at the raw channels so that mixed precision and the losses stay simple; :func:`decode` turns them into boxes.
+
+Channels of the raw output and their physical meaning (:func:`decode`, always computed in float32):
+
+====== ============= ================================================================================
+ chan   name          raw -> physical
+====== ============= ================================================================================
+ 0-2    offset delta  ``delta = raw`` (metres, velo x, y, z) from the output pixel's pillar centre
+                      (``sct_core.bev.pillar_centres``): ``centre_velo = pillar_centre + delta``
+ 3-5    dims l, w, h  ``dims = exp(raw) * reference_dims_lwh`` (metres; always > 0)
+ 6      yaw           ``yaw = raw`` (rad, about velo +z; ``yaw = 0``: length along velo +x), not wrapped
+ 7      kappa         ``kappa = sigmoid(raw)``: confidence in [0, 1]
+====== ============= ================================================================================
+
+Initialisation makes the decoded boxes at the start of training exact and plausible: the last convs of the offset,
+dims and kappa groups have zero weights, so ``delta = 0`` (every centre sits on its pillar centre, as the
+Overview's centre-offset footnote wants), ``dims = reference_dims_lwh`` (the per-axis geometric mean of the anchors,
+a mid-size box) and ``kappa = init_kappa`` (bias ``-log((1 - p) / p)``, CenterNet's focal-loss prior). Those last
+convs get gradient from the first step (their input features are non-zero) and pass it to the trunk from the
+second step on. The yaw group's last conv is drawn from N(0, 0.01^2) with zero bias (yaw ~ 0), so the trunk also
+receives gradient at step 0.
+
+Box layout of :func:`boxes_velo_from`: ``boxes_velo`` of ``docs/conventions.md`` (x, y, z, l, w, h, yaw), geometric
+centre in the velo frame, yaw wrapped to [-pi, pi).
+
+The module does no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from sct_core.bev import DEFAULT_BEV_CONFIG, BevConfig, pillar_centres
+
+__all__ = [
+    "CHANNELS",
+    "DIMS_LOG_CLAMP",
+    "ModelConfig",
+    "SCTNet",
+    "boxes_velo_from",
+    "decode",
+    "pillar_centres_tensor",
+]
+
+CHANNELS: dict[str, slice] = {
+    "offset": slice(0, 3),
+    "dims": slice(3, 6),
+    "yaw": slice(6, 7),
+    "kappa": slice(7, 8),
+}
+"""Channel slices of the raw (B, 8, h, w) output, one per decoder group, in output order."""
+
+DIMS_LOG_CLAMP = 8.0
+"""``|raw dims|`` is clamped to this before ``exp`` (factor e^8 ~ 3000 either way): dims stay finite and > 0."""
+
+PAPER_ANCHORS_LWH: tuple[tuple[float, float, float], ...] = (
+    (0.27, 0.45, 1.70),  # pedestrian: paper a_p = (a_x, a_y, a_z) = (0.45, 1.70, 0.27) (width, height, length)
+    (1.75, 0.54, 1.90),  # cyclist:    paper a_c = (0.54, 1.90, 1.75)
+    (4.58, 1.88, 1.63),  # vehicle:    paper a_v = (1.88, 1.63, 4.58)
+)
+"""The paper's three anchors (Overview footnote) as velo-frame (l, w, h) in metres. The paper lists them on camera
+axes (a_x, a_y, a_z) = (width, height, length), camera x right, y down, z forward."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of :class:`SCTNet` and the decoding of its output."""
+
+    width: int = 64
+    """Channels of the ResNet stem and stage 1; stages 1-4 have width, 2w, 4w, 8w (ResNet-18: 64/128/256/512)."""
+
+    fpn_channels: int = 128
+    """Channels of every FPN level (lateral 1x1 convs, top-down path and the 3x3 smoothing conv of P2)."""
+
+    head_channels: int = 64
+    """Hidden channels of each decoder group's 3x3 conv."""
+
+    in_channels: int = 3
+    """Channels of the BEV input (height, intensity, density)."""
+
+    out_channels: int = 8
+    """Channels of the raw output: offset (3), dims (3), yaw (1), kappa (1). Fixed by the paper."""
+
+    stride: int = 4
+    """Output stride ``s`` (the FPN level P2); must equal ``BevConfig.stride``."""
+
+    init_kappa: float = 0.01
+    """Confidence prior p at initialisation: the kappa bias is ``-log((1 - p) / p)`` (CenterNet / focal-loss init)."""
+
+    anchor_dims_lwh: tuple[tuple[float, float, float], ...] = field(default=PAPER_ANCHORS_LWH)
+    """Anchors as velo (l, w, h) in metres: pedestrian, cyclist, vehicle from the paper's Overview footnote. Their
+    per-axis geometric mean is the reference size that ``exp(raw dims)`` multiplies."""
+
+    def __post_init__(self) -> None:
+        if self.out_channels != 8:
+            raise ValueError(f"ModelConfig.out_channels must be 8 (offset 3, dims 3, yaw 1, kappa 1), got {self}")
+        if self.stride != 4:
+            raise ValueError(f"ModelConfig.stride must be 4 (the FPN level P2), got {self.stride}")
+        if min(self.width, self.fpn_channels, self.head_channels, self.in_channels) <= 0:
+            raise ValueError(f"ModelConfig channel counts must be positive, got {self}")
+        if not 0.0 < self.init_kappa < 1.0:
+            raise ValueError(f"ModelConfig.init_kappa must be in (0, 1), got {self.init_kappa}")
+        if not self.anchor_dims_lwh or any(len(a) != 3 or min(a) <= 0 for a in self.anchor_dims_lwh):
+            raise ValueError(f"ModelConfig.anchor_dims_lwh must be non-empty positive (l, w, h) triples, got {self}")
+
+    @property
+    def reference_dims_lwh(self) -> tuple[float, float, float]:
+        """Per-axis geometric mean of the anchors (l, w, h): the decoded dims when the raw dims are 0."""
+        l, w, h = np.exp(np.log(np.asarray(self.anchor_dims_lwh, np.float64)).mean(axis=0))
+        return float(l), float(w), float(h)
+
+    @property
+    def kappa_bias(self) -> float:
+        """Initial bias of the kappa logit: ``-log((1 - p) / p)`` with ``p = init_kappa``."""
+        return -math.log((1.0 - self.init_kappa) / self.init_kappa)
+
+    @classmethod
+    def kitti(cls) -> ModelConfig:
+        """The paper's model: ResNet-18 (width 64) + FPN 128 + head 64 (about 12 M parameters)."""
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> ModelConfig:
+        """A CPU-sized model for tests and laptops: width 16, FPN 32, head 32 (under 1 M parameters)."""
+        return cls(width=16, fpn_channels=32, head_channels=32)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Encoder: ResNet-18
+
+
+class BasicBlock(nn.Module):
+    """ResNet BasicBlock: two 3x3 conv-BN, identity (or 1x1 conv-BN projection) shortcut, ReLU after the sum."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.shortcut: nn.Module = nn.Identity()
+        if stride != 1 or c_in != c_out:
+            self.shortcut = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = F.relu(self.bn1(self.conv1(x)))  # (B, C_out, H', W')
+        y = self.bn2(self.conv2(y))
+        return F.relu(y + self.shortcut(x))
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 trunk without the classifier; returns the four stage outputs C2..C5 (strides 4, 8, 16, 32)."""
+
+    def __init__(self, in_channels: int, width: int) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, width, 7, 2, 3, bias=False),
+            nn.BatchNorm2d(width),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, 2, 1),
+        )
+        chans = [width, 2 * width, 4 * width, 8 * width]
+        self.stages = nn.ModuleList()
+        c_in = width
+        for k, c in enumerate(chans):
+            stride = 1 if k == 0 else 2
+            self.stages.append(nn.Sequential(BasicBlock(c_in, c, stride), BasicBlock(c, c, 1)))
+            c_in = c
+        self.channels = chans
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        x = self.stem(x)  # (B, w, H/4, W/4)
+        feats = []
+        for stage in self.stages:
+            x = stage(x)  # (B, w, H/4, W/4), (B, 2w, H/8, W/8), (B, 4w, H/16, W/16), (B, 8w, H/32, W/32)
+            feats.append(x)
+        return feats
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Neck: FPN down to P2
+
+
+class FPN(nn.Module):
+    """Feature Pyramid Network (Lin et al. 2017) reduced to what the decoder reads: the smoothed P2.
+
+    Lateral 1x1 convs bring C2..C5 to ``channels``; the top-down path adds each level to the nearest-neighbour
+    upsampling of the coarser one; a 3x3 conv smooths the result at stride 4. The smoothing convs of P3..P5 are
+    left out: their outputs would be unused (and unused parameters upset DistributedDataParallel).
+    """
+
+    def __init__(self, in_channels: list[int], channels: int) -> None:
+        super().__init__()
+        self.lateral = nn.ModuleList(nn.Conv2d(c, channels, 1) for c in in_channels)
+        self.smooth = nn.Conv2d(channels, channels, 3, 1, 1)
+
+    def forward(self, feats: list[Tensor]) -> Tensor:
+        p = self.lateral[-1](feats[-1])  # (B, F, H/32, W/32)
+        for lateral, c in zip(reversed(self.lateral[:-1]), reversed(feats[:-1]), strict=True):
+            lat = lateral(c)  # (B, F, H/16 .. H/4, W/16 .. W/4)
+            p = lat + F.interpolate(p, size=lat.shape[-2:], mode="nearest")
+        return self.smooth(p)  # (B, F, H/4, W/4)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Decoder: CenterNet-style heads
+
+
+class Head(nn.Module):
+    """One decoder group: 3x3 conv -> ReLU -> 1x1 conv."""
+
+    def __init__(self, c_in: int, c_hidden: int, c_out: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(c_in, c_hidden, 3, 1, 1)
+        self.out = nn.Conv2d(c_hidden, c_out, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.out(F.relu(self.conv(x)))  # (B, c_out, H/4, W/4)
+
+
+class SCTNet(nn.Module):
+    """``F``: (B, 3, H, W) BEV image -> (B, 8, H/4, W/4) raw box image (decode with :func:`decode`)."""
+
+    def __init__(self, cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg if cfg is not None else ModelConfig()
+        self.encoder = ResNet18(cfg.in_channels, cfg.width)
+        self.fpn = FPN(self.encoder.channels, cfg.fpn_channels)
+        self.heads = nn.ModuleDict(
+            {name: Head(cfg.fpn_channels, cfg.head_channels, s.stop - s.start) for name, s in CHANNELS.items()}
+        )
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        # The FPN has no normalisation: variance-preserving init as torchvision's FPN (uniform, a = 1), so P2 keeps
+        # the trunk's scale instead of growing ~3x per conv (fan_out init), and the head's hidden convs use fan_in.
+        for m in self.fpn.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_uniform_(m.weight, a=1)
+        for head in self.heads.values():
+            nn.init.kaiming_normal_(head.conv.weight, mode="fan_in", nonlinearity="relu")
+        # Exact, plausible boxes at the start (module docstring): delta = 0, dims = reference, kappa = prior.
+        for name in ("offset", "dims", "kappa"):
+            nn.init.zeros_(self.heads[name].out.weight)
+            nn.init.zeros_(self.heads[name].out.bias)
+        nn.init.constant_(self.heads["kappa"].out.bias, self.cfg.kappa_bias)
+        nn.init.normal_(self.heads["yaw"].out.weight, std=0.01)
+        nn.init.zeros_(self.heads["yaw"].out.bias)
+
+    def forward(self, bev: Tensor) -> Tensor:
+        if bev.ndim != 4 or bev.shape[1] != self.cfg.in_channels:
+            raise ValueError(f"bev must be (B, {self.cfg.in_channels}, H, W), got {tuple(bev.shape)}")
+        if bev.shape[-2] % 32 or bev.shape[-1] % 32:
+            raise ValueError(f"bev H and W must be multiples of 32 (ResNet stride), got {tuple(bev.shape)}")
+        feats = self.encoder(bev)  # C2..C5: (B, w, H/4, W/4) .. (B, 8w, H/32, W/32)
+        p2 = self.fpn(feats)  # (B, F, H/4, W/4)
+        return torch.cat([self.heads[name](p2) for name in CHANNELS], dim=1)  # (B, 8, H/4, W/4)
+
+    def num_parameters(self, trainable_only: bool = False) -> int:
+        """Number of parameters (BatchNorm running statistics are buffers, not counted)."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Decoding: raw output -> boxes (pure functions)
+
+
+@lru_cache(maxsize=16)
+def _pillar_centres_cached(bev_cfg: BevConfig) -> np.ndarray:
+    centres = pillar_centres(bev_cfg)
+    centres.setflags(write=False)
+    return centres
+
+
+def pillar_centres_tensor(bev_cfg: BevConfig = DEFAULT_BEV_CONFIG, device: torch.device | str | None = None) -> Tensor:
+    """(h, w, 3) float32 tensor of ``sct_core.bev.pillar_centres`` (velo frame, metres) on ``device``."""
+    return torch.tensor(_pillar_centres_cached(bev_cfg), dtype=torch.float32, device=device)
+
+
+def decode(out: Tensor, cfg: ModelConfig | None = None, bev_cfg: BevConfig = DEFAULT_BEV_CONFIG) -> dict[str, Tensor]:
+    """Physical boxes of a raw output (see the module docstring's channel table).
+
+    Args:
+        out: (B, 8, h, w) raw output of :class:`SCTNet`, any float dtype; ``(h, w) == bev_cfg.output_size``.
+        cfg: the model's config (for the reference dims); default ``ModelConfig()``.
+        bev_cfg: the grid the input was encoded on (for the pillar centres).
+
+    Returns:
+        float32 tensors, differentiable w.r.t. ``out``:
+        ``centre_velo`` (B, h, w, 3) box centre ``pillar_centre + delta`` (velo, metres),
+        ``offset`` (B, h, w, 3) ``delta``,
+        ``dims_lwh`` (B, h, w, 3) ``exp(clamp(raw)) * reference_dims_lwh`` (metres, > 0),
+        ``yaw`` (B, h, w) raw yaw (rad, not wrapped, so that the loss regresses the angle itself),
+        ``kappa`` (B, h, w) ``sigmoid(raw)`` in [0, 1],
+        ``kappa_logit`` (B, h, w) the raw confidence.
+    """
+    cfg = cfg if cfg is not None else ModelConfig()
+    if out.ndim != 4 or out.shape[1] != cfg.out_channels:
+        raise ValueError(f"out must be (B, {cfg.out_channels}, h, w), got {tuple(out.shape)}")
+    if tuple(out.shape[-2:]) != bev_cfg.output_size:
+        raise ValueError(f"out grid {tuple(out.shape[-2:])} != bev_cfg.output_size {bev_cfg.output_size}")
+    if cfg.stride != bev_cfg.stride:
+        raise ValueError(f"ModelConfig.stride={cfg.stride} != BevConfig.stride={bev_cfg.stride}")
+    x = out.float().permute(0, 2, 3, 1)  # (B, h, w, 8)
+    offset = x[..., CHANNELS["offset"]]  # (B, h, w, 3)
+    centres = pillar_centres_tensor(bev_cfg, x.device)  # (h, w, 3)
+    ref = torch.tensor(cfg.reference_dims_lwh, dtype=torch.float32, device=x.device)  # (3,)
+    raw_dims = x[..., CHANNELS["dims"]].clamp(-DIMS_LOG_CLAMP, DIMS_LOG_CLAMP)  # (B, h, w, 3)
+    kappa_logit = x[..., CHANNELS["kappa"].start]  # (B, h, w)
+    return {
+        "centre_velo": centres + offset,
+        "offset": offset,
+        "dims_lwh": torch.exp(raw_dims) * ref,
+        "yaw": x[..., CHANNELS["yaw"].start],
+        "kappa": torch.sigmoid(kappa_logit),
+        "kappa_logit": kappa_logit,
+    }
+
+
+def boxes_velo_from(decoded: dict[str, Tensor]) -> Tensor:
+    """(..., 7) ``boxes_velo`` (x, y, z, l, w, h, yaw) of :func:`decode`'s output, yaw wrapped to [-pi, pi).
+
+    Args:
+        decoded: :func:`decode`'s dict (or the same keys gathered at some pixels): ``centre_velo`` (..., 3),
+            ``dims_lwh`` (..., 3), ``yaw`` (...).
+
+    Returns:
+        (B, h, w, 7) for a full decoded image.
+    """
+    yaw = decoded["yaw"]
+    yaw = yaw - 2 * math.pi * torch.floor((yaw + math.pi) / (2 * math.pi))  # [-pi, pi)
+    return torch.cat([decoded["centre_velo"], decoded["dims_lwh"], yaw.unsqueeze(-1)], dim=-1)

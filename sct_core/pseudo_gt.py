@@ -1,0 +1,244 @@
+"""Pseudo-ground truth for one frame, and the trace of how it was made (paper: "Sampling" and "Pseudo-Ground Truth
+Box Generation").
+
+``pseudo_gt_frame`` runs sampling -> cropping (one cylinder per anchor) -> boxes fitted to the tracked point sets
+for k = 0..K -> moving / inconsistency / kappa -> anchor choice, all batched on the device of its inputs, and
+returns the training targets (:class:`PseudoGT`) with a :class:`Trace` holding every intermediate the viewer shows.
+The dense mode takes every pixel of the 152 x 152 output and every anchor.
+
+Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate points, K+1 frames):
+
+    pixel_index (P,) int64       flat index into the h x w output; pixel_high (P,) bool high-confidence set
+    kappa_raw (P,), kappa_robust (P,)   predicted and 8-NN robust confidence
+    centre_velo (P, 3), centre_cam (P, 3)   predicted box centres
+    anchors_cam (A, 3), anchor_names (A,)   (a_x, a_y, a_z) camera axes
+    point_index (M,) int64       scan row of each candidate point
+    positions (K+1, M, 3) float32   tracked point positions Q^(t~>k), camera frame of t
+    member_set (E,), member_point (E,) int32   cropped sets: set s * A + a holds positions[:, member_point]
+    box_centre (P, A, K+1, 3), box_dims (P, A, K+1, 3) (length, height, width), box_ry (P, A, K+1), n_points (P, A)
+    moving (P, A), inconsistency (P, A), kappa (P, A) (-inf: not a candidate)
+    chosen_anchor (P,) int64 (-1: U-), positive (P,) bool (U+)
+    pgt_pixel (U,) rows of P in U+, pgt_boxes_cam (U, 7) KITTI x,y,z,h,w,l,ry, pgt_boxes_velo (U, 7)
+    meta: JSON string (seq, frame, mode, K, config)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from sct_core.boxfit import FittedBoxes, fit_boxes
+from sct_core.crop import crop_cylinders
+from sct_core.sampling import robust_confidence, sample_pixels
+from sct_core.score import Scores, score_boxes
+
+ANCHOR_NAMES = ("Pedestrian", "Cyclist", "Car")
+#: The paper's anchors (a_x, a_y, a_z) in metres, rectified camera axes (width, height, length for ry = 0 is
+#: rotated: a_z runs forward), in the order of ANCHOR_NAMES.
+ANCHORS_CAM = ((0.45, 1.70, 0.27), (0.54, 1.90, 1.75), (1.88, 1.63, 4.58))
+
+
+@dataclass(frozen=True)
+class PseudoGTConfig:
+    """The pseudo-GT stage; defaults are the paper's numbers (choices where it is silent: docs/method.md)."""
+
+    tau: float = 0.08
+    """Confidence threshold splitting B~ into the high and the low set."""
+    n_samples: int = 60
+    """N: pixels drawn per frame, N/2 from each set."""
+    knn: int = 8
+    """Neighbours averaged into the robust confidence."""
+    anchors_cam: tuple[tuple[float, float, float], ...] = ANCHORS_CAM
+    """Anchor sizes (a_x, a_y, a_z), camera axes."""
+    anchor_names: tuple[str, ...] = ANCHOR_NAMES
+    """KITTI type written for a pseudo-GT box of each anchor."""
+    K: int = 3
+    """Frames tracked forward (the paper's figure shows k = 0..3)."""
+    lambda_moving: float = 0.4
+    """lambda_1 of equation 5."""
+    lambda_inconsistency: float = 0.15
+    """lambda_2 of equation 5."""
+    eta: float = 0.08
+    """Anchors whose kappa is below this are discarded."""
+    min_points: int = 5
+    """Smallest cropped set that can become a pseudo-GT box."""
+    yaw_pca: Literal["ground", "3d"] = "ground"
+    """Principal axis in the ground plane (default) or in 3D."""
+    box_centre: Literal["mean", "extent"] = "mean"
+    """Box centre: mean of the points (the paper) or middle of the extents."""
+
+    def anchors(self, device: torch.device | str = "cpu") -> torch.Tensor:
+        return torch.tensor(self.anchors_cam, dtype=torch.float32, device=device)
+
+
+@dataclass
+class PseudoGT:
+    """Training targets at the P drawn pixels (velo frame, the model's output space).
+
+    ``pixel_index`` (P,), ``positive`` (P,) U+; for U+ rows: ``centre_velo`` (P, 3), ``dims_lwh`` (P, 3),
+    ``yaw_velo`` (P,) in [-pi/2, pi/2); ``kappa`` (P,) confidence target (1 for U+, 0 for U-).
+    """
+
+    pixel_index: torch.Tensor
+    positive: torch.Tensor
+    centre_velo: torch.Tensor
+    dims_lwh: torch.Tensor
+    yaw_velo: torch.Tensor
+    kappa: torch.Tensor
+    kappa_robust_pred: torch.Tensor
+    anchor: torch.Tensor
+
+
+@dataclass
+class Trace:
+    """Everything :func:`pseudo_gt_frame` computed for one frame (see the module docstring for the keys)."""
+
+    arrays: dict[str, np.ndarray]
+    meta: dict
+
+    def save(self, path: str | Path) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}.tmp.npz")
+        np.savez_compressed(tmp, meta=np.array(json.dumps(self.meta)), **self.arrays)
+        tmp.replace(path)
+
+    @staticmethod
+    def load(path: str | Path) -> Trace:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != "meta"}
+            meta = json.loads(str(z["meta"]))
+        return Trace(arrays, meta)
+
+
+def _transform(T: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def boxes_fit_to_kitti(centre_cam: torch.Tensor, dims: torch.Tensor, ry: torch.Tensor) -> torch.Tensor:
+    """Fitted boxes (centre (U, 3), dims (length, height, width) (U, 3), ry (U,)) -> (U, 7) KITTI boxes_cam
+    ``x, y, z, h, w, l, ry`` with y at the bottom face (camera y points down)."""
+    x, y, z = centre_cam.unbind(-1)
+    length, height, width = dims.unbind(-1)
+    return torch.stack([x, y + height / 2, z, height, width, length, ry], dim=-1)
+
+
+def boxes_fit_to_velo(
+    centre_cam: torch.Tensor, dims: torch.Tensor, ry: torch.Tensor, T_velo_cam: torch.Tensor
+) -> torch.Tensor:
+    """Fitted boxes -> (U, 7) ``boxes_velo`` x, y, z, l, w, h, yaw (geometric centre), yaw wrapped to
+    [-pi/2, pi/2) since a fitted box has no front."""
+    centre = _transform(T_velo_cam, centre_cam)
+    heading_cam = torch.stack([torch.cos(ry), torch.zeros_like(ry), -torch.sin(ry)], dim=-1)
+    heading = heading_cam @ T_velo_cam[:3, :3].T
+    yaw = torch.atan2(heading[:, 1], heading[:, 0])
+    yaw = torch.remainder(yaw + torch.pi / 2, torch.pi) - torch.pi / 2
+    length, height, width = dims.unbind(-1)
+    return torch.cat([centre, torch.stack([length, width, height, yaw], dim=-1)], dim=-1)
+
+
+def pseudo_gt_frame(
+    centres_velo: torch.Tensor,
+    kappa: torch.Tensor,
+    positions: torch.Tensor,
+    T_cam_velo: torch.Tensor,
+    cfg: PseudoGTConfig = PseudoGTConfig(),
+    dense: bool = False,
+    generator: torch.Generator | None = None,
+    point_index: np.ndarray | None = None,
+    meta: dict | None = None,
+    with_trace: bool = True,
+) -> tuple[PseudoGT, Trace | None]:
+    """Pseudo-GT of one frame.
+
+    Args:
+        centres_velo: (h * w, 3) predicted box centres of B~ (velo frame), in the output's row-major order.
+        kappa: (h * w,) predicted confidences (differentiable: the robust confidence keeps the graph).
+        positions: (K+1, M, 3) tracked positions of the candidate points (valid tracks only), camera frame of t.
+        T_cam_velo: (4, 4) velo -> rectified camera.
+        cfg: the stage's settings.
+        dense: every pixel and every anchor instead of N drawn pixels.
+        generator: random generator for the draw.
+        point_index: (M,) scan rows of the candidate points (stored in the trace).
+        meta: extra fields for the trace (sequence, frame).
+        with_trace: also return the trace.
+    """
+    device = centres_velo.device
+    if positions.shape[0] != cfg.K + 1:
+        raise ValueError(f"positions hold {positions.shape[0] - 1} tracked frames, the config says K = {cfg.K}")
+    T_cam_velo = T_cam_velo.to(device=device, dtype=torch.float32)
+    T_velo_cam = torch.linalg.inv(T_cam_velo)
+    sample = sample_pixels(kappa, kappa.numel() if dense else cfg.n_samples, cfg.tau, generator)
+    idx = sample.index
+    robust = robust_confidence(kappa, centres_velo, idx, cfg.knn)
+    centres_cam = _transform(T_cam_velo, centres_velo[idx].detach().float())
+    anchors = cfg.anchors(device)
+    A = anchors.shape[0]
+    crops = crop_cylinders(positions[0], centres_cam, anchors)
+    boxes: FittedBoxes = fit_boxes(
+        positions,
+        crops.set_id,
+        crops.point,
+        crops.n_sets,
+        centres_cam.repeat_interleave(A, dim=0),
+        cfg.yaw_pca,
+        cfg.box_centre,
+    )
+    volume = anchors.prod(dim=1)
+    scores: Scores = score_boxes(boxes, A, volume, cfg.lambda_moving, cfg.lambda_inconsistency, cfg.eta, cfg.min_points)
+    P = idx.numel()
+    pos = scores.positive
+    chosen = scores.anchor.clamp(min=0)
+    set_of = torch.arange(P, device=device) * A + chosen
+    c0 = boxes.centre[set_of, 0]
+    d0 = boxes.dims[set_of, 0]
+    r0 = boxes.ry[set_of, 0]
+    velo = boxes_fit_to_velo(c0, d0, r0, T_velo_cam)
+    target = PseudoGT(
+        pixel_index=idx,
+        positive=pos,
+        centre_velo=velo[:, :3],
+        dims_lwh=velo[:, 3:6],
+        yaw_velo=velo[:, 6],
+        kappa=pos.float(),
+        kappa_robust_pred=robust,
+        anchor=scores.anchor,
+    )
+    if not with_trace:
+        return target, None
+    u = torch.nonzero(pos, as_tuple=True)[0]
+    n = lambda t: t.detach().cpu().numpy()  # noqa: E731
+    arrays = {
+        "pixel_index": n(idx),
+        "pixel_high": n(sample.high),
+        "kappa_raw": n(kappa.detach()[idx]),
+        "kappa_robust": n(robust),
+        "centre_velo": n(centres_velo.detach()[idx]),
+        "centre_cam": n(centres_cam),
+        "anchors_cam": n(anchors),
+        "anchor_names": np.array(cfg.anchor_names),
+        "point_index": np.asarray(point_index if point_index is not None else np.arange(positions.shape[1])),
+        "positions": n(positions).astype(np.float32),
+        "member_set": n(crops.set_id).astype(np.int32),
+        "member_point": n(crops.point).astype(np.int32),
+        "box_centre": n(boxes.centre).reshape(P, A, -1, 3),
+        "box_dims": n(boxes.dims).reshape(P, A, -1, 3),
+        "box_ry": n(boxes.ry).reshape(P, A, -1),
+        "n_points": n(boxes.n_points).reshape(P, A),
+        "moving": n(scores.moving),
+        "inconsistency": n(scores.inconsistency),
+        "kappa": n(scores.kappa),
+        "chosen_anchor": n(scores.anchor),
+        "positive": n(pos),
+        "pgt_pixel": n(u),
+        "pgt_boxes_cam": n(boxes_fit_to_kitti(c0[u], d0[u], r0[u])),
+        "pgt_boxes_velo": n(velo[u]),
+    }
+    info = {"mode": "dense" if dense else "sampled", "K": cfg.K, "config": dataclasses.asdict(cfg), **(meta or {})}
+    return target, Trace(arrays, info)

@@ -1,0 +1,154 @@
+"""Point tracking through optic flow and depth (paper: Method, "Tracking", equation 2).
+
+For every LiDAR point q of frame t that the camera sees, its track chi_0(q), ..., chi_K(q):
+
+    chi_0 = q (rectified camera frame of t),
+    u_k = pi(chi_k)                          project into image t+k (P2),
+    u'_{k+1} = u_k + Phi^(t+k)(u_k)          follow the flow (bilinear sample),
+    u''_{k+1} = nearest pixel of u'_{k+1} with a depth in D^(t+k+1),
+    chi_{k+1} = pi^-1(u''_{k+1}, D^(t+k+1))  back-project (camera frame of t+k+1),
+
+and the tracked positions expressed in frame t, ``Q^(t~>k) = T_{t+k}^t chi_k``. A point's track does not depend on
+any pixel or anchor, so it is computed once per frame for all points and cached (``sct-core prepare``); cropping
+then only selects indices into it.
+
+A track is valid when every step stays inside the image with valid flow and the depth images are not empty. Points
+with invalid tracks are dropped from all K+1 point sets (docs/method.md), so that the boxes of a set over k are
+fitted to the same points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sct_core.bev import BevConfig
+from sct_core.depth import DepthLookup, backproject_pixels
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Tracks of M points of frame t (the candidates for cropping).
+
+    ``point_index`` (M,) int64 rows of the frame's scan; ``positions`` (K+1, M, 3) float32 tracked positions
+    Q^(t~>k) in the rectified camera frame of t (k = 0: the points themselves); ``valid`` (M,) bool.
+    """
+
+    point_index: np.ndarray
+    positions: np.ndarray
+    valid: np.ndarray
+
+    @property
+    def K(self) -> int:
+        return int(self.positions.shape[0]) - 1
+
+    def save(self, path: str) -> None:
+        """Write as ``.npz`` (keys point_index, positions, valid); only valid tracks are kept."""
+        keep = self.valid
+        np.savez(
+            path,
+            point_index=self.point_index[keep].astype(np.int32),
+            positions=self.positions[:, keep],
+            valid=np.ones(int(keep.sum()), dtype=bool),
+        )
+
+    @staticmethod
+    def load(path: str) -> Tracks:
+        with np.load(path) as z:
+            return Tracks(
+                point_index=z["point_index"].astype(np.int64),
+                positions=z["positions"].astype(np.float32),
+                valid=z["valid"].astype(bool),
+            )
+
+
+def candidate_points(
+    points_velo: np.ndarray, T_cam_velo: np.ndarray, P2: np.ndarray, image_size: tuple[int, int], bev: BevConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points of a scan that can be cropped and tracked: inside the BEV volume and in front of / inside the image.
+
+    Returns (index (M,) into the scan, points_cam (M, 3) float64 rectified camera frame).
+    """
+    p = points_velo[:, :3].astype(np.float64)
+    (x0, x1), (y0, y1), (z0, z1) = bev.x_range_m, bev.y_range_m, bev.z_range_m
+    inside = (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1) & (p[:, 2] >= z0) & (p[:, 2] <= z1)
+    idx = np.nonzero(inside)[0]
+    cam = p[idx] @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
+    uvw = cam @ P2[:, :3].T + P2[:, 3]
+    w, h = image_size
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    seen = (uvw[:, 2] > 0.1) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+    return idx[seen], cam[seen]
+
+
+def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear sample of (H, W, C) ``img`` at continuous pixels ``uv`` (N, 2) (clamped to the image)."""
+    h, w = img.shape[:2]
+    u = np.clip(uv[:, 0], 0, w - 1.000001)
+    v = np.clip(uv[:, 1], 0, h - 1.000001)
+    u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    fu, fv = (u - u0)[:, None], (v - v0)[:, None]
+    return (
+        img[v0, u0] * (1 - fu) * (1 - fv)
+        + img[v0, u0 + 1] * fu * (1 - fv)
+        + img[v0 + 1, u0] * (1 - fu) * fv
+        + img[v0 + 1, u0 + 1] * fu * fv
+    )
+
+
+def track_points(
+    points_cam: np.ndarray,
+    flows: list[tuple[np.ndarray, np.ndarray]],
+    depths: list[DepthLookup],
+    T_t_tk: list[np.ndarray],
+    P2: np.ndarray,
+    max_match_px: float = 4.0,
+    max_step_m: float = 3.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Track points K frames forward.
+
+    Args:
+        points_cam: (M, 3) points of frame t, rectified camera frame of t.
+        flows: K pairs (flow (H, W, 2) from image t+k to t+k+1, valid (H, W)), k = 0..K-1.
+        depths: K nearest-valid-depth indices of D^(t+k+1), k = 0..K-1.
+        T_t_tk: K transforms camera t+k -> camera t, k = 1..K.
+        P2: (3, 4) projection of the left colour camera.
+        max_match_px: a step whose nearest valid depth pixel is farther than this from the flowed pixel ends the
+            track. The paper sets no limit (inf); LiDAR rows lie 4-6 px apart in KITTI's image, so a farther match
+            has landed on another surface (docs/method.md).
+        max_step_m: a step that moves the point farther than this (in the camera frame of t, ego-motion removed)
+            ends the track: 3 m per 0.1 s is 108 km/h, faster than anything in a street, so such a step is a jump
+            to the background through a depth edge, not motion.
+
+    Returns:
+        positions (K+1, M, 3) float32 in the camera frame of t, and valid (M,) bool.
+    """
+    K = len(flows)
+    if not (len(depths) == len(T_t_tk) == K):
+        raise ValueError(f"need K flows, depths and poses alike, got {len(flows)}, {len(depths)}, {len(T_t_tk)}")
+    m = points_cam.shape[0]
+    out = np.zeros((K + 1, m, 3), dtype=np.float32)
+    out[0] = points_cam
+    valid = np.ones(m, dtype=bool)
+    chi = points_cam.astype(np.float64)  # current positions, camera frame of t+k
+    for k in range(K):
+        flow, flow_valid = flows[k]
+        h, w = flow.shape[:2]
+        uvw = chi @ P2[:, :3].T + P2[:, 3]
+        front = uvw[:, 2] > 0.1
+        uv = uvw[:, :2] / np.where(front, uvw[:, 2], 1.0)[:, None]
+        inside = front & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+        pix = np.clip(np.floor(uv + 0.5).astype(np.int64), 0, [w - 1, h - 1])
+        valid &= inside & flow_valid[pix[:, 1], pix[:, 0]]
+        moved = uv + _bilinear(flow, uv)
+        valid &= (moved[:, 0] >= -0.5) & (moved[:, 0] < w - 0.5) & (moved[:, 1] >= -0.5) & (moved[:, 1] < h - 0.5)
+        uv_hit, d, dist = depths[k].lookup(moved)
+        valid &= (d > 0) & (dist <= max_match_px)
+        chi = backproject_pixels(uv_hit.astype(np.float64), d.astype(np.float64), P2)
+        T = T_t_tk[k]
+        out[k + 1] = chi @ T[:3, :3].T + T[:3, 3]
+        valid &= np.linalg.norm(out[k + 1] - out[k], axis=1) <= max_step_m
+    out[:, ~valid] = 0.0
+    return out, valid

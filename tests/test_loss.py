@@ -1,0 +1,291 @@
+"""Tests of sct_core.loss (kornia-style: known values, continuity, gradients, reductions, module == function)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sct_core.loss import (
+    BalancedL1Loss,
+    LossWeights,
+    SCTLoss,
+    balanced_l1_loss,
+    gather_pixels,
+    sct_loss,
+    wrap_half_turn,
+)
+
+ALPHA, GAMMA, BETA = 0.5, 1.5, 1.0
+B = math.exp(GAMMA / ALPHA) - 1.0  # e^3 - 1 = 19.0855...
+
+
+def bl1_reference(x: float, alpha: float = ALPHA, gamma: float = GAMMA, beta: float = BETA) -> float:
+    """The docstring's formula in plain Python floats."""
+    b = math.exp(gamma / alpha) - 1.0
+    x = abs(x)
+    if x < beta:
+        return alpha / b * (b * x + 1) * math.log(b * x / beta + 1) - alpha * x
+    return gamma * x + gamma / b - alpha * beta
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# balanced L1
+
+
+def test_bl1_known_values() -> None:
+    x = torch.tensor([0.0, 0.5, 1.0, 2.0], dtype=torch.float64)
+    got = balanced_l1_loss(x, torch.zeros_like(x))
+    # by hand: b = e^3 - 1; x = 0.5: 0.5/b (b/2 + 1) ln(b/2 + 1) - 0.25; x >= 1: 1.5 x + 1.5/b - 0.5
+    want = [
+        0.0,
+        0.5 / B * (B / 2 + 1) * math.log(B / 2 + 1) - 0.25,
+        1.5 + 1.5 / B - 0.5,
+        3.0 + 1.5 / B - 0.5,
+    ]
+    assert got.tolist() == pytest.approx(want, rel=1e-12)
+    assert got.tolist() == pytest.approx([0.0, 0.4005675, 1.0785935, 2.5785935], abs=1e-6)
+    assert got.tolist() == pytest.approx([bl1_reference(v) for v in x.tolist()], rel=1e-12)
+
+
+@pytest.mark.parametrize("beta", [1.0, 0.5, 1.0 / 9])
+def test_bl1_continuous_at_beta(beta: float) -> None:
+    eps = 1e-9
+    x = torch.tensor([beta - eps, beta, beta + eps], dtype=torch.float64)
+    v = balanced_l1_loss(x, torch.zeros_like(x), beta=beta)
+    assert v[0].item() == pytest.approx(v[1].item(), abs=1e-7)
+    assert v[2].item() == pytest.approx(v[1].item(), abs=1e-7)
+    assert v[1].item() == pytest.approx(GAMMA * beta + GAMMA / B - ALPHA * beta, rel=1e-12)
+
+
+def test_bl1_derivative_is_alpha_log_form() -> None:
+    # beta = 1: dL/dx = alpha ln(b|x| + 1) sign(x) inside, gamma outside; equal (gamma) at |x| = 1
+    x = torch.tensor([0.1, 0.5, 0.9, 1.0 - 1e-9, 1.5, 3.0, -0.5, -2.0], dtype=torch.float64, requires_grad=True)
+    balanced_l1_loss(x, torch.zeros_like(x), reduction="sum").backward()
+    a = x.detach().abs()
+    want = torch.where(a < 1, ALPHA * torch.log(B * a + 1), torch.full_like(a, GAMMA)) * x.detach().sign()
+    assert torch.allclose(x.grad, want, rtol=1e-7, atol=1e-9)
+    assert ALPHA * math.log(B + 1) == pytest.approx(GAMMA)
+
+
+def test_bl1_gradcheck() -> None:
+    gen = torch.Generator().manual_seed(0)
+    pred = (torch.randn(4, 5, generator=gen, dtype=torch.float64) * 1.5).requires_grad_()
+    target = torch.randn(4, 5, generator=gen, dtype=torch.float64).requires_grad_()
+    assert torch.autograd.gradcheck(lambda p, t: balanced_l1_loss(p, t), (pred, target))
+    assert torch.autograd.gradcheck(lambda p, t: balanced_l1_loss(p, t, beta=0.3, reduction="mean"), (pred, target))
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-50, 50), st.floats(-50, 50))
+def test_bl1_symmetric_and_nonnegative(p: float, t: float) -> None:
+    a = balanced_l1_loss(torch.tensor([p], dtype=torch.float64), torch.tensor([t], dtype=torch.float64))
+    b = balanced_l1_loss(torch.tensor([t], dtype=torch.float64), torch.tensor([p], dtype=torch.float64))
+    c = balanced_l1_loss(torch.tensor([-p], dtype=torch.float64), torch.tensor([-t], dtype=torch.float64))
+    assert a.item() == pytest.approx(b.item(), abs=1e-12) == pytest.approx(c.item(), abs=1e-12)
+    assert a.item() >= 0
+    assert a.item() == pytest.approx(bl1_reference(p - t), rel=1e-9, abs=1e-12)
+
+
+def test_bl1_reductions_and_module() -> None:
+    gen = torch.Generator().manual_seed(1)
+    pred, target = torch.randn(3, 7, generator=gen), torch.randn(3, 7, generator=gen)
+    none = balanced_l1_loss(pred, target)
+    assert none.shape == (3, 7)
+    assert torch.allclose(balanced_l1_loss(pred, target, reduction="sum"), none.sum())
+    assert torch.allclose(balanced_l1_loss(pred, target, reduction="mean"), none.mean())
+    assert torch.equal(BalancedL1Loss()(pred, target), balanced_l1_loss(pred, target, reduction="mean"))
+    assert torch.equal(
+        BalancedL1Loss(0.4, 1.2, 0.5, "none")(pred, target), balanced_l1_loss(pred, target, 0.4, 1.2, 0.5)
+    )
+    empty = torch.zeros(0, requires_grad=True)
+    m = balanced_l1_loss(empty, torch.zeros(0), reduction="mean")
+    assert m.item() == 0.0
+    m.backward()
+
+
+def test_bl1_bad_inputs() -> None:
+    with pytest.raises(ValueError):
+        balanced_l1_loss(torch.zeros(3), torch.zeros(4))
+    with pytest.raises(ValueError):
+        balanced_l1_loss(torch.zeros(3), torch.zeros(3), beta=0.0)
+    with pytest.raises(ValueError):
+        balanced_l1_loss(torch.zeros(3), torch.zeros(3), reduction="max")  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        BalancedL1Loss(reduction="avg")  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the SCT loss
+
+
+def four_pixels(requires_grad: bool = True) -> tuple[dict, dict, torch.Tensor]:
+    """P = 4: pixels 0, 1 in U+, pixels 2, 3 in U- (their box targets are NaN: never read)."""
+    pred = {
+        "centre": torch.tensor([[10.0, 1.0, -0.7], [20.0, -3.0, -0.5], [5.0, 0.0, 0.0], [6.0, 0.0, 0.0]]),
+        "dims": torch.tensor([[4.0, 1.8, 1.5], [0.5, 0.5, 1.7], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0]]),
+        "yaw": torch.tensor([0.1, 1.5, 0.0, 0.0]),
+        "kappa": torch.tensor([0.3, 0.9, 0.2, 0.05]),
+    }
+    nan = float("nan")
+    target = {
+        "centre": torch.tensor([[10.5, 1.0, -0.7], [22.0, -3.0, -0.5], [nan] * 3, [nan] * 3]),
+        "dims": torch.tensor([[4.0, 1.8, 1.0], [0.5, 0.5, 1.7], [nan] * 3, [nan] * 3]),
+        "yaw": torch.tensor([0.1, -1.6, nan, nan]),
+        "kappa": torch.tensor([0.8, 0.6, 0.0, 0.0]),
+    }
+    if requires_grad:
+        pred = {k: v.clone().requires_grad_() for k, v in pred.items()}
+    return pred, target, torch.tensor([True, True, False, False])
+
+
+def test_sct_loss_hand_computed() -> None:
+    pred, target, positive = four_pixels()
+    total, parts = sct_loss(pred, target, positive, normalise="sum")
+    # hand computation, term by term (errors: centre 0.5 and 2.0, dims 0.5, yaw 1.5 - (-1.6) - pi = 3.1 - pi)
+    centre = bl1_reference(0.5) + bl1_reference(2.0)
+    dims = bl1_reference(0.5)
+    yaw = bl1_reference(0.0) + bl1_reference(3.1 - math.pi)
+    kappa_pos = 0.5**2 + 0.3**2
+    kappa_neg = 0.2**2 + 0.05**2
+    assert parts["centre"].item() == pytest.approx(centre, rel=1e-6)
+    assert parts["dims"].item() == pytest.approx(dims, rel=1e-6)
+    assert parts["yaw"].item() == pytest.approx(yaw, rel=1e-4)
+    assert parts["kappa_pos"].item() == pytest.approx(kappa_pos, rel=1e-6)
+    assert parts["kappa_neg"].item() == pytest.approx(kappa_neg, rel=1e-6)
+    assert parts["n_pos"].item() == 2 and parts["n_neg"].item() == 2
+    assert total.item() == pytest.approx(centre + dims + yaw + kappa_pos + kappa_neg, rel=1e-6)
+    assert total.item() == pytest.approx(2.5785935 + 2 * 0.4005675 + 0.0066645 + 0.34 + 0.0425, abs=1e-5)
+    total.backward()
+    for k in ("centre", "dims", "yaw", "kappa"):
+        assert torch.isfinite(pred[k].grad).all(), k
+    assert (pred["centre"].grad[2:] == 0).all()  # U- boxes are not supervised
+
+    mean, mean_parts = sct_loss(pred, target, positive)  # default: mean_per_pixel
+    assert mean.item() == pytest.approx(total.item() / 4, rel=1e-6)
+    assert mean_parts["centre"].item() == pytest.approx(centre / 4, rel=1e-6)
+
+
+def test_sct_loss_weights_kappa_abs_and_module() -> None:
+    pred, target, positive = four_pixels(requires_grad=False)
+    w = LossWeights(centre=2.0, dims=0.0, yaw=3.0, kappa=0.5)
+    total, parts = sct_loss(pred, target, positive, w, "sum", kappa_loss="abs")
+    assert parts["kappa_pos"].item() == pytest.approx(0.5 + 0.3)
+    assert parts["kappa_neg"].item() == pytest.approx(0.2 + 0.05)
+    want = 2 * parts["centre"] + 3 * parts["yaw"] + 0.5 * (parts["kappa_pos"] + parts["kappa_neg"])
+    assert total.item() == pytest.approx(want.item(), rel=1e-6)
+    m_total, m_parts = SCTLoss(w, "sum", kappa_loss="abs")(pred, target, positive)
+    assert torch.equal(m_total, total)
+    assert all(torch.equal(m_parts[k], parts[k]) for k in parts)
+
+
+def test_sct_loss_batch_of_frames_sums() -> None:
+    """Two frames' pixels concatenated: the paper's sum is the sum of the frames' losses."""
+    pred, target, positive = four_pixels(requires_grad=False)
+    a, _ = sct_loss(pred, target, positive, normalise="sum")
+    cat = {k: torch.cat([v, v]) for k, v in pred.items()}
+    tcat = {k: torch.cat([v, v]) for k, v in target.items()}
+    both, parts = sct_loss(cat, tcat, torch.cat([positive, positive]), normalise="sum")
+    assert both.item() == pytest.approx(2 * a.item(), rel=1e-6)
+    assert parts["n_pos"].item() == 4
+    mean, _ = sct_loss(cat, tcat, torch.cat([positive, positive]))
+    assert mean.item() == pytest.approx(a.item() / 4, rel=1e-6)  # independent of the number of pixels
+
+
+@pytest.mark.parametrize("normalise", ["sum", "mean_per_pixel"])
+def test_sct_loss_no_positives(normalise: str) -> None:
+    pred, target, _ = four_pixels()
+    total, parts = sct_loss(pred, target, torch.zeros(4, dtype=torch.bool), normalise=normalise)  # type: ignore[arg-type]
+    assert torch.isfinite(total)
+    assert parts["centre"].item() == parts["dims"].item() == parts["yaw"].item() == 0.0
+    assert parts["kappa_pos"].item() == 0.0 and parts["n_pos"].item() == 0
+    assert parts["kappa_neg"].item() > 0
+    total.backward()
+    assert torch.equal(pred["centre"].grad, torch.zeros(4, 3))
+    assert torch.isfinite(pred["kappa"].grad).all() and pred["kappa"].grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("normalise", ["sum", "mean_per_pixel"])
+def test_sct_loss_empty(normalise: str) -> None:
+    pred = {
+        "centre": torch.zeros(0, 3, requires_grad=True),
+        "dims": torch.ones(0, 3, requires_grad=True),
+        "yaw": torch.zeros(0, requires_grad=True),
+        "kappa": torch.zeros(0, requires_grad=True),
+    }
+    target = {k: v.detach().clone() for k, v in pred.items()}
+    total, parts = sct_loss(pred, target, torch.zeros(0, dtype=torch.bool), normalise=normalise)  # type: ignore[arg-type]
+    assert total.item() == 0.0 and total.requires_grad
+    assert parts["n_pos"].item() == 0 and parts["n_neg"].item() == 0
+    total.backward()
+    assert pred["kappa"].grad is not None
+
+
+def test_yaw_wrap_half_turn() -> None:
+    pred, target, positive = four_pixels(requires_grad=False)
+    # pixel 1 alone: pred yaw 1.5, target -1.6 differ by 3.1 rad, i.e. -0.0416 modulo pi: a small error
+    _, parts = sct_loss(pred, target, positive, normalise="sum")
+    assert parts["yaw"].item() < 0.01
+    assert parts["yaw"].item() < bl1_reference(3.1) / 100
+    d = torch.tensor([0.0, 3.1, -3.1, math.pi / 2, -math.pi / 2, math.pi, 10.0])
+    w = wrap_half_turn(d)
+    assert ((w >= -math.pi / 2) & (w < math.pi / 2)).all()
+    assert torch.allclose(torch.remainder(w - d, math.pi).clamp(max=math.pi - 1e-4), torch.zeros(7), atol=1e-4)
+    assert w[1].item() == pytest.approx(3.1 - math.pi, abs=1e-6)
+    assert w[3].item() == pytest.approx(-math.pi / 2, abs=1e-6)
+
+
+def test_sct_loss_bad_inputs() -> None:
+    pred, target, positive = four_pixels(requires_grad=False)
+    with pytest.raises(ValueError):
+        sct_loss(pred, target, positive.float())  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        sct_loss(pred, target, positive[:3])
+    with pytest.raises(KeyError):
+        sct_loss({k: v for k, v in pred.items() if k != "yaw"}, target, positive)
+    with pytest.raises(ValueError):
+        sct_loss(pred, target, positive, normalise="mean")  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        SCTLoss(kappa_loss="l1")  # type: ignore[arg-type]
+
+
+def test_sct_loss_gradcheck() -> None:
+    pred, target, positive = four_pixels(requires_grad=False)
+    keys = ["centre", "dims", "yaw", "kappa"]
+    inputs = tuple(pred[k].double().requires_grad_() for k in keys)
+    tgt = {k: v.double() for k, v in target.items()}
+
+    def f(*xs: torch.Tensor) -> torch.Tensor:
+        return sct_loss(dict(zip(keys, xs, strict=True)), tgt, positive)[0]
+
+    assert torch.autograd.gradcheck(f, inputs)
+
+
+def test_gather_pixels() -> None:
+    gen = torch.Generator().manual_seed(0)
+    out = torch.randn(2, 8, 5, 6, generator=gen, requires_grad=True)
+    decoded = {
+        "centre_velo": out[:, 0:3].permute(0, 2, 3, 1) + 1.0,
+        "dims_lwh": out[:, 3:6].permute(0, 2, 3, 1).exp(),
+        "yaw": out[:, 6],
+        "kappa": out[:, 7].sigmoid(),
+    }
+    b, r, c = torch.tensor([0, 1, 1]), torch.tensor([4, 0, 2]), torch.tensor([5, 1, 3])
+    g = gather_pixels(out, decoded, b, r, c)
+    assert g["centre"].shape == (3, 3) and g["dims"].shape == (3, 3)
+    assert g["yaw"].shape == (3,) and g["kappa"].shape == (3,) and g["raw"].shape == (3, 8)
+    for k in range(3):
+        assert torch.equal(g["raw"][k], out[b[k], :, r[k], c[k]])
+        assert torch.equal(g["centre"][k], out[b[k], 0:3, r[k], c[k]] + 1.0)
+        assert torch.equal(g["kappa"][k], out[b[k], 7, r[k], c[k]].sigmoid())
+    g["yaw"].sum().backward()
+    assert out.grad[1, 6, 0, 1] == 1.0 and out.grad.sum() == 3.0
+    with pytest.raises(ValueError):
+        gather_pixels(out, decoded, b.float(), r, c)
+    with pytest.raises(ValueError):
+        gather_pixels(out, decoded, b, r[:2], c)
+    empty = gather_pixels(out, decoded, *(torch.zeros(0, dtype=torch.long),) * 3)
+    assert empty["centre"].shape == (0, 3) and empty["raw"].shape == (0, 8)

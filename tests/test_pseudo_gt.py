@@ -1,0 +1,234 @@
+"""The pseudo-GT stages with known geometry: cropping, tracking, box fitting, scoring, sampling, the frame call."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sct_core.boxfit import fit_boxes
+from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce
+from sct_core.depth import DepthLookup
+from sct_core.pseudo_gt import ANCHORS_CAM, PseudoGTConfig, Trace, boxes_fit_to_velo, pseudo_gt_frame
+from sct_core.sampling import _knn_bruteforce, knn_indices, robust_confidence, sample_pixels
+from sct_core.score import score_boxes
+from sct_core.track import track_points
+
+ANCHORS = torch.tensor(ANCHORS_CAM)
+P2 = np.array([[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791], [0.0, 0.0, 1.0, 0.002745884]])
+
+
+def box_surface_points(centre: np.ndarray, dims_lhw: np.ndarray, ry: float, n: int, rng: np.random.Generator):
+    """(n, 3) points on the surface of a camera-frame box (centre, (length, height, width), KITTI ry)."""
+    half = dims_lhw / 2
+    local = rng.uniform(-1, 1, (n, 3)) * half
+    face = rng.integers(0, 3, n)
+    sign = rng.choice([-1.0, 1.0], n)
+    local[np.arange(n), face] = sign * half[face]
+    c, s = np.cos(ry), np.sin(ry)
+    # local x runs along the length axis (cos ry, 0, -sin ry); local z along (sin ry, 0, cos ry)
+    x = local[:, 0] * c + local[:, 2] * s
+    z = -local[:, 0] * s + local[:, 2] * c
+    return np.stack([x, local[:, 1], z], axis=1) + centre
+
+
+# ------------------------------------------------------------------------------------------------------ crop
+def test_crop_grid_equals_bruteforce() -> None:
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(3000, 3, generator=g) * torch.tensor([20.0, 3.0, 30.0]) - torch.tensor([10.0, 1.5, 0.0])
+    centres = torch.rand(40, 3, generator=g) * torch.tensor([20.0, 1.0, 30.0]) - torch.tensor([10.0, 0.5, 0.0])
+    for cell in (0.3, 0.5, 2.0):
+        fast = crop_cylinders(pts, centres, ANCHORS, cell_m=cell, max_pairs_per_chunk=5000)
+        ref = crop_cylinders_bruteforce(pts, centres, ANCHORS)
+        assert torch.equal(fast.set_id, ref.set_id) and torch.equal(fast.point, ref.point)
+    assert ref.n_sets == 120 and len(ref.set_id) > 100
+
+
+def test_crop_is_the_cylinder_of_equation_1() -> None:
+    a = ANCHORS[2]  # vehicle: half height 0.815, radius ||(1.88, 4.58)|| / 2 = 2.4755
+    r = float(torch.linalg.norm(a[[0, 2]]) / 2)
+    pts = torch.tensor([[r - 1e-3, 0.0, 0.0], [r + 1e-3, 0.0, 0.0], [0.0, 0.8, 0.0], [0.0, 0.82, 0.0], [1.0, 0.0, 1.0]])
+    crops = crop_cylinders(pts, torch.zeros(1, 3), a[None])
+    assert crops.members(0).tolist() == [0, 2, 4]
+
+
+# ---------------------------------------------------------------------------------------------------- boxfit
+def _fit(points_k: list[np.ndarray]):
+    pos = torch.tensor(np.stack(points_k), dtype=torch.float32)  # (K+1, M, 3)
+    m = pos.shape[1]
+    return fit_boxes(pos, torch.zeros(m, dtype=torch.long), torch.arange(m), 1, torch.zeros(1, 3))
+
+
+@pytest.mark.parametrize("ry", [0.0, 0.4, -1.2, 1.5])
+def test_box_fit_recovers_a_box(ry: float) -> None:
+    rng = np.random.default_rng(1)
+    centre, dims = np.array([2.0, 1.0, 15.0]), np.array([4.2, 1.5, 1.8])
+    pts = box_surface_points(centre, dims, ry, 4000, rng)
+    box = _fit([pts])
+    np.testing.assert_allclose(box.centre[0, 0].numpy(), pts.mean(axis=0), atol=1e-4)
+    np.testing.assert_allclose(box.dims[0, 0].numpy(), dims, atol=0.05)
+    err = (box.ry[0, 0].item() - ry + np.pi / 2) % np.pi - np.pi / 2  # a box has no front
+    assert abs(err) < 0.02
+
+
+def test_box_fit_degenerate_sets_are_defined() -> None:
+    pos = torch.tensor([[[1.0, 2.0, 3.0], [1.0, 2.0, 3.0], [0.0, 0.0, 5.0], [2.0, 0.0, 7.0]]])
+    # set 0: empty, set 1: one point, set 2: two identical points, set 3: a line along (1, 0, 1)
+    set_id = torch.tensor([1, 2, 2, 3, 3])
+    point = torch.tensor([0, 0, 1, 2, 3])
+    fallback = torch.tensor([[9.0, 9.0, 9.0]] * 4)
+    box = fit_boxes(pos, set_id, point, 4, fallback)
+    assert torch.isfinite(box.centre).all() and torch.isfinite(box.dims).all() and torch.isfinite(box.ry).all()
+    assert box.centre[0, 0].tolist() == [9.0, 9.0, 9.0] and box.dims[0].abs().sum() == 0
+    assert box.n_points.tolist() == [0, 1, 2, 2]
+    assert box.dims[1].abs().sum() == 0 and box.dims[2].abs().sum() == 0
+    assert box.ry[3, 0].item() == pytest.approx(-np.pi / 4, abs=1e-6)  # axis (1, 0, 1): ry = -45 degrees
+    assert box.dims[3, 0, 0].item() == pytest.approx(np.sqrt(8), abs=1e-5)
+
+
+def test_box_fit_3d_pca_agrees_for_long_objects() -> None:
+    rng = np.random.default_rng(2)
+    pts = torch.tensor(
+        box_surface_points(np.array([0.0, 1.0, 10.0]), np.array([4.5, 1.5, 1.8]), 0.3, 3000, rng), dtype=torch.float32
+    )[None]
+    m = pts.shape[1]
+    args = (pts, torch.zeros(m, dtype=torch.long), torch.arange(m), 1, torch.zeros(1, 3))
+    assert fit_boxes(*args, pca="3d").ry.item() == pytest.approx(fit_boxes(*args, pca="ground").ry.item(), abs=0.02)
+
+
+# ----------------------------------------------------------------------------------------------------- score
+def test_scores_of_a_moving_rigid_set_and_a_static_one() -> None:
+    rng = np.random.default_rng(3)
+    car = box_surface_points(np.array([0.0, 1.0, 10.0]), np.array([4.2, 1.5, 1.8]), 0.0, 500, rng)
+    wall = box_surface_points(np.array([6.0, 0.0, 10.0]), np.array([0.2, 3.0, 4.0]), 0.0, 500, rng)
+    K = 3
+    frames = [np.concatenate([car + [0.0, 0.0, 1.0 * k], wall]) for k in range(K + 1)]
+    pos = torch.tensor(np.stack(frames), dtype=torch.float32)
+    # pixel 0 x 3 anchors holds the car, pixel 1 x 3 anchors the wall (sets s * 3 + a)
+    set_id = torch.cat([torch.full((500,), a) for a in range(3)] + [torch.full((500,), 3 + a) for a in range(3)])
+    point = torch.cat([torch.arange(500)] * 3 + [torch.arange(500, 1000)] * 3)
+    boxes = fit_boxes(pos, set_id, point, 6, torch.zeros(6, 3))
+    sc = score_boxes(boxes, 3, ANCHORS.prod(dim=1))
+    assert sc.moving[0].tolist() == pytest.approx([3.0] * 3, abs=1e-4)
+    assert sc.inconsistency[0].tolist() == pytest.approx([0.0] * 3, abs=1e-4)
+    assert sc.kappa[0].tolist() == pytest.approx([1.2] * 3, abs=1e-4)
+    assert sc.positive.tolist() == [True, False] and sc.anchor.tolist() == [2, -1]  # the largest anchor wins
+    assert sc.moving[1].abs().max() < 1e-4
+
+
+def test_too_small_sets_are_not_candidates() -> None:
+    pos = torch.tensor([[[0.0, 0.0, 10.0]], [[0.0, 0.0, 11.0]], [[0.0, 0.0, 12.0]], [[0.0, 0.0, 13.0]]])
+    boxes = fit_boxes(pos, torch.tensor([0]), torch.tensor([0]), 1, torch.zeros(1, 3))
+    sc = score_boxes(boxes, 1, torch.tensor([1.0]), min_points=5)
+    assert not sc.positive[0] and sc.kappa[0, 0] == -torch.inf
+    assert score_boxes(boxes, 1, torch.tensor([1.0]), min_points=1).positive[0]
+
+
+# -------------------------------------------------------------------------------------------------- sampling
+def test_sampling_draws_half_from_each_set() -> None:
+    kappa = torch.cat([torch.full((100,), 0.5), torch.full((200,), 0.01)])
+    s = sample_pixels(kappa, 60, 0.08, torch.Generator().manual_seed(0))
+    assert s.index.numel() == 60 and int(s.high.sum()) == 30
+    assert bool((kappa[s.index[s.high]] > 0.08).all()) and bool((kappa[s.index[~s.high]] <= 0.08).all())
+    assert len(set(s.index.tolist())) == 60
+    again = sample_pixels(kappa, 60, 0.08, torch.Generator().manual_seed(0))
+    assert torch.equal(s.index, again.index)
+    untrained = sample_pixels(torch.full((300,), 0.01), 60)  # nothing above tau: all 60 from the low set
+    assert untrained.index.numel() == 60 and not untrained.high.any()
+
+
+def test_robust_confidence_is_the_mean_over_the_8_nearest() -> None:
+    # A 5 x 5 grid of unit spacing: the centre's 8 nearest are its 8 grid neighbours.
+    yy, xx = torch.meshgrid(torch.arange(5.0), torch.arange(5.0), indexing="ij")
+    centres = torch.stack([xx.ravel(), yy.ravel(), torch.zeros(25)], dim=1)
+    kappa = torch.arange(25.0, requires_grad=True)
+    r = robust_confidence(kappa, centres, torch.tensor([12]))
+    assert r.item() == pytest.approx(12.0)  # mean of 6, 7, 8, 11, 12, 13, 16, 17, 18
+    r.sum().backward()
+    assert kappa.grad is not None and int((kappa.grad > 0).sum()) == 9
+
+
+def test_grid_knn_is_exact() -> None:
+    g = torch.Generator().manual_seed(1)
+    c = torch.rand(6000, 3, generator=g) * torch.tensor([37.5, 36.0, 0.5])
+    c[:200] = c[:200] * 0.01 + 5.0  # a pile-up of centres on one object
+    fast = knn_indices(c, c, 8)
+    ref = _knn_bruteforce(c, c, 9)
+    d_fast = torch.linalg.norm(c[fast] - c[:, None], dim=-1).sort(dim=1).values
+    d_ref = torch.linalg.norm(c[ref] - c[:, None], dim=-1).sort(dim=1).values
+    torch.testing.assert_close(d_fast, d_ref, atol=0.0, rtol=0.0)
+
+
+# ----------------------------------------------------------------------------------------------------- track
+def test_tracking_a_static_wall_under_ego_motion() -> None:
+    """A fronto-parallel wall 12 m ahead, the camera drives 1 m forward per frame: exact flow and depth give
+    tracks that stay where the points are, once ego-motion is removed."""
+    w, h = 1242, 375
+    K = 2
+    K_inv = np.linalg.inv(P2[:, :3])
+    t_off = K_inv @ P2[:, 3]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
+    flows, depths, Ts = [], [], []
+    for k in range(K):
+        dist = 12.0 - k  # wall distance from camera at frame k
+        X = (pix @ K_inv.T) * (dist + t_off[2]) - t_off  # points of the wall seen at each pixel at frame k
+        X_next = X - [0.0, 0.0, 1.0]
+        uvw = X_next @ P2[:, :3].T + P2[:, 3]
+        flow = (uvw[:, :2] / uvw[:, 2:3] - pix[:, :2]).reshape(h, w, 2).astype(np.float32)
+        flows.append((flow, np.ones((h, w), bool)))
+        depth = np.zeros((h, w), np.float32)
+        depth[::3, ::2] = dist - 1.0 + t_off[2]  # sparse, LiDAR-like rows
+        depths.append(DepthLookup.build(depth))
+        T = np.eye(4)
+        T[2, 3] = k + 1.0  # camera t+k+1 -> camera t
+        Ts.append(T)
+    pts = np.array([[0.5, 0.2, 12.0], [-2.0, -0.5, 12.0], [3.0, 1.0, 12.0]])
+    pos, valid = track_points(pts, flows, depths, Ts, P2, max_match_px=4.0)
+    assert valid.all()
+    assert np.abs(pos[:, :, 2] - 12.0).max() < 1e-4
+    assert np.abs(pos - pts[None]).max() < 0.05  # off by at most the distance to the nearest depth pixel
+    # Nothing within 4 px: the track ends.
+    empty = [DepthLookup.build(np.pad(np.ones((1, 1), np.float32) * 11, ((0, h - 1), (0, w - 1))))] * K
+    _, valid2 = track_points(pts, flows, empty, Ts, P2, max_match_px=4.0)
+    assert not valid2.any()
+
+
+# ---------------------------------------------------------------------------------------------- whole frame
+def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
+    rng = np.random.default_rng(4)
+    K = 3
+    car = box_surface_points(np.array([1.0, 0.9, 12.0]), np.array([4.2, 1.5, 1.8]), 0.0, 800, rng)
+    wall = box_surface_points(np.array([-6.0, 0.0, 14.0]), np.array([5.0, 3.0, 0.3]), 0.0, 800, rng)
+    frames = [np.concatenate([car + [0.8 * k, 0.0, 0.0], wall]) for k in range(K + 1)]
+    positions = torch.tensor(np.stack(frames), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    T_velo_cam = torch.linalg.inv(T_cam_velo)
+    cam_centres = torch.tensor([[1.0, 0.9, 12.0], [-6.0, 0.0, 14.0], [10.0, 0.0, 30.0]])
+    centres_velo = cam_centres @ T_velo_cam[:3, :3].T
+    kappa = torch.tensor([0.5, 0.01, 0.01])
+    target, trace = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    assert target.positive.tolist() == [True, False, False]
+    assert target.anchor.tolist()[0] == 2 and target.kappa.tolist() == [1.0, 0.0, 0.0]
+    # PCA of 800 surface samples is off by ~0.02 rad, which widens the extents by up to ~0.1 m.
+    np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"][0, 3:6], [1.5, 1.8, 4.2], atol=0.12)  # h, w, l
+    np.testing.assert_allclose(target.dims_lwh[0].numpy(), [4.2, 1.8, 1.5], atol=0.12)
+    assert abs(float(target.yaw_velo[0]) + np.pi / 2) < 0.03 or abs(float(target.yaw_velo[0]) - np.pi / 2) < 0.03
+    assert trace.arrays["moving"][0, 2] == pytest.approx(2.4, abs=1e-3)
+    # The trace survives a round trip, and a set can be re-assembled from it.
+    trace.save(tmp_path / "000000.npz")
+    back = Trace.load(tmp_path / "000000.npz")
+    assert back.meta["mode"] == "dense" and back.meta["K"] == K
+    sets = back.arrays["member_set"]
+    members = back.arrays["member_point"][sets == 0 * 3 + 2]
+    assert set(members.tolist()) == set(range(800))
+
+
+def test_boxes_fit_to_velo_with_an_axis_permutation() -> None:
+    T_velo_cam = torch.tensor([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    b = boxes_fit_to_velo(
+        torch.tensor([[1.0, 2.0, 10.0]]), torch.tensor([[4.0, 1.5, 1.8]]), torch.tensor([0.0]), T_velo_cam
+    )
+    np.testing.assert_allclose(b[0].numpy(), [10.0, -1.0, -2.0, 4.0, 1.8, 1.5, -np.pi / 2], atol=1e-6)
