@@ -139,7 +139,77 @@ def prepare(
     )
 
 
-COMMANDS = {"info": info, "synth": synth, "prepare": prepare}
+def _frame_range(spec: str | None) -> tuple[int, int] | None:
+    if spec is None:
+        return None
+    try:
+        a, b = spec.split(":")
+        return int(a or 0), int(b) if b else 1 << 30
+    except ValueError:
+        raise ValueError(f"--frames must look like A:B (frames A to B-1), got {spec!r}") from None
+
+
+def pseudo_gt(
+    seq: str,
+    out: Path,
+    root: RootArg = None,
+    frames: str | None = None,
+    checkpoint: Path | None = None,
+    dense: bool = False,
+    flow: str | None = None,
+    device: str = "cpu",
+    split: str = "training",
+) -> None:
+    """Generate pseudo-GT boxes for frames of a sequence: KITTI results files, per-frame traces and summary.json.
+
+    Without a checkpoint the box centres come from an untrained model (offset 0 from the pillar centres), as at the
+    start of training. With GT present, summary.json holds the pseudo-GT precision and the recall of moving objects.
+
+    Args:
+        seq: sequence, e.g. 0010.
+        out: output folder (SSSS.txt, traces/SSSS/NNNNNN.npz, summary.json).
+        root: KITTI tracking root.
+        frames: frame range A:B (B excluded); default: every frame with K frames after it.
+        checkpoint: trained model checkpoint (from sct-core train).
+        dense: every output pixel and every anchor instead of N = 60 drawn pixels.
+        flow: optic flow source, as for `sct-core prepare`.
+        device: cpu or cuda.
+        split: training or testing.
+    """
+    from sct_core.pseudo_gt_job import run_pseudo_gt
+
+    name = _seq_name(seq)
+    data_root = ensure_sequences(resolve_root(root), [name])
+    summary = run_pseudo_gt(
+        data_root.path,
+        name,
+        out,
+        cache_dir(data_root.path) / split / name,
+        _frame_range(frames),
+        checkpoint,
+        dense,
+        flow=flow,
+        device=device,
+        split=split,
+    )
+    line = (
+        f"pseudo-gt {name} ({summary['mode']}): {summary['n_frames']} frames, "
+        f"{summary['seconds_per_frame'] * 1000:.1f} ms/frame, |U+| {summary['n_positive']}, "
+        f"|U-| {summary['n_negative']}, anchors {summary['anchors_chosen']}"
+    )
+    print(line)
+    q = summary.get("quality")
+    if q:
+
+        def fmt(d: dict) -> str:
+            return ", ".join(f"{k} {'-' if v is None else f'{v:.2f}'}" for k, v in d.items())
+
+        print(f"  precision (BEV IoU >= {q['iou_threshold_bev']}): {fmt(q['precision'])}")
+        print(f"  recall of GT moving > {q['moving_mps']} m/s: {fmt(q['recall_moving'])}")
+    print(f"  wrote {out}")
+
+
+COMMANDS = {"info": info, "synth": synth, "prepare": prepare, "pseudo-gt": pseudo_gt}
 
 
 def run(argv: list[str] | None = None) -> int:

@@ -11,6 +11,7 @@ Cache layout, under ``cache_dir(root)/<split>/<seq>/`` (see :mod:`sct_core.data`
     depth/NNNNNN.png             D^(t), KITTI depth PNG (metres * 256, 0 = no return)
     flow-<name>/NNNNNN.png       Phi^(t) for computed flows (DIS), KITTI flow PNG; exact synthetic flow and
                                  user flow folders are read where they are and never copied
+    tracks-<flow>-K<K>/NNNNNN.npz  point tracks of frame t (sct_core.track.Tracks), for t + K < number of frames
     meta.json                    what was prepared, with which settings
 
 Every file is written to a temporary name and renamed, so an interrupted ``prepare`` leaves only whole files
@@ -28,8 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from sct_core import kitti
+from sct_core.bev import BevConfig
 from sct_core.depth import DepthLookup, read_depth_png, sparse_depth, write_depth_png
 from sct_core.flow import FlowProvider, make_flow_provider, read_flow_png, write_flow_png
+from sct_core.track import Tracks, candidate_points, track_points
 
 IMAGE_SIZE = (1242, 375)  # (W, H) of KITTI's image_02
 
@@ -139,6 +142,34 @@ class PreparedSequence:
         """(4, 4) camera t+k -> camera t (the paper's T_{t+k}^t)."""
         return kitti.relative_pose(self.T_w_cam, t, k)
 
+    def tracks_path(self, t: int, K: int) -> Path:
+        flow = (flow_cache_name(self.flow_spec) or f"flow-{Path(self.flow_spec).name}").removeprefix("flow-")
+        return self.cache / f"tracks-{flow}-K{K}" / f"{t:06d}.npz"
+
+    def compute_tracks(self, t: int, K: int, bev: BevConfig | None = None) -> Tracks:
+        """Tracks of the candidate points of frame t through frames t+1..t+K (paper: "Tracking")."""
+        if t + K >= self.seq.num_frames:
+            raise ValueError(
+                f"frame {t} of sequence {self.seq.name} has no {K} frames after it ({self.seq.num_frames} frames)"
+            )
+        calib = self.seq.calib
+        idx, cam = candidate_points(
+            self.seq.velodyne(t).points, calib.T_cam_velo, calib.P2, self.image_size, bev or BevConfig()
+        )
+        flows = [self.flow(t + k) for k in range(K)]
+        depths = [self.depth_lookup(t + k + 1) for k in range(K)]
+        poses = [self.T_t_tk(t, k + 1) for k in range(K)]
+        positions, valid = track_points(cam, flows, depths, poses, calib.P2)
+        return Tracks(point_index=idx, positions=positions, valid=valid)
+
+    def tracks(self, t: int, K: int) -> Tracks:
+        """Valid tracks of frame t (from the cache when prepared)."""
+        path = self.tracks_path(t, K)
+        if path.is_file():
+            return Tracks.load(str(path))
+        tr = self.compute_tracks(t, K)
+        return Tracks(tr.point_index[tr.valid], tr.positions[:, tr.valid], np.ones(int(tr.valid.sum()), bool))
+
 
 # ------------------------------------------------------------------------------------------------ prepare
 _STATE: dict[str, PreparedSequence] = {}
@@ -146,6 +177,16 @@ _STATE: dict[str, PreparedSequence] = {}
 
 def _init(split_dir: str, name: str, cache: str, flow_spec: str) -> None:
     _STATE["p"] = PreparedSequence(kitti.TrackingSequence(Path(split_dir), name), Path(cache), flow_spec)
+
+
+def _tracks_job(args: tuple[int, int]) -> int:
+    t, K = args
+    p = _STATE["p"]
+    path = p.tracks_path(t, K)
+    if not path.is_file():
+        tracks = p.compute_tracks(t, K)
+        _atomic_write(path, lambda tmp: tracks.save(str(tmp)))
+    return t
 
 
 def _job(t: int) -> int:
@@ -167,8 +208,10 @@ def prepare_sequence(
     flow_spec: str | None = None,
     workers: int = 1,
     progress: bool = True,
+    K: int | None = 3,
 ) -> dict:
-    """Cache poses, D^(t) for every scan and (for computed flows) Phi^(t); skip whatever is already there.
+    """Cache poses, D^(t) for every scan, (for computed flows) Phi^(t), and the point tracks of every frame with
+    K frames after it (K = None: no tracks); skip whatever is already there.
 
     Returns the summary also written to ``cache/meta.json``: frames, flow spec, counts done now and before.
     """

@@ -1,0 +1,235 @@
+"""``sct-core pseudo-gt``: pseudo-GT for a range of frames of one sequence, written as KITTI results files, traces
+and a summary (paper: "Pseudo-Ground Truth Box Generation"; quality measured against KITTI GT when present).
+
+Per frame: the model's dense box image B~ (a checkpoint, or an untrained model whose centres sit on the pillar
+centres, as at the start of training), the cached point tracks, then :func:`sct_core.pseudo_gt.pseudo_gt_frame`.
+Only that call is timed (``seconds_per_frame``); loading scans, tracks and running the network are not.
+
+Outputs under ``--out``:
+
+    SSSS.txt                    pseudo-GT boxes of U+ in label_02 results layout (type from the chosen anchor,
+                                track id -1, score = kappa of the chosen anchor)
+    traces/SSSS/NNNNNN.npz      the trace of every frame (sct_core.pseudo_gt module docstring)
+    summary.json                mode, frames, seconds_per_frame, |U+|/|U-|, anchors chosen, and with GT: precision
+                                of U+ boxes (BEV IoU >= 0.5 with a GT box) and recall of GT objects moving faster
+                                than 0.5 m/s, per class and overall
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sct_core import kitti
+from sct_core.bev import BevConfig, encode_bev
+from sct_core.geometry import bev_iou_cam, boxes_cam_to_image
+from sct_core.model import ModelConfig, SCTNet, decode
+from sct_core.prepare import PreparedSequence
+from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
+
+CLASS_OF_TYPE = {
+    "Car": "Vehicle",
+    "Van": "Vehicle",
+    "Truck": "Vehicle",
+    "Tram": "Vehicle",
+    "Pedestrian": "Pedestrian",
+    "Person_sitting": "Pedestrian",
+    "Cyclist": "Cyclist",
+}
+MOVING_MPS = 0.5
+
+
+def load_model(checkpoint: Path | None, device: torch.device) -> tuple[SCTNet, str]:
+    """The model whose B~ drives sampling: a trained checkpoint, or an untrained tiny model (seeded)."""
+    if checkpoint is None:
+        torch.manual_seed(0)
+        model = SCTNet(ModelConfig.tiny())
+        origin = "untrained"
+    else:
+        if not Path(checkpoint).is_file():
+            raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
+        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        if not isinstance(state, dict) or "model" not in state or "model_config" not in state:
+            raise ValueError(f"{checkpoint}: not an sct checkpoint (needs 'model' and 'model_config' entries)")
+        model = SCTNet(
+            ModelConfig(
+                **{k: tuple(map(tuple, v)) if k == "anchor_dims_lwh" else v for k, v in state["model_config"].items()}
+            )
+        )
+        model.load_state_dict(state["model"])
+        origin = str(checkpoint)
+    return model.to(device).eval(), origin
+
+
+def gt_speeds(seq: kitti.TrackingSequence, labels: kitti.Labels) -> np.ndarray:
+    """(N,) speed in m/s of each label's object at its frame, from its track's world positions (central
+    differences where both neighbours exist); NaN for DontCare and single-frame tracks."""
+    T_w_cam = seq.T_w_cam
+    centre_cam = labels.loc_cam.copy()
+    centre_cam[:, 1] -= labels.dims_hwl[:, 0] / 2
+    world = np.einsum("nij,nj->ni", T_w_cam[labels.frame][:, :3, :3], centre_cam) + T_w_cam[labels.frame][:, :3, 3]
+    speed = np.full(len(labels), np.nan)
+    for tid in np.unique(labels.track_id[labels.track_id >= 0]):
+        rows = np.nonzero(labels.track_id == tid)[0]
+        rows = rows[np.argsort(labels.frame[rows])]
+        f, p = labels.frame[rows], world[rows]
+        if len(rows) < 2:
+            continue
+        v = np.gradient(p, f, axis=0) / 0.1  # KITTI's 10 Hz
+        speed[rows] = np.linalg.norm(v, axis=1)
+    return speed
+
+
+def run_pseudo_gt(
+    root: Path,
+    seq_name: str,
+    out: Path,
+    cache: Path,
+    frames: tuple[int, int] | None = None,
+    checkpoint: Path | None = None,
+    dense: bool = False,
+    cfg: PseudoGTConfig = PseudoGTConfig(),
+    flow: str | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+    split: str = "training",
+) -> dict:
+    """Run the pseudo-GT stage over frames [a, b) of a sequence and write its outputs (module docstring)."""
+    from tqdm import tqdm
+
+    cfg = cfg or PseudoGTConfig()
+    seq = kitti.KittiTracking(root, split).sequence(seq_name)
+    prepared = PreparedSequence(seq, cache, flow)
+    last = seq.num_frames - cfg.K  # frames with K successors
+    a, b = frames if frames is not None else (0, last)
+    b = min(b, last)
+    if a < 0 or a >= b:
+        raise ValueError(
+            f"--frames {a}:{b} holds no frame with {cfg.K} frames after it in sequence {seq_name} "
+            f"({seq.num_frames} frames)"
+        )
+    dev = torch.device(device)
+    model, model_origin = load_model(checkpoint, dev)
+    bev_cfg = BevConfig()
+    calib = seq.calib
+    T_cam_velo = torch.tensor(calib.T_cam_velo, dtype=torch.float32, device=dev)
+    out = Path(out)
+    (out / "traces" / seq_name).mkdir(parents=True, exist_ok=True)
+    generator = torch.Generator().manual_seed(0)
+    rows: list[kitti.Labels] = []
+    times: list[float] = []
+    n_pos = n_neg = 0
+    anchors_chosen = np.zeros(len(cfg.anchor_names), dtype=np.int64)
+    for t in tqdm(range(a, b), desc=f"pseudo-gt {seq_name}", unit="frame", disable=not progress):
+        points = seq.velodyne(t).points
+        tracks = prepared.tracks(t, cfg.K)
+        with torch.no_grad():
+            bev = torch.from_numpy(encode_bev(points, bev_cfg))[None].to(dev)
+            decoded = decode(model(bev), model.cfg, bev_cfg)
+        centres = decoded["centre_velo"][0].reshape(-1, 3)
+        kappa = decoded["kappa"][0].reshape(-1)
+        positions = torch.from_numpy(tracks.positions).to(dev)
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        target, trace = pseudo_gt_frame(
+            centres,
+            kappa,
+            positions,
+            T_cam_velo,
+            cfg,
+            dense=dense,
+            generator=generator,
+            point_index=tracks.point_index,
+            meta={"seq": seq_name, "frame": t, "model": model_origin},
+        )
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - start)
+        assert trace is not None
+        trace.save(out / "traces" / seq_name / f"{t:06d}.npz")
+        pos = trace.arrays["positive"]
+        n_pos += int(pos.sum())
+        n_neg += int((~pos).sum())
+        chosen = trace.arrays["chosen_anchor"][pos]
+        anchors_chosen += np.bincount(chosen, minlength=len(cfg.anchor_names))
+        boxes = trace.arrays["pgt_boxes_cam"]
+        if len(boxes):
+            kap = trace.arrays["kappa"][pos, chosen]
+            bbox, _ = boxes_cam_to_image(boxes, calib.P2)
+            rows.append(
+                kitti.Labels.from_boxes_cam(t, boxes, [cfg.anchor_names[i] for i in chosen], score=kap, bbox=bbox)
+            )
+    labels = kitti.Labels.concat(rows) if rows else kitti.Labels.empty()
+    kitti.write_labels(out / f"{seq_name}.txt", labels)
+    summary: dict = {
+        "mode": "dense" if dense else "sampled",
+        "seq": seq_name,
+        "frames": [a, b],
+        "n_frames": b - a,
+        "model": model_origin,
+        "flow": prepared.flow_spec,
+        "K": cfg.K,
+        "device": str(dev),
+        "seconds_per_frame": statistics.median(times),
+        "n_positive": n_pos,
+        "n_negative": n_neg,
+        "anchors_chosen": dict(zip(cfg.anchor_names, anchors_chosen.tolist(), strict=True)),
+    }
+    if seq.has_labels:
+        summary["quality"] = pseudo_gt_quality(seq, labels, range(a, b))
+    tmp = out / ".summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, out / "summary.json")
+    return summary
+
+
+def pseudo_gt_quality(seq: kitti.TrackingSequence, pgt: kitti.Labels, frames: range, iou_thr: float = 0.5) -> dict:
+    """Precision of pseudo-GT boxes (BEV IoU >= ``iou_thr`` with a GT box) and recall of GT objects moving faster
+    than 0.5 m/s, overall and per class (Vehicle, Pedestrian, Cyclist)."""
+    gt_all = seq.labels
+    speeds = gt_speeds(seq, gt_all)
+    classes = ("Vehicle", "Pedestrian", "Cyclist")
+    tp = {c: 0 for c in (*classes, "all")}
+    n_pgt = {c: 0 for c in (*classes, "all")}
+    found = {c: 0 for c in (*classes, "all")}
+    n_moving = {c: 0 for c in (*classes, "all")}
+    for t in frames:
+        keep = (gt_all.frame == t) & ~gt_all.dontcare & np.isin(gt_all.type, list(CLASS_OF_TYPE))
+        gt = gt_all.select(keep)
+        sp = speeds[keep]
+        p = pgt.at_frame(t)
+        iou = bev_iou_cam(p.boxes_cam, gt.boxes_cam) if len(p) and len(gt) else np.zeros((len(p), len(gt)))
+        best_gt = iou.argmax(axis=1) if len(gt) else np.zeros(len(p), dtype=int)
+        hit = iou.max(axis=1) >= iou_thr if len(gt) else np.zeros(len(p), bool)
+        for i in range(len(p)):
+            # A pseudo-GT box is credited to the class of the GT it overlaps most (its anchor name otherwise).
+            cls = (
+                CLASS_OF_TYPE.get(str(gt.type[best_gt[i]]), "Vehicle")
+                if hit[i]
+                else CLASS_OF_TYPE.get(str(p.type[i]), "Vehicle")
+            )
+            for c in (cls, "all"):
+                n_pgt[c] += 1
+                tp[c] += int(hit[i])
+        covered = iou.max(axis=0) >= iou_thr if len(p) else np.zeros(len(gt), bool)
+        for j in range(len(gt)):
+            if not np.isfinite(sp[j]) or sp[j] <= MOVING_MPS:
+                continue
+            for c in (CLASS_OF_TYPE[str(gt.type[j])], "all"):
+                n_moving[c] += 1
+                found[c] += int(covered[j])
+    return {
+        "iou_threshold_bev": iou_thr,
+        "moving_mps": MOVING_MPS,
+        "precision": {c: (tp[c] / n_pgt[c] if n_pgt[c] else None) for c in tp},
+        "n_pseudo_gt": n_pgt,
+        "recall_moving": {c: (found[c] / n_moving[c] if n_moving[c] else None) for c in found},
+        "n_moving_gt": n_moving,
+    }
