@@ -94,7 +94,7 @@ def run_pseudo_gt(
     frames: tuple[int, int] | None = None,
     checkpoint: Path | None = None,
     dense: bool = False,
-    cfg: PseudoGTConfig = PseudoGTConfig(),
+    cfg: PseudoGTConfig | None = None,
     flow: str | None = None,
     device: str = "cpu",
     progress: bool = True,
