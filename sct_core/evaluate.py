@@ -90,6 +90,10 @@ _IOU_EPS = 1e-9
 _CHUNK_ENTRIES = 1 << 21
 # Pairs per call of the exact rotated-rectangle intersection (each pair holds ~24 candidate vertices).
 _PAIRS_PER_CALL = 1 << 15
+# geometry's pairwise (K, 5) x (K, 5) -> (K,) intersection kernel, behind its public N x M bev_iou: one call for
+# the candidate pairs of every frame instead of ~1 ms of fixed cost per frame. Without it (renamed), the public
+# API is used one pair at a time: the same numbers, slower.
+_PAIR_KERNEL = "_intersection_area_aligned"
 
 
 @dataclass(frozen=True)
@@ -325,7 +329,7 @@ def filter_predictions(
 
 def _bev_iou_pairs(rects_a: np.ndarray, rects_b: np.ndarray) -> np.ndarray:
     """BEV IoU of K aligned pairs of rectangles: (K, 5) x (K, 5) -> (K,), exactly ``geometry.bev_iou``."""
-    kernel = getattr(geometry, "_intersection_area_aligned", None)
+    kernel = getattr(geometry, _PAIR_KERNEL, None)
     inter = np.zeros(len(rects_a))
     for start in range(0, len(rects_a), _PAIRS_PER_CALL):
         a, b = rects_a[start : start + _PAIRS_PER_CALL], rects_b[start : start + _PAIRS_PER_CALL]

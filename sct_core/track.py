@@ -63,16 +63,63 @@ class Tracks:
             )
 
 
+def ground_plane(
+    points_velo: np.ndarray, seed: int = 0, iterations: int = 200, threshold_m: float = 0.15, max_tilt_deg: float = 15.0
+) -> np.ndarray | None:
+    """RANSAC fit of the road plane ``n . p + d = 0`` (velo frame, unit n pointing up) to a scan; None if not found.
+
+    Hypotheses come from points below the sensor (z < -1 m) whose plane normal is within ``max_tilt_deg`` of
+    vertical; the plane with most inliers within ``threshold_m`` is refined by least squares on its inliers.
+    Deterministic for a seed. Returns (4,) ``(n_x, n_y, n_z, d)``.
+    """
+    low = points_velo[points_velo[:, 2] < -1.0, :3].astype(np.float64)
+    if low.shape[0] < 50:
+        return None
+    rng = np.random.default_rng(seed)
+    sub = low[rng.choice(low.shape[0], min(5000, low.shape[0]), replace=False)]
+    tri = sub[rng.integers(0, sub.shape[0], (iterations, 3))]  # (I, 3, 3)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n, tri = n[ok] / norm[ok, None], tri[ok]
+    n *= np.where(n[:, 2:3] < 0, -1.0, 1.0)
+    ok = n[:, 2] >= np.cos(np.deg2rad(max_tilt_deg))
+    if not np.any(ok):
+        return None
+    n, d = n[ok], -np.einsum("ij,ij->i", n[ok], tri[ok][:, 0])
+    inliers = np.abs(sub @ n.T + d) < threshold_m  # (S, I)
+    pts = sub[inliers[:, int(np.argmax(inliers.sum(axis=0)))]]
+    # Least squares z = a x + b y + c on the inliers.
+    A = np.column_stack([pts[:, 0], pts[:, 1], np.ones(len(pts))])
+    (a, b, c), *_ = np.linalg.lstsq(A, pts[:, 2], rcond=None)
+    plane = np.array([-a, -b, 1.0, -c])
+    return plane / np.linalg.norm(plane[:3])
+
+
 def candidate_points(
-    points_velo: np.ndarray, T_cam_velo: np.ndarray, P2: np.ndarray, image_size: tuple[int, int], bev: BevConfig
+    points_velo: np.ndarray,
+    T_cam_velo: np.ndarray,
+    P2: np.ndarray,
+    image_size: tuple[int, int],
+    bev: BevConfig,
+    ground_m: float | None = 0.2,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Points of a scan that can be cropped and tracked: inside the BEV volume and in front of / inside the image.
+    """Points of a scan that can be cropped and tracked: inside the BEV volume, in front of and inside the image,
+    and (``ground_m`` not None) more than ``ground_m`` above the RANSAC road plane.
+
+    Ground points are left out because the road has no depth edges to track along: the nearest LiDAR pixel of a
+    flowed road pixel lies rows away, so road tracks "move" by tens of centimetres per frame while keeping a flat,
+    consistent shape, which the score would take for a moving object (docs/method.md).
 
     Returns (index (M,) into the scan, points_cam (M, 3) float64 rectified camera frame).
     """
     p = points_velo[:, :3].astype(np.float64)
     (x0, x1), (y0, y1), (z0, z1) = bev.x_range_m, bev.y_range_m, bev.z_range_m
     inside = (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1) & (p[:, 2] >= z0) & (p[:, 2] <= z1)
+    if ground_m is not None:
+        plane = ground_plane(points_velo)
+        if plane is not None:
+            inside &= p @ plane[:3] + plane[3] > ground_m
     idx = np.nonzero(inside)[0]
     cam = p[idx] @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
     uvw = cam @ P2[:, :3].T + P2[:, 3]

@@ -87,3 +87,28 @@ def test_core_does_not_import_the_viewer_stack() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_pseudo_gt_command_writes_results_traces_and_summary(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sct_core import kitti
+    from sct_core.pseudo_gt import Trace
+
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "pgt"
+    assert run(["pseudo-gt", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "pseudo-gt 0010 (sampled)" in text and "precision" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mode"] == "sampled" and summary["model"] == "untrained"
+    assert summary["n_frames"] == SYNTH_FRAMES - 3 and summary["seconds_per_frame"] > 0
+    assert summary["n_positive"] + summary["n_negative"] == 60 * summary["n_frames"]
+    assert set(summary["quality"]["precision"]) == {"Vehicle", "Pedestrian", "Cyclist", "all"}
+    trace = Trace.load(out / "traces" / SYNTH_SEQ / "000000.npz")
+    assert trace.meta["frame"] == 0 and trace.arrays["pixel_index"].shape == (60,)
+    assert trace.arrays["box_centre"].shape == (60, 3, 4, 3)
+    labels = kitti.read_labels(out / f"{SYNTH_SEQ}.txt")
+    assert len(labels) == summary["n_positive"]
+    assert run(["pseudo-gt", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--out", str(out), "--frames", "5:9"]) == 2
+    assert "--frames" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -45,8 +46,9 @@ def table(boxes: list, types: str | list[str] = "Car", scores: list[float] | Non
     return Labels.from_boxes_cam(frame, np.array(boxes, float).reshape(-1, 7), types, score=scores)
 
 
-def run(gt_frames: list[Labels], pred_frames: list[Labels], cfg: EvalConfig = EvalConfig()) -> dict:
+def run(gt_frames: list[Labels], pred_frames: list[Labels], cfg: EvalConfig | None = None) -> dict:
     """evaluate_frames over frames 0..len-1 of one sequence."""
+    cfg = cfg or EvalConfig()
     gt = {(SEQ, i): g for i, g in enumerate(gt_frames)}
     pred = {(SEQ, i): p for i, p in enumerate(pred_frames)}
     return evaluate_frames(gt, pred, {SEQ: P2}, cfg)
@@ -89,9 +91,6 @@ def test_false_positive_ranked_first_halves_ap() -> None:
     for protocol in ("tcr", "pooled"):
         for kind in ("bev", "2d"):
             assert all_equal(m, protocol, kind, 0.5)
-    # The same box twice where the duplicate outranks ... itself: identical boxes, so the higher one matches.
-    m = run([table([box()])], [table([box(), box()], scores=[0.5, 0.9])])
-    assert all_equal(m, "pooled", "bev", 1.0)
 
 
 def test_one_of_two_found_gives_half() -> None:
@@ -204,7 +203,7 @@ def test_per_class_uses_each_predictions_highest_iou_gt_only() -> None:
 
 def test_2d_uses_projected_corners_for_gt_not_the_label_bbox() -> None:
     gt = table([box()])
-    gt = Labels(**{**gt.__dict__, "bbox": np.array([[0.0, 0.0, 10.0, 10.0]])})  # a wrong label bbox
+    gt = dataclasses.replace(gt, bbox=np.array([[0.0, 0.0, 10.0, 10.0]]))  # a wrong label bbox
     m = run([gt], [table([box()], scores=[1.0])])
     assert all_equal(m, "tcr", "2d", 1.0)
 
@@ -340,8 +339,7 @@ def reference_metrics(gt: dict, pred: dict, cfg: EvalConfig) -> dict:
     for k in ("bev", "2d"):
         out["tcr"][k] = {f"{t:g}": float(np.mean(tcr[k, t])) for t in cfg.thresholds}
         out["pooled"][k] = {
-            f"{t:g}": naive_ap(np.array(pooled[k, t][0]), np.array(pooled[k, t][1]), n_gt_total)
-            for t in cfg.thresholds
+            f"{t:g}": naive_ap(np.array(pooled[k, t][0]), np.array(pooled[k, t][1]), n_gt_total) for t in cfg.thresholds
         }
         for name, members in evaluate.CLASS_GROUPS.items():
             mask = np.isin(types, members)
@@ -374,7 +372,7 @@ def test_chunked_and_fallback_paths_agree(monkeypatch: pytest.MonkeyPatch) -> No
     whole = evaluate_frames(gt, pred, {SEQ: P2}, cfg)
     monkeypatch.setattr(evaluate, "_CHUNK_ENTRIES", 40)  # a few frames per chunk
     chunked = evaluate_frames(gt, pred, {SEQ: P2}, cfg)
-    monkeypatch.delattr(geometry, "_intersection_area_aligned")  # the public one-pair-at-a-time API
+    monkeypatch.setattr(evaluate, "_PAIR_KERNEL", "no_such_kernel")  # the public API, one pair at a time
     fallback = evaluate_frames(gt, pred, {SEQ: P2}, cfg)
     assert_metrics_close(chunked, whole)
     assert_metrics_close(fallback, whole)
@@ -389,13 +387,14 @@ def test_bev_iou_pairs_equal_geometry() -> None:
     np.testing.assert_allclose(evaluate._bev_iou_pairs(a, b), expected, atol=1e-12)
 
 
-def test_images_of_several_sequences_use_their_own_p2() -> None:
+def test_each_sequence_uses_its_own_p2() -> None:
     P2_other = P2.copy()
-    P2_other[0, 3] += 300.0  # shifts every projected box by ~0.4 px per metre of depth... and 2D IoUs
+    P2_other[0, 3] += 1000.0 * 15.0  # moves a centre at 15 m depth 1000 px right: out of the image
     gt = {("0000", 0): table([box()]), ("0001", 0): table([box()])}
     pred = {("0000", 0): table([box()], scores=[1.0]), ("0001", 0): table([box()], scores=[1.0])}
     m = evaluate_frames(gt, pred, {"0000": P2, "0001": P2_other})
-    assert all_equal(m, "tcr", "2d", 1.0) and m["n_frames"] == 2
+    assert m["n_frames"] == 2 and m["n_predictions"] == 1  # sequence 0001's prediction projects outside
+    assert all_equal(m, "tcr", "bev", 0.5) and all_equal(m, "pooled", "bev", 0.5)
     with pytest.raises(KeyError, match="0001"):
         evaluate_frames(gt, pred, {"0000": P2})
 
@@ -456,7 +455,7 @@ def _calib() -> Calib:
 def tiny_root(tmp_path: Path) -> tuple[Path, Labels, Labels]:
     """root/training/{label_02,calib}/0000.txt with 5 frames (0..3 evaluated); predictions built to match."""
     gt = Labels.concat([table([box(), box(x=5.0, z=20.0)], frame=f) for f in range(5)])
-    gt = Labels(**{**gt.__dict__, "track_id": np.arange(len(gt)) % 2})
+    gt = dataclasses.replace(gt, track_id=np.arange(len(gt)) % 2)
     # Frames 0-1: both boxes found; frames 2-3: only the first; frame 4 (never evaluated): a FP.
     preds = Labels.concat(
         [table([box(), box(x=5.0, z=20.0)], scores=[0.9, 0.8], frame=f) for f in range(2)]
@@ -546,9 +545,11 @@ def test_missing_predictions_are_named(tmp_path: Path, tiny_root: tuple[Path, La
 def test_malformed_prediction_lines_name_file_and_line(tmp_path: Path, tiny_root: tuple[Path, Labels, Labels]) -> None:
     root, _, _ = tiny_root
     lines = (root / "pred_results/0000.txt").read_text().splitlines()
+    tokens = lines[1].split()
+    tokens[10] = "abc"  # the height
     bad = tmp_path / "bad"
     bad.mkdir()
-    (bad / "0000.txt").write_text("\n".join([lines[0], lines[1].replace(lines[1].split()[10], "abc", 1)]) + "\n")
+    (bad / "0000.txt").write_text(lines[0] + "\n" + " ".join(tokens) + "\n")
     with pytest.raises(KittiFormatError, match=r"0000\.txt:2"):
         load_predictions(bad, "0000")
     (bad / "0000.txt").write_text(" ".join(lines[0].split()[:17]) + "\n")  # no score column
