@@ -36,16 +36,15 @@ class FittedBoxes:
     n_points: torch.Tensor
 
 
-def _segment_sum(values: torch.Tensor, set_id: torch.Tensor, n_sets: int) -> torch.Tensor:
-    """Sum of ``values`` (P, ...) over each set -> (n_sets, ...)."""
-    out = torch.zeros((n_sets, *values.shape[1:]), dtype=values.dtype, device=values.device)
-    return out.index_add_(0, set_id, values)
+def _segment_sum(values: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Sum of ``values`` (P, ...) over consecutive segments of ``lengths`` (S,) -> (S, ...); empty segments 0."""
+    return torch.segment_reduce(values, "sum", lengths=lengths, axis=0, unsafe=True)
 
 
-def _segment_extreme(values: torch.Tensor, set_id: torch.Tensor, n_sets: int, reduce: str) -> torch.Tensor:
-    idx = set_id.view(-1, *([1] * (values.dim() - 1))).expand_as(values)
-    out = torch.zeros((n_sets, *values.shape[1:]), dtype=values.dtype, device=values.device)
-    return out.scatter_reduce_(0, idx, values, reduce=reduce, include_self=False)
+def _segment_extreme(values: torch.Tensor, lengths: torch.Tensor, reduce: str) -> torch.Tensor:
+    """Max or min of ``values`` (P, ...) over consecutive segments -> (S, ...); empty segments 0."""
+    out = torch.segment_reduce(values, reduce, lengths=lengths, axis=0, unsafe=True)
+    return torch.where((lengths > 0).view(-1, *([1] * (values.dim() - 1))), out, torch.zeros_like(out))
 
 
 def fit_boxes(
@@ -61,7 +60,8 @@ def fit_boxes(
 
     Args:
         positions: (K+1, M, 3) tracked positions Q^(t~>k) of the candidate points, camera frame of t.
-        set_id, point: (P,) membership pairs (set, point), e.g. from :func:`sct_core.crop.crop_cylinders`.
+        set_id, point: (P,) membership pairs (set, point) sorted by set, as :func:`sct_core.crop.crop_cylinders`
+            returns them (segment reductions over contiguous runs are ~4x faster than scatters).
         n_sets: number of sets S.
         fallback_centre: (S, 3) centre reported for empty sets (the crop centre).
         pca: principal axis in the ground plane ("ground") or in 3D ("3d", the paper's text).
@@ -73,20 +73,24 @@ def fit_boxes(
     k1 = positions.shape[0]
     dev = positions.device
     # (P, K+1, 3); float32 is enough: moments are taken about each set's mean (two passes), never raw squares.
-    q = positions[:, point].permute(1, 0, 2).to(torch.float32)
-    n = torch.bincount(set_id, minlength=n_sets).to(torch.float32)  # (S,)
+    if set_id.numel() > 1 and bool((set_id[1:] < set_id[:-1]).any()):
+        order = torch.argsort(set_id, stable=True)
+        set_id, point = set_id[order], point[order]
+    q = positions.permute(1, 0, 2).to(torch.float32)[point]  # contiguous (P, K+1, 3), one gather
+    lengths = torch.bincount(set_id, minlength=n_sets)  # (S,)
+    n = lengths.to(torch.float32)
     n_safe = n.clamp(min=1.0)[:, None, None]
-    mean = _segment_sum(q, set_id, n_sets) / n_safe  # (S, K+1, 3)
-    d = q - mean[set_id]
+    mean = _segment_sum(q, lengths) / n_safe  # (S, K+1, 3)
+    d = q - torch.repeat_interleave(mean, lengths, dim=0)  # pairs are sorted by set
     if pca == "ground":
-        sxx = _segment_sum(d[..., 0] * d[..., 0], set_id, n_sets)
-        szz = _segment_sum(d[..., 2] * d[..., 2], set_id, n_sets)
-        sxz = _segment_sum(d[..., 0] * d[..., 2], set_id, n_sets)
+        sxx = _segment_sum(d[..., 0] * d[..., 0], lengths)
+        szz = _segment_sum(d[..., 2] * d[..., 2], lengths)
+        sxz = _segment_sum(d[..., 0] * d[..., 2], lengths)
         # Angle of the first principal axis in the x-z plane; atan2(0, 0) = 0 for degenerate sets.
         phi = 0.5 * torch.atan2(2.0 * sxz, sxx - szz)
     elif pca == "3d":
         outer = d[..., :, None] * d[..., None, :]  # (P, K+1, 3, 3)
-        cov = _segment_sum(outer.reshape(outer.shape[0], k1, 9), set_id, n_sets).reshape(n_sets, k1, 3, 3)
+        cov = _segment_sum(outer.reshape(outer.shape[0], k1, 9), lengths).reshape(n_sets, k1, 3, 3)
         cov = cov + torch.eye(3, dtype=cov.dtype, device=dev) * 1e-12
         _, vecs = torch.linalg.eigh(cov)
         e = vecs[..., :, 2]  # eigenvector of the largest eigenvalue
@@ -102,8 +106,8 @@ def fit_boxes(
     c, s = torch.cos(phi)[set_id], torch.sin(phi)[set_id]  # (P, K+1)
     # Rotate by -r about y: the principal axis maps onto +x.
     local = torch.stack([c * d[..., 0] + s * d[..., 2], d[..., 1], -s * d[..., 0] + c * d[..., 2]], dim=-1)
-    hi = _segment_extreme(local, set_id, n_sets, "amax")
-    lo = _segment_extreme(local, set_id, n_sets, "amin")
+    hi = _segment_extreme(local, lengths, "max")
+    lo = _segment_extreme(local, lengths, "min")
     dims = hi - lo
     ctr = mean
     if centre == "extent":

@@ -27,11 +27,12 @@ output is one JSON-able metrics dict (:func:`evaluate_frames`). Only :func:`load
 :func:`evaluate_sequences` and :func:`run_evaluate` do I/O (label_02, calib and predictions; never scans or
 images).
 
-Speed: all IoUs of a chunk of frames are computed at once. An upper bound from axis-aligned boxes discards
-pairs whose BEV IoU cannot reach the lowest threshold (their IoU is reported as 0: nothing uses IoUs below it);
-the rest go through the exact rotated-rectangle intersection in one batched call. The greedy matching runs on
-padded (frames, predictions, GT) arrays for all frames together, in rounds that each settle the longest
-conflict-free prefix of every frame's score order.
+Speed: frames are batched into padded (frames, predictions, GT) arrays (chunks of frames of similar size).
+An upper bound from axis-aligned boxes discards pairs whose BEV IoU cannot reach the lowest threshold (their
+IoU is left at 0: nothing uses IoUs below it); the rest go through geometry's exact rotated-rectangle
+intersection in one batched call. The greedy matching steps through score ranks, each step vectorised over all
+frames and thresholds. Two test sequences' worth of frames (667 x 20 GT x 60 predictions) take ~0.35 s on
+the 2-core CPU (``benchmarks/bench_evaluate.py``).
 """
 
 from __future__ import annotations
@@ -84,10 +85,11 @@ PredictionFormat = Literal["kitti", "ab3dmot"]
 FrameKey = tuple[str, int]
 
 # A pair counts at threshold t when IoU >= t - _IOU_EPS, so that hand-built boxes whose IoU is t on paper are
-# not lost to rounding; real IoUs never fall within 1e-9 of a threshold by design.
+# not lost to rounding (TCR compares exactly; a real IoU within 1e-9 of a threshold is vanishingly rare).
 _IOU_EPS = 1e-9
-# Entries of one padded (frames, predictions, GT) array per chunk of frames (~16 MB as float64).
-_CHUNK_ENTRIES = 1 << 21
+# Entries of one padded (frames, predictions, GT) array per chunk of frames (8 MB as float64; the matching holds
+# one such array per threshold).
+_CHUNK_ENTRIES = 1 << 20
 # Pairs per call of the exact rotated-rectangle intersection (each pair holds ~24 candidate vertices).
 _PAIRS_PER_CALL = 1 << 15
 # geometry's pairwise (K, 5) x (K, 5) -> (K,) intersection kernel, behind its public N x M bev_iou: one call for
@@ -183,51 +185,32 @@ def average_precision(scores: np.ndarray, tp: np.ndarray, n_gt: int) -> float:
     return float(_ap_sorted(tp[order][None], np.array([tp.size]), np.array([n_gt]))[0])
 
 
-def _greedy_padded(iou: np.ndarray, threshold: float) -> np.ndarray:
-    """Greedy matching of every frame of a padded batch at once.
+def _greedy_padded(iou: np.ndarray, thresholds: Sequence[float]) -> np.ndarray:
+    """Greedy matching of every frame of a padded batch at once, at several thresholds.
 
     Args:
         iou: (F, N, M) IoU, predictions of each frame in descending score order; padding (and pairs never to
             match) hold 0.
-        threshold: IoU a match must reach (> 0).
+        thresholds: (T,) IoUs a match must reach (each > 0).
 
     Returns:
-        (F, N) int64 index of the matched GT, -1 for none.
+        (T, F, N) int64 index of the matched GT, -1 for none.
 
-    Each round, every frame's predictions that still have an available GT (unmatched, IoU >= threshold) pick
-    their best one; the picks before the first prediction whose pick an earlier prediction of the same round
-    already claimed are exactly what the sequential greedy does, so they are fixed, and the rest try again.
-    Every round fixes at least one prediction per frame; with few conflicts one or two rounds suffice.
+    The sequential greedy itself, one score rank at a time, each step vectorised over all frames and
+    thresholds: N steps on (T * F, M) arrays instead of T x F x N steps in Python.
     """
     F, N, M = iou.shape
-    matched = np.full((F, N), -1, dtype=np.int64)
-    cand = iou >= threshold - _IOU_EPS
-    live = np.flatnonzero(cand.any(axis=(1, 2)))
-    if live.size == 0:
-        return matched
-    value = np.where(cand[live], iou[live], -1.0)  # (L, N, M); -1: not available (any more)
-    out = matched[live]
-    rows = np.arange(live.size)  # frames of the live subset with predictions left to settle
-    while rows.size:
-        v = value[rows]
-        best = v.argmax(axis=2)  # (R, N) ties: lowest GT index
-        r, n = np.nonzero(np.take_along_axis(v, best[:, :, None], axis=2)[..., 0] >= 0)  # row-major: score order
-        if r.size == 0:
-            break
-        b = best[r, n]
-        # The first claimant of each (frame, GT) keeps it; a frame's picks are exact up to its first conflict.
-        _, first = np.unique(r * M + b, return_index=True)
-        conflict = np.ones(r.size, dtype=bool)
-        conflict[first] = False
-        limit = np.full(rows.size, N)
-        np.minimum.at(limit, r[conflict], n[conflict])
-        fix = n < limit[r]
-        fr, fn, fb = rows[r[fix]], n[fix], b[fix]
-        out[fr, fn] = fb
-        value[fr, fn, :] = -1.0  # the matched prediction leaves
-        value[fr, :, fb] = -1.0  # so does its GT
-        rows = rows[np.unique(r[~fix])]
-    matched[live] = out
+    thr = np.asarray(thresholds, dtype=np.float64)[:, None, None] - _IOU_EPS  # (T, 1, 1)
+    matched = np.full((len(thr), F, N), -1, dtype=np.int64)
+    taken = np.zeros((len(thr), F, M), dtype=bool)
+    t_idx, f_idx = np.indices((len(thr), F))
+    for n in range(N):
+        row = iou[None, :, n, :]  # (1, F, M)
+        row = np.where((row >= thr) & ~taken, row, -1.0)  # (T, F, M) candidates still free
+        best = row.argmax(axis=2)  # (T, F) ties: the lowest GT index
+        ok = np.take_along_axis(row, best[..., None], axis=2)[..., 0] >= 0
+        matched[ok, n] = best[ok]
+        taken[t_idx[ok], f_idx[ok], best[ok]] = True
     return matched
 
 
@@ -255,7 +238,7 @@ def match_greedy(scores: np.ndarray, iou: np.ndarray, threshold: float) -> tuple
     order = np.argsort(-scores, kind="stable")
     matched = np.full(scores.size, -1, dtype=np.int64)
     if iou.size:
-        matched[order] = _greedy_padded(np.clip(iou[order], 0.0, None)[None], threshold)[0]
+        matched[order] = _greedy_padded(np.clip(iou[order], 0.0, None)[None], [threshold])[0, 0]
     return matched >= 0, matched
 
 
@@ -491,9 +474,10 @@ def _evaluate(
             cpos = np.cumsum(rows_any, axis=1)[cf, cn] - 1
             compact = np.zeros((b - a, Nc, M))
             compact[cf, cpos] = iou[cf, cn]
-            for t in thresholds:
+            matches = _greedy_padded(compact, thresholds)  # (T, Fc, Nc)
+            for i, t in enumerate(thresholds):
                 hit = np.zeros((b - a, N), dtype=bool)
-                hit[cf, cn] = _greedy_padded(compact, t)[cf, cpos] >= 0
+                hit[cf, cn] = matches[i, cf, cpos] >= 0
                 tp[m, t][pr] = hit[pf, ps]
                 ap_frame[m, t][a:b] = _ap_sorted(hit, n_pred[a:b], n_gt[a:b])
 

@@ -71,7 +71,7 @@ def _knn_bruteforce(queries: torch.Tensor, centres: torch.Tensor, kk: int, chunk
 
 
 def knn_indices(
-    queries: torch.Tensor, centres: torch.Tensor, k: int = 8, cell_m: float = 1.0, max_candidates: int = 20_000_000
+    queries: torch.Tensor, centres: torch.Tensor, k: int = 8, cell_m: float = 0.5, max_candidates: int = 20_000_000
 ) -> torch.Tensor:
     """(Q, k + 1) indices of the k + 1 nearest centres in 3D, exactly.
 

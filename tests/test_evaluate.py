@@ -402,12 +402,11 @@ def test_each_sequence_uses_its_own_p2() -> None:
 # ---------------------------------------------------------------------------------------- real KITTI files
 
 REAL_SEQS = [f"{i:04d}" for i in range(10)]
+KITTI_SAMPLES = Path(__file__).resolve().parents[1].parent / "shared/data/kitti_samples"
 
 
 @pytest.fixture(scope="module")
 def real_metrics() -> tuple[dict, dict]:
-    from tests.conftest import KITTI_SAMPLES
-
     if not (KITTI_SAMPLES / "predictions/pointrcnn_ab3dmot_csv").is_dir():
         pytest.skip(f"real KITTI samples with PointRCNN detections not found under {KITTI_SAMPLES}")
     args = (KITTI_SAMPLES / "tracking", REAL_SEQS, KITTI_SAMPLES / "predictions/pointrcnn_ab3dmot_csv", "ab3dmot")
