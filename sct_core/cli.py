@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -209,7 +209,40 @@ def pseudo_gt(
     print(f"  wrote {out}")
 
 
-COMMANDS = {"info": info, "synth": synth, "prepare": prepare, "pseudo-gt": pseudo_gt}
+def evaluate(
+    predictions: Path,
+    out: Path,
+    root: RootArg = None,
+    seqs: str = "0010,0011",
+    format: Literal["kitti", "ab3dmot"] = "kitti",
+    protocol: Literal["tcr", "pooled"] = "tcr",
+    split: str = "training",
+) -> None:
+    """Class-agnostic object discovery mAP (BEV and 2D, IoU 0.1-0.7) and per-class accuracy against KITTI GT.
+
+    Reads only label_02 and calib (no scans, no images). Both protocols are always computed and written to the
+    metrics file; --protocol picks the one shown first.
+
+    Args:
+        predictions: folder of predictions: SSSS.txt results files (kitti) or <Class>/SSSS.txt (ab3dmot).
+        out: metrics JSON to write.
+        root: KITTI tracking root.
+        seqs: sequences to evaluate, e.g. 0010,0011.
+        format: prediction file layout.
+        protocol: tcr (per-frame AP averaged over frames, as TCR's public evaluation) or pooled.
+        split: training or testing.
+    """
+    from sct_core.evaluate import markdown_table, run_evaluate
+    from sct_core.synth.generate import parse_seqs
+
+    names = parse_seqs(seqs)
+    data_root = ensure_sequences(resolve_root(root), names)
+    metrics = run_evaluate(data_root.path, names, predictions, format, protocol, out, split=split)
+    print(markdown_table(metrics, protocol))
+    print(f"wrote {out}")
+
+
+COMMANDS = {"info": info, "synth": synth, "prepare": prepare, "pseudo-gt": pseudo_gt, "evaluate": evaluate}
 
 
 def run(argv: list[str] | None = None) -> int:

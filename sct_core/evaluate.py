@@ -92,10 +92,6 @@ _IOU_EPS = 1e-9
 _CHUNK_ENTRIES = 1 << 20
 # Pairs per call of the exact rotated-rectangle intersection (each pair holds ~24 candidate vertices).
 _PAIRS_PER_CALL = 1 << 15
-# geometry's pairwise (K, 5) x (K, 5) -> (K,) intersection kernel, behind its public N x M bev_iou: one call for
-# the candidate pairs of every frame instead of ~1 ms of fixed cost per frame. Without it (renamed), the public
-# API is used one pair at a time: the same numbers, slower.
-_PAIR_KERNEL = "_intersection_area_aligned"
 
 
 @dataclass(frozen=True)
@@ -236,9 +232,10 @@ def match_greedy(scores: np.ndarray, iou: np.ndarray, threshold: float) -> tuple
     if not threshold > 0:
         raise ValueError(f"threshold must be > 0, got {threshold}")
     order = np.argsort(-scores, kind="stable")
+    order = order[(iou[order] >= threshold - _IOU_EPS).any(axis=1)]  # the others never match
     matched = np.full(scores.size, -1, dtype=np.int64)
-    if iou.size:
-        matched[order] = _greedy_padded(np.clip(iou[order], 0.0, None)[None], [threshold])[0, 0]
+    if order.size:
+        matched[order] = _greedy_padded(iou[order][None], [threshold])[0, 0]
     return matched >= 0, matched
 
 
@@ -312,15 +309,11 @@ def filter_predictions(
 
 def _bev_iou_pairs(rects_a: np.ndarray, rects_b: np.ndarray) -> np.ndarray:
     """BEV IoU of K aligned pairs of rectangles: (K, 5) x (K, 5) -> (K,), exactly ``geometry.bev_iou``."""
-    kernel = getattr(geometry, _PAIR_KERNEL, None)
     inter = np.zeros(len(rects_a))
+    # One call for the candidate pairs of many frames: a per-frame N x M call costs ~1 ms of fixed overhead each.
     for start in range(0, len(rects_a), _PAIRS_PER_CALL):
         a, b = rects_a[start : start + _PAIRS_PER_CALL], rects_b[start : start + _PAIRS_PER_CALL]
-        if kernel is not None:  # geometry's batched pair kernel; one call for every frame's candidate pairs
-            inter[start : start + len(a)] = kernel(a, b)
-        else:  # the public N x M API, one pair at a time (slow, same numbers)
-            pairs = zip(a, b, strict=True)
-            inter[start : start + len(a)] = [geometry.bev_intersection_area(p[None], q[None])[0, 0] for p, q in pairs]
+        inter[start : start + len(a)] = geometry.bev_intersection_area_pairs(a, b)
     union = np.abs(rects_a[:, 2] * rects_a[:, 3]) + np.abs(rects_b[:, 2] * rects_b[:, 3]) - inter
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 

@@ -416,8 +416,12 @@ def _inside_rects(points: np.ndarray, rects: np.ndarray) -> np.ndarray:
     return (np.abs(u) <= 0.5 * rects[:, 2:3] + _BEV_EPS_M) & (np.abs(v) <= 0.5 * rects[:, 3:4] + _BEV_EPS_M)
 
 
-def _intersection_area_aligned(ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
-    """Exact intersection area of K aligned pairs of rectangles (K, 5) x (K, 5) -> (K,)."""
+def bev_intersection_area_pairs(ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
+    """Exact intersection area of K aligned pairs of rectangles: ``ra[k]`` with ``rb[k]``, (K, 5) x (K, 5) -> (K,).
+
+    The kernel behind :func:`bev_intersection_area`; call it directly when the pairs are already known (the
+    evaluation batches the candidate pairs of many frames into one call).
+    """
     K = ra.shape[0]
     ca, cb = rect_corners(ra), rect_corners(rb)  # (K, 4, 2)
 
@@ -496,7 +500,7 @@ def bev_intersection_area(rects_a: np.ndarray, rects_b: np.ndarray) -> np.ndarra
         ia += start
         for k in range(0, ia.size, _PAIRS_PER_CHUNK):
             sa, sb = ia[k : k + _PAIRS_PER_CHUNK], ib[k : k + _PAIRS_PER_CHUNK]
-            out[sa, sb] = _intersection_area_aligned(rects_a[sa], rects_b[sb])
+            out[sa, sb] = bev_intersection_area_pairs(rects_a[sa], rects_b[sb])
     return out
 
 

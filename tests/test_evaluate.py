@@ -366,16 +366,13 @@ def test_evaluate_frames_equals_frame_by_frame_reference(seed: int) -> None:
     assert_metrics_close(evaluate_frames(gt, pred, {SEQ: P2}, cfg), reference_metrics(gt, pred, cfg))
 
 
-def test_chunked_and_fallback_paths_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_chunked_path_agrees(monkeypatch: pytest.MonkeyPatch) -> None:
     gt, pred = random_frames(5, n_frames=20)
     cfg = EvalConfig(thresholds=(0.15, 0.25, 0.5))
     whole = evaluate_frames(gt, pred, {SEQ: P2}, cfg)
     monkeypatch.setattr(evaluate, "_CHUNK_ENTRIES", 40)  # a few frames per chunk
     chunked = evaluate_frames(gt, pred, {SEQ: P2}, cfg)
-    monkeypatch.setattr(evaluate, "_PAIR_KERNEL", "no_such_kernel")  # the public API, one pair at a time
-    fallback = evaluate_frames(gt, pred, {SEQ: P2}, cfg)
     assert_metrics_close(chunked, whole)
-    assert_metrics_close(fallback, whole)
     assert_metrics_close(whole, reference_metrics(gt, pred, cfg))
 
 
