@@ -242,7 +242,69 @@ def evaluate(
     print(f"wrote {out}")
 
 
-COMMANDS = {"info": info, "synth": synth, "prepare": prepare, "pseudo-gt": pseudo_gt, "evaluate": evaluate}
+def train(
+    out: Path,
+    root: RootArg = None,
+    preset: Literal["kitti", "tiny"] = "kitti",
+    epochs: int | None = None,
+    resume: bool = False,
+    device: Literal["auto", "cpu", "cuda"] = "auto",
+    seqs: str | None = None,
+    batch_size: int | None = None,
+    workers: int | None = None,
+) -> None:
+    """Train the detector without labels: pseudo-GT generated online every step from the current model.
+
+    The kitti preset is the paper's (ResNet-18 + FPN, Adam 1e-3, cosine annealing, 300 epochs on 0000-0009); tiny
+    trains a narrow network in minutes on a CPU. Checkpoints are written every epoch; --resume continues a killed
+    run exactly. Under torchrun the same command trains on several GPUs (DistributedDataParallel).
+
+    Args:
+        out: run folder (config.json, metrics.jsonl, curves.png, checkpoint.pt, model.pt).
+        root: KITTI tracking root.
+        preset: kitti (the paper's settings) or tiny (CPU).
+        epochs: override the preset's number of epochs.
+        resume: continue the run in --out from its last checkpoint.
+        device: auto (CUDA when available), cpu or cuda.
+        seqs: training sequences (default 0000-0009).
+        batch_size: frames per step (per GPU under torchrun); default from the preset.
+        workers: data-loading worker processes; default from the preset.
+    """
+    import dataclasses
+
+    from sct_core.synth.generate import parse_seqs
+    from sct_core.train import PRESETS
+    from sct_core.train import train as run_train
+
+    cfg = PRESETS[preset]()
+    names = tuple(parse_seqs(seqs)) if seqs else cfg.seqs
+    t = cfg.train
+    t = dataclasses.replace(
+        t,
+        epochs=epochs or t.epochs,
+        batch_size=batch_size or t.batch_size,
+        num_workers=t.num_workers if workers is None else workers,
+    )
+    if t.epochs < 1 or t.batch_size < 1:
+        raise ValueError("--epochs and --batch-size must be at least 1")
+    cfg = dataclasses.replace(cfg, seqs=names, train=t)
+    data_root = ensure_sequences(resolve_root(root), list(names))
+    summary = run_train(data_root.path, out, cfg, resume=resume, device=device)
+    if summary:
+        print(
+            f"trained {summary['epoch'] + 1} epochs ({summary['step']} steps), last epoch loss {summary['loss']:.4f}; "
+            f"run in {out}"
+        )
+
+
+COMMANDS = {
+    "info": info,
+    "synth": synth,
+    "prepare": prepare,
+    "pseudo-gt": pseudo_gt,
+    "train": train,
+    "evaluate": evaluate,
+}
 
 
 def run(argv: list[str] | None = None) -> int:
@@ -257,7 +319,7 @@ def run(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sct-core: interrupted; finished work is kept", file=sys.stderr)
         return 130
-    except (kitti.KittiFormatError, kitti.UnknownSequenceError, FileNotFoundError, ValueError) as exc:
+    except (kitti.KittiFormatError, kitti.UnknownSequenceError, FileNotFoundError, FileExistsError, ValueError) as exc:
         print(f"sct-core: error: {exc}", file=sys.stderr)
         return 2
     return 0

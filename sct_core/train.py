@@ -1,0 +1,453 @@
+"""Self-supervised training (paper: "Loss Formulation" and "Experiments": sequences 0000-0009, Adam 1e-3, cosine
+annealing, 300 epochs).
+
+Every step: the current model predicts the dense box image B~ for a batch of BEV images; pseudo-GT is generated
+online from it (:func:`sct_core.pseudo_gt.pseudo_gt_frame`: sampling, crops, cached point tracks, box fitting,
+scoring); the loss compares the predictions at the drawn pixels with their pseudo-GT (:func:`sct_core.loss.sct_loss`).
+
+Run folder ``RUN/``:
+
+    config.json        the resolved experiment config
+    metrics.jsonl      one JSON line per logged step and per epoch (loss terms, |U+|, |U-|, anchors, lr, timing)
+    curves.png         loss and |U+| curves, redrawn after every epoch
+    checkpoint.pt      the latest epoch: model, optimiser, scheduler, epoch, step, RNG states, configs; written to a
+                       temporary file and renamed, so a killed run never leaves half a checkpoint
+    model.pt           the model alone (weights and its config), for ``predict`` and the viewer
+
+``--resume`` restarts from ``checkpoint.pt`` exactly: the data order of an epoch and the draws of every step are
+seeded by (seed, epoch, step), so a resumed run repeats the interrupted epoch with the same numbers an
+uninterrupted one computes. Under ``torchrun`` the same command trains data-parallel (DistributedDataParallel),
+rank 0 writing the run folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from sct_core import kitti
+from sct_core.bev import BevConfig, encode_bev
+from sct_core.data import cache_dir
+from sct_core.loss import LossWeights, gather_pixels, sct_loss
+from sct_core.model import ModelConfig, SCTNet, decode
+from sct_core.prepare import PreparedSequence, prepare_sequence
+from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
+
+TRAIN_SEQS = tuple(f"{i:04d}" for i in range(10))
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings."""
+
+    epochs: int = 300
+    """Epochs (the paper: 300)."""
+    lr: float = 1e-3
+    """Initial Adam learning rate, annealed to 0 by a cosine over all steps."""
+    batch_size: int = 4
+    """Frames per step (per process under torchrun)."""
+    frame_stride: int = 1
+    """Use every n-th frame of each sequence (1: all)."""
+    seed: int = 0
+    """Seed of model initialisation, data order and pseudo-GT draws."""
+    amp: bool = True
+    """bfloat16 autocast of the network on CUDA (ignored on CPU)."""
+    num_workers: int = 0
+    """Data-loading worker processes."""
+    log_every: int = 10
+    """Steps between metrics lines."""
+    grad_clip: float = 10.0
+    """Gradient norm clip (0: off)."""
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything a training run depends on; written to ``RUN/config.json``."""
+
+    name: str = "kitti"
+    seqs: tuple[str, ...] = TRAIN_SEQS
+    flow: str | None = None
+    """Flow spec for the tracks (None: exact flow where the generator wrote it, else DIS)."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    model: ModelConfig = field(default_factory=ModelConfig.kitti)
+    pgt: PseudoGTConfig = field(default_factory=PseudoGTConfig)
+    bev: BevConfig = field(default_factory=BevConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+
+    @staticmethod
+    def kitti() -> ExperimentConfig:
+        """The paper's settings: ResNet-18 width, 300 epochs."""
+        return ExperimentConfig()
+
+    @staticmethod
+    def tiny() -> ExperimentConfig:
+        """A narrow network and a short schedule that train in minutes on a 2-core CPU."""
+        return ExperimentConfig(
+            name="tiny",
+            train=TrainConfig(epochs=4, batch_size=2, frame_stride=2, log_every=5),
+            model=ModelConfig.tiny(),
+        )
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS = {"kitti": ExperimentConfig.kitti, "tiny": ExperimentConfig.tiny}
+
+
+# -------------------------------------------------------------------------------------------------------- data
+class FrameDataset(Dataset):
+    """(seq, t) training frames with K frames after them: BEV image, cached tracks, calibration."""
+
+    def __init__(self, root: Path, seqs: tuple[str, ...], cfg: ExperimentConfig, split: str = "training") -> None:
+        self.root = Path(root)
+        self.cfg = cfg
+        self.prepared: dict[str, PreparedSequence] = {}
+        self.items: list[tuple[str, int]] = []
+        ds = kitti.KittiTracking(self.root, split)
+        for s in seqs:
+            seq = ds.sequence(s)
+            self.prepared[s] = PreparedSequence(seq, cache_dir(self.root) / split / s, cfg.flow)
+            last = seq.num_frames - cfg.pgt.K
+            self.items += [(s, t) for t in range(0, last, cfg.train.frame_stride)]
+        if not self.items:
+            raise ValueError(f"no training frames with {cfg.pgt.K} frames after them in sequences {list(seqs)}")
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict:
+        s, t = self.items[i]
+        p = self.prepared[s]
+        points = p.seq.velodyne(t).points
+        tracks = p.tracks(t, self.cfg.pgt.K)
+        return {
+            "bev": torch.from_numpy(encode_bev(points, self.cfg.bev)),
+            "positions": torch.from_numpy(tracks.positions),
+            "T_cam_velo": torch.from_numpy(p.seq.calib.T_cam_velo).float(),
+            "seq": s,
+            "frame": t,
+        }
+
+
+def collate(items: list[dict]) -> dict:
+    return {
+        "bev": torch.stack([it["bev"] for it in items]),
+        "positions": [it["positions"] for it in items],
+        "T_cam_velo": [it["T_cam_velo"] for it in items],
+        "seq": [it["seq"] for it in items],
+        "frame": [it["frame"] for it in items],
+    }
+
+
+# ------------------------------------------------------------------------------------------------------- steps
+def training_loss(
+    model: torch.nn.Module,
+    batch: dict,
+    cfg: ExperimentConfig,
+    generator: torch.Generator,
+    device: torch.device,
+    model_cfg: ModelConfig,
+) -> tuple[torch.Tensor, dict]:
+    """One batch: forward, online pseudo-GT per frame, loss. Returns (loss, statistics)."""
+    bev = batch["bev"].to(device, non_blocking=True)
+    use_amp = cfg.train.amp and device.type == "cuda"
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
+        raw = model(bev)  # (B, 8, 152, 152)
+    decoded = decode(raw.float(), model_cfg, cfg.bev)
+    B = raw.shape[0]
+    w = raw.shape[-1]
+    preds, targets, positives = [], [], []
+    n_pos = n_neg = 0
+    anchors = torch.zeros(len(cfg.pgt.anchor_names), dtype=torch.long)
+    for b in range(B):
+        target, _ = pseudo_gt_frame(
+            decoded["centre_velo"][b].reshape(-1, 3).detach(),
+            decoded["kappa"][b].reshape(-1),
+            batch["positions"][b].to(device),
+            batch["T_cam_velo"][b].to(device),
+            cfg.pgt,
+            generator=generator,
+            with_trace=False,
+        )
+        idx = target.pixel_index
+        rows, cols = idx // w, idx % w
+        pred = gather_pixels(raw.float(), decoded, torch.full_like(idx, b), rows, cols)
+        pred["kappa"] = target.kappa_robust_pred  # the 8-NN robust confidence is what the loss sees
+        preds.append(pred)
+        targets.append(
+            {"centre": target.centre_velo, "dims": target.dims_lwh, "yaw": target.yaw_velo, "kappa": target.kappa}
+        )
+        positives.append(target.positive)
+        n_pos += int(target.positive.sum())
+        n_neg += int((~target.positive).sum())
+        chosen = target.anchor[target.positive]
+        anchors += torch.bincount(chosen.cpu(), minlength=len(cfg.pgt.anchor_names))
+    cat = lambda key, parts: torch.cat([p[key] for p in parts])  # noqa: E731
+    pred = {k: cat(k, preds) for k in ("centre", "dims", "yaw", "kappa")}
+    tgt = {k: cat(k, targets) for k in ("centre", "dims", "yaw", "kappa")}
+    total, parts = sct_loss(pred, tgt, torch.cat(positives), cfg.loss)
+    stats = {k: float(v.detach()) for k, v in parts.items()}
+    stats.update(
+        loss=float(total),
+        n_pos=n_pos,
+        n_neg=n_neg,
+        anchors=dict(zip(cfg.pgt.anchor_names, anchors.tolist(), strict=True)),
+    )
+    return total, stats
+
+
+# -------------------------------------------------------------------------------------------------- run state
+def _rng_state() -> dict:
+    """Global torch RNG states (every draw of a step uses its own seeded generator; these cover the rest)."""
+    state = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _atomic_save(obj: object, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def save_model(path: Path, model: torch.nn.Module, model_cfg: ModelConfig, extra: dict | None = None) -> None:
+    """The weights with the model config (loadable with ``weights_only=True``)."""
+    _atomic_save({"model": model.state_dict(), "model_config": dataclasses.asdict(model_cfg), **(extra or {})}, path)
+
+
+def model_config_from(d: dict) -> ModelConfig:
+    """ModelConfig from its asdict() form (tuples come back from JSON/torch as lists)."""
+    d = dict(d)
+    if "anchor_dims_lwh" in d:
+        d["anchor_dims_lwh"] = tuple(tuple(float(x) for x in a) for a in d["anchor_dims_lwh"])
+    return ModelConfig(**d)
+
+
+def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[SCTNet, dict]:
+    """A model saved by :func:`save_model` or a training checkpoint; loaded with ``weights_only=True``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a corrupt or foreign file: say which
+        raise ValueError(f"{path}: not a loadable sct checkpoint ({exc.__class__.__name__}: {exc})") from None
+    if not isinstance(state, dict) or "model" not in state or "model_config" not in state:
+        raise ValueError(f"{path}: not an sct checkpoint (needs 'model' and 'model_config' entries)")
+    model = SCTNet(model_config_from(state["model_config"]))
+    model.load_state_dict(state["model"])
+    return model.to(device).eval(), state
+
+
+# ------------------------------------------------------------------------------------------------------ curves
+def plot_curves(metrics_path: Path, out: Path) -> None:
+    """Draw loss and |U+| per logged step into a PNG (OpenCV: sct_core stays free of plotting libraries)."""
+    import cv2
+
+    steps, loss, npos = [], [], []
+    for line in metrics_path.read_text().splitlines():
+        rec = json.loads(line)
+        if rec.get("kind") == "step":
+            steps.append(rec["step"])
+            loss.append(rec["loss"])
+            npos.append(rec["n_pos"])
+    if len(steps) < 2:
+        return
+    W, H, pad = 900, 360, 50
+    img = np.full((H * 2, W, 3), 255, np.uint8)
+    for row, (name, ys, colour) in enumerate((("loss", loss, (200, 60, 30)), ("|U+| per step", npos, (30, 120, 200)))):
+        y0 = row * H
+        ys_a = np.asarray(ys, float)
+        lo, hi = float(np.min(ys_a)), float(np.max(ys_a))
+        hi = hi if hi > lo else lo + 1.0
+        xs = pad + (np.asarray(steps, float) - steps[0]) / max(steps[-1] - steps[0], 1) * (W - 2 * pad)
+        yy = y0 + H - pad - (ys_a - lo) / (hi - lo) * (H - 2 * pad)
+        cv2.rectangle(img, (pad, y0 + pad), (W - pad, y0 + H - pad), (180, 180, 180), 1)
+        cv2.polylines(img, [np.stack([xs, yy], 1).astype(np.int32)], False, colour, 2, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            f"{name}: {ys_a[-1]:.4g} (min {lo:.4g}, max {hi:.4g})",
+            (pad, y0 + pad - 12),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.55,
+            (20, 20, 20),
+            1,
+            cv2.LINE_AA,
+        )
+        cv2.putText(
+            img,
+            f"step {steps[0]}..{steps[-1]}",
+            (W - pad - 200, y0 + H - pad + 25),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (90, 90, 90),
+            1,
+            cv2.LINE_AA,
+        )
+    tmp = out.with_name(f".{out.stem}.tmp.png")
+    cv2.imwrite(str(tmp), img)
+    os.replace(tmp, out)
+
+
+# --------------------------------------------------------------------------------------------------------- run
+def _dist_info() -> tuple[int, int, int]:
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
+
+
+def train(
+    root: Path,
+    out: Path,
+    cfg: ExperimentConfig,
+    resume: bool = False,
+    device: str = "auto",
+    progress: bool = True,
+    max_steps: int | None = None,
+) -> dict:
+    """Train (or resume) a run in ``out``; returns the last epoch's summary. ``max_steps`` stops early (tests)."""
+    from tqdm import tqdm
+
+    rank, world, local_rank = _dist_info()
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(f"cuda:{local_rank}" if device == "cuda" and world > 1 else device)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    out = Path(out)
+    ckpt_path = out / "checkpoint.pt"
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        if not resume and ckpt_path.exists():
+            raise FileExistsError(f"{out} already holds a run (checkpoint.pt); pass --resume or another --out")
+        if rank == 0:
+            for s in cfg.seqs:  # tracks once, before the first step, so no step ever recomputes them
+                seq = kitti.KittiTracking(root).sequence(s)
+                prepare_sequence(seq, cache_dir(root) / "training" / s, cfg.flow, progress=progress, K=cfg.pgt.K)
+    if world > 1:
+        torch.distributed.barrier()
+
+    torch.manual_seed(cfg.train.seed)
+    model = SCTNet(cfg.model).to(dev)
+    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    dataset = FrameDataset(root, cfg.seqs, cfg)
+    steps_per_epoch = math.ceil(len(dataset) / (cfg.train.batch_size * world))
+    total_steps = steps_per_epoch * cfg.train.epochs
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total_steps) / total_steps))
+    )
+    start_epoch, step = 0, 0
+    if resume:
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        scheduler.load_state_dict(state["scheduler"])
+        start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
+        _set_rng_state(state["rng"])
+    if rank == 0:
+        (out / "config.json").write_text(
+            json.dumps({**cfg.to_json(), "root": str(root), "device": str(dev), "world_size": world}, indent=2)
+        )
+    net: torch.nn.Module = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    metrics = out / "metrics.jsonl"
+    summary: dict = {}
+    for epoch in range(start_epoch, cfg.train.epochs):
+        order = torch.Generator().manual_seed(cfg.train.seed * 1000003 + epoch)
+        perm = torch.randperm(len(dataset), generator=order).tolist()
+        perm = perm[rank::world]
+        loader = DataLoader(
+            torch.utils.data.Subset(dataset, perm),
+            batch_size=cfg.train.batch_size,
+            shuffle=False,
+            num_workers=cfg.train.num_workers,
+            collate_fn=collate,
+        )
+        net.train()
+        epoch_loss, epoch_pos, n_batches, t_epoch = 0.0, 0, 0, time.perf_counter()
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.train.epochs}", unit="step", disable=not progress or rank != 0)
+        for batch in bar:
+            t0 = time.perf_counter()
+            gen = torch.Generator(device="cpu").manual_seed(cfg.train.seed * 7919 + step * 31 + rank)
+            loss, stats = training_loss(net, batch, cfg, gen, dev, cfg.model)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.train.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+            optimiser.step()
+            scheduler.step()
+            step += 1
+            n_batches += 1
+            epoch_loss += stats["loss"]
+            epoch_pos += stats["n_pos"]
+            bar.set_postfix(
+                loss=f"{stats['loss']:.4f}",
+                Upos=stats["n_pos"],
+                Uneg=stats["n_neg"],
+                anchors="/".join(str(v) for v in stats["anchors"].values()),
+            )
+            if rank == 0 and (step % cfg.train.log_every == 0 or n_batches == 1):
+                rec = {
+                    "kind": "step",
+                    "epoch": epoch,
+                    "step": step,
+                    "lr": scheduler.get_last_lr()[0],
+                    "seconds": time.perf_counter() - t0,
+                    **stats,
+                }
+                with metrics.open("a") as f:
+                    f.write(json.dumps(rec) + "\n")
+            if max_steps is not None and step >= max_steps:
+                break
+        summary = {
+            "kind": "epoch",
+            "epoch": epoch,
+            "step": step,
+            "loss": epoch_loss / max(n_batches, 1),
+            "n_pos_per_frame": epoch_pos / max(n_batches * cfg.train.batch_size, 1),
+            "seconds": time.perf_counter() - t_epoch,
+            "lr": scheduler.get_last_lr()[0],
+        }
+        if rank == 0:
+            with metrics.open("a") as f:
+                f.write(json.dumps(summary) + "\n")
+            _atomic_save(
+                {
+                    "model": model.state_dict(),
+                    "optimiser": optimiser.state_dict(),
+                    "scheduler": scheduler.state_dict(),
+                    "epoch": epoch,
+                    "step": step,
+                    "rng": _rng_state(),
+                    "model_config": dataclasses.asdict(cfg.model),
+                    "experiment": cfg.to_json(),
+                },
+                ckpt_path,
+            )
+            save_model(out / "model.pt", model, cfg.model, {"epoch": epoch, "experiment": cfg.to_json()})
+            plot_curves(metrics, out / "curves.png")
+        if max_steps is not None and step >= max_steps:
+            break
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return summary

@@ -1,0 +1,89 @@
+"""Training: every preset runs on CPU, checkpoints load safely, and a resumed run repeats an uninterrupted one."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from sct_core.train import ExperimentConfig, TrainConfig, load_model, train
+
+from .conftest import SYNTH_SEQ
+
+
+def _cfg(preset: ExperimentConfig, epochs: int) -> ExperimentConfig:
+    return dataclasses.replace(
+        preset,
+        seqs=(SYNTH_SEQ,),
+        train=dataclasses.replace(preset.train, epochs=epochs, batch_size=1, frame_stride=1, log_every=1),
+    )
+
+
+@pytest.mark.parametrize("preset", ["tiny", "kitti"])
+def test_every_preset_trains_two_steps_on_cpu(
+    preset: str, synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    cfg = _cfg(getattr(ExperimentConfig, preset)(), epochs=1)
+    summary = train(synth_root, tmp_path / "run", cfg, device="cpu", progress=False, max_steps=2)
+    assert summary["step"] == 1 or summary["step"] == 2
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    steps = [x for x in lines if x["kind"] == "step"]
+    assert steps and all(torch.isfinite(torch.tensor(s["loss"])) for s in steps)
+    assert {"n_pos", "n_neg", "anchors", "lr"} <= set(steps[0])
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["name"] == preset
+    model, state = load_model(tmp_path / "run" / "model.pt")
+    assert model.cfg == cfg.model and state["epoch"] == 0
+
+
+def test_resume_repeats_the_uninterrupted_run(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    base = ExperimentConfig.tiny()
+    cfg = dataclasses.replace(_cfg(base, epochs=3), train=dataclasses.replace(_cfg(base, 3).train, batch_size=1))
+    train(synth_root, tmp_path / "whole", cfg, device="cpu", progress=False)
+    # The same run killed after its first epoch, then resumed.
+    first = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train))
+    train(synth_root, tmp_path / "split", first, device="cpu", progress=False, max_steps=1)
+    train(synth_root, tmp_path / "split", cfg, device="cpu", progress=False, resume=True)
+
+    def epochs(run: str) -> list[float]:
+        rows = [json.loads(x) for x in (tmp_path / run / "metrics.jsonl").read_text().splitlines()]
+        return [r["loss"] for r in rows if r["kind"] == "epoch"]
+
+    whole, split = epochs("whole"), epochs("split")
+    assert len(whole) == 3 and len(split) == 3
+    assert split == pytest.approx(whole, rel=1e-6, abs=1e-7)
+    state = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)
+    assert state["epoch"] == 2 and not list((tmp_path / "split").glob(".*.tmp"))
+
+
+def test_a_new_run_never_overwrites_an_old_one(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    cfg = _cfg(ExperimentConfig.tiny(), epochs=1)
+    train(synth_root, tmp_path / "run", cfg, device="cpu", progress=False, max_steps=1)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(synth_root, tmp_path / "run", cfg, device="cpu", progress=False)
+
+
+def test_foreign_checkpoint_is_refused(tmp_path: Path) -> None:
+    bad = tmp_path / "x.pt"
+    torch.save({"weights": torch.zeros(1)}, bad)
+    with pytest.raises(ValueError, match="not an sct checkpoint"):
+        load_model(bad)
+    (tmp_path / "y.pt").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="y.pt"):
+        load_model(tmp_path / "y.pt")
+
+
+def test_presets_follow_the_paper() -> None:
+    k = ExperimentConfig.kitti()
+    assert k.train.epochs == 300 and k.train.lr == 1e-3 and k.seqs == tuple(f"{i:04d}" for i in range(10))
+    assert k.pgt.tau == 0.08 and k.pgt.n_samples == 60 and k.pgt.eta == 0.08
+    assert isinstance(ExperimentConfig.tiny().train, TrainConfig)
