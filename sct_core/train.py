@@ -198,7 +198,7 @@ def training_loss(
     total, parts = sct_loss(pred, tgt, torch.cat(positives), cfg.loss)
     stats = {k: float(v.detach()) for k, v in parts.items()}
     stats.update(
-        loss=float(total),
+        loss=float(total.detach()),
         n_pos=n_pos,
         n_neg=n_neg,
         anchors=dict(zip(cfg.pgt.anchor_names, anchors.tolist(), strict=True)),
