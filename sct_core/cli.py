@@ -297,12 +297,45 @@ def train(
         )
 
 
+def predict(
+    checkpoint: Path,
+    seq: str,
+    out: Path,
+    root: RootArg = None,
+    score_threshold: float = 0.1,
+    nms_iou: float = 0.25,
+    device: Literal["cpu", "cuda"] = "cpu",
+    split: str = "training",
+) -> None:
+    """Detect boxes in every frame of a sequence (peak picking and rotated NMS) as a KITTI results file.
+
+    Args:
+        checkpoint: model.pt or checkpoint.pt written by `sct-core train`.
+        seq: sequence, e.g. 0010.
+        out: output folder; SSSS.txt is written there (type from the nearest anchor, track id -1, score last).
+        root: KITTI tracking root.
+        score_threshold: smallest confidence kept.
+        nms_iou: BEV IoU above which the lower-scored box is suppressed.
+        device: cpu or cuda.
+        split: training or testing.
+    """
+    from sct_core.predict import DecodeConfig, run_predict
+
+    name = _seq_name(seq)
+    data_root = ensure_sequences(resolve_root(root), [name])
+    Path(out).mkdir(parents=True, exist_ok=True)
+    cfg = DecodeConfig(score_threshold=score_threshold, nms_iou=nms_iou)
+    path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split)
+    print(f"wrote {path}")
+
+
 COMMANDS = {
     "info": info,
     "synth": synth,
     "prepare": prepare,
     "pseudo-gt": pseudo_gt,
     "train": train,
+    "predict": predict,
     "evaluate": evaluate,
 }
 

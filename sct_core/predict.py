@@ -1,0 +1,134 @@
+"""Inference: boxes from one BEV image (paper: "Overview": at test time only the BEV image is needed).
+
+The dense box image B~ is decoded CenterNet-style: confidence peaks (3 x 3 local maxima above a score threshold,
+at most ``max_boxes``), their boxes, then rotated non-maximum suppression in BEV (many pixels of one object predict
+nearly the same box). Each box gets the KITTI type of the nearest anchor size. ``run_predict`` writes a sequence's
+predictions as one KITTI results file (label_02 layout plus score), the input of ``sct-core evaluate``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sct_core import kitti
+from sct_core.bev import BevConfig, encode_bev
+from sct_core.geometry import bev_iou_velo, boxes_cam_to_image, boxes_velo_to_cam
+from sct_core.model import ModelConfig, boxes_velo_from, decode
+
+ANCHOR_TYPES = ("Pedestrian", "Cyclist", "Car")
+
+
+@dataclass(frozen=True)
+class DecodeConfig:
+    """Peak picking and NMS."""
+
+    score_threshold: float = 0.1
+    """Smallest confidence kept."""
+    max_boxes: int = 100
+    """Peaks kept per frame before NMS, highest first."""
+    nms_iou: float = 0.25
+    """BEV IoU above which the lower-scored of two boxes is dropped."""
+
+
+def nms_bev(boxes_velo: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """Greedy rotated NMS in the velo x-y plane: indices kept, by descending score."""
+    order = np.argsort(-scores, kind="stable")
+    if order.size == 0:
+        return order
+    iou = bev_iou_velo(boxes_velo[order], boxes_velo[order])
+    keep = np.ones(order.size, dtype=bool)
+    for i in range(order.size):
+        if keep[i]:
+            keep[i + 1 :] &= iou[i, i + 1 :] <= iou_threshold
+    return order[keep]
+
+
+def decode_boxes(
+    raw: torch.Tensor, model_cfg: ModelConfig, bev_cfg: BevConfig, cfg: DecodeConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes of one frame's network output.
+
+    Args:
+        raw: (1, 8, h, w) network output.
+
+    Returns:
+        boxes_velo (N, 7) ``x, y, z, l, w, h, yaw`` and scores (N,), highest score first.
+    """
+    decoded = decode(raw.float(), model_cfg, bev_cfg)
+    kappa = decoded["kappa"][0]  # (h, w)
+    peak = torch.nn.functional.max_pool2d(kappa[None, None], 3, stride=1, padding=1)[0, 0] == kappa
+    cand = torch.nonzero(peak & (kappa >= cfg.score_threshold), as_tuple=False)
+    scores = kappa[cand[:, 0], cand[:, 1]]
+    top = torch.argsort(scores, descending=True)[: cfg.max_boxes]
+    cand, scores = cand[top], scores[top]
+    boxes = boxes_velo_from(decoded)[0][cand[:, 0], cand[:, 1]]  # (N, 7)
+    b, s = boxes.detach().cpu().numpy().astype(np.float64), scores.detach().cpu().numpy().astype(np.float64)
+    keep = nms_bev(b, s, cfg.nms_iou)
+    return b[keep], s[keep]
+
+
+def anchor_types(dims_lwh: np.ndarray, model_cfg: ModelConfig) -> list[str]:
+    """KITTI type of the anchor nearest to each box size (N, 3) (Euclidean distance of (l, w, h))."""
+    anchors = np.asarray(model_cfg.anchor_dims_lwh, dtype=np.float64)
+    if len(dims_lwh) == 0:
+        return []
+    nearest = np.argmin(np.linalg.norm(dims_lwh[:, None, :] - anchors[None], axis=2), axis=1)
+    return [ANCHOR_TYPES[i] if i < len(ANCHOR_TYPES) else f"Anchor{i}" for i in nearest]
+
+
+def predict_frame(
+    model: torch.nn.Module,
+    points_velo: np.ndarray,
+    calib: kitti.Calib,
+    frame: int,
+    bev_cfg: BevConfig,
+    cfg: DecodeConfig,
+    device: torch.device,
+) -> kitti.Labels:
+    """KITTI result rows of one scan (track id -1, score last)."""
+    with torch.no_grad():
+        bev = torch.from_numpy(encode_bev(points_velo, bev_cfg))[None].to(device)
+        boxes_velo, scores = decode_boxes(model(bev), model.cfg, bev_cfg, cfg)
+    if len(boxes_velo) == 0:
+        return kitti.Labels.empty()
+    boxes_cam = boxes_velo_to_cam(boxes_velo, calib.T_cam_velo)
+    bbox, _ = boxes_cam_to_image(boxes_cam, calib.P2)
+    return kitti.Labels.from_boxes_cam(
+        frame, boxes_cam, anchor_types(boxes_velo[:, 3:6], model.cfg), score=scores, bbox=bbox
+    )
+
+
+def run_predict(
+    checkpoint: Path,
+    root: Path,
+    seq_name: str,
+    out: Path,
+    cfg: DecodeConfig | None = None,
+    device: str = "cpu",
+    split: str = "training",
+    progress: bool = True,
+) -> Path:
+    """Predict every frame of a sequence; writes ``out/SSSS.txt`` and returns its path."""
+    from tqdm import tqdm
+
+    from sct_core.train import load_model
+
+    cfg = cfg or DecodeConfig()
+    dev = torch.device(device)
+    model, _ = load_model(checkpoint, dev)
+    seq = kitti.KittiTracking(root, split).sequence(seq_name)
+    bev_cfg = BevConfig()
+    rows = [
+        predict_frame(model, seq.velodyne(t).points, seq.calib, t, bev_cfg, cfg, dev)
+        for t in tqdm(seq.frames("velodyne"), desc=f"predict {seq_name}", unit="frame", disable=not progress)
+    ]
+    labels = kitti.Labels.concat([r for r in rows if len(r)]) if any(len(r) for r in rows) else kitti.Labels.empty()
+    path = Path(out) / f"{seq_name}.txt"
+    tmp = path.with_name(f".{path.name}.tmp")
+    kitti.write_labels(tmp, labels)
+    tmp.replace(path)
+    return path

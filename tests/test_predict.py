@@ -1,0 +1,116 @@
+"""Inference decoding (peaks, rotated NMS, anchor types) and the predict -> evaluate commands end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sct_core.bev import BevConfig
+from sct_core.model import CHANNELS, ModelConfig
+from sct_core.predict import DecodeConfig, anchor_types, decode_boxes, nms_bev
+
+from .conftest import SYNTH_SEQ
+
+
+def test_nms_keeps_the_best_of_overlapping_boxes() -> None:
+    boxes = np.array([[0, 0, 0, 4, 2, 1.5, 0.0], [0.2, 0, 0, 4, 2, 1.5, 0.05], [10, 0, 0, 4, 2, 1.5, 0.0]])
+    keep = nms_bev(boxes, np.array([0.5, 0.9, 0.3]), 0.25)
+    assert keep.tolist() == [1, 2]
+    assert nms_bev(boxes[:0], np.zeros(0), 0.25).size == 0
+
+
+def test_decode_picks_confidence_peaks() -> None:
+    cfg = ModelConfig.tiny()
+    raw = torch.zeros(1, 8, 152, 152)
+    raw[0, CHANNELS["kappa"]] = -6.0  # sigmoid ~ 0.0025 everywhere
+    raw[0, CHANNELS["kappa"], 40, 70] = 3.0
+    raw[0, CHANNELS["kappa"], 41, 70] = 2.0  # a neighbour, not a peak
+    raw[0, CHANNELS["kappa"], 100, 20] = 1.0
+    boxes, scores = decode_boxes(raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5))
+    assert len(boxes) == 2 and scores[0] == pytest.approx(1 / (1 + np.exp(-3.0)), rel=1e-5)
+    assert scores[1] == pytest.approx(1 / (1 + np.exp(-1.0)), rel=1e-5)
+    bev = BevConfig()
+    # The untrained offset is 0: the box sits on the pillar centre of its pixel.
+    dx = (bev.x_range_m[1] - bev.x_range_m[0]) / bev.size[0] * 4
+    assert boxes[0, 0] == pytest.approx(bev.x_range_m[1] - (40 + 0.5) * dx, abs=1e-4)
+
+
+def test_anchor_types_by_nearest_size() -> None:
+    dims = np.array([[4.3, 1.8, 1.5], [0.5, 0.5, 1.7], [1.8, 0.6, 1.8]])
+    assert anchor_types(dims, ModelConfig.tiny()) == ["Car", "Pedestrian", "Cyclist"]
+
+
+def test_predict_then_evaluate(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sct_core.cli import run
+    from sct_core.model import SCTNet
+    from sct_core.train import save_model
+
+    torch.manual_seed(0)
+    model = SCTNet(ModelConfig.tiny())
+    with torch.no_grad():  # a confident untrained model, so that boxes come out
+        model.heads["kappa"].out.bias.fill_(2.0)
+    ckpt = tmp_path / "model.pt"
+    save_model(ckpt, model, model.cfg)
+    out = tmp_path / "pred"
+    assert (
+        run(
+            [
+                "predict",
+                "--checkpoint",
+                str(ckpt),
+                "--root",
+                str(synth_root),
+                "--seq",
+                SYNTH_SEQ,
+                "--out",
+                str(out),
+                "--score-threshold",
+                "0.0",
+            ]
+        )
+        == 0
+    )
+    text = (out / f"{SYNTH_SEQ}.txt").read_text().splitlines()
+    assert text and all(len(line.split()) == 18 and line.split()[1] == "-1" for line in text)
+    metrics = tmp_path / "m.json"
+    assert (
+        run(
+            [
+                "evaluate",
+                "--root",
+                str(synth_root),
+                "--seqs",
+                SYNTH_SEQ,
+                "--predictions",
+                str(out),
+                "--out",
+                str(metrics),
+            ]
+        )
+        == 0
+    )
+    m = json.loads(metrics.read_text())
+    assert set(m["tcr"]["bev"]) == {f"{t / 10:g}" for t in range(1, 8)} and m["n_frames"] == 3
+    assert "| BEV | tcr |" in capsys.readouterr().out
+    assert (
+        run(
+            [
+                "predict",
+                "--checkpoint",
+                str(tmp_path / "none.pt"),
+                "--root",
+                str(synth_root),
+                "--seq",
+                SYNTH_SEQ,
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
