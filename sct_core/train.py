@@ -375,6 +375,9 @@ def train(
     for epoch in range(start_epoch, cfg.train.epochs):
         order = torch.Generator().manual_seed(cfg.train.seed * 1000003 + epoch)
         perm = torch.randperm(len(dataset), generator=order).tolist()
+        # Every rank takes the same number of frames (wrapping around, as DistributedSampler does): DDP needs all
+        # ranks to run the same number of steps.
+        perm += perm[: (-len(perm)) % world]
         perm = perm[rank::world]
         loader = DataLoader(
             torch.utils.data.Subset(dataset, perm),

@@ -87,3 +87,50 @@ def test_presets_follow_the_paper() -> None:
     assert k.train.epochs == 300 and k.train.lr == 1e-3 and k.seqs == tuple(f"{i:04d}" for i in range(10))
     assert k.pgt.tau == 0.08 and k.pgt.n_samples == 60 and k.pgt.eta == 0.08
     assert isinstance(ExperimentConfig.tiny().train, TrainConfig)
+
+
+def test_torchrun_trains_data_parallel_on_cpu(synth_root: Path, tmp_path: Path) -> None:
+    """The same command under torchrun (2 processes, gloo): every rank runs the same steps, rank 0 writes."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent))
+    assert torchrun is not None
+    env = {**os.environ, "SCT_CACHE": str(tmp_path / "cache")}
+    run_dir = tmp_path / "ddp"
+    res = subprocess.run(
+        [
+            torchrun,
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "sct_core",
+            "train",
+            "--preset",
+            "tiny",
+            "--root",
+            str(synth_root),
+            "--seqs",
+            SYNTH_SEQ,
+            "--out",
+            str(run_dir),
+            "--epochs",
+            "1",
+            "--device",
+            "cpu",
+            "--batch-size",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert json.loads((run_dir / "config.json").read_text())["world_size"] == 2
+    epochs = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in epochs if e["kind"] == "epoch"] == [0]
+    load_model(run_dir / "model.pt")
