@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 
@@ -69,6 +70,15 @@ def crop_cylinders(
     half_h = anc[:, 1] / 2
     radius = torch.linalg.norm(anc[:, [0, 2]], dim=1) / 2
 
+    # Points above or below every cylinder's height band can never be members (facades, tree crowns): drop them
+    # before the search. ``keep`` maps the remaining rows back to the caller's indices.
+    band_lo = cen[:, 1].min() - half_h.max()
+    band_hi = cen[:, 1].max() + half_h.max()
+    keep = torch.nonzero((pts[:, 1] > band_lo) & (pts[:, 1] < band_hi), as_tuple=True)[0]
+    if keep.numel() == 0:
+        return Crops(empty, empty.clone(), n_sets)
+    pts = pts[keep]
+
     # Points sorted by grid cell over (x, z): each cell's points are one contiguous run.
     origin = pts[:, [0, 2]].min(dim=0).values - 1.0
     cells = torch.floor((pts[:, [0, 2]] - origin) / cell_m).long()
@@ -79,41 +89,53 @@ def crop_cylinders(
     key_sorted = key[order]
     starts = torch.searchsorted(key_sorted, torch.arange(n_cx * n_cz + 1, device=device))
 
+    # One table of cell offsets for all anchors, relative to the cell holding the centre: anchor a's block holds the
+    # cells within radius_a of some point of that cell (a disc of cells, not its bounding square: ~20 % fewer
+    # candidates). Every (centre, table row) pair is then one (set, cell) candidate, all anchors in one pass.
+    blocks, owners = [], []
+    for a in range(anc.shape[0]):  # builds the small offset table only; no per-pixel work
+        m = int(np.ceil(float(radius[a]) / cell_m))
+        grid = torch.arange(-m, m + 1, device=device)
+        ij = torch.stack(torch.meshgrid(grid, grid, indexing="ij"), dim=-1).reshape(-1, 2)
+        gap = (ij.abs() - 1).clamp(min=0).float() * cell_m  # distance between the centre's cell and cell ij
+        ij = ij[(gap**2).sum(dim=1) <= float(radius[a]) ** 2]
+        blocks.append(ij)
+        owners.append(torch.full((ij.shape[0],), a, device=device, dtype=torch.long))
+    off, off_anchor = torch.cat(blocks), torch.cat(owners)  # (T, 2), (T,)
+    radius2 = radius**2
+    n_rows = off.shape[0]
     set_chunks, point_chunks = [], []
-    for a in range(anc.shape[0]):
-        r = float(radius[a])
-        w = int(torch.ceil(torch.tensor(2 * r / cell_m)).item()) + 1  # cells spanned by the disc, any offset
-        base = torch.floor((cen[:, [0, 2]] - r - origin) / cell_m).long()  # (S, 2) lowest cell touched
-        off = torch.stack(
-            torch.meshgrid(torch.arange(w + 1, device=device), torch.arange(w + 1, device=device), indexing="ij"),
-            dim=-1,
-        ).reshape(-1, 2)
-        s_per_chunk = max(1, max_pairs_per_chunk // max(1, off.shape[0] * 8))
-        for s0 in range(0, cen.shape[0], s_per_chunk):
-            s_idx = torch.arange(s0, min(s0 + s_per_chunk, cen.shape[0]), device=device)
-            cxz = base[s_idx, None, :] + off[None]  # (s, w^2, 2)
-            ok = (cxz[..., 0] >= 0) & (cxz[..., 0] < n_cx) & (cxz[..., 1] >= 0) & (cxz[..., 1] < n_cz)
-            cell_id = torch.where(ok, cxz[..., 0] * n_cz + cxz[..., 1], torch.zeros_like(cxz[..., 0]))
-            lo = starts[cell_id]
-            cnt = torch.where(ok, starts[cell_id + 1] - lo, torch.zeros_like(lo))
-            flat_cnt = cnt.reshape(-1)
-            total = int(flat_cnt.sum())
-            if total == 0:
-                continue
-            owner = torch.repeat_interleave(s_idx.repeat_interleave(off.shape[0]), flat_cnt)
-            # Position of each candidate within its cell's run: a running index minus the run's start offset.
-            run_start = torch.cumsum(flat_cnt, 0) - flat_cnt
-            within = torch.arange(total, device=device) - torch.repeat_interleave(run_start, flat_cnt)
-            cand = order[torch.repeat_interleave(lo.reshape(-1), flat_cnt) + within]
-            d = pts[cand] - cen[owner]
-            inside = (d[:, 1].abs() < half_h[a]) & (d[:, 0] ** 2 + d[:, 2] ** 2 < r * r)
-            set_chunks.append(owner[inside] * anc.shape[0] + a)
-            point_chunks.append(cand[inside])
+    s_per_chunk = max(1, max_pairs_per_chunk // max(1, n_rows * 8))
+    centre_cell = torch.floor((cen[:, [0, 2]] - origin) / cell_m).long()  # (S, 2)
+    for s0 in range(0, cen.shape[0], s_per_chunk):  # memory bound on the candidates, not a loop over pixels
+        s_idx = torch.arange(s0, min(s0 + s_per_chunk, cen.shape[0]), device=device)
+        base = centre_cell[s_idx, None, :]
+        cxz = base + off[None]  # (s, T, 2)
+        ok = (cxz[..., 0] >= 0) & (cxz[..., 0] < n_cx) & (cxz[..., 1] >= 0) & (cxz[..., 1] < n_cz)
+        cell_id = torch.where(ok, cxz[..., 0] * n_cz + cxz[..., 1], torch.zeros_like(cxz[..., 0]))
+        lo = starts[cell_id]
+        cnt = torch.where(ok, starts[cell_id + 1] - lo, torch.zeros_like(lo))
+        flat_cnt = cnt.reshape(-1)
+        total = int(flat_cnt.sum())
+        if total == 0:
+            continue
+        # Per (centre, row) values, expanded to that row's candidates.
+        set_row = (s_idx[:, None] * anc.shape[0] + off_anchor[None, :]).reshape(-1)
+        owner = torch.repeat_interleave(set_row, flat_cnt)  # set id s * A + a of each candidate
+        # Position of each candidate within its cell's run: a running index minus the run's start offset.
+        run_start = torch.cumsum(flat_cnt, 0) - flat_cnt
+        within = torch.arange(total, device=device) - torch.repeat_interleave(run_start, flat_cnt)
+        cand = order[torch.repeat_interleave(lo.reshape(-1), flat_cnt) + within]
+        anchor = owner % anc.shape[0]
+        d = pts[cand] - cen[owner // anc.shape[0]]
+        inside = (d[:, 1].abs() < half_h[anchor]) & (d[:, 0] ** 2 + d[:, 2] ** 2 < radius2[anchor])
+        set_chunks.append(owner[inside])
+        point_chunks.append(cand[inside])
     if not set_chunks:
         return Crops(empty, empty.clone(), n_sets)
     set_id = torch.cat(set_chunks)
-    point = torch.cat(point_chunks)
-    perm = torch.argsort(set_id * (pts.shape[0] + 1) + point)  # by set, then point: deterministic order
+    point = keep[torch.cat(point_chunks)]
+    perm = torch.argsort(set_id * (points_cam.shape[0] + 1) + point)  # by set, then point: deterministic order
     return Crops(set_id[perm], point[perm], n_sets)
 
 
