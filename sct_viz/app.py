@@ -1,8 +1,10 @@
-"""The browser app (viser): step through a sequence's frames and see scan, KITTI GT boxes and the camera image.
+"""The browser app (viser): step through a sequence and see why the method made each pseudo-GT box or failed to,
+compare predictions with KITTI GT, and record what is wrong.
 
-Design rules that keep the GUI responsive: GUI callbacks only record the requested state (frame, play, layers);
-one update loop loads the requested frame on demand (never the whole sequence), builds its
-:class:`~sct_viz.scene.FrameScene` and pushes it inside ``server.atomic()``.
+Each browser tab is a :class:`Session` with its own GUI, scene, frame and selection; all sessions share one
+:class:`~sct_viz.sources.Sources` (data loaded on demand) and one audit store. GUI callbacks only record the
+requested state; the server's update loop builds the tab's :class:`~sct_viz.scene.FrameScene` and pushes it inside
+``client.atomic()``, so a frame switch never blocks the GUI.
 """
 
 from __future__ import annotations
@@ -10,12 +12,28 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from sct_core import kitti
-from sct_viz.scene import FrameScene, frame_scene
+from sct_viz.scene import FLAG_COLOUR, FrameScene, frame_scene
+from sct_viz.sources import Sources
+
+AUDIT_BUTTONS = {
+    "gt": [
+        ("Wrong box", "flag_wrong_box"),
+        ("Wrong class", "flag_wrong_class"),
+        ("Should be DontCare", "flag_should_be_dontcare"),
+    ],
+    "pred": [("Missing GT here", "mark_missing_gt")],
+    "pgt": [
+        ("Accept pseudo-GT", "accept_pgt"),
+        ("Reject pseudo-GT", "reject_pgt"),
+        ("Missing GT here", "mark_missing_gt"),
+    ],
+}
 
 
 class PortInUseError(OSError):
@@ -34,138 +52,475 @@ def check_port(host: str, port: int) -> None:
 
 @dataclass
 class ViewState:
-    """What the GUI asked for; written by callbacks, read by the update loop."""
+    """What one tab asked for; written by its callbacks, read by the update loop."""
 
     frame: int = 0
     playing: bool = False
     fps: float = 5.0
-    show_points: bool = True
-    show_gt: bool = True
+    show: dict = field(
+        default_factory=lambda: {"points": True, "grid": True, "gt": True, "pred": True, "pgt": True, "markers": True}
+    )
+    colour_by: str = "height"
+    iou_threshold: float = 0.5
+    iou_mode: str = "bev"
+    score_min: float = 0.1
+    selected_row: int | None = None
+    anchors: list = field(default_factory=lambda: [True, True, True])
+    selected_box: str | None = None
     dirty: bool = True
 
 
-class App:
-    """A running viewer of one sequence."""
+class Session:
+    """One browser tab: its GUI handles, its state and what it currently shows."""
 
-    def __init__(self, seq: kitti.TrackingSequence, host: str = "127.0.0.1", port: int = 8080) -> None:
+    def __init__(self, app: App, client: object) -> None:
+        self.app = app
+        self.client = client
+        self.state = ViewState(frame=app.sources.frames[0])
+        self.lock = threading.Lock()
+        self.shown: FrameScene | None = None
+        self.last_update_s: float | None = None
+        self._build_gui()
+
+    # ------------------------------------------------------------------------------------------------ GUI
+    def _build_gui(self) -> None:
+        gui = self.client.gui  # type: ignore[attr-defined]
+        src = self.app.sources
+        frames = src.frames
+        gui.add_markdown(f"**sct** · sequence `{src.seq.name}` · {len(frames)} frames · model: {src.model_origin}")
+        with gui.add_folder("Frames"):
+            self.slider = gui.add_slider("Frame", min=frames[0], max=frames[-1], step=1, initial_value=frames[0])
+            nav = gui.add_button_group("Step", ["◀ Prev", "Next ▶"])
+            self.play = gui.add_checkbox("Play", False)
+            fps = gui.add_slider("Speed (frames/s)", min=1, max=10, step=1, initial_value=5)
+            jump = gui.add_button_group("Next frame with", ["miss", "false alarm", "flag"])
+        with gui.add_folder("Layers"):
+            toggles = {
+                k: gui.add_checkbox(label, True)
+                for k, label in (
+                    ("points", "LiDAR points"),
+                    ("grid", "BEV grid bounds"),
+                    ("gt", "KITTI GT"),
+                    ("pred", "Predictions"),
+                    ("pgt", "Pseudo-GT"),
+                    ("markers", "Sampled pixels"),
+                )
+            }
+            colour = gui.add_dropdown("Colour points by", ["height", "intensity", "tracked"], initial_value="height")
+            score = gui.add_slider("Prediction score ≥", min=0.0, max=1.0, step=0.01, initial_value=0.1)
+        with gui.add_folder("GT comparison"):
+            iou = gui.add_slider("IoU threshold", min=0.1, max=0.9, step=0.05, initial_value=0.5)
+            mode = gui.add_dropdown("IoU in", ["bev", "2d"], initial_value="bev")
+            self.counts_md = gui.add_markdown("")
+            with gui.add_folder("Sequence mAP (predictions)", expand_by_default=False):
+                gui.add_markdown(src.metrics_table())
+        with gui.add_folder("Sampled pixel"):
+            self.pixel_dd = gui.add_dropdown("Pixel (by kappa)", ["-"], initial_value="-")
+            anchor_boxes = [gui.add_checkbox(f"Anchor: {n}", True) for n in src.pgt_cfg.anchor_names]
+            self.pixel_md = gui.add_markdown("_select a sampled pixel (list, or click its marker)_")
+        with gui.add_folder("Box and audit"):
+            self.box_dd = gui.add_dropdown("Box", ["-"], initial_value="-")
+            self.box_md = gui.add_markdown("_click a box handle or pick one above_")
+            self.audit_buttons = {
+                layer: [(gui.add_button(label, visible=False), action) for label, action in items]
+                for layer, items in AUDIT_BUTTONS.items()
+            }
+            self.note = gui.add_text("Note", "")
+            save_note = gui.add_button("Save note")
+            undo = gui.add_button("Undo my last action")
+            self.audit_md = gui.add_markdown("" if self.app.audit else "_no audit database (--audit-db)_")
+        with gui.add_folder("Images"):
+            self.image = gui.add_image(np.zeros((375, 1242, 3), np.uint8), label="Camera (image_02)", format="jpeg")
+            self.bev_img = gui.add_image(
+                np.zeros((608, 608, 3), np.uint8), label="BEV input (height, intensity, density)", format="jpeg"
+            )
+            self.conf_img = gui.add_image(np.zeros((304, 304, 3), np.uint8), label="Predicted confidence", format="png")
+        self.status = gui.add_markdown("")
+
+        def set_(**kw: object) -> None:
+            with self.lock:
+                for k, v in kw.items():
+                    setattr(self.state, k, v)
+                self.state.dirty = True
+
+        self.slider.on_update(lambda _e: self.request(int(self.slider.value)))
+        nav.on_click(
+            lambda e: self.request(self.state.frame + (1 if "Next" in e.target.value else -1), move_slider=True)
+        )
+        self.play.on_update(lambda _e: set_(playing=bool(self.play.value)))
+        fps.on_update(lambda _e: set_(fps=float(fps.value)))
+        jump.on_click(lambda e: self.jump(str(e.target.value)))
+        for key, box in toggles.items():
+            box.on_update(lambda _e, k=key, b=box: (self.state.show.__setitem__(k, bool(b.value)), set_()))
+        colour.on_update(lambda _e: set_(colour_by=str(colour.value)))
+        score.on_update(lambda _e: set_(score_min=float(score.value)))
+        iou.on_update(lambda _e: set_(iou_threshold=float(iou.value)))
+        mode.on_update(lambda _e: set_(iou_mode=str(mode.value)))
+        self.pixel_dd.on_update(lambda _e: self.select_pixel_option(str(self.pixel_dd.value)))
+        for i, box in enumerate(anchor_boxes):
+            box.on_update(lambda _e, i=i, b=box: (self.state.anchors.__setitem__(i, bool(b.value)), set_()))
+        self.box_dd.on_update(lambda _e: self.select_box(str(self.box_dd.value)))
+        for buttons in self.audit_buttons.values():
+            for button, action in buttons:
+                button.on_click(lambda _e, a=action: self.audit(a))
+        save_note.on_click(lambda _e: self.audit("note", str(self.note.value)))
+        undo.on_click(lambda _e: self.undo())
+
+    # --------------------------------------------------------------------------------------------- requests
+    def request(self, frame: int, move_slider: bool = False) -> None:
+        frames = self.app.sources.frames
+        frame = int(min(max(frame, frames[0]), frames[-1]))
+        with self.lock:
+            if frame != self.state.frame:
+                self.state.frame, self.state.dirty = frame, True
+                self.state.selected_row, self.state.selected_box = None, None
+        if move_slider and int(self.slider.value) != frame:
+            self.slider.value = frame
+
+    def jump(self, what: str) -> None:
+        src = self.app.sources
+        later = [f for f in src.frames if f > self.state.frame]
+        if what == "flag":
+            flagged = {a["frame"] for a in self.app.audit.actions(seq=src.seq.name)} if self.app.audit else set()
+            hits = [f for f in later if f in flagged]
+        else:
+            summary = src.frame_summaries(self.state.iou_threshold, self.state.iou_mode)
+            key = "missed" if what == "miss" else "false_alarms"
+            hits = [f for f in later if summary.get(f, {}).get(key, 0) > 0]
+        if hits:
+            self.request(hits[0], move_slider=True)
+        else:
+            self.status.content = f"no later frame with a {what}"
+
+    def select_pixel_option(self, option: str) -> None:
+        row = None if option == "-" else int(option.split("#")[1].split()[0])
+        with self.lock:
+            self.state.selected_row, self.state.dirty = row, True
+
+    def select_box(self, box_id: str) -> None:
+        with self.lock:
+            self.state.selected_box = None if box_id == "-" else box_id.split(" ")[0]
+            self.state.dirty = True
+
+    def audit(self, action: str, note: str = "") -> None:
+        store = self.app.audit
+        if store is None:
+            self.audit_md.content = "_no audit database: start the app with --audit-db F_"
+            return
+        box = self.state.selected_box or "frame"
+        if action != "note" and box == "frame":
+            self.audit_md.content = "_select a box first_"
+            return
+        fields = self._box_fields(box)
+        row = store.record(
+            self.app.sources.seq.name,
+            self.state.frame,
+            box,
+            action,
+            note=note,
+            client=f"tab-{self.client.client_id}",
+            box_fields=fields,
+        )  # type: ignore[attr-defined]
+        self.audit_md.content = f"saved #{row}: {action} on `{box}`"
+        with self.lock:
+            self.state.dirty = True
+
+    def undo(self) -> None:
+        if self.app.audit is None:
+            return
+        done = self.app.audit.undo_last(f"tab-{self.client.client_id}")  # type: ignore[attr-defined]
+        self.audit_md.content = f"undone #{done['id']}: {done['action']}" if done else "_nothing to undo_"
+        with self.lock:
+            self.state.dirty = True
+
+    def _box_fields(self, box_id: str) -> dict | None:
+        fs = self.shown
+        if fs is None:
+            return None
+        for layer in (fs.gt, fs.pred, fs.pgt, fs.missed):
+            if box_id in layer.ids:
+                return layer.fields[layer.ids.index(box_id)]
+        return None
+
+    # ---------------------------------------------------------------------------------------------- drawing
+    def update(self) -> float | None:
+        """Apply the requested state if it changed; returns the seconds it took (None: nothing to do)."""
+        with self.lock:
+            if not self.state.dirty:
+                return None
+            self.state.dirty = False
+            st = ViewState(
+                **{
+                    k: (dict(v) if isinstance(v, dict) else list(v) if isinstance(v, list) else v)
+                    for k, v in self.state.__dict__.items()
+                }
+            )
+        t0 = time.perf_counter()
+        src = self.app.sources
+        trace = src.trace(st.frame)
+        fs = frame_scene(
+            src.seq,
+            st.frame,
+            src.frame_predictions(st.frame),
+            trace,
+            st.iou_threshold,
+            st.iou_mode,
+            st.score_min,
+            st.colour_by,
+            st.selected_row,
+        )  # type: ignore[arg-type]
+        fs.notes = src.notes + fs.notes
+        flags = self.app.audit.flags_for(src.seq.name, st.frame) if self.app.audit else {}
+        self._draw(fs, st, trace, flags)
+        self.shown = fs
+        self.last_update_s = time.perf_counter() - t0
+        return self.last_update_s
+
+    def _draw(self, fs: FrameScene, st: ViewState, trace: dict | None, flags: dict) -> None:
+        scene = self.client.scene  # type: ignore[attr-defined]
+        src = self.app.sources
+        with self.client.atomic():  # type: ignore[attr-defined]
+            scene.add_point_cloud(
+                "/points",
+                fs.points_velo,
+                fs.point_colours,
+                point_size=0.03,
+                precision="float32",
+                visible=st.show["points"],
+            )
+            scene.add_line_segments(
+                "/grid", fs.grid, (120, 120, 120), thickness=1.5, thickness_units="screen", visible=st.show["grid"]
+            )
+            for name, layer in (("gt", fs.gt), ("pred", fs.pred), ("pgt", fs.pgt), ("missed", fs.missed)):
+                seg, col = layer.segments()
+                for k, box_id in enumerate(layer.ids):
+                    if box_id in flags:
+                        col[k * 14 : (k + 1) * 14] = FLAG_COLOUR
+                vis = st.show.get(name if name != "missed" else "gt", True) and len(seg) > 0
+                scene.add_line_segments(
+                    f"/{name}",
+                    seg if len(seg) else np.zeros((1, 2, 3)),
+                    col if len(col) else np.zeros((1, 2, 3), np.uint8),
+                    thickness=3.0 if name == "missed" else 2.0,
+                    thickness_units="screen",
+                    visible=vis,
+                )
+                self._handles(name, layer, vis)
+            self._markers(fs, st)
+            self._detail(fs, st)
+            if fs.image is not None:
+                self.image.image = fs.image
+            self.image.visible = fs.image is not None
+            bev, conf = src.input_images(st.frame)
+            self.bev_img.image, self.conf_img.image = bev, conf
+            c = fs.counts
+            lines = [f"frame **{fs.frame}** · {c['points']:,} points · GT {c['gt']} ({c['gt_evaluated']} evaluated)"]
+            if "pred" in c:
+                lines.append(
+                    f"predictions {c['pred']}: TP {c['pred_tp']}, FP {c['pred'] - c['pred_tp']}, "
+                    f"missed GT {c['missed']} @ {st.iou_mode.upper()} IoU {st.iou_threshold:.2f}"
+                )
+            if "pgt" in c:
+                lines.append(
+                    f"pseudo-GT {c['pgt']}: TP {c['pgt_tp']}, FP {c['pgt'] - c['pgt_tp']}; "
+                    f"sampled {c['sampled']}, U+ {c['positive']}"
+                )
+            if trace is None:
+                lines.append("_no trace for this frame (no K frames after it)_")
+            if flags:
+                lines.append(f"flags: {sum(len(v) for v in flags.values())} on {len(flags)} boxes")
+            self.counts_md.content = "  \n".join(lines)
+            self.status.content = "  \n".join(fs.notes)
+            options = ["-"] + [
+                f"{i} {fs_id}"
+                for layer in (fs.gt, fs.pred, fs.pgt)
+                for i, fs_id in [(lid, layer.texts[k]) for k, lid in enumerate(layer.ids)]
+            ]
+            if list(self.box_dd.options) != options:
+                self.box_dd.options = options
+            if trace is not None:
+                kmax = np.where(np.isfinite(trace["kappa"]), trace["kappa"], -np.inf).max(axis=1)
+                order = np.argsort(-kmax)
+                opts = ["-"] + [f"#{r} κ {kmax[r]:.2f}{' U+' if trace['positive'][r] else ''}" for r in order]
+                if list(self.pixel_dd.options) != opts:
+                    self.pixel_dd.options = opts
+            self._box_info(fs, st, flags)
+
+    def _handles(self, name: str, layer: object, visible: bool) -> None:
+        """A small clickable sphere on top of every box: clicking it selects the box."""
+        scene = self.client.scene  # type: ignore[attr-defined]
+        old = getattr(self, f"_handles_{name}", [])
+        for h in old:
+            h.remove()
+        new = []
+        if visible and name != "missed":
+            for k, box_id in enumerate(layer.ids):  # type: ignore[attr-defined]
+                top = layer.corners[k, 4:].mean(axis=0)  # type: ignore[attr-defined]
+                h = scene.add_icosphere(
+                    f"/handles/{name}/{k}",
+                    radius=0.18,
+                    color=tuple(layer.colours[k].tolist()),
+                    position=tuple(top + [0, 0, 0.3]),
+                )  # type: ignore[attr-defined]
+                h.on_click(lambda _e, b=box_id: self.select_box(b))
+                new.append(h)
+        setattr(self, f"_handles_{name}", new)
+
+    def _markers(self, fs: FrameScene, st: ViewState) -> None:
+        scene = self.client.scene  # type: ignore[attr-defined]
+        for h in getattr(self, "_marker_handles", []):
+            h.remove()
+        self._marker_handles = []
+        if not st.show["markers"]:
+            return
+        for row, (p, c) in enumerate(zip(fs.markers, fs.marker_colours, strict=True)):
+            h = scene.add_icosphere(
+                f"/markers/{row}",
+                radius=0.12 if row != st.selected_row else 0.25,
+                color=tuple(int(v) for v in c),
+                position=tuple(float(v) for v in p),
+            )
+            h.on_click(lambda _e, r=row: (setattr(self.state, "selected_row", r), setattr(self.state, "dirty", True)))
+            self._marker_handles.append(h)
+
+    def _detail(self, fs: FrameScene, st: ViewState) -> None:
+        scene = self.client.scene  # type: ignore[attr-defined]
+        for h in getattr(self, "_detail_handles", []):
+            h.remove()
+        self._detail_handles = []
+        d = fs.detail
+        if d is None:
+            self.pixel_md.content = "_select a sampled pixel (list, or click its marker)_"
+            return
+        for an, on in enumerate(st.anchors):
+            if not on or an >= len(d.cylinders):
+                continue
+            cyl = d.cylinders[an]
+            self._detail_handles.append(
+                scene.add_line_segments(
+                    f"/detail/cyl{an}", cyl.rings(), cyl.colour, thickness=1.5, thickness_units="screen"
+                )
+            )
+            seg, col = d.boxes[an].segments()
+            self._detail_handles.append(
+                scene.add_line_segments(f"/detail/fit{an}", seg, col, thickness=2.0, thickness_units="screen")
+            )
+            for k, pts in enumerate(d.tracked[an]):
+                if len(pts):
+                    colour = d.boxes[an].colours[k]
+                    self._detail_handles.append(
+                        scene.add_point_cloud(
+                            f"/detail/q{an}_{k}",
+                            pts.astype(np.float32),
+                            tuple(int(v) for v in colour),
+                            point_size=0.06,
+                            precision="float32",
+                        )
+                    )
+        rows = ["| anchor | points | moving | inconsistency | κ | |", "|---|---|---|---|---|---|"]
+        for t in d.table:
+            rows.append(
+                f"| {t['anchor']} | {t['n_points']} | {t['moving']:.2f} | {t['inconsistency']:.2f} | "
+                f"{t['kappa']:.2f} | {'**chosen**' if t['chosen'] else ''} |"
+            )
+        self.pixel_md.content = (
+            f"pixel {d.pixel} ({'high' if d.high else 'low'} set) · κ raw {d.kappa_raw:.3f}, "
+            f"robust {d.kappa_robust:.3f} · **{'U+' if d.positive else 'U-'}**\n\n"
+            + "\n".join(rows)
+            + "\n\ntracked sets and fitted boxes coloured by k = 0..K"
+        )
+
+    def _box_info(self, fs: FrameScene, st: ViewState, flags: dict) -> None:
+        box = st.selected_box
+        fields = self._box_fields(box) if box else None
+        layer = box.split(":")[0] if box else None
+        for name, buttons in self.audit_buttons.items():
+            for button, _ in buttons:
+                button.visible = fields is not None and name == layer
+        if fields is None:
+            self.box_md.content = "_click a box handle or pick one above_"
+            return
+        text = "  \n".join(f"{k}: `{v}`" for k, v in fields.items())
+        if box in flags:
+            text += "  \n**flags:** " + ", ".join(flags[box])
+        self.box_md.content = f"**{box}**  \n{text}"
+
+
+class App:
+    """A running viewer of one sequence, one :class:`Session` per browser tab."""
+
+    def __init__(
+        self,
+        seq: kitti.TrackingSequence,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        sources: Sources | None = None,
+        audit_db: Path | None = None,
+    ) -> None:
         import viser
 
+        from sct_core.data import cache_dir
+        from sct_core.prepare import PreparedSequence
+
         check_port(host, port)
-        self.seq = seq
-        self.frames = seq.frames("velodyne")
-        if not self.frames:
+        if not seq.frames("velodyne"):
             raise FileNotFoundError(f"sequence {seq.name} has no scans under {seq.split_dir / 'velodyne'}")
-        self.state = ViewState(frame=self.frames[0])
-        self.lock = threading.Lock()
+        root = seq.split_dir.parent
+        self.sources = sources or Sources(seq, PreparedSequence(seq, cache_dir(root) / seq.split_dir.name / seq.name))
+        self.audit = None
+        if audit_db is not None:
+            from sct_viz.audit import AuditStore
+
+            self.audit = AuditStore(Path(audit_db))
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.scene.set_up_direction("+z")
-        # Start behind and above the car, looking down the road (velo frame: x forward, z up).
         self.server.initial_camera.position = (-18.0, 0.0, 14.0)
         self.server.initial_camera.look_at = (12.0, 0.0, 0.0)
-        self.shown: FrameScene | None = None
-        self._build_gui()
+        self.sessions: dict[int, Session] = {}
+        self._lock = threading.Lock()
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
 
     @property
     def url(self) -> str:
         return f"http://{self.server.get_host()}:{self.server.get_port()}"
 
-    def _build_gui(self) -> None:
-        gui = self.server.gui
-        gui.add_markdown(f"**sct** · sequence `{self.seq.name}` · {len(self.frames)} frames")
-        self.slider = gui.add_slider(
-            "Frame", min=self.frames[0], max=self.frames[-1], step=1, initial_value=self.frames[0]
-        )
-        prev_btn = gui.add_button("Previous")
-        next_btn = gui.add_button("Next")
-        self.play = gui.add_checkbox("Play", False)
-        fps = gui.add_slider("Play speed (frames/s)", min=1, max=10, step=1, initial_value=5)
-        points = gui.add_checkbox("LiDAR points", True)
-        gt = gui.add_checkbox("KITTI GT boxes", True)
-        self.status = gui.add_markdown("")
-        self.image = gui.add_image(np.zeros((375, 1242, 3), np.uint8), label="Camera (image_02)", format="jpeg")
+    def _connect(self, client: object) -> None:
+        session = Session(self, client)
+        with self._lock:
+            self.sessions[client.client_id] = session  # type: ignore[attr-defined]
 
-        @self.slider.on_update
-        def _(_event: object) -> None:
-            self._request(int(self.slider.value))
+    def _disconnect(self, client: object) -> None:
+        with self._lock:
+            self.sessions.pop(client.client_id, None)  # type: ignore[attr-defined]
 
-        @prev_btn.on_click
-        def _(_event: object) -> None:
-            self._request(max(self.frames[0], self.state.frame - 1), move_slider=True)
-
-        @next_btn.on_click
-        def _(_event: object) -> None:
-            self._request(min(self.frames[-1], self.state.frame + 1), move_slider=True)
-
-        @self.play.on_update
-        def _(_event: object) -> None:
-            self.state.playing = bool(self.play.value)
-
-        @fps.on_update
-        def _(_event: object) -> None:
-            self.state.fps = float(fps.value)
-
-        @points.on_update
-        def _(_event: object) -> None:
-            with self.lock:
-                self.state.show_points, self.state.dirty = bool(points.value), True
-
-        @gt.on_update
-        def _(_event: object) -> None:
-            with self.lock:
-                self.state.show_gt, self.state.dirty = bool(gt.value), True
-
-    def _request(self, frame: int, move_slider: bool = False) -> None:
-        with self.lock:
-            if frame != self.state.frame:
-                self.state.frame, self.state.dirty = frame, True
-        if move_slider and int(self.slider.value) != frame:
-            self.slider.value = frame
-
-    def update(self) -> float | None:
-        """Apply the requested state if it changed; returns the seconds it took (None when nothing to do)."""
-        with self.lock:
-            if not self.state.dirty:
-                return None
-            self.state.dirty = False
-            frame, show_points, show_gt = self.state.frame, self.state.show_points, self.state.show_gt
-        t0 = time.perf_counter()
-        if self.shown is None or self.shown.frame != frame:
-            self.shown = frame_scene(self.seq, frame)
-        fs = self.shown
-        seg, col = fs.gt.segments()
-        with self.server.atomic():
-            self.server.scene.add_point_cloud(
-                "/points", fs.points_velo, fs.point_colours, point_size=0.025, precision="float32", visible=show_points
-            )
-            self.server.scene.add_line_segments(
-                "/gt",
-                seg if len(seg) else np.zeros((1, 2, 3)),
-                col if len(col) else np.zeros((1, 2, 3), np.uint8),
-                thickness=2.0,
-                thickness_units="screen",
-                visible=show_gt and len(seg) > 0,
-            )
-            if fs.image is not None:
-                self.image.image = fs.image
-            self.image.visible = fs.image is not None
-            notes = "  \n".join(fs.notes)
-            self.status.content = (
-                f"frame **{frame}** · {len(fs.points_velo):,} points · {len(fs.gt.texts)} GT boxes"
-                + (f"  \n{notes}" if notes else "")
-            )
-        return time.perf_counter() - t0
+    def update(self) -> list[float]:
+        """One pass of the update loop over every tab; returns the seconds each update took."""
+        with self._lock:
+            sessions = list(self.sessions.values())
+        out = []
+        now = time.perf_counter()
+        for s in sessions:
+            st = s.state
+            if st.playing and now - getattr(s, "_last_step", 0.0) >= 1.0 / max(st.fps, 0.1):
+                s._last_step = now
+                frames = self.sources.frames
+                s.request(st.frame + 1 if st.frame < frames[-1] else frames[0], move_slider=True)
+            try:
+                dt = s.update()
+            except Exception as exc:  # one tab's bad frame must not stop the others
+                s.status.content = f"**error:** {exc}"
+                dt = None
+            if dt is not None:
+                out.append(dt)
+        return out
 
     def run(self, stop: threading.Event | None = None) -> None:
-        """The update loop: applies requests and advances the frame while playing."""
-        last_step = time.perf_counter()
         while stop is None or not stop.is_set():
             self.update()
-            now = time.perf_counter()
-            if self.state.playing and now - last_step >= 1.0 / max(self.state.fps, 0.1):
-                last_step = now
-                nxt = self.state.frame + 1 if self.state.frame < self.frames[-1] else self.frames[0]
-                self._request(nxt, move_slider=True)
             time.sleep(0.01)
 
     def stop(self) -> None:
         self.server.stop()
+        if self.audit is not None:
+            self.audit.close()

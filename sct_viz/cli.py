@@ -9,32 +9,48 @@ from typing import Annotated
 import tyro
 
 from sct_core import kitti
-from sct_core.data import ensure_sequences, resolve_root
+from sct_core.data import cache_dir, data_dir, ensure_sequences, resolve_root
+
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
+DEFAULT_CHECKPOINT = ASSETS / "sct_tiny.pt"
+
+RootArg = Annotated[
+    Path | None,
+    tyro.conf.arg(
+        help="KITTI tracking root; default: $SCT_KITTI_ROOT, else the embedded synthetic data set "
+        "(generated on first use)."
+    ),
+]
 
 
 def serve(
     seq: str,
-    root: Annotated[
-        Path | None,
-        tyro.conf.arg(
-            help="KITTI tracking root; default: $SCT_KITTI_ROOT, else the "
-            "embedded synthetic data set (generated on first use)."
-        ),
-    ] = None,
+    root: RootArg = None,
+    checkpoint: Path | None = None,
+    predictions: Path | None = None,
+    traces: Path | None = None,
+    audit_db: Path | None = None,
     host: str = "127.0.0.1",
     port: int = 8080,
     split: str = "training",
 ) -> None:
-    """Open the browser app on one sequence: step through frames, LiDAR points, KITTI GT boxes, camera image.
+    """Open the browser app on one sequence: frames, LiDAR, GT, predictions, pseudo-GT traces, audit.
 
     Args:
         seq: sequence to show, e.g. 0010.
         root: KITTI tracking root.
+        checkpoint: trained model for predictions and the box image B~ (default: the checkpoint shipped in assets/
+            when there is one, else an untrained model, whose pseudo-GT is that of the start of training).
+        predictions: folder of SSSS.txt KITTI results files to show instead of running the model.
+        traces: folder of SSSS/NNNNNN.npz pseudo-GT traces (from sct-core pseudo-gt); default: computed per frame.
+        audit_db: SQLite audit database (created if absent); default: audit.db in the sct data folder.
         host: address to bind; 127.0.0.1 keeps the app private to this machine.
         port: port to listen on.
         split: training or testing.
     """
+    from sct_core.prepare import PreparedSequence
     from sct_viz.app import App
+    from sct_viz.sources import Sources
 
     try:
         name = f"{int(seq):04d}"
@@ -42,7 +58,11 @@ def serve(
         raise ValueError(f"--seq must be a sequence number such as 0010, got {seq!r}") from None
     data_root = ensure_sequences(resolve_root(root), [name])
     sequence = kitti.KittiTracking(data_root.path, split).sequence(name)
-    app = App(sequence, host=host, port=port)
+    if checkpoint is None and DEFAULT_CHECKPOINT.is_file():
+        checkpoint = DEFAULT_CHECKPOINT
+    prepared = PreparedSequence(sequence, cache_dir(data_root.path) / split / name)
+    sources = Sources(sequence, prepared, predictions, checkpoint, traces)
+    app = App(sequence, host=host, port=port, sources=sources, audit_db=audit_db or data_dir() / "audit.db")
     print(f"sct-viz: sequence {name} of {data_root.path} at {app.url}  (Ctrl-C to stop)", flush=True)
     try:
         app.run()

@@ -55,18 +55,14 @@ def test_frame_scene_of_a_synthetic_frame(synth_root: Path) -> None:
     assert fs.image is not None and fs.image.shape == (375, 1242, 3) and not fs.notes
 
 
-def test_app_serves_frames_and_refuses_a_taken_port(synth_root: Path) -> None:
+def test_app_refuses_a_taken_port(synth_root: Path) -> None:
     from sct_viz.app import App, PortInUseError
 
     seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
     port = _free_port()
     app = App(seq, port=port)
     try:
-        assert app.url == f"http://127.0.0.1:{port}"
-        assert app.update() is not None and app.shown is not None and app.shown.frame == 0
-        assert app.update() is None  # nothing requested, nothing done
-        app._request(2, move_slider=True)
-        assert app.update() is not None and app.shown.frame == 2 and int(app.slider.value) == 2
+        assert app.url == f"http://127.0.0.1:{port}" and app.sessions == {}
         with pytest.raises(PortInUseError, match=str(port)):
             App(seq, port=port)
     finally:

@@ -1,0 +1,193 @@
+"""What the app shows, loaded on demand and shared by every browser client: predictions, pseudo-GT traces, the
+model's input and confidence images, per-frame comparison summaries.
+
+Nothing here is loaded for the whole sequence at once except label-sized data (KITTI labels and prediction rows);
+scans, images and traces are read (or computed) for the frame a client asks for and kept in a small LRU cache.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sct_core import kitti
+from sct_core.bev import BevConfig, encode_bev
+from sct_core.evaluate import EvalConfig, evaluate_frames, filter_gt, markdown_table
+from sct_core.model import decode
+from sct_core.prepare import PreparedSequence
+from sct_core.pseudo_gt import PseudoGTConfig, Trace, pseudo_gt_frame
+from sct_viz.scene import match_to_gt
+
+
+class _LRU:
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.data: OrderedDict = OrderedDict()
+        self.lock = threading.Lock()
+
+    def get(self, key: object, make: Callable[[], object]) -> object:
+        with self.lock:
+            if key in self.data:
+                self.data.move_to_end(key)
+                return self.data[key]
+        value = make()
+        with self.lock:
+            self.data[key] = value
+            while len(self.data) > self.size:
+                self.data.popitem(last=False)
+        return value
+
+
+class Sources:
+    """The sequence and everything derived from it that the app draws.
+
+    Args:
+        seq: the sequence.
+        prepared: its depth/flow/track cache (tracks are computed on demand when not prepared).
+        predictions_dir: folder with ``SSSS.txt`` KITTI results files, or None.
+        checkpoint: a trained model (predictions and B~ come from it when given), or None (untrained B~).
+        traces_dir: folder with ``SSSS/NNNNNN.npz`` pseudo-GT traces, or None (computed per frame on demand).
+    """
+
+    def __init__(
+        self,
+        seq: kitti.TrackingSequence,
+        prepared: PreparedSequence,
+        predictions_dir: Path | None = None,
+        checkpoint: Path | None = None,
+        traces_dir: Path | None = None,
+    ) -> None:
+        from sct_core.pseudo_gt_job import load_model
+
+        self.seq = seq
+        self.prepared = prepared
+        self.bev_cfg = BevConfig()
+        self.pgt_cfg = PseudoGTConfig()
+        self.model, self.model_origin = load_model(checkpoint, torch.device("cpu"))
+        self.notes: list[str] = []
+        self.predictions: kitti.Labels | None = None
+        if predictions_dir is not None:
+            path = Path(predictions_dir) / f"{seq.name}.txt"
+            if path.is_file():
+                self.predictions = kitti.read_labels(path)
+            else:
+                self.notes.append(f"no predictions: {path} is missing, prediction layer off")
+        self.predict_online = self.predictions is None and checkpoint is not None
+        self.traces_dir = Path(traces_dir) / seq.name if traces_dir is not None else None
+        self._cache = _LRU(16)
+        self._lock = threading.Lock()  # torch modules are not re-entrant across threads
+        self.frames = seq.frames("velodyne")
+        self.last_trace_frame = seq.num_frames - self.pgt_cfg.K - 1
+
+    # ------------------------------------------------------------------------------------------- per frame
+    def _network(self, frame: int) -> dict:
+        def make() -> dict:
+            points = self.seq.velodyne(frame).points
+            bev = encode_bev(points, self.bev_cfg)
+            with self._lock, torch.no_grad():
+                raw = self.model(torch.from_numpy(bev)[None])
+                decoded = decode(raw, self.model.cfg, self.bev_cfg)
+            return {"bev": bev, "raw": raw, "decoded": decoded}
+
+        return self._cache.get(("net", frame), make)  # type: ignore[return-value]
+
+    def frame_predictions(self, frame: int) -> kitti.Labels | None:
+        """This frame's predictions (from the file, or the checkpoint run on this frame)."""
+        if self.predictions is not None:
+            return self.predictions.at_frame(frame)
+        if not self.predict_online:
+            return None
+
+        def make() -> kitti.Labels:
+            from sct_core.geometry import boxes_cam_to_image, boxes_velo_to_cam
+            from sct_core.predict import DecodeConfig, anchor_types, decode_boxes
+
+            net = self._network(frame)
+            boxes, scores = decode_boxes(net["raw"], self.model.cfg, self.bev_cfg, DecodeConfig())
+            if len(boxes) == 0:
+                return kitti.Labels.empty()
+            cam = boxes_velo_to_cam(boxes, self.seq.calib.T_cam_velo)
+            bbox, _ = boxes_cam_to_image(cam, self.seq.calib.P2)
+            return kitti.Labels.from_boxes_cam(
+                frame, cam, anchor_types(boxes[:, 3:6], self.model.cfg), score=scores, bbox=bbox
+            )
+
+        return self._cache.get(("pred", frame), make)  # type: ignore[return-value]
+
+    def trace(self, frame: int) -> dict | None:
+        """This frame's pseudo-GT trace arrays (from disk, or computed now), None past the last trackable frame."""
+        if frame > self.last_trace_frame:
+            return None
+        if self.traces_dir is not None:
+            path = self.traces_dir / f"{frame:06d}.npz"
+            return Trace.load(path).arrays if path.is_file() else None
+
+        def make() -> dict:
+            net = self._network(frame)
+            tracks = self.prepared.tracks(frame, self.pgt_cfg.K)
+            d = net["decoded"]
+            with self._lock:
+                _, trace = pseudo_gt_frame(
+                    d["centre_velo"][0].reshape(-1, 3),
+                    d["kappa"][0].reshape(-1),
+                    torch.from_numpy(tracks.positions),
+                    torch.from_numpy(self.seq.calib.T_cam_velo).float(),
+                    self.pgt_cfg,
+                    generator=torch.Generator().manual_seed(frame),
+                    point_index=tracks.point_index,
+                )
+            return trace.arrays  # type: ignore[union-attr]
+
+        return self._cache.get(("trace", frame), make)  # type: ignore[return-value]
+
+    def input_images(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """(608, 608, 3) uint8 BEV input (height, intensity, density as RGB; forward up) and (304, 304, 3) uint8
+        predicted confidence map (magma-like ramp)."""
+        net = self._network(frame)
+        bev = (np.clip(net["bev"].transpose(1, 2, 0), 0, 1) ** 0.5 * 255).astype(np.uint8)
+        kappa = net["decoded"]["kappa"][0].numpy()
+        k = np.clip(kappa / max(float(kappa.max()), 1e-6), 0, 1)
+        conf = np.stack([k, k**2, 0.3 + 0.4 * (1 - k) * k], axis=-1)
+        conf = (np.kron(conf, np.ones((2, 2, 1))) * 255).astype(np.uint8)
+        return bev, conf
+
+    # --------------------------------------------------------------------------------------- whole sequence
+    def frame_summaries(self, iou_threshold: float, mode: str = "bev") -> dict[int, dict]:
+        """Per frame: missed GT and false alarms of the predictions at the threshold (labels only, no scans)."""
+        if self.predictions is None or not self.seq.has_labels:
+            return {}
+
+        def make() -> dict[int, dict]:
+            out = {}
+            cfg = EvalConfig()
+            for f in self.frames:
+                gt = filter_gt(self.seq.labels.at_frame(f), cfg)
+                p = self.predictions.at_frame(f)
+                p = p.select(~p.dontcare)
+                tp, _, matched = match_to_gt(
+                    p.boxes_cam, np.nan_to_num(p.score, nan=1.0), gt, self.seq.calib.P2, iou_threshold, mode
+                )  # type: ignore[arg-type]
+                out[f] = {"missed": int((~matched).sum()), "false_alarms": int((~tp).sum())}
+            return out
+
+        return self._cache.get(("summary", iou_threshold, mode), make)  # type: ignore[return-value]
+
+    def metrics_table(self) -> str:
+        """The sequence's mAP table (markdown) for the loaded predictions, or a note why there is none."""
+        if self.predictions is None:
+            return "_no predictions loaded: start with --predictions DIR or --checkpoint C for the mAP table_"
+        if not self.seq.has_labels:
+            return "_no labels: no mAP table_"
+
+        def make() -> str:
+            gt = {(self.seq.name, f): self.seq.labels.at_frame(f) for f in range(self.seq.num_frames - 1)}
+            pred = {(self.seq.name, f): self.predictions.at_frame(f) for f in range(self.seq.num_frames - 1)}
+            metrics = evaluate_frames(gt, pred, {self.seq.name: self.seq.calib.P2}, EvalConfig())
+            return markdown_table(metrics, "tcr")
+
+        return self._cache.get(("metrics",), make)  # type: ignore[return-value]

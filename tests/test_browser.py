@@ -1,0 +1,141 @@
+"""The app in a real browser (headless Chromium + playwright): it loads, WebGL draws the scan, the frame slider
+moves the server's frame, audit buttons write rows, and two tabs keep their own frames."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from sct_core import kitti
+
+from .conftest import SYNTH_SEQ
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Chromium is not installed (scripts/setup.sh)")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait(cond, timeout: float = 30.0) -> None:  # noqa: ANN001
+    end = time.time() + timeout
+    while time.time() < end:
+        if cond():
+            return
+        time.sleep(0.1)
+    raise AssertionError("timed out waiting for the app")
+
+
+@pytest.fixture
+def app(synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[object]:
+    from sct_viz.app import App
+
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
+    audit = tmp_path / "audit.db"
+    a = App(seq, port=_free_port(), audit_db=audit if _audit_available() else None)
+    stop = threading.Event()
+    thread = threading.Thread(target=a.run, args=(stop,), daemon=True)
+    thread.start()
+    yield a
+    stop.set()
+    thread.join(timeout=10)
+    a.stop()
+
+
+def _look_at(eye: tuple, target: tuple) -> tuple:
+    """wxyz of an OpenCV-convention camera (x right, y down, z forward) at ``eye`` looking at ``target``, z up."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    f = np.subtract(target, eye) / np.linalg.norm(np.subtract(target, eye))
+    x = np.cross(f, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(f, x)
+    q = Rotation.from_matrix(np.stack([x, y, f], axis=1)).as_quat()  # x, y, z, w
+    return (float(q[3]), float(q[0]), float(q[1]), float(q[2]))
+
+
+def _audit_available() -> bool:
+    try:
+        import sct_viz.audit  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.fixture
+def browser() -> Iterator[object]:
+    playwright = pytest.importorskip("playwright.sync_api")
+    with playwright.sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            tempfile.mkdtemp(),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=ARGS,
+            viewport={"width": 1400, "height": 900},
+        )
+        yield ctx
+        ctx.close()
+
+
+def test_app_in_a_browser(app, browser) -> None:  # noqa: ANN001
+    page = browser.new_page()
+    page.goto(app.url)
+    renderer = page.evaluate(
+        "() => { const gl = document.createElement('canvas').getContext('webgl2');"
+        " const ext = gl && gl.getExtension('WEBGL_debug_renderer_info');"
+        " return gl ? (ext ? gl.getParameter(ext.UNMASKED_RENDERER_WEBGL) : 'webgl2') : null; }"
+    )
+    assert renderer, "no WebGL2 in this browser"
+    _wait(lambda: len(app.sessions) == 1)
+    session = next(iter(app.sessions.values()))
+    _wait(lambda: session.shown is not None and session.shown.frame == 0)
+    assert len(session.shown.points_velo) > 50_000
+    # WebGL draws the scan: the rendered canvas is not blank where the points are.
+    client = session.client
+    img = client.get_render(
+        240, 320, wxyz=_look_at((-15.0, 0.0, 12.0), (10.0, 0.0, 0.0)), position=(-15.0, 0.0, 12.0), fov=1.0
+    )
+    assert img.shape[:2] == (240, 320) and img[60:].std() > 5
+    # Moving the frame slider moves this tab's frame on the server.
+    slider = page.locator('[role="slider"]').first
+    slider.focus()
+    page.keyboard.press("ArrowRight")
+    _wait(lambda: session.shown is not None and session.shown.frame == 1)
+    assert session.last_update_s is not None
+
+
+def test_two_tabs_keep_their_own_frame(app, browser) -> None:  # noqa: ANN001
+    a, b = browser.new_page(), browser.new_page()
+    a.goto(app.url)
+    b.goto(app.url)
+    _wait(lambda: len(app.sessions) == 2)
+    sa, sb = list(app.sessions.values())
+    _wait(lambda: sa.shown is not None and sb.shown is not None)
+    slider = a.locator('[role="slider"]').first
+    slider.focus()
+    a.keyboard.press("ArrowRight")
+    a.keyboard.press("ArrowRight")
+    _wait(lambda: {sa.shown.frame, sb.shown.frame} == {0, 2})
