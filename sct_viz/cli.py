@@ -70,20 +70,54 @@ def serve(
         app.stop()
 
 
-COMMANDS = {"serve": serve}
+def audit(db: Path) -> None:
+    """Audit databases: `sct-viz audit summary --db F` and `sct-viz audit export --db F --out OUT --format jsonl|csv`.
+
+    Args:
+        db: the audit database.
+    """
+    from sct_viz.audit import summary_command
+
+    summary_command(db)
+
+
+def _commands() -> tuple[dict, dict]:
+    from sct_viz.audit import export_command, summary_command
+    from sct_viz.report import render
+
+    return {"serve": serve, "render": render, "audit": audit}, {"export": export_command, "summary": summary_command}
 
 
 def run(argv: list[str] | None = None) -> int:
+    """Run one command; returns the exit status."""
     from sct_viz.app import PortInUseError
+    from sct_viz.audit import AuditStoreError
 
+    args = list(sys.argv[1:] if argv is None else argv)
+    commands, audit_commands = _commands()
     try:
-        tyro.extras.subcommand_cli_from_dict(
-            COMMANDS, prog="sct-viz", args=argv, description="Debugging and annotation-audit tool for SCT."
-        )
+        if args[:1] == ["audit"] and args[1:2] and args[1] in audit_commands:
+            tyro.extras.subcommand_cli_from_dict(
+                audit_commands,
+                prog="sct-viz audit",
+                args=args[1:],
+                description="Export or summarise an audit database.",
+            )
+        else:
+            tyro.extras.subcommand_cli_from_dict(
+                commands, prog="sct-viz", args=args, description="Debugging and annotation-audit tool for SCT."
+            )
     except KeyboardInterrupt:
         print("sct-viz: stopped", file=sys.stderr)
         return 130
-    except (kitti.KittiFormatError, kitti.UnknownSequenceError, FileNotFoundError, ValueError, PortInUseError) as exc:
+    except (
+        kitti.KittiFormatError,
+        kitti.UnknownSequenceError,
+        FileNotFoundError,
+        ValueError,
+        PortInUseError,
+        AuditStoreError,
+    ) as exc:
         print(f"sct-viz: error: {exc}", file=sys.stderr)
         return 2
     return 0

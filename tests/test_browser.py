@@ -139,3 +139,23 @@ def test_two_tabs_keep_their_own_frame(app, browser) -> None:  # noqa: ANN001
     a.keyboard.press("ArrowRight")
     a.keyboard.press("ArrowRight")
     _wait(lambda: {sa.shown.frame, sb.shown.frame} == {0, 2})
+
+
+@pytest.mark.skipif(not _audit_available(), reason="audit store not available")
+def test_flag_button_writes_the_audit_row(app, browser) -> None:  # noqa: ANN001
+    page = browser.new_page()
+    page.goto(app.url)
+    _wait(lambda: len(app.sessions) == 1)
+    session = next(iter(app.sessions.values()))
+    _wait(lambda: session.shown is not None and len(session.shown.gt) > 0)
+    box = session.shown.gt.ids[0]
+    session.select_box(box)  # as a click on the box's handle does
+    button = page.get_by_role("button", name="Wrong box")
+    button.wait_for(state="visible", timeout=20_000)
+    button.click()
+    _wait(lambda: len(app.audit.actions(seq=SYNTH_SEQ)) == 1)
+    row = app.audit.actions(seq=SYNTH_SEQ)[0]
+    assert row["box"] == box and row["action"] == "flag_wrong_box" and row["frame"] == 0
+    assert row["client"] == f"tab-{session.client.client_id}"
+    page.get_by_role("button", name="Undo my last action").click()
+    _wait(lambda: len(app.audit.actions(seq=SYNTH_SEQ)) == 0)
