@@ -58,7 +58,15 @@ class ViewState:
     playing: bool = False
     fps: float = 5.0
     show: dict = field(
-        default_factory=lambda: {"points": True, "grid": True, "gt": True, "pred": True, "pgt": True, "markers": True}
+        default_factory=lambda: {
+            "points": True,
+            "grid": True,
+            "gt": True,
+            "pred": True,
+            "pgt": True,
+            "markers": True,
+            "inputs": False,
+        }
     )
     colour_by: str = "height"
     iou_threshold: float = 0.5
@@ -120,7 +128,7 @@ class Session:
             self.pixel_md = gui.add_markdown("_select a sampled pixel (list, or click its marker)_")
         with gui.add_folder("Box and audit"):
             self.box_dd = gui.add_dropdown("Box", ["-"], initial_value="-")
-            self.box_md = gui.add_markdown("_click a box handle or pick one above_")
+            self.box_md = gui.add_markdown("_click a box in the 3D view or pick one above_")
             self.audit_buttons = {
                 layer: [(gui.add_button(label, visible=False), action) for label, action in items]
                 for layer, items in AUDIT_BUTTONS.items()
@@ -135,6 +143,8 @@ class Session:
                 np.zeros((608, 608, 3), np.uint8), label="BEV input (height, intensity, density)", format="jpeg"
             )
             self.conf_img = gui.add_image(np.zeros((304, 304, 3), np.uint8), label="Predicted confidence", format="png")
+            # Off by default: these run the network on every frame switch.
+            toggles["inputs"] = gui.add_checkbox("Show BEV input and confidence map", False)
         self.status = gui.add_markdown("")
 
         def set_(**kw: object) -> None:
@@ -164,6 +174,9 @@ class Session:
             for button, action in buttons:
                 button.on_click(lambda _e, a=action: self.audit(a))
         save_note.on_click(lambda _e: self.audit("note", str(self.note.value)))
+        self.client.scene.on_click()(  # type: ignore[attr-defined]
+            lambda e: self.on_click(np.asarray(e.ray_origin, float), np.asarray(e.ray_direction, float))
+        )
         undo.on_click(lambda _e: self.undo())
 
     # --------------------------------------------------------------------------------------------- requests
@@ -274,6 +287,7 @@ class Session:
         self._draw(fs, st, trace, flags)
         self.shown = fs
         self.last_update_s = time.perf_counter() - t0
+        src.prefetch(st.frame + 1)  # stepping and playing go forward
         return self.last_update_s
 
     def _draw(self, fs: FrameScene, st: ViewState, trace: dict | None, flags: dict) -> None:
@@ -305,14 +319,15 @@ class Session:
                     thickness_units="screen",
                     visible=vis,
                 )
-                self._handles(name, layer, vis)
             self._markers(fs, st)
             self._detail(fs, st)
             if fs.image is not None:
                 self.image.image = fs.image
             self.image.visible = fs.image is not None
-            bev, conf = src.input_images(st.frame)
-            self.bev_img.image, self.conf_img.image = bev, conf
+            self.bev_img.visible = self.conf_img.visible = st.show["inputs"]
+            if st.show["inputs"]:
+                bev, conf = src.input_images(st.frame)
+                self.bev_img.image, self.conf_img.image = bev, conf
             c = fs.counts
             lines = [f"frame **{fs.frame}** · {c['points']:,} points · GT {c['gt']} ({c['gt_evaluated']} evaluated)"]
             if "pred" in c:
@@ -346,42 +361,58 @@ class Session:
                     self.pixel_dd.options = opts
             self._box_info(fs, st, flags)
 
-    def _handles(self, name: str, layer: object, visible: bool) -> None:
-        """A small clickable sphere on top of every box: clicking it selects the box."""
-        scene = self.client.scene  # type: ignore[attr-defined]
-        old = getattr(self, f"_handles_{name}", [])
-        for h in old:
-            h.remove()
-        new = []
-        if visible and name != "missed":
-            for k, box_id in enumerate(layer.ids):  # type: ignore[attr-defined]
-                top = layer.corners[k, 4:].mean(axis=0)  # type: ignore[attr-defined]
-                h = scene.add_icosphere(
-                    f"/handles/{name}/{k}",
-                    radius=0.18,
-                    color=tuple(layer.colours[k].tolist()),
-                    position=tuple(top + [0, 0, 0.3]),
-                )  # type: ignore[attr-defined]
-                h.on_click(lambda _e, b=box_id: self.select_box(b))
-                new.append(h)
-        setattr(self, f"_handles_{name}", new)
+    def on_click(self, origin: np.ndarray, direction: np.ndarray) -> None:
+        """A click in the 3D view: select the sampled pixel or box nearest to the clicked ray.
+
+        One pointer handler instead of one clickable mesh per object keeps a frame switch to a few scene messages.
+        """
+        fs = self.shown
+        if fs is None:
+            return
+        d = direction / max(float(np.linalg.norm(direction)), 1e-9)
+
+        def ray_distance(p: np.ndarray) -> np.ndarray:
+            v = p - origin
+            t = np.clip(v @ d, 0.0, None)
+            return np.linalg.norm(v - t[:, None] * d, axis=1)
+
+        best: tuple[float, str, object] | None = None
+        if self.state.show["markers"] and len(fs.markers):
+            dist = ray_distance(fs.markers.astype(np.float64))
+            i = int(np.argmin(dist))
+            if dist[i] < 0.5:
+                best = (float(dist[i]), "pixel", int(fs.marker_rows[i]))
+        for name, layer in (("gt", fs.gt), ("pred", fs.pred), ("pgt", fs.pgt)):
+            if not self.state.show[name] or len(layer) == 0:
+                continue
+            centres = layer.corners.mean(axis=1)
+            size = np.linalg.norm(layer.corners[:, 0] - layer.corners[:, 6], axis=1) / 2
+            dist = ray_distance(centres) / np.maximum(size, 0.3)
+            i = int(np.argmin(dist))
+            if dist[i] < 1.0 and (best is None or dist[i] * 0.5 < best[0]):
+                best = (float(dist[i]) * 0.5, "box", layer.ids[i])
+        if best is None:
+            return
+        if best[1] == "pixel":
+            with self.lock:
+                self.state.selected_row, self.state.dirty = best[2], True  # type: ignore[assignment]
+        else:
+            self.select_box(str(best[2]))
 
     def _markers(self, fs: FrameScene, st: ViewState) -> None:
         scene = self.client.scene  # type: ignore[attr-defined]
-        for h in getattr(self, "_marker_handles", []):
-            h.remove()
-        self._marker_handles = []
-        if not st.show["markers"]:
-            return
-        for row, (p, c) in enumerate(zip(fs.markers, fs.marker_colours, strict=True)):
-            h = scene.add_icosphere(
-                f"/markers/{row}",
-                radius=0.12 if row != st.selected_row else 0.25,
-                color=tuple(int(v) for v in c),
-                position=tuple(float(v) for v in p),
-            )
-            h.on_click(lambda _e, r=row: (setattr(self.state, "selected_row", r), setattr(self.state, "dirty", True)))
-            self._marker_handles.append(h)
+        colours = fs.marker_colours.copy()
+        if st.selected_row is not None and 0 <= st.selected_row < len(colours):
+            colours[st.selected_row] = (255, 255, 255)
+        scene.add_point_cloud(
+            "/markers",
+            fs.markers if len(fs.markers) else np.zeros((1, 3), np.float32),
+            colours if len(colours) else np.zeros((1, 3), np.uint8),
+            point_size=0.35,
+            point_shape="circle",
+            precision="float32",
+            visible=st.show["markers"] and len(colours) > 0,
+        )
 
     def _detail(self, fs: FrameScene, st: ViewState) -> None:
         scene = self.client.scene  # type: ignore[attr-defined]
@@ -438,7 +469,7 @@ class Session:
             for button, _ in buttons:
                 button.visible = fields is not None and name == layer
         if fields is None:
-            self.box_md.content = "_click a box handle or pick one above_"
+            self.box_md.content = "_click a box in the 3D view or pick one above_"
             return
         text = "  \n".join(f"{k}: `{v}`" for k, v in fields.items())
         if box in flags:

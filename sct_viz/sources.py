@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,24 @@ class _LRU:
         return value
 
 
+class CachedSequence:
+    """A :class:`~sct_core.kitti.TrackingSequence` whose scans and images are kept in a small LRU cache, so that
+    frames prefetched in the background (the next one while a person looks at this one) switch instantly."""
+
+    def __init__(self, seq: kitti.TrackingSequence, size: int = 8) -> None:
+        self._seq = seq
+        self._cache = _LRU(size)
+
+    def velodyne(self, t: int) -> kitti.Scan:
+        return self._cache.get(("scan", t), lambda: self._seq.velodyne(t))  # type: ignore[return-value]
+
+    def image(self, t: int) -> np.ndarray:
+        return self._cache.get(("image", t), lambda: self._seq.image(t))  # type: ignore[return-value]
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._seq, name)
+
+
 class Sources:
     """The sequence and everything derived from it that the app draws.
 
@@ -64,8 +83,9 @@ class Sources:
     ) -> None:
         from sct_core.pseudo_gt_job import load_model
 
-        self.seq = seq
+        self.seq = CachedSequence(seq)  # type: ignore[assignment]
         self.prepared = prepared
+        self._prefetcher = ThreadPoolExecutor(1, thread_name_prefix="sct-prefetch")
         self.bev_cfg = BevConfig()
         self.pgt_cfg = PseudoGTConfig()
         self.model, self.model_origin = load_model(checkpoint, torch.device("cpu"))
@@ -119,13 +139,30 @@ class Sources:
 
         return self._cache.get(("pred", frame), make)  # type: ignore[return-value]
 
+    def prefetch(self, frame: int) -> None:
+        """Load ``frame``'s scan, image and trace in the background (no-op outside the sequence)."""
+        if frame in self.frames:
+            self._prefetcher.submit(self._warm, frame)
+
+    def _warm(self, frame: int) -> None:
+        try:
+            self.seq.velodyne(frame)
+            if self.seq.image_path(frame).is_file():
+                self.seq.image(frame)
+            self.trace(frame)
+            self.frame_predictions(frame)
+        except Exception:  # a bad frame is reported when it is shown, not by the prefetcher
+            pass
+
     def trace(self, frame: int) -> dict | None:
         """This frame's pseudo-GT trace arrays (from disk, or computed now), None past the last trackable frame."""
         if frame > self.last_trace_frame:
             return None
         if self.traces_dir is not None:
             path = self.traces_dir / f"{frame:06d}.npz"
-            return Trace.load(path).arrays if path.is_file() else None
+            if not path.is_file():
+                return None
+            return self._cache.get(("trace", frame), lambda: Trace.load(path).arrays)  # type: ignore[return-value]
 
         def make() -> dict:
             net = self._network(frame)

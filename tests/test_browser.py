@@ -149,7 +149,11 @@ def test_flag_button_writes_the_audit_row(app, browser) -> None:  # noqa: ANN001
     session = next(iter(app.sessions.values()))
     _wait(lambda: session.shown is not None and len(session.shown.gt) > 0)
     box = session.shown.gt.ids[0]
-    session.select_box(box)  # as a click on the box's handle does
+    # A click whose ray passes through the box centre selects the box.
+    centre = session.shown.gt.corners[0].mean(axis=0)
+    eye = centre + [-10.0, 0.0, 8.0]
+    session.on_click(eye, centre - eye)
+    assert session.state.selected_box == box
     button = page.get_by_role("button", name="Wrong box")
     button.wait_for(state="visible", timeout=20_000)
     button.click()

@@ -1,0 +1,113 @@
+"""Server-side frame switch of the browser app: one tab connected (headless Chromium), every layer on (about 140k
+LiDAR points, GT, predictions, pseudo-GT, 60 sampled-pixel markers, camera image), frames visited in turn.
+
+Predictions and pseudo-GT traces are written first (untrained tiny model), as an audit session would load them.
+
+    .venv/bin/python benchmarks/bench_viewer.py [--frames 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _common import emit, emit_machine
+
+from sct_core import kitti
+from sct_core.data import cache_dir, ensure_sequences, resolve_root
+from sct_core.model import ModelConfig, SCTNet
+from sct_core.predict import DecodeConfig, run_predict
+from sct_core.prepare import PreparedSequence
+from sct_core.pseudo_gt_job import run_pseudo_gt
+from sct_core.train import save_model
+from sct_viz.app import App
+from sct_viz.sources import Sources
+
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--frames", type=int, default=20)
+    args = parser.parse_args()
+    emit_machine()
+    root = ensure_sequences(resolve_root(None), ["0010"]).path
+    seq = kitti.KittiTracking(root).sequence("0010")
+    tmp = Path(tempfile.mkdtemp())
+    torch.manual_seed(0)
+    model = SCTNet(ModelConfig.tiny())
+    save_model(tmp / "model.pt", model, model.cfg)
+    run_predict(tmp / "model.pt", root, "0010", tmp, DecodeConfig(score_threshold=0.0), progress=False)
+    n = min(args.frames, seq.num_frames - 4)
+    run_pseudo_gt(root, "0010", tmp / "pgt", cache_dir(root) / "training" / "0010", (0, n + 1), progress=False)
+    sources = Sources(
+        seq, PreparedSequence(seq, cache_dir(root) / "training" / "0010"), tmp, None, tmp / "pgt" / "traces"
+    )
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    app = App(seq, port=port, sources=sources)
+    stop = threading.Event()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            tempfile.mkdtemp(), executable_path="/usr/bin/chromium", headless=True, args=ARGS
+        )
+        page = ctx.new_page()
+        page.goto(app.url)
+        while not app.sessions:
+            time.sleep(0.1)
+        session = next(iter(app.sessions.values()))
+        while session.shown is None:
+            app.update()
+            time.sleep(0.05)
+        times = []
+        for f in range(1, n + 1):
+            time.sleep(0.5)  # a person looks at a frame before stepping: the next one is prefetched meanwhile
+            session.request(f)
+            t0 = time.perf_counter()
+            session.update()
+            times.append(time.perf_counter() - t0)
+        cold = []
+        for f in range(n, 0, -3):  # stepping backwards: nothing prefetched
+            session.request(f - 1)
+            t0 = time.perf_counter()
+            session.update()
+            cold.append(time.perf_counter() - t0)
+        pts = len(session.shown.points_velo)
+        ctx.close()
+    stop.set()
+    app.stop()
+    rec = {
+        "bench": "viewer",
+        "case": "frame_switch_all_layers",
+        "frames": n,
+        "points": pts,
+        "median_ms": round(1e3 * float(np.median(times)), 1),
+        "p90_ms": round(1e3 * float(np.percentile(times, 90)), 1),
+    }
+    emit(rec)
+    print(
+        f"viewer frame switch (server side, {pts:,} points, all layers): {rec['median_ms']} ms median, "
+        f"p90 {rec['p90_ms']} ms (target 50 ms)"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,570 @@
+"""``sct-viz render``: a static HTML report of a sequence's frames, rendered headless (CI, remote machines).
+
+Per frame the same :class:`~sct_viz.scene.FrameScene` the browser app draws, rendered by
+:mod:`sct_viz.render`: a chase view and a BEV view of points and box layers, the camera image with every box
+projected, and a close-up of the pseudo-GT trace's highest-kappa sampled pixel (its crops, tracked point sets and
+fitted boxes). Inputs beside the KITTI root:
+
+- predictions: ``PRED/SSSS.txt`` (KITTI results, score last; :func:`sct_core.evaluate.load_predictions`); or a
+  checkpoint, from which predictions are made first (``OUT/predictions/SSSS.txt``, :mod:`sct_core.predict`);
+- pseudo-GT traces: ``TRACES/SSSS/NNNNNN.npz``; without them, traces are generated for the rendered frames
+  (sampled mode, :func:`sct_core.pseudo_gt_job.run_pseudo_gt`, the checkpoint's model or an untrained one) into
+  ``OUT/pseudo_gt``; frames with fewer than K frames after them have no trace;
+- an audit database (sqlite, table ``actions(seq, frame, box, action, note, time, client)``), read only.
+
+Outputs under ``OUT``:
+
+    frames/NNNNNN_3d.png        chase view          frames/NNNNNN_bev.png      top-down view of the BEV volume
+    frames/NNNNNN_camera.png    image_02 + boxes    frames/NNNNNN_trace.png    close-up of the selected pixel
+    pr_curves.png               pooled BEV precision-recall curves (with predictions and labels)
+    index.html                  the page: images, per-frame counts, metrics table, PR curves, audit flags
+    summary.json                seq, frames, images, counts per frame, metrics, seconds_per_view (median)
+
+Missing modalities never stop a report: a frame without an image gets a placeholder camera panel, one without a
+trace a placeholder close-up, each with the reason in the page.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import os
+import sqlite3
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sct_core import kitti
+
+VIEWS = ("3d", "bev", "camera", "trace")
+AUDIT_COLUMNS = ("seq", "frame", "box", "action", "note", "time", "client")
+
+
+# ------------------------------------------------------------------------------------------------- inputs
+def parse_frames(spec: str) -> tuple[int, int, int]:
+    """``"A:B:STEP"`` (B exclusive; ``"A:B"`` means step 1) as ``(A, B, STEP)``; ValueError naming the spec."""
+    parts = str(spec).strip().split(":")
+    usage = f"--frames must be A:B or A:B:STEP with integers 0 <= A < B and STEP >= 1 (B exclusive), got {spec!r}"
+    if len(parts) not in (2, 3):
+        raise ValueError(usage)
+    try:
+        a, b, step = (int(p) for p in (*parts, "1")[:3])
+    except ValueError:
+        raise ValueError(usage) from None
+    if a < 0 or b <= a or step < 1:
+        raise ValueError(usage)
+    return a, b, step
+
+
+def _select_frames(seq: kitti.TrackingSequence, frames: tuple[int, int, int]) -> tuple[list[int], list[str]]:
+    """The requested frames that have a scan; frames past the end are dropped with a note."""
+    a, b, step = frames
+    have = set(seq.frames("velodyne"))
+    wanted = list(range(a, b, step))
+    chosen = [t for t in wanted if t in have]
+    if not chosen:
+        span = f"{min(have)}..{max(have)}" if have else "none"
+        raise ValueError(f"--frames {a}:{b}:{step} selects no frame of sequence {seq.name} (frames with scans: {span})")
+    notes = []
+    if len(chosen) < len(wanted):
+        missing = [t for t in wanted if t not in have]
+        notes.append(f"{len(missing)} requested frame(s) have no scan and were skipped: {_ranges(missing)}")
+    return chosen, notes
+
+
+def _ranges(values: list[int]) -> str:
+    if len(values) <= 6:
+        return ", ".join(map(str, values))
+    return f"{values[0]}, {values[1]}, ..., {values[-1]}"
+
+
+def _runs(frames: list[int]) -> list[tuple[int, int]]:
+    """Contiguous [a, b) runs of a sorted frame list."""
+    runs: list[tuple[int, int]] = []
+    for t in frames:
+        if runs and runs[-1][1] == t:
+            runs[-1] = (runs[-1][0], t + 1)
+        else:
+            runs.append((t, t + 1))
+    return runs
+
+
+def _predictions(
+    root: Path,
+    seq: kitti.TrackingSequence,
+    out: Path,
+    predictions: Path | None,
+    checkpoint: Path | None,
+    progress: bool,
+) -> tuple[kitti.Labels | None, Path | None]:
+    """The sequence's predictions and the folder holding ``SSSS.txt`` (for the evaluation), or (None, None)."""
+    from sct_core.evaluate import load_predictions
+
+    if predictions is None and checkpoint is None:
+        return None, None
+    if predictions is None:
+        from sct_core.predict import run_predict
+
+        pred_dir = out / "predictions"
+        pred_dir.mkdir(parents=True, exist_ok=True)
+        run_predict(Path(checkpoint), root, seq.name, pred_dir, progress=progress)
+    else:
+        pred_dir = Path(predictions)
+        if pred_dir.is_file():  # the results file itself was given
+            if pred_dir.stem != seq.name:
+                raise ValueError(
+                    f"predictions file {pred_dir} is not named {seq.name}.txt: pass the folder holding {seq.name}.txt"
+                )
+            pred_dir = pred_dir.parent
+    return load_predictions(pred_dir, seq.name), pred_dir
+
+
+def _traces(
+    root: Path,
+    seq: kitti.TrackingSequence,
+    frames: list[int],
+    out: Path,
+    traces: Path | None,
+    checkpoint: Path | None,
+    progress: bool,
+) -> tuple[dict[int, Path], list[str], float]:
+    """Trace file per frame (where one exists or could be made), notes, and the seconds spent generating."""
+    from sct_core.pseudo_gt import PseudoGTConfig
+
+    notes: list[str] = []
+    if traces is not None:
+        folder = Path(traces) / seq.name
+        if not Path(traces).is_dir():
+            raise FileNotFoundError(f"trace folder not found: {traces}")
+        found = {t: folder / f"{t:06d}.npz" for t in frames if (folder / f"{t:06d}.npz").is_file()}
+        if len(found) < len(frames):
+            notes.append(f"no trace in {folder} for frame(s) {_ranges([t for t in frames if t not in found])}")
+        return found, notes, 0.0
+
+    from sct_core.data import cache_dir
+    from sct_core.pseudo_gt_job import run_pseudo_gt
+
+    K = PseudoGTConfig().K
+    last = seq.num_frames - K  # frames with K successors
+    can = [t for t in frames if t < last]
+    if len(can) < len(frames):
+        notes.append(
+            f"no pseudo-GT for frame(s) {_ranges([t for t in frames if t >= last])}: "
+            f"tracking needs {K} frames after them"
+        )
+    runs = _runs(can)
+    start = time.perf_counter()
+    found: dict[int, Path] = {}
+    for a, b in runs:
+        dest = out / "pseudo_gt" if len(runs) == 1 else out / "pseudo_gt" / f"{a:06d}-{b:06d}"
+        run_pseudo_gt(
+            root,
+            seq.name,
+            dest,
+            cache=cache_dir(root) / seq.split_dir.name / seq.name,
+            frames=(a, b),
+            checkpoint=checkpoint,
+            progress=progress,
+            split=seq.split_dir.name,
+        )
+        found.update({t: dest / "traces" / seq.name / f"{t:06d}.npz" for t in range(a, b)})
+    return found, notes, time.perf_counter() - start
+
+
+def read_audit(audit_db: Path, seq: str) -> tuple[list[dict], str | None]:
+    """Rows of table ``actions`` for ``seq`` from an sqlite audit database opened read-only, and a note when the
+    file is absent or is not such a database (rows are then empty)."""
+    path = Path(audit_db)
+    if not path.is_file():
+        return [], f"audit database {path} not found"
+    try:
+        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+    except sqlite3.Error as exc:
+        return [], f"audit database {path} cannot be opened: {exc}"
+    try:
+        tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if "actions" not in tables:
+            return [], f"{path} has no table 'actions' (tables: {', '.join(sorted(tables)) or 'none'})"
+        columns = {r[1] for r in con.execute("PRAGMA table_info(actions)")}
+        lacking = [c for c in AUDIT_COLUMNS if c not in columns]
+        if lacking:
+            return [], f"{path}: table 'actions' lacks column(s) {', '.join(lacking)}"
+        cur = con.execute(
+            f"SELECT {', '.join(AUDIT_COLUMNS)} FROM actions WHERE CAST(seq AS TEXT) IN (?, ?) ORDER BY frame, time",
+            (seq, str(int(seq)) if seq.isdigit() else seq),
+        )
+        return [dict(zip(AUDIT_COLUMNS, r, strict=True)) for r in cur.fetchall()], None
+    except sqlite3.DatabaseError as exc:
+        return [], f"{path} is not an audit database ({exc})"
+    finally:
+        con.close()
+
+
+# ------------------------------------------------------------------------------------------------- outputs
+def plot_pr_curves(metrics: dict, path: Path, protocol: str = "pooled", mode: str = "bev") -> Path:
+    """Precision-recall curves per IoU threshold of ``metrics["pr_curves"][protocol][mode]`` as a PNG
+    (matplotlib, Agg canvas: no display, no pyplot state)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    curves = metrics["pr_curves"][protocol][mode]
+    fig = Figure(figsize=(6.4, 4.4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for thr, curve in curves.items():
+        ap = metrics.get(protocol, {}).get(mode, {}).get(thr)
+        label = f"IoU {thr}" + (f" (AP {ap:.3f})" if isinstance(ap, float) else "")
+        ax.plot(curve["recall"], curve["precision"], label=label, drawstyle="steps-post")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_title(f"{mode.upper()} precision-recall ({protocol})")
+    ax.grid(alpha=0.3)
+    if curves:
+        ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def markdown_to_html(md: str) -> str:
+    """The markdown of :func:`sct_core.evaluate.markdown_table` (pipe tables and paragraphs) as HTML."""
+    out: list[str] = []
+    table: list[list[str]] = []
+
+    def flush() -> None:
+        if not table:
+            return
+        head, *body = table
+        out.append("<table class='metrics'><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>")
+        for row in body:
+            out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>")
+        out.append("</table>")
+        table.clear()
+
+    for line in md.splitlines():
+        s = line.strip()
+        if s.startswith("|"):
+            cells = [c.strip() for c in s.strip("|").split("|")]
+            if all(set(c) <= set("-: ") and c for c in cells):
+                continue  # the rule under the header
+            table.append(cells)
+        else:
+            flush()
+            if s:
+                out.append(f"<p>{html.escape(s)}</p>")
+    flush()
+    return "\n".join(out)
+
+
+def _count_rows(counts: dict) -> list[tuple[str, str]]:
+    """(label, value) of the per-frame counts shown in the page."""
+    rows = [
+        ("points", str(counts.get("points", "-"))),
+        ("GT (evaluated)", f"{counts.get('gt', 0)} ({counts.get('gt_evaluated', 0)})"),
+    ]
+    if "pred" in counts:
+        tp = counts.get("pred_tp", 0)
+        rows += [("predictions TP / FP", f"{tp} / {counts['pred'] - tp}"), ("missed GT", str(counts.get("missed", 0)))]
+    if "pgt" in counts:
+        tp = counts.get("pgt_tp", 0)
+        rows += [
+            ("pseudo-GT TP / FP", f"{tp} / {counts['pgt'] - tp}"),
+            ("|U+| (of sampled)", f"{counts.get('positive', 0)} ({counts.get('sampled', 0)})"),
+        ]
+    return rows
+
+
+_CSS = """
+body { font-family: system-ui, sans-serif; margin: 1.5em; background: #fafafa; color: #222; }
+h1 { font-size: 1.4em; } h2 { font-size: 1.15em; margin-top: 1.6em; }
+table { border-collapse: collapse; margin: 0.5em 0; font-size: 0.9em; }
+td, th { border: 1px solid #ccc; padding: 2px 8px; text-align: right; }
+th { background: #eee; } td:first-child, th:first-child { text-align: left; }
+.frame { border-top: 2px solid #999; padding-top: 0.6em; margin-top: 1.2em; }
+.views { display: grid; grid-template-columns: repeat(2, minmax(0, 1fr)); gap: 6px; }
+.views figure { margin: 0; } .views img { width: 100%; border: 1px solid #bbb; }
+figcaption { font-size: 0.8em; color: #555; } .note { color: #a40; font-size: 0.9em; }
+"""
+
+
+def _write_html(
+    path: Path,
+    name: str,
+    root: Path,
+    frames: list[dict],
+    metrics_html: str | None,
+    pr_png: str | None,
+    audit: dict | None,
+    notes: list[str],
+) -> None:
+    e = html.escape
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>sct report: sequence {e(name)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>sct report: sequence {e(name)}</h1>",
+        f"<p>root <code>{e(str(root))}</code> &middot; {len(frames)} frame(s): "
+        + ", ".join(f"<a href='#f{f['frame']}'>{f['frame']}</a>" for f in frames)
+        + "</p>",
+    ]
+    parts += [f"<p class='note'>{e(n)}</p>" for n in notes]
+    parts.append("<h2>Metrics</h2>")
+    parts.append(metrics_html or "<p>no predictions given (--predictions or --checkpoint): no metrics</p>")
+    if pr_png:
+        parts.append(f"<img src='{e(pr_png)}' alt='PR curves' style='max-width:640px'>")
+    if audit is not None:
+        parts.append("<h2>Audit flags</h2>")
+        if audit["note"]:
+            parts.append(f"<p class='note'>{e(audit['note'])}</p>")
+        elif not audit["rows"]:
+            parts.append(f"<p>no audit actions for sequence {e(name)}</p>")
+        else:
+            parts.append(_rows_table(audit["rows"]))
+    for f in frames:
+        parts.append(f"<div class='frame' id='f{f['frame']}'><h2>Frame {f['frame']}</h2>")
+        parts.append(
+            "<table>" + "".join(f"<tr><td>{e(k)}</td><td>{e(v)}</td></tr>" for k, v in _count_rows(f["counts"]))
+        )
+        parts.append("</table>")
+        parts += [f"<p class='note'>{e(n)}</p>" for n in f["notes"]]
+        if f.get("audit"):
+            parts.append("<p>audit flags of this frame:</p>" + _rows_table(f["audit"]))
+        parts.append("<div class='views'>")
+        captions = {
+            "3d": "chase view",
+            "bev": "BEV (2.5-40 m x ±18 m, forward up)",
+            "camera": "camera image_02",
+            "trace": "close-up: highest-kappa sampled pixel",
+        }
+        for view in VIEWS:
+            src = f["images"][view]
+            parts.append(
+                f"<figure><a href='{e(src)}'><img src='{e(src)}' alt='{e(view)}' loading='lazy'></a>"
+                f"<figcaption>{e(captions[view])}</figcaption></figure>"
+            )
+        parts.append("</div></div>")
+    parts.append("</body></html>")
+    _write_text_atomic(path, "\n".join(parts))
+
+
+def _rows_table(rows: list[dict]) -> str:
+    e = html.escape
+    head = "".join(f"<th>{c}</th>" for c in AUDIT_COLUMNS)
+    body = "".join("<tr>" + "".join(f"<td>{e(str(r[c]))}</td>" for c in AUDIT_COLUMNS) + "</tr>" for r in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------------------- driver
+def run_render(
+    root: Path,
+    seq: str,
+    frames: tuple[int, int, int],
+    out: Path,
+    predictions: Path | None = None,
+    checkpoint: Path | None = None,
+    traces: Path | None = None,
+    iou_threshold: float = 0.5,
+    width: int = 1280,
+    height: int = 720,
+    audit_db: Path | None = None,
+    split: str = "training",
+    progress: bool = True,
+) -> dict:
+    """Render the report of frames ``range(*frames)`` of one sequence into ``out`` (module docstring).
+
+    Args:
+        root: KITTI tracking root.
+        seq: sequence name ("0010") or number; UnknownSequenceError lists the available ones.
+        frames: (A, B, STEP), B exclusive; frames without a scan are skipped (none left: ValueError).
+        out: output folder (created).
+        predictions: folder holding ``SSSS.txt`` KITTI results (or that file), or None.
+        checkpoint: model checkpoint; predicts into ``out/predictions`` when no predictions are given, and drives
+            the pseudo-GT sampling when traces are generated.
+        traces: folder holding ``SSSS/NNNNNN.npz`` traces, or None to generate them.
+        iou_threshold: BEV IoU at which predictions and pseudo-GT count as matching a GT box.
+        width, height: size of the rendered views in pixels.
+        audit_db: sqlite audit database (read only), or None.
+        split: "training" or "testing".
+        progress: show progress bars.
+
+    Returns:
+        The summary written to ``out/summary.json``.
+    """
+    from tqdm import tqdm
+
+    from sct_core.evaluate import EvalConfig, evaluate_sequences, markdown_table
+    from sct_core.pseudo_gt import Trace
+    from sct_viz.render import SceneRenderer, placeholder, write_png
+    from sct_viz.scene import best_pixel, frame_scene
+
+    t_start = time.perf_counter()
+    root, out = Path(root), Path(out)
+    a, b, step = (int(v) for v in frames)
+    if a < 0 or b <= a or step < 1:
+        raise ValueError(f"frames must be (A, B, STEP) with 0 <= A < B and STEP >= 1 (B exclusive), got {frames}")
+    if not 0.0 < iou_threshold <= 1.0:
+        raise ValueError(f"--iou-threshold must be in (0, 1], got {iou_threshold}")
+    sequence = kitti.KittiTracking(root, split).sequence(seq)
+    name = sequence.name
+    frame_list, notes = _select_frames(sequence, (a, b, step))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "frames").mkdir(exist_ok=True)
+
+    pred_labels, pred_dir = _predictions(root, sequence, out, predictions, checkpoint, progress)
+    trace_paths, trace_notes, pgt_seconds = _traces(root, sequence, frame_list, out, traces, checkpoint, progress)
+    notes += trace_notes
+
+    audit = None
+    if audit_db is not None:
+        rows, note = read_audit(Path(audit_db), name)
+        audit = {"path": str(audit_db), "rows": rows, "note": note}
+
+    view_seconds: dict[str, list[float]] = {"3d": [], "bev": [], "trace": []}
+    records: list[dict] = []
+    renderer = SceneRenderer(width, height)
+    try:
+        for t in tqdm(frame_list, desc=f"render {name}", unit="frame", disable=not progress):
+            arrays = Trace.load(trace_paths[t]).arrays if t in trace_paths else None
+            fs = frame_scene(
+                sequence,
+                t,
+                predictions=pred_labels,
+                trace_arrays=arrays,
+                iou_threshold=iou_threshold,
+                selected_row=best_pixel(arrays) if arrays is not None and len(arrays["pixel_index"]) else None,
+            )
+            frame_notes = list(fs.notes)
+            if arrays is None:
+                frame_notes.append("no pseudo-GT trace for this frame: no markers, pseudo-GT boxes or close-up")
+            images: dict[str, str] = {}
+            for view in VIEWS:
+                start = time.perf_counter()
+                if view in ("3d", "bev"):
+                    img = renderer.render_3d(fs, "chase" if view == "3d" else "bev")
+                elif view == "trace":
+                    img = renderer.render_close_up(fs)
+                else:
+                    img = fs.image if fs.image is not None else placeholder(1242, 375, ["no camera image", *fs.notes])
+                if view in view_seconds:
+                    view_seconds[view].append(time.perf_counter() - start)
+                rel = f"frames/{t:06d}_{view}.png"
+                write_png(str(out / rel), img)
+                images[view] = rel
+            rec = {"frame": t, "images": images, "counts": fs.counts, "notes": frame_notes}
+            if audit is not None:
+                rec["audit"] = [r for r in audit["rows"] if str(r["frame"]) == str(t)]
+            records.append(rec)
+    finally:
+        renderer.close()
+
+    metrics = None
+    metrics_html = pr_png = None
+    if pred_dir is not None:
+        if sequence.has_labels:
+            metrics = evaluate_sequences(root, [name], pred_dir, cfg=EvalConfig(), split=split)
+            metrics_html = markdown_to_html(markdown_table(metrics))
+            plot_pr_curves(metrics, out / "pr_curves.png")
+            pr_png = "pr_curves.png"
+        else:
+            metrics_html = f"<p>no labels ({html.escape(str(sequence.label_path))}): no metrics</p>"
+    _write_html(out / "index.html", name, root, records, metrics_html, pr_png, audit, notes)
+
+    all_views = [s for v in view_seconds.values() for s in v]
+    summary = {
+        "seq": name,
+        "root": str(root),
+        "frames": frame_list,
+        "frames_spec": f"{a}:{b}:{step}",
+        "images": [str(out / p) for r in records for p in r["images"].values()],
+        "counts": {str(r["frame"]): r["counts"] for r in records},
+        "notes": {"report": notes, **{str(r["frame"]): r["notes"] for r in records if r["notes"]}},
+        "metrics": metrics,
+        "predictions": str(pred_dir) if pred_dir is not None else None,
+        "traces": {str(t): str(p) for t, p in trace_paths.items()},
+        "audit": None if audit is None else {"path": audit["path"], "rows": len(audit["rows"]), "note": audit["note"]},
+        "seconds_per_view": statistics.median(all_views) if all_views else None,
+        "seconds_per_view_by_view": {v: (statistics.median(s) if s else None) for v, s in view_seconds.items()},
+        "seconds_pseudo_gt": round(pgt_seconds, 3),
+        "seconds_total": round(time.perf_counter() - t_start, 3),
+        "size": [int(width), int(height)],
+        "index": str(out / "index.html"),
+    }
+    _write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, allow_nan=False, default=_json_default))
+    return summary
+
+
+def _json_default(value: object) -> object:
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON-able: {type(value).__name__}")
+
+
+# ------------------------------------------------------------------------------------------------- command
+def render(
+    seq: str,
+    out: Path,
+    root: Path | None = None,
+    frames: str = "0:10:1",
+    predictions: Path | None = None,
+    checkpoint: Path | None = None,
+    traces: Path | None = None,
+    audit_db: Path | None = None,
+    width: int = 1280,
+    height: int = 720,
+    iou_threshold: float = 0.5,
+) -> None:
+    """Render a static HTML report of a sequence's frames (no display needed): chase and BEV views of points and
+    boxes, the camera image, a close-up of the pseudo-GT trace, per-frame counts, metrics and PR curves.
+
+    Args:
+        seq: sequence to render, e.g. 0010.
+        out: output folder; gets index.html, summary.json, pr_curves.png and frames/NNNNNN_{3d,bev,camera,trace}.png.
+        root: KITTI tracking root; default: $SCT_KITTI_ROOT, else the embedded synthetic data set (generated on
+            first use).
+        frames: frames A:B:STEP (B exclusive; A:B means step 1); frames past the end of the sequence are skipped.
+        predictions: folder holding SSSS.txt KITTI results files (score last) to compare with the GT.
+        checkpoint: sct checkpoint; makes the predictions (into OUT/predictions) when --predictions is not given,
+            and drives the pseudo-GT sampling when traces are generated.
+        traces: folder holding pseudo-GT traces SSSS/NNNNNN.npz (sct-core pseudo-gt's traces/); default: generate
+            them for the rendered frames into OUT/pseudo_gt (sampled mode; untrained model without --checkpoint).
+        audit_db: sqlite audit database (table actions) whose flags of this sequence the report lists; read only.
+        width: width of the rendered views in pixels.
+        height: height of the rendered views in pixels.
+        iou_threshold: BEV IoU at which a prediction or pseudo-GT box matches a GT box (TP green, FP red).
+    """
+    from sct_core.data import ensure_sequences, resolve_root
+
+    try:
+        name = f"{int(seq):04d}"
+    except ValueError:
+        raise ValueError(f"--seq must be a sequence number such as 0010, got {seq!r}") from None
+    spec = parse_frames(frames)
+    data_root = ensure_sequences(resolve_root(root), [name])
+    summary = run_render(
+        data_root.path,
+        name,
+        spec,
+        Path(out),
+        predictions=predictions,
+        checkpoint=checkpoint,
+        traces=traces,
+        iou_threshold=iou_threshold,
+        width=width,
+        height=height,
+        audit_db=audit_db,
+    )
+    per_view = summary["seconds_per_view"]
+    print(
+        f"sct-viz: report of sequence {name}, {len(summary['frames'])} frame(s) "
+        f"({per_view:.2f} s per view): {summary['index']}",
+        flush=True,
+    )
