@@ -103,9 +103,11 @@ def main() -> None:
         "p90_ms": round(1e3 * float(np.percentile(times, 90)), 1),
     }
     emit(rec)
+    cold_ms = round(1e3 * float(np.median(cold)), 1)
+    emit({"bench": "viewer", "case": "frame_switch_not_prefetched", "median_ms": cold_ms})
     print(
         f"viewer frame switch (server side, {pts:,} points, all layers): {rec['median_ms']} ms median, "
-        f"p90 {rec['p90_ms']} ms (target 50 ms)"
+        f"p90 {rec['p90_ms']} ms (target 50 ms); {cold_ms} ms when not prefetched"
     )
 
 
