@@ -8,9 +8,9 @@ Views (all in the velo frame: x forward, y left, z up):
 
 - ``chase``: perspective from behind and above the ego vehicle, eye (-12, 0, 9) looking at (15, 0, 0), vertical
   field of view 60 degrees;
-- ``bev``: top-down, a narrow-angle perspective from high above the middle of the BEV volume (2.5-40 m x +-18 m),
-  up = +x so that forward is up in the image and left (+y) is on the left, like the BEV grid of
-  docs/conventions.md; the height is chosen so that the whole volume (and a margin) fits the image;
+- ``bev``: top-down, a narrow-angle (20 degrees, nearly orthographic) perspective from high above the middle of
+  the BEV volume (2.5-40 m x +-18 m), up = +x so that forward is up in the image and left (+y) is on the left,
+  like the BEV grid of docs/conventions.md; the height is chosen so that the volume (and a margin) fits the image;
 - close-up (:meth:`SceneRenderer.render_close_up`): from ~8 m, looking at the selected pixel's crop centre.
 
 :func:`project_to_pixels` applies the same camera (intrinsics from the field of view, extrinsics from the look-at)
@@ -31,7 +31,16 @@ from typing import Literal
 
 import numpy as np
 
-from sct_viz.scene import FN_COLOUR, FP_COLOUR, PGT_COLOUR, TP_COLOUR, TYPE_COLOURS, Boxes, FrameScene, PixelDetail
+from sct_viz.scene import (
+    FN_COLOUR,
+    FP_COLOUR,
+    TP_COLOUR,
+    TYPE_COLOURS,
+    Boxes,
+    FrameScene,
+    PixelDetail,
+    trace_markers,
+)
 
 View = Literal["chase", "bev"]
 
@@ -43,8 +52,11 @@ GROUND_Z_M = -1.73  # the road, 1.73 m below the sensor
 BACKGROUND = (30, 30, 30)  # dark grey: the height-coloured points and the yellow missed boxes stay visible
 GRID_COLOUR = (170, 170, 170)
 
-# Open3D's "unlitLine" width is not in pixels: about 2.5 units per pixel on the CPU renderer (measured).
-_LINE_UNITS_PER_PX = 2.5
+
+def line_width_units(width_px: float, fov_deg: float) -> float:
+    """Open3D's ``unlitLine`` ``line_width`` that draws lines ``width_px`` pixels wide: measured on Open3D 0.20
+    (CPU renderer) as ``width_px = 0.5 * line_width / tan(fov / 2)``, independent of image size and aspect."""
+    return 2.0 * width_px * math.tan(math.radians(fov_deg) / 2)
 
 
 @dataclass(frozen=True)
@@ -62,7 +74,7 @@ class Camera:
 CHASE_CAMERA = Camera(eye=(-12.0, 0.0, 9.0), centre=(15.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), fov_deg=60.0)
 
 
-def bev_camera(width: int, height: int, fov_deg: float = 30.0, margin_m: float = 2.0) -> Camera:
+def bev_camera(width: int, height: int, fov_deg: float = 20.0, margin_m: float = 2.0) -> Camera:
     """Top-down camera above the middle of the BEV volume, high enough that the volume plus ``margin_m`` fits an
     image of ``width`` x ``height`` pixels at ground level (forward = up in the image, left = left)."""
     x0, x1 = BEV_X_RANGE_M
@@ -160,10 +172,14 @@ def project_to_pixels(
 # ---------------------------------------------------------------------------------------- 2D helpers (cv2)
 def placeholder(width: int, height: int, lines: list[str], background: tuple[int, int, int] = BACKGROUND) -> np.ndarray:
     """(height, width, 3) uint8 image with a note in its middle (a view that has nothing to show)."""
+    import textwrap
+
     import cv2
 
     img = np.full((height, width, 3), background, np.uint8)
     scale = max(0.4, min(width, 2 * height) / 1400)
+    chars = max(20, int(width / (19 * scale)))  # Hershey simplex glyphs are ~19 px wide at scale 1
+    lines = [part for line in lines for part in (textwrap.wrap(line, chars) or [""])]
     y = height // 2 - 14 * len(lines) * scale
     for line in lines:
         (tw, th), _ = cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
@@ -252,15 +268,19 @@ class SceneRenderer:
         bg = _linear_to_srgb(np.asarray(self.background, float) / 255.0)
         scene.set_background([*(float(c) for c in bg), 1.0])
         self._materials: dict[tuple[str, float], object] = {}
+        self._camera = CHASE_CAMERA
 
     # --------------------------------------------------------------------------------------------- helpers
     def _material(self, shader: str, size: float) -> object:
+        """Material of a point size or (for "unlitLine") a line width in pixels under the current camera."""
+        if shader == "unlitLine":
+            size = round(line_width_units(size, self._camera.fov_deg), 6)
         key = (shader, size)
         if key not in self._materials:
             m = self._rendering.MaterialRecord()
             m.shader = shader
             if shader == "unlitLine":
-                m.line_width = float(size * _LINE_UNITS_PER_PX)
+                m.line_width = float(size)
             else:
                 m.point_size = float(size)
             self._materials[key] = m
@@ -300,8 +320,13 @@ class SceneRenderer:
         )
         c.look_at(list(cam.centre), list(cam.eye), list(cam.up))
 
-    def _draw(self, cam: Camera) -> np.ndarray:
+    def _begin(self, cam: Camera) -> None:
+        """Clear the scene and set the camera (line widths depend on its field of view)."""
+        self._renderer.scene.clear_geometry()
+        self._camera = cam
         self._set_camera(cam)
+
+    def _draw(self) -> np.ndarray:
         img = np.asarray(self._renderer.render_to_image())
         return np.ascontiguousarray(img[..., :3], dtype=np.uint8)
 
@@ -327,16 +352,18 @@ class SceneRenderer:
         if len(fs.missed):
             items.append(("missed GT", FN_COLOUR))
         if len(fs.markers):
-            items.append(("sampled pixels (kappa)", PGT_COLOUR))
+            # The scene's own marker colours of robust kappa 0 and 1 (high-set pixels).
+            _, ends = trace_markers(
+                {"centre_velo": np.zeros((2, 3)), "kappa_robust": np.array([0.0, 1.0]), "pixel_high": np.ones(2, bool)}
+            )
+            items += [(f"sampled pixel, kappa {k}", tuple(int(c) for c in ends[k])) for k in (0, 1)]
         return items
 
     # ------------------------------------------------------------------------------------------------- views
     def render_3d(self, fs: FrameScene, camera: View | Camera = "chase") -> np.ndarray:
         """(height, width, 3) uint8 RGB view of a frame: points, every box layer, markers, the selected pixel's
         crops / tracks / fitted boxes, the BEV grid outline."""
-        cam = camera_for(camera, self.width, self.height)
-        scene = self._renderer.scene
-        scene.clear_geometry()
+        self._begin(camera_for(camera, self.width, self.height))
         self._add_points("points", fs.points_velo, fs.point_colours, self.point_size_px)
         self._add_points("markers", fs.markers, fs.marker_colours, 3.0 * self.point_size_px)
         thin, normal, thick = _Lines([], []), _Lines([], []), _Lines([], [])
@@ -347,10 +374,10 @@ class SceneRenderer:
         thick.add_boxes(fs.missed)
         if fs.detail is not None:
             self._detail(fs.detail, thin, thick, "")
-        self._add_lines("lines_thin", thin, 1.2)
+        self._add_lines("lines_thin", thin, 1.0)
         self._add_lines("lines", normal, 2.0)
-        self._add_lines("lines_thick", thick, 4.0)
-        img = self._draw(cam)
+        self._add_lines("lines_thick", thick, 3.5)
+        img = self._draw()
         if self.annotate:
             name = camera if isinstance(camera, str) else "camera"
             _legend(img, f"frame {fs.frame}  {name}", self._legend_items(fs))
@@ -373,8 +400,7 @@ class SceneRenderer:
                 f"scene of frame {fs.frame} holds pixel row {d.row}, not {detail_row}: "
                 f"build it with frame_scene(..., selected_row={detail_row})"
             )
-        scene = self._renderer.scene
-        scene.clear_geometry()
+        self._begin(close_up_camera(d))
         self._add_points("points", fs.points_velo, (fs.point_colours * 0.45).astype(np.uint8), self.point_size_px)
         thin, normal, thick = _Lines([], []), _Lines([], []), _Lines([], [])
         thin.add_boxes(fs.gt)
@@ -382,9 +408,9 @@ class SceneRenderer:
         thin.add_boxes(fs.pred)
         self._detail(d, normal, thick, "")
         self._add_lines("lines_thin", thin, 1.0)
-        self._add_lines("lines", normal, 1.6)
-        self._add_lines("lines_thick", thick, 3.2)
-        img = self._draw(close_up_camera(d))
+        self._add_lines("lines", normal, 1.5)
+        self._add_lines("lines_thick", thick, 3.0)
+        img = self._draw()
         if self.annotate:
             chosen = d.table[d.chosen_anchor]["anchor"] if 0 <= d.chosen_anchor < len(d.table) else "-"
             title = (
@@ -393,8 +419,7 @@ class SceneRenderer:
             )
             items = [(f"{c.label}: crop", c.colour) for c in d.cylinders]
             if d.boxes and len(d.boxes[0]):
-                cols = d.boxes[0].colours
-                items += [("k = 0 (dark) .. K (bright)", tuple(int(v) for v in cols[-1]))]
+                items += [(f"tracks, boxes k={k}", tuple(int(v) for v in c)) for k, c in enumerate(d.boxes[0].colours)]
             _legend(img, title, items)
         return img
 
