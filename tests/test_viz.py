@@ -74,3 +74,35 @@ def test_serve_unknown_sequence_lists_available(synth_root: Path, capsys: pytest
 
     assert run(["serve", "--root", str(synth_root), "--seq", "0003", "--port", str(_free_port())]) == 2
     assert f"available: {SYNTH_SEQ}" in capsys.readouterr().err
+
+
+def test_tp_fp_fn_sets_of_a_hand_built_frame() -> None:
+    from sct_viz.scene import match_to_gt
+
+    calib = kitti_calib()
+    gt = kitti.Labels.from_boxes_cam(
+        0, np.array([[0.0, 1.6, 10.0, 1.5, 1.7, 4.2, 0.0], [5.0, 1.6, 20.0, 1.5, 1.7, 4.2, 0.0]]), ["Car", "Car"]
+    )
+    pred_boxes = np.array(
+        [
+            [0.0, 1.6, 10.0, 1.5, 1.7, 4.2, 0.0],  # on GT 0: TP
+            [0.1, 1.6, 10.1, 1.5, 1.7, 4.2, 0.0],  # a duplicate of GT 0 with a lower score: FP
+            [-6.0, 1.6, 15.0, 1.5, 1.7, 4.2, 0.0],  # nothing there: FP
+        ]
+    )
+    tp, iou, matched = match_to_gt(pred_boxes, np.array([0.9, 0.5, 0.8]), gt, calib.P2, 0.5, "bev")
+    assert tp.tolist() == [True, False, False]
+    assert matched.tolist() == [True, False]  # GT 1 is missed
+    assert iou[0] == pytest.approx(1.0) and 0.5 < iou[1] < 1.0 and iou[2] == 0.0
+
+
+def test_missing_labels_turn_the_gt_layer_off_with_a_note(synth_root: Path, tmp_path: Path) -> None:
+    import shutil
+
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root)
+    (root / "training" / "label_02" / f"{SYNTH_SEQ}.txt").unlink()
+    seq = kitti.KittiTracking(root).sequence(SYNTH_SEQ)
+    fs = frame_scene(seq, 0)
+    assert len(fs.gt) == 0 and any("no labels" in n and "label_02" in n for n in fs.notes)
+    assert fs.image is not None and len(fs.points_velo) > 0
