@@ -49,22 +49,11 @@ def load_model(checkpoint: Path | None, device: torch.device) -> tuple[SCTNet, s
     """The model whose B~ drives sampling: a trained checkpoint, or an untrained tiny model (seeded)."""
     if checkpoint is None:
         torch.manual_seed(0)
-        model = SCTNet(ModelConfig.tiny())
-        origin = "untrained"
-    else:
-        if not Path(checkpoint).is_file():
-            raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
-        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        if not isinstance(state, dict) or "model" not in state or "model_config" not in state:
-            raise ValueError(f"{checkpoint}: not an sct checkpoint (needs 'model' and 'model_config' entries)")
-        model = SCTNet(
-            ModelConfig(
-                **{k: tuple(map(tuple, v)) if k == "anchor_dims_lwh" else v for k, v in state["model_config"].items()}
-            )
-        )
-        model.load_state_dict(state["model"])
-        origin = str(checkpoint)
-    return model.to(device).eval(), origin
+        return SCTNet(ModelConfig.tiny()).to(device).eval(), "untrained"
+    from sct_core.train import load_model as load_checkpoint
+
+    model, _ = load_checkpoint(Path(checkpoint), device)
+    return model, str(checkpoint)
 
 
 def gt_speeds(seq: kitti.TrackingSequence, labels: kitti.Labels) -> np.ndarray:
