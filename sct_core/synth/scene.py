@@ -295,12 +295,10 @@ class Scene:
     road: Road
     ground: Ground
     static: Primitives
-    static_facade: dict[int, tuple[np.ndarray, float]]
     agents: list[Agent]
     ego_ground: np.ndarray
     ego_speed_mps: np.ndarray
     sun: np.ndarray
-    facade_colour: dict[int, tuple[float, float, float]]
     window_pitch: dict[int, tuple[float, float]]
     materials: list[Material]
     seed: int
@@ -508,8 +506,6 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
     ego_ground = np.stack([_ground_frame(ground, ego_xy[k], float(ego_heading[k]), 0.0) for k in range(n_frames)])
 
     static = Primitives()
-    facade_info: dict[int, tuple[np.ndarray, float]] = {}
-    facade_colour: dict[int, tuple[float, float, float]] = {}
     window_pitch: dict[int, tuple[float, float]] = {}
     placer = _Placer(road)
     s_lo, s_hi = -50.0, float(ego_s[-1]) + 110.0
@@ -548,8 +544,6 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
                     mat,
                     -1,
                 )
-                facade_info[idx] = (xy[0], float(hd[0]))
-                facade_colour[idx] = materials[mat].rgb
                 window_pitch[idx] = (rng.uniform(2.4, 3.6), rng.uniform(2.8, 3.4))
             s_cur += length + rng.uniform(0.0, 1.0)
 
@@ -806,12 +800,10 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
         road=road,
         ground=ground,
         static=static,
-        static_facade=facade_info,
         agents=agents,
         ego_ground=ego_ground,
         ego_speed_mps=ego_v,
         sun=sun,
-        facade_colour=facade_colour,
         window_pitch=window_pitch,
         materials=materials,
         seed=seed,
