@@ -27,18 +27,8 @@ from sct_core.prepare import PreparedSequence
 from sct_core.pseudo_gt_job import run_pseudo_gt
 from sct_core.train import save_model
 from sct_viz.app import App
+from sct_viz.browser import launch
 from sct_viz.sources import Sources
-
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 
 def main() -> None:
@@ -66,9 +56,7 @@ def main() -> None:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            tempfile.mkdtemp(), executable_path="/usr/bin/chromium", headless=True, args=ARGS
-        )
+        ctx = launch(p)
         page = ctx.new_page()
         page.goto(app.url)
         while not app.sessions:

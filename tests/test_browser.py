@@ -3,9 +3,7 @@ moves the server's frame, audit buttons write rows, and two tabs keep their own 
 
 from __future__ import annotations
 
-import shutil
 import socket
-import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -14,20 +12,9 @@ from pathlib import Path
 import pytest
 
 from sct_core import kitti
+from sct_viz.browser import CHROMIUM, launch
 
 from .conftest import SYNTH_SEQ
-
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Chromium is not installed (scripts/setup.sh)")
 
@@ -89,13 +76,7 @@ def _audit_available() -> bool:
 def browser() -> Iterator[object]:
     playwright = pytest.importorskip("playwright.sync_api")
     with playwright.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            tempfile.mkdtemp(),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=ARGS,
-            viewport={"width": 1400, "height": 900},
-        )
+        ctx = launch(p)
         yield ctx
         ctx.close()
 
