@@ -17,7 +17,7 @@ Channels of the raw output and their physical meaning (:func:`decode`, always co
 ====== ============= ================================================================================
  chan   name          raw -> physical
 ====== ============= ================================================================================
- 0-2    offset delta  ``delta = raw`` (metres, velo x, y, z) from the output pixel's pillar centre
+ 0-2    offset delta  ``delta = m tanh(raw / m)``, m = max_offset_m (metres, velo x, y, z) from the pillar centre
                       (``sct_core.bev.pillar_centres``): ``centre_velo = pillar_centre + delta``
  3-5    dims l, w, h  ``dims = exp(raw) * reference_dims_lwh`` (metres; always > 0)
  6      yaw           ``yaw = raw`` (rad, about velo +z; ``yaw = 0``: length along velo +x), not wrapped
@@ -105,6 +105,11 @@ class ModelConfig:
 
     init_kappa: float = 0.01
     """Confidence prior p at initialisation: the kappa bias is ``-log((1 - p) / p)`` (CenterNet / focal-loss init)."""
+
+    max_offset_m: float = 4.0
+    """Bound of the centre offset: ``delta = m * tanh(raw / m)``, the identity near 0. Only U+ pixels supervise the
+    offset; unbounded, the others drifted tens of metres from their pillars within a few epochs, their crops then
+    held no points and no new object could be discovered (docs/method.md). 4 m exceeds the largest anchor's radius."""
 
     anchor_dims_lwh: tuple[tuple[float, float, float], ...] = field(default=PAPER_ANCHORS_LWH)
     """Anchors as velo (l, w, h) in metres: pedestrian, cyclist, vehicle from the paper's Overview footnote. Their
@@ -315,7 +320,7 @@ def decode(out: Tensor, cfg: ModelConfig | None = None, bev_cfg: BevConfig = DEF
     Returns:
         float32 tensors, differentiable w.r.t. ``out``:
         ``centre_velo`` (B, h, w, 3) box centre ``pillar_centre + delta`` (velo, metres),
-        ``offset`` (B, h, w, 3) ``delta``,
+        ``offset`` (B, h, w, 3) ``delta = max_offset_m * tanh(raw / max_offset_m)``,
         ``dims_lwh`` (B, h, w, 3) ``exp(clamp(raw)) * reference_dims_lwh`` (metres, > 0),
         ``yaw`` (B, h, w) raw yaw (rad, not wrapped, so that the loss regresses the angle itself),
         ``kappa`` (B, h, w) ``sigmoid(raw)`` in [0, 1],
@@ -329,7 +334,8 @@ def decode(out: Tensor, cfg: ModelConfig | None = None, bev_cfg: BevConfig = DEF
     if cfg.stride != bev_cfg.stride:
         raise ValueError(f"ModelConfig.stride={cfg.stride} != BevConfig.stride={bev_cfg.stride}")
     x = out.float().permute(0, 2, 3, 1)  # (B, h, w, 8)
-    offset = x[..., CHANNELS["offset"]]  # (B, h, w, 3)
+    m = cfg.max_offset_m
+    offset = m * torch.tanh(x[..., CHANNELS["offset"]] / m)  # (B, h, w, 3), |delta| < m
     centres = pillar_centres_tensor(bev_cfg, x.device)  # (h, w, 3)
     ref = torch.tensor(cfg.reference_dims_lwh, dtype=torch.float32, device=x.device)  # (3,)
     raw_dims = x[..., CHANNELS["dims"]].clamp(-DIMS_LOG_CLAMP, DIMS_LOG_CLAMP)  # (B, h, w, 3)

@@ -73,6 +73,14 @@ def test_decode_at_initialisation() -> None:
     assert dec["yaw"].abs().max() < 0.5  # small random init
 
 
+def test_offsets_stay_within_their_bound() -> None:
+    cfg = ModelConfig.tiny()
+    out = torch.zeros(1, 8, 64, 64)
+    out[0, 0:3] = 1e4
+    dec = decode(out, cfg, SMALL_BEV)
+    assert float(dec["offset"].abs().max()) <= cfg.max_offset_m
+
+
 def test_decode_known_values_and_boxes_velo() -> None:
     cfg = ModelConfig.tiny()
     out = torch.zeros(1, 8, 64, 64)
@@ -81,7 +89,8 @@ def test_decode_known_values_and_boxes_velo() -> None:
     out[0, 6, 5, 7] = 3.0 * math.pi / 2  # wraps to -pi/2 in boxes_velo
     out[0, 7, 5, 7] = 0.0
     dec = decode(out, cfg, SMALL_BEV)
-    centre = pillar_centres(SMALL_BEV)[5, 7] + np.array([0.5, -1.0, 0.25], np.float32)
+    m = cfg.max_offset_m  # the offset is bounded: m * tanh(raw / m)
+    centre = pillar_centres(SMALL_BEV)[5, 7] + m * np.tanh(np.array([0.5, -1.0, 0.25], np.float32) / m)
     ref = cfg.reference_dims_lwh
     assert dec["centre_velo"][0, 5, 7].numpy() == pytest.approx(centre, abs=1e-6)
     assert dec["dims_lwh"][0, 5, 7].tolist() == pytest.approx([2 * ref[0], ref[1], ref[2] / 2], rel=1e-6)
