@@ -80,6 +80,20 @@ def anchor_types(dims_lwh: np.ndarray, model_cfg: ModelConfig) -> list[str]:
     return [ANCHOR_TYPES[i] if i < len(ANCHOR_TYPES) else f"Anchor{i}" for i in nearest]
 
 
+def labels_from_output(
+    raw: torch.Tensor, model_cfg: ModelConfig, calib: kitti.Calib, frame: int, bev_cfg: BevConfig, cfg: DecodeConfig
+) -> kitti.Labels:
+    """KITTI result rows (track id -1, score last) of one frame's network output (1, 8, h, w)."""
+    boxes_velo, scores = decode_boxes(raw, model_cfg, bev_cfg, cfg)
+    if len(boxes_velo) == 0:
+        return kitti.Labels.empty()
+    boxes_cam = boxes_velo_to_cam(boxes_velo, calib.T_cam_velo)
+    bbox, _ = boxes_cam_to_image(boxes_cam, calib.P2)
+    return kitti.Labels.from_boxes_cam(
+        frame, boxes_cam, anchor_types(boxes_velo[:, 3:6], model_cfg), score=scores, bbox=bbox
+    )
+
+
 def predict_frame(
     model: torch.nn.Module,
     points_velo: np.ndarray,
@@ -92,14 +106,8 @@ def predict_frame(
     """KITTI result rows of one scan (track id -1, score last)."""
     with torch.no_grad():
         bev = torch.from_numpy(encode_bev(points_velo, bev_cfg))[None].to(device)
-        boxes_velo, scores = decode_boxes(model(bev), model.cfg, bev_cfg, cfg)
-    if len(boxes_velo) == 0:
-        return kitti.Labels.empty()
-    boxes_cam = boxes_velo_to_cam(boxes_velo, calib.T_cam_velo)
-    bbox, _ = boxes_cam_to_image(boxes_cam, calib.P2)
-    return kitti.Labels.from_boxes_cam(
-        frame, boxes_cam, anchor_types(boxes_velo[:, 3:6], model.cfg), score=scores, bbox=bbox
-    )
+        raw = model(bev)
+    return labels_from_output(raw, model.cfg, calib, frame, bev_cfg, cfg)
 
 
 def run_predict(

@@ -124,18 +124,10 @@ class Sources:
             return None
 
         def make() -> kitti.Labels:
-            from sct_core.geometry import boxes_cam_to_image, boxes_velo_to_cam
-            from sct_core.predict import DecodeConfig, anchor_types, decode_boxes
+            from sct_core.predict import DecodeConfig, labels_from_output
 
-            net = self._network(frame)
-            boxes, scores = decode_boxes(net["raw"], self.model.cfg, self.bev_cfg, DecodeConfig())
-            if len(boxes) == 0:
-                return kitti.Labels.empty()
-            cam = boxes_velo_to_cam(boxes, self.seq.calib.T_cam_velo)
-            bbox, _ = boxes_cam_to_image(cam, self.seq.calib.P2)
-            return kitti.Labels.from_boxes_cam(
-                frame, cam, anchor_types(boxes[:, 3:6], self.model.cfg), score=scores, bbox=bbox
-            )
+            raw = self._network(frame)["raw"]
+            return labels_from_output(raw, self.model.cfg, self.seq.calib, frame, self.bev_cfg, DecodeConfig())
 
         return self._cache.get(("pred", frame), make)  # type: ignore[return-value]
 
