@@ -121,3 +121,112 @@ def fit_boxes(
     empty = n == 0
     ctr = torch.where(empty[:, None, None], fallback_centre.to(ctr.dtype)[:, None, :].expand_as(ctr), ctr)
     return FittedBoxes(centre=ctr.float(), dims=dims.float(), ry=(-phi).float(), n_points=n.long())
+
+
+def motion_yaw(centre_first: torch.Tensor, centre_last: torch.Tensor) -> torch.Tensor:
+    """Angle phi (S,) of the displacement ``centre_last - centre_first`` (S, 3) in the camera x-z plane, folded to
+    (-pi/2, pi/2], in the convention of :func:`fit_boxes` (length axis (cos phi, 0, sin phi); KITTI ry = -phi).
+
+    A moving object travels along its length axis (cars, cyclists; pedestrians mostly), and the displacement over
+    K frames is measured on the whole set, so it is far steadier than the principal axis of a partial view: the
+    rear of a car gives a principal axis along its width.
+    """
+    d = centre_last - centre_first
+    phi = torch.atan2(d[:, 2], d[:, 0])
+    phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
+    return torch.where(phi <= -torch.pi / 2, phi + torch.pi, phi)
+
+
+@dataclass(frozen=True)
+class AmodalBoxes:
+    """Boxes of S sets in one frame: ``centre`` (S, 3), ``dims`` (S, 3) = (length, height, width), ``ry`` (S,),
+    ``visible_dims`` (S, 3) extents of the points themselves, ``completed_by`` (S,) int64 anchor row used to
+    complete the box (-1: none); rectified camera frame of t."""
+
+    centre: torch.Tensor
+    dims: torch.Tensor
+    ry: torch.Tensor
+    visible_dims: torch.Tensor
+    completed_by: torch.Tensor
+
+
+def fit_amodal(
+    points: torch.Tensor,
+    set_id: torch.Tensor,
+    point: torch.Tensor,
+    n_sets: int,
+    phi: torch.Tensor,
+    anchor_dims: torch.Tensor | None,
+    sensor: torch.Tensor | None = None,
+    fit_margin: float = 1.25,
+    min_seen: float = 0.6,
+) -> AmodalBoxes:
+    """Box of each set at a given yaw, completed to an anchor's size where a side was not seen.
+
+    A LiDAR sees at most the two faces of an object turned towards it: a car from behind gives a segment as wide
+    as the car and a few centimetres long. When ``anchor_dims`` is given, a horizontal extent under ``min_seen``
+    times the completing anchor's is taken as unseen and set to the anchor's, growing away from the sensor (the
+    visible face stays where it was measured); an extent seen at least that long is kept, so a car seen from the
+    side keeps its measured length. The height grows downwards to at least the anchor's (the roof is seen, the
+    lowest 0.2 m are removed with the ground). The completing anchor is the smallest (rows are in increasing
+    size) whose length and width are at least the visible ones divided by ``fit_margin``; a set larger than every
+    anchor is left as measured.
+
+    Args:
+        points: (M, 3) point positions, camera frame of t (x right, y down, z forward).
+        set_id, point: (P,) membership pairs sorted by set (see :func:`fit_boxes`).
+        n_sets: S.
+        phi: (S,) yaw of each box (length axis (cos phi, 0, sin phi)).
+        anchor_dims: (A, 3) anchor (length, height, width), smallest first; None: no completion.
+        sensor: (3,) sensor position in the same frame (default: the origin, the camera of t).
+        fit_margin: tolerance of the visible extents over an anchor's.
+        min_seen: fraction of an anchor's length or width under which that extent counts as unseen.
+
+    Returns:
+        :class:`AmodalBoxes`; empty sets get zero dims at the origin.
+    """
+    dev = points.device
+    if set_id.numel() > 1 and bool((set_id[1:] < set_id[:-1]).any()):
+        order = torch.argsort(set_id, stable=True)
+        set_id, point = set_id[order], point[order]
+    q = points.to(torch.float32)[point]  # (P, 3)
+    lengths = torch.bincount(set_id, minlength=n_sets)
+    n_safe = lengths.clamp(min=1).to(torch.float32)[:, None]
+    mean = _segment_sum(q, lengths) / n_safe  # (S, 3)
+    d = q - torch.repeat_interleave(mean, lengths, dim=0)
+    c, s = torch.cos(phi), torch.sin(phi)
+    cp, sp = c[set_id], s[set_id]
+    local = torch.stack([cp * d[:, 0] + sp * d[:, 2], d[:, 1], -sp * d[:, 0] + cp * d[:, 2]], dim=-1)
+    hi = _segment_extreme(local, lengths, "max")  # (S, 3) in the box frame, about the mean
+    lo = _segment_extreme(local, lengths, "min")
+    visible = hi - lo
+    completed_by = torch.full((n_sets,), -1, dtype=torch.long, device=dev)
+    if anchor_dims is not None and anchor_dims.numel():
+        a = anchor_dims.to(dev, torch.float32)  # (A, 3)
+        fits = (visible[:, None, 0] <= a[None, :, 0] * fit_margin) & (visible[:, None, 2] <= a[None, :, 2] * fit_margin)
+        first = torch.argmax(fits.to(torch.int8), dim=1)  # smallest fitting anchor (argmax takes the first True)
+        has = fits.any(dim=1) & (lengths > 0)
+        completed_by = torch.where(has, first, completed_by)
+        want = torch.where(has[:, None], a[first], torch.zeros_like(visible))
+        o = (sensor.to(dev, torch.float32) if sensor is not None else torch.zeros(3, device=dev)) - mean
+        o_local = torch.stack([c * o[:, 0] + s * o[:, 2], o[:, 1], -s * o[:, 0] + c * o[:, 2]], dim=-1)
+        unseen = visible < min_seen * want
+        unseen[:, 1] = True  # the height always reaches the anchor's: its bottom is never seen
+        grow = torch.where(unseen, (want - visible).clamp(min=0), torch.zeros_like(visible))
+        # Horizontal axes: grow away from the sensor, i.e. keep the face nearer to it.
+        near_low = o_local < (hi + lo) / 2
+        new_hi = torch.where(near_low, hi + grow, hi)
+        new_lo = torch.where(near_low, lo, lo - grow)
+        # Height (camera y points down): the top stays, the box grows downwards.
+        new_hi[:, 1] = hi[:, 1] + grow[:, 1]
+        new_lo[:, 1] = lo[:, 1]
+        hi, lo = new_hi, new_lo
+    mid = (hi + lo) / 2
+    centre = mean + torch.stack([c * mid[:, 0] - s * mid[:, 2], mid[:, 1], s * mid[:, 0] + c * mid[:, 2]], dim=-1)
+    return AmodalBoxes(
+        centre=centre.float(),
+        dims=(hi - lo).float(),
+        ry=(-phi).float(),
+        visible_dims=visible.float(),
+        completed_by=completed_by,
+    )

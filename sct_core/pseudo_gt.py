@@ -18,6 +18,7 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
     box_centre (P, A, K+1, 3), box_dims (P, A, K+1, 3) (length, height, width), box_ry (P, A, K+1), n_points (P, A)
     moving (P, A), inconsistency (P, A), kappa (P, A) (-inf: not a candidate)
     chosen_anchor (P,) int64 (-1: U-), positive (P,) bool (U+)
+    completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.amodal)
     pgt_pixel (U,) rows of P in U+, pgt_boxes_cam (U, 7) KITTI x,y,z,h,w,l,ry, pgt_boxes_velo (U, 7)
     meta: JSON string (seq, frame, mode, K, config)
 """
@@ -33,7 +34,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from sct_core.boxfit import FittedBoxes, fit_boxes
+from sct_core.boxfit import FittedBoxes, fit_amodal, fit_boxes, motion_yaw
 from sct_core.crop import crop_cylinders
 from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
@@ -71,7 +72,18 @@ class PseudoGTConfig:
     yaw_pca: Literal["ground", "3d"] = "ground"
     """Principal axis in the ground plane (default) or in 3D."""
     box_centre: Literal["mean", "extent"] = "mean"
-    """Box centre: mean of the points (the paper) or middle of the extents."""
+    """Box centre of the fits that are scored: mean of the points (the paper) or middle of the extents."""
+    target_yaw: Literal["motion", "pca"] = "motion"
+    """Yaw of the pseudo-GT box: the direction the set moved from frame t to t+K ("motion") or the principal
+    axis of frame t ("pca", the paper's fit). docs/method.md: the principal axis of a car seen from behind runs
+    along its width."""
+    amodal: bool = True
+    """Complete the pseudo-GT box to the smallest anchor that holds its visible extents, growing it away from the
+    sensor (:func:`sct_core.boxfit.fit_amodal`); False: the extents of the visible points, as the paper."""
+    amodal_margin: float = 1.25
+    """How far (factor) the visible length and width may exceed an anchor's and still be completed by it."""
+    amodal_min_seen: float = 0.6
+    """A visible length or width under this fraction of the completing anchor's counts as unseen."""
 
     def anchors(self, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.tensor(self.anchors_cam, dtype=torch.float32, device=device)
@@ -199,8 +211,29 @@ def pseudo_gt_frame(
     c0 = boxes.centre[set_of, 0]
     d0 = boxes.dims[set_of, 0]
     r0 = boxes.ry[set_of, 0]
+    completed_by = torch.full((P,), -1, dtype=torch.long, device=device)
+    if cfg.target_yaw == "motion" or cfg.amodal:
+        # The scores above judge the sets as the paper fits them; the training target of a chosen set is fitted
+        # again, at frame t only, with the yaw of its motion and completed to an anchor's size.
+        phi = motion_yaw(boxes.centre[set_of, 0], boxes.centre[set_of, -1]) if cfg.target_yaw == "motion" else -r0
+        keep = (crops.set_id % A) == chosen[crops.set_id // A]
+        lwh = torch.stack([anchors[:, [0, 2]].amax(1), anchors[:, 1], anchors[:, [0, 2]].amin(1)], dim=-1)
+        by_size = torch.argsort(lwh.prod(dim=1))
+        refit = fit_amodal(
+            positions[0],
+            crops.set_id[keep] // A,
+            crops.point[keep],
+            P,
+            phi,
+            lwh[by_size] if cfg.amodal else None,
+            fit_margin=cfg.amodal_margin,
+            min_seen=cfg.amodal_min_seen,
+        )
+        c0, d0, r0 = refit.centre, refit.dims, refit.ry
+        done = (refit.completed_by >= 0) & pos
+        completed_by = torch.where(done, by_size[refit.completed_by.clamp(min=0)], -1)
     velo = boxes_fit_to_velo(c0, d0, r0, T_velo_cam)
-    target = PseudoGT(
+    result = PseudoGT(
         pixel_index=idx,
         positive=pos,
         centre_velo=velo[:, :3],
@@ -211,7 +244,7 @@ def pseudo_gt_frame(
         anchor=scores.anchor,
     )
     if not with_trace:
-        return target, None
+        return result, None
     u = torch.nonzero(pos, as_tuple=True)[0]
     n = lambda t: t.detach().cpu().numpy()  # noqa: E731
     arrays = {
@@ -235,10 +268,11 @@ def pseudo_gt_frame(
         "inconsistency": n(scores.inconsistency),
         "kappa": n(scores.kappa),
         "chosen_anchor": n(scores.anchor),
+        "completed_by": n(completed_by),
         "positive": n(pos),
         "pgt_pixel": n(u),
         "pgt_boxes_cam": n(boxes_fit_to_kitti(c0[u], d0[u], r0[u])),
         "pgt_boxes_velo": n(velo[u]),
     }
     info = {"mode": "dense" if dense else "sampled", "K": cfg.K, "config": dataclasses.asdict(cfg), **(meta or {})}
-    return target, Trace(arrays, info)
+    return result, Trace(arrays, info)

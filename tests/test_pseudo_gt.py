@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from sct_core.boxfit import fit_boxes
+from sct_core.boxfit import fit_amodal, fit_boxes, motion_yaw
 from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce
 from sct_core.depth import DepthLookup
 from sct_core.pseudo_gt import ANCHORS_CAM, PseudoGTConfig, Trace, boxes_fit_to_velo, pseudo_gt_frame
@@ -196,6 +196,76 @@ def test_tracking_a_static_wall_under_ego_motion() -> None:
     assert not valid2.any()
 
 
+# ------------------------------------------------------------------------------------- pseudo-GT target box
+LWH = torch.tensor([[0.45, 1.70, 0.27], [1.75, 1.90, 0.54], [4.58, 1.63, 1.88]])  # anchors as (l, h, w)
+
+
+def test_motion_yaw_follows_the_displacement_modulo_a_half_turn() -> None:
+    first = torch.zeros(4, 3)
+    last = torch.tensor([[2.0, 0.3, 0.0], [0.0, 0.0, 3.0], [-1.0, 0.0, -1.0], [-1.0, 0.0, 1.0]])
+    phi = motion_yaw(first, last)
+    torch.testing.assert_close(phi, torch.tensor([0.0, np.pi / 2, np.pi / 4, -np.pi / 4]))
+
+
+def _pairs(sizes: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    set_id = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes))
+    return set_id, torch.arange(int(sum(sizes)))
+
+
+def test_amodal_box_of_a_car_seen_from_behind_grows_away_from_the_sensor() -> None:
+    """The rear of a car 10 m ahead driving away (+z): a 1.8 m wide, 1.2 m tall plane of points. Its length is
+    unseen, so it is the Car anchor's 4.58 m, behind the visible face; the measured width is kept."""
+    rng = np.random.default_rng(0)
+    rear = np.c_[rng.uniform(-0.9, 0.9, 400), rng.uniform(-0.5, 0.7, 400), rng.uniform(10.0, 10.05, 400)]
+    set_id, point = _pairs([400])
+    box = fit_amodal(torch.tensor(rear, dtype=torch.float32), set_id, point, 1, torch.tensor([np.pi / 2]), LWH)
+    assert box.completed_by.tolist() == [2]
+    length, height, width = box.dims[0].tolist()
+    assert length == pytest.approx(4.58, abs=1e-4) and height == pytest.approx(1.63, abs=1e-4)
+    assert width == pytest.approx(1.8, abs=0.01)
+    x, y, z = box.centre[0].tolist()
+    assert z == pytest.approx(10.0 + 4.58 / 2, abs=0.01)  # the near face stays at z = 10
+    assert y == pytest.approx(-0.5 + 1.63 / 2, abs=0.01)  # the roof stays, the box grows downwards
+    assert abs(x) < 0.01 and box.ry[0].item() == pytest.approx(-np.pi / 2)
+    # The same face seen from the far side (sensor beyond it): the box grows towards -z instead.
+    box = fit_amodal(
+        torch.tensor(rear, dtype=torch.float32),
+        set_id,
+        point,
+        1,
+        torch.tensor([np.pi / 2]),
+        LWH,
+        torch.tensor([0.0, 0, 30]),
+    )
+    assert box.centre[0, 2].item() == pytest.approx(10.05 - 4.58 / 2, abs=0.01)
+
+
+def test_amodal_keeps_seen_extents_and_leaves_sets_larger_than_every_anchor() -> None:
+    rng = np.random.default_rng(1)
+    # An L-shape: the side (3.9 m) and the rear (1.7 m) of a car are seen, so nothing horizontal is completed.
+    side = np.c_[rng.uniform(-0.85, -0.8, 300), rng.uniform(-0.6, 0.8, 300), rng.uniform(10.0, 13.9, 300)]
+    back = np.c_[rng.uniform(-0.85, 0.85, 200), rng.uniform(-0.6, 0.8, 200), rng.uniform(10.0, 10.05, 200)]
+    # A 12 m wall: larger than every anchor.
+    wall = np.c_[rng.uniform(-6.0, 6.0, 300), rng.uniform(-1.0, 1.0, 300), rng.uniform(20.0, 20.1, 300)]
+    pts = torch.tensor(np.concatenate([side, back, wall]), dtype=torch.float32)
+    set_id, point = _pairs([500, 300])
+    box = fit_amodal(pts, set_id, point, 2, torch.tensor([np.pi / 2, 0.0]), LWH)
+    assert box.completed_by.tolist() == [2, -1]
+    torch.testing.assert_close(box.dims[0], torch.tensor([3.9, 1.63, 1.7]), atol=0.02, rtol=0)
+    torch.testing.assert_close(box.dims[1], box.visible_dims[1])
+    torch.testing.assert_close(box.centre[0], torch.tensor([0.0, -0.6 + 1.63 / 2, 11.95]), atol=0.02, rtol=0)
+
+
+def test_amodal_empty_sets_and_no_anchors_give_the_plain_extents() -> None:
+    pts = torch.tensor([[0.0, 0.0, 5.0], [1.0, 0.5, 5.0], [0.0, 0.0, 6.0]])
+    set_id, point = torch.tensor([1, 1, 1]), torch.tensor([0, 1, 2])
+    box = fit_amodal(pts, set_id, point, 2, torch.zeros(2), None)
+    assert box.completed_by.tolist() == [-1, -1]
+    torch.testing.assert_close(box.dims, torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.5, 1.0]]))
+    torch.testing.assert_close(box.centre[1], torch.tensor([0.5, 0.25, 5.5]))
+    assert torch.isfinite(box.centre).all()
+
+
 # ---------------------------------------------------------------------------------------------- whole frame
 def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
     rng = np.random.default_rng(4)
@@ -212,9 +282,11 @@ def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
     target, trace = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     assert target.positive.tolist() == [True, False, False]
     assert target.anchor.tolist()[0] == 2 and target.kappa.tolist() == [1.0, 0.0, 0.0]
-    # PCA of 800 surface samples is off by ~0.02 rad, which widens the extents by up to ~0.1 m.
-    np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"][0, 3:6], [1.5, 1.8, 4.2], atol=0.12)  # h, w, l
-    np.testing.assert_allclose(target.dims_lwh[0].numpy(), [4.2, 1.8, 1.5], atol=0.12)
+    # Every face of this car is sampled, so length and width are measured (the extents at the motion's yaw);
+    # the height is completed to the Car anchor's 1.63 m, since a scan never sees the lowest part of an object.
+    assert trace.arrays["completed_by"].tolist() == [2, -1, -1]
+    np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"][0, 3:6], [1.63, 1.8, 4.2], atol=0.02)  # h, w, l
+    np.testing.assert_allclose(target.dims_lwh[0].numpy(), [4.2, 1.8, 1.63], atol=0.02)
     assert abs(float(target.yaw_velo[0]) + np.pi / 2) < 0.03 or abs(float(target.yaw_velo[0]) - np.pi / 2) < 0.03
     assert trace.arrays["moving"][0, 2] == pytest.approx(2.4, abs=1e-3)
     # The trace survives a round trip, and a set can be re-assembled from it.
