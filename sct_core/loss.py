@@ -30,6 +30,13 @@ Choices that the paper leaves open, and what this module does:
   ``[-pi/2, pi/2)``: predictions 1.5 and -1.6 rad (about pi apart) are nearly the same box and cost little. The
   gradient is that of the plain difference (the wrap is piecewise a constant shift).
 
+- **Offsets of U- pixels.** The paper supervises box values on U+ only, so nothing holds the centres of the other
+  pixels, and the network's shared weights carry them wherever the U+ targets pull: on synthetic 0000-0009 the
+  mean offset reached (3.4, 2.5, -3.4) m within one epoch, the crops (+-0.8 m about the predicted height for a car)
+  then held no points, no pixel became U+ again and the confidence map collapsed. When ``pred`` has an ``offset``
+  (P, 3) entry, ``offset_prior`` times the BL1 of the U- offsets towards 0 keeps every pixel without evidence
+  centred on its own pillar (the paper's footnote on the offset asks exactly that of the start of training).
+
 Everything is NaN-free for ``P = 0`` or no positives: empty sums are 0, still connected to ``pred`` so that
 ``.backward()`` works.
 """
@@ -74,7 +81,8 @@ def _balanced_l1_of_diff(diff: Tensor, alpha: float, gamma: float, beta: float) 
     inner = alpha / b * (b * x + 1.0) * torch.log1p(b * x / beta) - alpha * x
     outer = gamma * x + (gamma / b - alpha * beta)
     # Both branches are finite for every x >= 0, so torch.where's gradient has no NaN from the unused branch.
-    return torch.where(x < beta, inner, outer)
+    # The inner branch is a difference of two nearly equal terms near 0; rounding can make it -1e-86 there.
+    return torch.where(x < beta, inner, outer).clamp(min=0.0)
 
 
 def _reduce(loss: Tensor, reduction: str) -> Tensor:
@@ -166,6 +174,10 @@ class LossWeights:
     kappa: float = 1.0
     """Weight of the confidence term, on U+ and U- alike."""
 
+    offset_prior: float = 0.1
+    """Weight of the BL1 pulling the centre offsets of U- pixels to 0 (their own pillar); not in the paper, 0 turns
+    it off (module docstring)."""
+
 
 PRED_KEYS = {"centre": 3, "dims": 3, "yaw": 0, "kappa": 0}
 """Keys of the ``pred`` / ``target`` dicts of :func:`sct_loss` and their trailing size (0: a (P,) vector)."""
@@ -212,8 +224,9 @@ def sct_loss(
     Returns:
         ``(total, parts)``: ``total`` a scalar, ``sum_k weight_k * parts[k]`` over the loss terms; ``parts``:
         ``centre``, ``dims``, ``yaw`` (BL1 sums over U+, components summed), ``kappa_pos`` (confidence term over
-        U+), ``kappa_neg`` (over U-), each unweighted and normalised like ``total``; ``n_pos``, ``n_neg`` (int64
-        counts). Loss parts are float32 or the inputs' dtype if wider.
+        U+), ``kappa_neg`` (over U-), ``offset_prior`` (BL1 of the U- offsets, 0 without ``pred['offset']``),
+        each unweighted and normalised like ``total``; ``n_pos``, ``n_neg`` (int64 counts). Loss parts are
+        float32 or the inputs' dtype if wider.
     """
     weights = weights if weights is not None else LossWeights()
     if normalise not in ("sum", "mean_per_pixel"):
@@ -236,6 +249,7 @@ def sct_loss(
     dk = (pred["kappa"] - target["kappa"]).to(dtype)  # (P,)
     dk = dk.square() if kappa_loss == "squared" else dk.abs()
     kappa_pos, kappa_neg = dk[positive].sum(), dk[negative].sum()
+    offset_prior = bl1_sum(pred["offset"][negative]) if "offset" in pred else dk.sum() * 0.0
 
     scale = 1.0 / max(n, 1) if normalise == "mean_per_pixel" else 1.0
     parts = {
@@ -244,12 +258,14 @@ def sct_loss(
         "yaw": yaw * scale,
         "kappa_pos": kappa_pos * scale,
         "kappa_neg": kappa_neg * scale,
+        "offset_prior": offset_prior * scale,
     }
     total = (
         weights.centre * parts["centre"]
         + weights.dims * parts["dims"]
         + weights.yaw * parts["yaw"]
         + weights.kappa * (parts["kappa_pos"] + parts["kappa_neg"])
+        + weights.offset_prior * parts["offset_prior"]
     )
     n_pos = positive.sum()
     parts["n_pos"] = n_pos
@@ -315,7 +331,8 @@ def gather_pixels(
 
     Returns:
         ``centre`` (P, 3), ``dims`` (P, 3), ``yaw`` (P,), ``kappa`` (P,) (float32, from ``decoded``) and ``raw``
-        (P, 8) (the raw channels, e.g. for a logit-space confidence loss); all differentiable w.r.t. ``out``.
+        (P, 8) (the raw channels, e.g. for a logit-space confidence loss), ``offset`` (P, 3) when ``decoded``
+        has one; all differentiable w.r.t. ``out``.
     """
     if out.ndim != 4:
         raise ValueError(f"out must be (B, C, h, w), got {tuple(out.shape)}")
@@ -328,10 +345,13 @@ def gather_pixels(
         if idx.dtype.is_floating_point or idx.dtype == torch.bool:
             raise ValueError(f"{name} must be an integer tensor, got {idx.dtype}")
     b, r, c = (t.to(device=out.device, dtype=torch.long) for t in (batch_idx, rows, cols))
-    return {
+    picked = {
         "centre": decoded["centre_velo"][b, r, c],  # (P, 3)
         "dims": decoded["dims_lwh"][b, r, c],  # (P, 3)
         "yaw": decoded["yaw"][b, r, c],  # (P,)
         "kappa": decoded["kappa"][b, r, c],  # (P,)
         "raw": out.permute(0, 2, 3, 1)[b, r, c],  # (P, 8)
     }
+    if "offset" in decoded:
+        picked["offset"] = decoded["offset"][b, r, c]  # (P, 3)
+    return picked

@@ -289,3 +289,32 @@ def test_gather_pixels() -> None:
         gather_pixels(out, decoded, b, r[:2], c)
     empty = gather_pixels(out, decoded, *(torch.zeros(0, dtype=torch.long),) * 3)
     assert empty["centre"].shape == (0, 3) and empty["raw"].shape == (0, 8)
+
+
+def test_offset_prior_pulls_only_the_negatives_offsets_to_their_pillars() -> None:
+    n = 4
+    positive = torch.tensor([True, False, False, True])
+    pred = {
+        "centre": torch.zeros(n, 3),
+        "dims": torch.ones(n, 3),
+        "yaw": torch.zeros(n),
+        "kappa": torch.full((n,), 0.5),
+        "offset": torch.tensor([[5.0, 0, 0], [0.5, 0, 0], [0, -2.0, 0], [3.0, 3, 3]], requires_grad=True),
+    }
+    target = {k: v.detach().clone() for k, v in pred.items() if k != "offset"}
+    total, parts = sct_loss(pred, target, positive, LossWeights(offset_prior=0.1))
+    expected = (
+        balanced_l1_loss(torch.tensor(0.5), torch.tensor(0.0)) + balanced_l1_loss(torch.tensor(-2.0), torch.tensor(0.0))
+    ) / n
+    assert parts["offset_prior"].item() == pytest.approx(expected.item(), rel=1e-6)
+    assert total.item() == pytest.approx(
+        0.1 * expected.item() + parts["kappa_pos"].item() + parts["kappa_neg"].item(), rel=1e-6
+    )
+    total.backward()
+    g = pred["offset"].grad
+    assert torch.all(g[positive] == 0) and g[1, 0] > 0 and g[2, 1] < 0
+    off, parts0 = sct_loss(pred, target, positive, LossWeights(offset_prior=0.0))
+    assert off.item() == pytest.approx(total.item() - 0.1 * expected.item(), abs=1e-6)
+    without = {k: v for k, v in pred.items() if k != "offset"}
+    _, parts1 = sct_loss(without, target, positive)
+    assert parts1["offset_prior"].item() == 0.0
