@@ -22,6 +22,11 @@ Inputs and outputs:
 - ``encode_bev`` -> (3, H, W) float32,
 - ``pillar_centres`` -> (H/s, W/s, 3) float32 velo-frame centres of the output grid.
 
+Non-finite values never raise: a point with a NaN or infinite coordinate is outside every range and ignored, and
+an intensity is clipped to [0, 1] with NaN taken as 0 (so +inf is 1). Scans read by
+:func:`sct_core.kitti.read_velodyne` never hold such values: it drops those rows and counts them in
+``Scan.n_dropped``; the rules here only matter for points from elsewhere.
+
 Edges of the volume are closed, as in the paper (``<=`` on both sides): a point exactly on the near edge
 ``x = x_min`` or the right edge ``y = y_min`` would fall one past the last row / column and is put in the
 last one (607); a point on ``x = x_max`` or ``y = y_max`` is in row / column 0. Bounds are compared in the
@@ -127,6 +132,10 @@ def _check_points(points_velo: np.ndarray, min_cols: int) -> np.ndarray:
     points = np.asarray(points_velo)
     if points.ndim != 2 or points.shape[1] < min_cols:
         raise ValueError(f"points_velo must be (N, >={min_cols}), got shape {points.shape}")
+    # Strings, objects, complex numbers or booleans are a caller's bug; casting them would raise a numpy error
+    # from deep inside (or, for complex, silently drop the imaginary part).
+    if not (np.issubdtype(points.dtype, np.floating) or np.issubdtype(points.dtype, np.integer)):
+        raise ValueError(f"points_velo must hold real numbers, got dtype {points.dtype}")
     if not np.issubdtype(points.dtype, np.floating):
         points = points.astype(np.float32)
     return points

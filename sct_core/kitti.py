@@ -18,8 +18,10 @@ Everything is pure I/O; frames and layouts are those of docs/conventions.md:
 - :class:`KittiTracking` / :class:`TrackingSequence` / :class:`KittiObject`: lazy, frame-at-a-time access to a
   dataset folder; :func:`info` summarises one (``sct-core info``).
 
-Bad files raise :class:`KittiFormatError` naming the file (``path:line`` for a line); absent files raise
-FileNotFoundError naming the path. Only the standard library, numpy and OpenCV (images) are used.
+Bad files raise :class:`KittiFormatError` naming the file (``path:line`` for a line) and what is wrong;
+absent files raise FileNotFoundError naming the path. Text files must be UTF-8 (KITTI's are ASCII); blank lines
+are skipped everywhere. The one documented skip: velodyne rows holding a NaN or infinite value are dropped and
+counted in :attr:`Scan.n_dropped`. Only the standard library, numpy and OpenCV (images) are used.
 """
 
 from __future__ import annotations
@@ -53,27 +55,64 @@ def _not_found(what: str, path: Path) -> FileNotFoundError:
 
 
 def _lines(path: Path, what: str) -> list[tuple[int, str]]:
-    """The non-blank lines of a text file as (1-based line number, stripped text)."""
+    """The non-blank lines of a text file as (1-based line number, stripped text).
+
+    Lines end at LF, CRLF or CR only (as an editor counts them, not str.splitlines' form feeds etc.); a line that
+    is not UTF-8 (a binary or garbled file) is a KittiFormatError naming the line, not a bare UnicodeDecodeError.
+    """
     if not path.is_file():
         raise _not_found(what, path)
-    return [(i, s) for i, raw in enumerate(path.read_text().splitlines(), 1) if (s := raw.strip())]
-
-
-def _floats(tokens: Sequence[str], path: Path, lineno: int, line: str) -> list[float]:
     out = []
-    for tok in tokens:
+    for i, raw in enumerate(path.read_bytes().splitlines(), 1):
         try:
-            out.append(float(tok))
-        except ValueError:
-            raise KittiFormatError(f"{path}:{lineno}: non-numeric value {tok!r} in line {line!r}") from None
+            # A byte-order mark (some Windows editors write one) would otherwise glue itself to the first key.
+            text = raw.decode("utf-8-sig" if i == 1 else "utf-8")
+        except UnicodeDecodeError as exc:
+            raise KittiFormatError(
+                f"{path}:{i}: not a text line ({what}): byte {raw[exc.start]:#04x} at column {exc.start + 1} "
+                "is not UTF-8"
+            ) from None
+        if s := text.strip():
+            out.append((i, s))
     return out
 
 
-def _int(tok: str, path: Path, lineno: int, line: str) -> int:
-    value = _floats([tok], path, lineno, line)[0]
-    # Some writers print integer columns as "3.0"; anything non-integral is a broken file.
-    if not float(value).is_integer():
-        raise KittiFormatError(f"{path}:{lineno}: expected an integer, got {tok!r} in line {line!r}")
+def _floats(
+    tokens: Sequence[str], path: Path, lineno: int, line: str, what: str = "", finite: bool = False
+) -> list[float]:
+    """float() of each token; ``what`` (e.g. "for key P2") is put in messages; ``finite`` rejects nan / inf."""
+    where = f" {what}" if what else ""
+    out = []
+    for tok in tokens:
+        try:
+            # float() also takes "1_000" and non-ASCII digits ("\u0661"); no KITTI writer prints those, so such a
+            # token is garbage that happens to parse, not a number.
+            if not tok.isascii() or "_" in tok:
+                raise ValueError(tok)
+            value = float(tok)
+        except ValueError:
+            raise KittiFormatError(f"{path}:{lineno}: non-numeric value {tok!r}{where} in line {line!r}") from None
+        if finite and not np.isfinite(value):
+            raise KittiFormatError(f"{path}:{lineno}: non-finite value {tok!r}{where} in line {line!r}")
+        out.append(value)
+    return out
+
+
+# Integer columns are parsed through float (some writers print "3.0"); beyond 2**53 a float64 is no longer exact
+# and beyond 2**63 numpy's int64 overflows, so larger values are a broken file, not a frame number.
+_MAX_INT = 2**53
+
+
+def _int(tok: str, path: Path, lineno: int, line: str, column: str = "", minimum: int | None = None) -> int:
+    where = f" (column {column})" if column else ""
+    value = _floats([tok], path, lineno, line, where.strip())[0]
+    # Some writers print integer columns as "3.0"; anything non-integral (nan and inf included) is a broken file.
+    if not float(value).is_integer() or abs(value) > _MAX_INT:
+        raise KittiFormatError(f"{path}:{lineno}: expected an integer{where}, got {tok!r} in line {line!r}")
+    if minimum is not None and value < minimum:
+        raise KittiFormatError(
+            f"{path}:{lineno}: {column or 'value'} must be >= {minimum}, got {tok!r} in line {line!r}"
+        )
     return int(value)
 
 
@@ -104,7 +143,12 @@ class Scan:
 
 
 def read_velodyne(path: str | Path) -> Scan:
-    """Read a ``.bin`` scan (float32, 4 values per point); non-finite rows are dropped and counted."""
+    """Read a ``.bin`` scan (little-endian float32, 4 values per point).
+
+    Rows holding a NaN or infinite value (in x, y, z or intensity) are dropped and counted in ``n_dropped``, so
+    every later stage sees finite points only; an empty file is a scan of 0 points. A size that is not a whole
+    number of points (a truncated copy) is a KittiFormatError naming the file.
+    """
     path = Path(path)
     if not path.is_file():
         raise _not_found("KITTI velodyne scan", path)
@@ -184,7 +228,11 @@ class Calib:
     source: Path | None = None  # The file it was read from, if any.
 
     def __post_init__(self) -> None:
-        P = {k: np.asarray(v, dtype=np.float64).reshape(3, 4) for k, v in self.P.items()}
+        P = {k: np.asarray(v, dtype=np.float64) for k, v in self.P.items()}
+        bad = {k: v.shape for k, v in P.items() if v.size != 12}
+        if bad:
+            raise ValueError(f"Calib projections must be (3, 4), got shapes {bad}")
+        P = {k: v.reshape(3, 4) for k, v in P.items()}
         missing = [f"P{i}" for i in range(4) if f"P{i}" not in P]
         if missing:
             raise ValueError(f"Calib needs P0..P3, missing {missing}")
@@ -255,25 +303,38 @@ def read_calib(path: str | Path, require_imu: bool = True) -> Calib:
     """Read a calib file in either key spelling (``R_rect``/``R0_rect:`` etc.).
 
     Without Tr_imu_velo the file is rejected unless ``require_imu=False``, which substitutes the identity.
+    Other keys (calib_time, P_rect_xx, ...) are ignored. KittiFormatError, naming the file, the line and the key:
+    a missing key, a key given twice (in either spelling), a wrong number of values, a non-numeric or non-finite
+    value, or a matrix that cannot be inverted (P2's 3x3 part, the rotations of R_rect, Tr_velo_cam and
+    Tr_imu_velo), which would otherwise fail much later as a LinAlgError in some transform.
     """
     path = Path(path)
     found: dict[str, np.ndarray] = {}
+    where: dict[str, tuple[int, str]] = {}  # canonical name -> (line number, key as spelt in the file)
     for lineno, line in _lines(path, "KITTI calib file"):
         tokens = line.split()
         key, _, rest = tokens[0].partition(":")
         if key not in _CALIB_SPELLINGS:
             continue  # calib_time, P_rect_xx, ...: nothing here needs them
         name, count = _CALIB_SPELLINGS[key]
-        values = _floats(([rest] if rest else []) + tokens[1:], path, lineno, line)
+        if name in where:
+            # Two spellings of one matrix (R_rect and R0_rect:) would silently let the later one win.
+            raise KittiFormatError(f"{path}:{lineno}: {key} repeats {name}, already given on line {where[name][0]}")
+        values = _floats(([rest] if rest else []) + tokens[1:], path, lineno, line, f"for key {key}", finite=True)
         if len(values) != count:
             raise KittiFormatError(f"{path}:{lineno}: {key} has {len(values)} values, expected {count}")
         found[name] = np.array(values).reshape(3, -1)
+        where[name] = (lineno, key)
     if "Tr_imu_velo" not in found and not require_imu:
         found["Tr_imu_velo"] = np.eye(4)
     for name in ("P0", "P1", "P2", "P3", "R_rect", "Tr_velo_cam", "Tr_imu_velo"):
         if name not in found:
             alt = f" (or {_OBJECT_NAMES[name]}:)" if name in _OBJECT_NAMES else ":"
             raise KittiFormatError(f"{path}: missing calibration key {name}{alt}")
+    for name in ("P2", "R_rect", "Tr_velo_cam", "Tr_imu_velo"):
+        if name in where and np.linalg.matrix_rank(found[name][:3, :3]) < 3:
+            lineno, key = where[name]
+            raise KittiFormatError(f"{path}:{lineno}: {key} is singular (its 3x3 part cannot be inverted)")
     return Calib(
         P={f"P{i}": found[f"P{i}"] for i in range(4)},
         R_rect=found["R_rect"],
@@ -343,13 +404,19 @@ def _check_poses(T: np.ndarray, name: str) -> np.ndarray:
 
 
 def read_oxts(path: str | Path) -> np.ndarray:
-    """Read an OxTS file (one frame per line, the 30 OXTS_COLUMNS) -> (T, 30) float64."""
+    """Read an OxTS file (one frame per line, the 30 OXTS_COLUMNS) -> (T, 30) float64.
+
+    KittiFormatError naming ``path:line``: not 30 values, a non-numeric or non-finite value, or a latitude outside
+    (-90, 90) degrees (where the Mercator projection of oxts_to_poses is undefined and every pose would be NaN).
+    """
     path = Path(path)
     rows = []
     for lineno, line in _lines(path, "KITTI oxts file"):
-        values = _floats(line.split(), path, lineno, line)
+        values = _floats(line.split(), path, lineno, line, finite=True)
         if len(values) != 30:
             raise KittiFormatError(f"{path}:{lineno}: expected 30 OxTS values, got {len(values)}")
+        if not -90.0 < values[0] < 90.0:
+            raise KittiFormatError(f"{path}:{lineno}: latitude {values[0]!r} is outside (-90, 90) degrees")
         rows.append(values)
     return np.array(rows, dtype=np.float64).reshape(-1, 30)
 
@@ -463,11 +530,14 @@ def poses_to_oxts(
 
 
 def read_poses(path: str | Path) -> np.ndarray:
-    """Read ``poses/SSSS.txt`` (per line 12 values, a 3x4 camera -> world matrix) -> T_w_cam (T, 4, 4)."""
+    """Read ``poses/SSSS.txt`` (per line 12 values, a 3x4 camera -> world matrix) -> T_w_cam (T, 4, 4).
+
+    KittiFormatError naming ``path:line`` for a line without 12 values or with a non-numeric or non-finite one.
+    """
     path = Path(path)
     rows = []
     for lineno, line in _lines(path, "KITTI poses file"):
-        values = _floats(line.split(), path, lineno, line)
+        values = _floats(line.split(), path, lineno, line, finite=True)
         if len(values) != 12:
             raise KittiFormatError(f"{path}:{lineno}: expected 12 pose values (3x4), got {len(values)}")
         rows.append(values)
@@ -627,6 +697,41 @@ class Labels:
         )
 
 
+# A class name is a word: KITTI's Car, Person_sitting, DontCare, ... or any user class such as "Bus". A type that is
+# a number or punctuation means the columns are shifted or the line is garbage, so it is rejected.
+_TYPE_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]*$")
+
+# The numeric columns after the type, in label_02 / label_2 order. NaN is how the writers store an unknown 2D box
+# and a missing score (Labels.from_boxes_cam's defaults), so it is accepted there and nowhere else; inf never is.
+_LABEL_NUMBER_COLUMNS = ("truncated", "occluded", "alpha", "left", "top", "right", "bottom")
+_LABEL_NUMBER_COLUMNS += ("h", "w", "l", "x", "y", "z", "ry", "score")
+_AB3DMOT_COLUMNS = ("x1", "y1", "x2", "y2", "score", "h", "w", "l", "x", "y", "z", "ry", "alpha")
+_NAN_OK_COLUMNS = frozenset({"left", "top", "right", "bottom", "x1", "y1", "x2", "y2", "score"})
+
+
+def _label_type(tok: str, path: Path, lineno: int, line: str) -> str:
+    if not _TYPE_RE.match(tok):
+        raise KittiFormatError(
+            f"{path}:{lineno}: object type {tok!r} is not a class name (a word starting with a letter, "
+            f"such as Car or DontCare) in line {line!r}"
+        )
+    return tok
+
+
+def _label_values(tokens: Sequence[str], columns: Sequence[str], path: Path, lineno: int, line: str) -> list[float]:
+    """The numeric label columns named ``columns`` (zip order); occluded must be an integer (stored as int64)."""
+    out = []
+    for name, tok in zip(columns, tokens, strict=False):
+        if name == "occluded":
+            out.append(float(_int(tok, path, lineno, line, column="occluded")))
+            continue
+        value = _floats([tok], path, lineno, line, f"(column {name})")[0]
+        if np.isinf(value) or (np.isnan(value) and name not in _NAN_OK_COLUMNS):
+            raise KittiFormatError(f"{path}:{lineno}: non-finite value {tok!r} (column {name}) in line {line!r}")
+        out.append(value)
+    return out
+
+
 def _labels_from_rows(frame: list[int], track_id: list[int], types: list[str], nums: list) -> Labels:
     """nums: per row truncated, occluded, alpha, bbox (4), h, w, l, x, y, z, ry and optionally score."""
     num = np.full((len(nums), 15), np.nan)
@@ -651,7 +756,10 @@ def read_labels(path: str | Path) -> Labels:
     """Read a tracking label_02 file (17 columns) or a results file (18, score last); DontCare rows are kept.
 
     Columns: frame track_id type truncated occluded alpha left top right bottom h w l x y z ry [score];
-    each line may have 17 or 18 (no score: NaN).
+    each line may have 17 or 18 (no score: NaN). Blank lines are skipped. KittiFormatError naming ``path:line``:
+    another column count, a non-numeric value, a frame < 0 or a track id < -1 or either not an integer, an
+    occlusion that is not an integer, a type that is not a word (``_TYPE_RE``; any word is accepted, KITTI's
+    classes or others), NaN outside the 2D box and score columns, or inf anywhere.
     """
     path = Path(path)
     frame, track_id, types, nums = [], [], [], []
@@ -661,17 +769,18 @@ def read_labels(path: str | Path) -> Labels:
             raise KittiFormatError(
                 f"{path}:{lineno}: expected 17 columns (label_02) or 18 (results, score last), got {len(tok)}: {line!r}"
             )
-        frame.append(_int(tok[0], path, lineno, line))
-        track_id.append(_int(tok[1], path, lineno, line))
-        types.append(tok[2])
-        nums.append(_floats(tok[3:], path, lineno, line))
+        frame.append(_int(tok[0], path, lineno, line, column="frame", minimum=0))
+        track_id.append(_int(tok[1], path, lineno, line, column="track_id", minimum=-1))
+        types.append(_label_type(tok[2], path, lineno, line))
+        nums.append(_label_values(tok[3:], _LABEL_NUMBER_COLUMNS, path, lineno, line))
     return _labels_from_rows(frame, track_id, types, nums)
 
 
 def _check_types(labels: Labels) -> None:
-    bad = [t for t in np.unique(labels.type) if not t or any(c.isspace() for c in t)]
+    # The reader's rule, so that whatever is written can be read back.
+    bad = [str(t) for t in np.unique(labels.type) if not _TYPE_RE.match(str(t))]
     if bad:
-        raise ValueError(f"label types must be non-empty words without spaces, got {bad}")
+        raise ValueError(f"label types must be non-empty words without spaces, starting with a letter, got {bad}")
 
 
 def _label_numbers(labels: Labels, with_score: bool) -> list[str]:
@@ -700,7 +809,10 @@ def write_labels(path: str | Path, labels: Labels) -> None:
 
 
 def read_object_labels(path: str | Path, frame: int = 0) -> Labels:
-    """Read an object-benchmark label_2 file (15 columns, 16 with score; no frame/track id) as ``frame``."""
+    """Read an object-benchmark label_2 file (15 columns, 16 with score; no frame/track id) as ``frame``.
+
+    The columns are label_02's after the track id, and are checked as :func:`read_labels` checks them.
+    """
     path = Path(path)
     types, nums = [], []
     for lineno, line in _lines(path, "KITTI object label file"):
@@ -709,8 +821,8 @@ def read_object_labels(path: str | Path, frame: int = 0) -> Labels:
             raise KittiFormatError(
                 f"{path}:{lineno}: expected 15 columns (object label) or 16 (with score), got {len(tok)}: {line!r}"
             )
-        types.append(tok[0])
-        nums.append(_floats(tok[1:], path, lineno, line))
+        types.append(_label_type(tok[0], path, lineno, line))
+        nums.append(_label_values(tok[1:], _LABEL_NUMBER_COLUMNS, path, lineno, line))
     return _labels_from_rows([frame] * len(types), [-1] * len(types), types, nums)
 
 
@@ -738,12 +850,12 @@ def read_ab3dmot(path: str | Path) -> Labels:
         tok = [t.strip() for t in line.rstrip(",").split(",")]
         if len(tok) != 15:
             raise KittiFormatError(f"{path}:{lineno}: expected 15 values, got {len(tok)}: {line!r}")
-        frame.append(_int(tok[0], path, lineno, line))
-        type_id = _int(tok[1], path, lineno, line)
+        frame.append(_int(tok[0], path, lineno, line, column="frame", minimum=0))
+        type_id = _int(tok[1], path, lineno, line, column="type id")
         if type_id not in AB3DMOT_TYPES:
             raise KittiFormatError(f"{path}:{lineno}: unknown AB3DMOT type id {type_id} (1, 2, 3): {line!r}")
         types.append(AB3DMOT_TYPES[type_id])
-        v = _floats(tok[2:], path, lineno, line)  # x1 y1 x2 y2 score h w l x y z ry alpha
+        v = _label_values(tok[2:], _AB3DMOT_COLUMNS, path, lineno, line)  # x1 y1 x2 y2 score h w l x y z ry alpha
         nums.append([-1.0, -1.0, v[12], *v[0:4], *v[5:12], v[4]])
     return _labels_from_rows(frame, [-1] * len(frame), types, nums)
 
@@ -895,14 +1007,26 @@ class TrackingSequence:
 
     @functools.cached_property
     def T_w_cam(self) -> np.ndarray:
-        """(T, 4, 4) rectified camera of frame t -> world: from OxTS and calib, else from poses/SSSS.txt."""
+        """(T, 4, 4) rectified camera of frame t -> world: from OxTS and calib, else from poses/SSSS.txt.
+
+        The file must hold a line for every frame (T >= num_frames; lines past the last frame are ignored by the
+        callers): a shorter one is a KittiFormatError naming it, here, rather than an IndexError at the first
+        frame past its end (:func:`info` lists the frames without a line).
+        """
         if self.T_w_imu is not None:
-            return imu_to_camera_poses(self.T_w_imu, self.calib)
-        if self.poses_path.is_file():
-            return read_poses(self.poses_path)
-        raise FileNotFoundError(
-            f"no ego poses for sequence {self.name}: neither {self.oxts_path} nor {self.poses_path} exists"
-        )
+            T, source = imu_to_camera_poses(self.T_w_imu, self.calib), self.oxts_path
+        elif self.poses_path.is_file():
+            T, source = read_poses(self.poses_path), self.poses_path
+        else:
+            raise FileNotFoundError(
+                f"no ego poses for sequence {self.name}: neither {self.oxts_path} nor {self.poses_path} exists"
+            )
+        if len(T) < self.num_frames:
+            raise KittiFormatError(
+                f"{source}: {len(T)} pose lines, but sequence {self.name} has {self.num_frames} frames "
+                f"(scans up to {self.num_frames - 1:06d}); frames {len(T)}..{self.num_frames - 1} have no pose"
+            )
+        return T
 
     def T_t_tk(self, t: int, k: int) -> np.ndarray:
         """(4, 4) camera of frame t+k -> camera of frame t."""
@@ -948,7 +1072,10 @@ def info(root: str | Path, seq: str | None = None, split: str = "training") -> d
     """A JSON-able summary of a tracking dataset, per sequence (or only ``seq``).
 
     Per sequence: num_frames; frame counts (velodyne, image_02, label_frames: frames with a label row, oxts
-    and poses lines); missing_frames per modality; label_counts per type (DontCare included); num_tracks.
+    and poses lines); missing_frames per modality (velodyne and image_02: frames in 0..num_frames-1 without a
+    file; oxts and poses: frames past the file's last line, empty when there is no such file);
+    label_counts per type (DontCare included); num_tracks. Malformed files raise as their readers do (the
+    message names ``path:line``); nothing is skipped silently.
     """
     dataset = KittiTracking(root, split)
     names = [dataset.sequence(seq).name] if seq is not None else dataset.sequences()
@@ -957,16 +1084,23 @@ def info(root: str | Path, seq: str | None = None, split: str = "training") -> d
         s = TrackingSequence(dataset.split_dir, name)
         labels = s.labels if s.labels is not None else Labels.empty()
         types, counts = np.unique(labels.type, return_counts=True)
+        n_oxts = 0 if s.oxts is None else len(s.oxts)
+        n_poses = len(read_poses(s.poses_path)) if s.poses_path.is_file() else 0
+        # Frames past a pose file's end: T_w_cam refuses a sequence whose pose source is short, so say which.
+        pose_gaps = {
+            "oxts": list(range(n_oxts, s.num_frames)) if s.oxts is not None else [],
+            "poses": list(range(n_poses, s.num_frames)) if s.poses_path.is_file() else [],
+        }
         out["sequences"][name] = {
             "num_frames": s.num_frames,
             "frames": {
                 "velodyne": len(s.frames("velodyne")),
                 "image_02": len(s.frames("image_02")),
                 "label_frames": int(np.unique(labels.frame).size),
-                "oxts": 0 if s.oxts is None else len(s.oxts),
-                "poses": len(read_poses(s.poses_path)) if s.poses_path.is_file() else 0,
+                "oxts": n_oxts,
+                "poses": n_poses,
             },
-            "missing_frames": s.missing_frames(),
+            "missing_frames": {**s.missing_frames(), **pose_gaps},
             "label_counts": {str(t): int(c) for t, c in zip(types, counts, strict=True)},
             "num_tracks": int(np.unique(labels.track_id[labels.track_id >= 0]).size),
         }
