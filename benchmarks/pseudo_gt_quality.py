@@ -1,7 +1,13 @@
-"""Pseudo-GT quality of variants of the box fit, in dense mode with the untrained model (the start of training):
-U+ count, precision at BEV IoU 0.5 / 0.3 and recall of GT objects moving faster than 0.5 m/s.
+"""Pseudo-GT quality of variants of the box fit, per class: U+ rate, precision (BEV IoU >= 0.5) and median IoU.
 
-    .venv/bin/python benchmarks/pseudo_gt_quality.py [--seq 0010] [--frames 0:20:2]
+Two settings separate the two sources of error:
+
+- ``oracle``: one crop per GT object, centred on its box (what the crops become once the predicted centres have
+  converged onto objects): measures the box fit alone, on the GT objects moving faster than 0.5 m/s;
+- ``start``: dense mode with the untrained model (every pillar centre, every anchor): the pseudo-GT at step 0,
+  precision over all U+ boxes and recall of moving GT objects.
+
+    .venv/bin/python benchmarks/pseudo_gt_quality.py [--seqs 0010,0011,0001] [--step 2] [--no-start]
 """
 
 from __future__ import annotations
@@ -21,59 +27,105 @@ from sct_core.prepare import PreparedSequence
 from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
 from sct_core.pseudo_gt_job import MOVING_MPS, gt_speeds
 
+CLASSES = {"Vehicle": ("Car", "Van", "Truck"), "Pedestrian": ("Pedestrian",), "Cyclist": ("Cyclist",)}
+BASE = PseudoGTConfig()
+VARIANTS = {
+    "paper: PCA yaw, mean centre": dataclasses.replace(
+        BASE, target_yaw="pca", amodal=False, box_centre="mean", max_track_residual_m=None
+    ),
+    "PCA yaw, extents centre": dataclasses.replace(
+        BASE, target_yaw="pca", amodal=False, box_centre="extent", max_track_residual_m=None
+    ),
+    "motion yaw, extents centre": dataclasses.replace(BASE, amodal=False, max_track_residual_m=None),
+    "motion yaw, amodal, every tracked point": dataclasses.replace(BASE, max_track_residual_m=None),
+    "motion yaw, amodal, consistent points (default)": BASE,
+}
+
+
+def _class_of(types: np.ndarray) -> np.ndarray:
+    out = np.full(types.shape, "", dtype=object)
+    for name, members in CLASSES.items():
+        out[np.isin(types, members)] = name
+    return out
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--seq", default="0010")
-    parser.add_argument("--frames", default="0:20:2")
+    parser.add_argument("--seqs", default="0010,0011,0001")
+    parser.add_argument("--step", type=int, default=2, help="every n-th frame")
+    parser.add_argument("--no-start", action="store_true", help="skip the (slow) dense untrained setting")
     args = parser.parse_args()
     emit_machine()
-    root = ensure_sequences(resolve_root(None), [args.seq]).path
-    seq = kitti.KittiTracking(root).sequence(args.seq)
-    prep = PreparedSequence(seq, cache_dir(root) / "training" / args.seq)
-    a, b, step = (int(x) for x in args.frames.split(":"))
-    frames = [t for t in range(a, b, step) if t + 3 < seq.num_frames]
-    centres = torch.from_numpy(pillar_centres(BevConfig()).reshape(-1, 3).astype(np.float32))
-    kappa = torch.full((centres.shape[0],), 0.01)
-    T = torch.from_numpy(seq.calib.T_cam_velo).float()
-    speeds = gt_speeds(seq, seq.labels)
-    tracks = {t: prep.tracks(t, 3) for t in frames}
-    base = PseudoGTConfig()
-    variants = {
-        "paper (mean centre)": (base, 0.0),
-        "extent centre": (dataclasses.replace(base, box_centre="extent"), 0.0),
-        "extent, height >= 0.3 m, 20+ points": (dataclasses.replace(base, box_centre="extent", min_points=20), 0.3),
-    }
-    for name, (cfg, min_h) in variants.items():
-        n = tp5 = tp3 = moving = found5 = found3 = 0
-        for t in frames:
-            _, trace = pseudo_gt_frame(centres, kappa, torch.from_numpy(tracks[t].positions), T, cfg, dense=True)
-            boxes = trace.arrays["pgt_boxes_cam"]
-            boxes = boxes[boxes[:, 3] >= min_h]
-            keep = (seq.labels.frame == t) & ~seq.labels.dontcare
-            gt, sp = seq.labels.select(keep), speeds[keep]
-            iou = bev_iou_cam(boxes, gt.boxes_cam) if len(boxes) and len(gt) else np.zeros((len(boxes), len(gt)))
-            mov = np.isfinite(sp) & (sp > MOVING_MPS)
-            n += len(boxes)
-            moving += int(mov.sum())
-            if iou.size:
-                tp5 += int((iou.max(1) >= 0.5).sum())
-                tp3 += int((iou.max(1) >= 0.3).sum())
-                found5 += int((iou.max(0)[mov] >= 0.5).sum())
-                found3 += int((iou.max(0)[mov] >= 0.3).sum())
-        emit(
-            {
+    names = args.seqs.split(",")
+    root = ensure_sequences(resolve_root(None), names).path
+    data = []
+    for name in names:
+        seq = kitti.KittiTracking(root).sequence(name)
+        prep = PreparedSequence(seq, cache_dir(root) / "training" / name)
+        frames = range(0, seq.num_frames - BASE.K, args.step)
+        data.append((seq, gt_speeds(seq, seq.labels), {t: prep.tracks(t, BASE.K) for t in frames}))
+    pillars = torch.from_numpy(pillar_centres(BevConfig()).reshape(-1, 3).astype(np.float32))
+
+    for variant, cfg in VARIANTS.items():
+        rows = []  # (class, moving, positive, iou)
+        start = {c: [0, 0, 0, 0] for c in CLASSES}  # U+ boxes, true ones, moving GT, found
+        for seq, speeds, tracks in data:
+            T = torch.from_numpy(seq.calib.T_cam_velo).float()
+            T_velo_cam = torch.linalg.inv(T)
+            for t, trk in tracks.items():
+                keep = (seq.labels.frame == t) & (_class_of(seq.labels.type) != "")
+                gt, sp = seq.labels.select(keep), speeds[keep]
+                cls = _class_of(gt.type)
+                moving = np.isfinite(sp) & (sp > MOVING_MPS)
+                positions = torch.from_numpy(trk.positions)
+                if len(gt):
+                    centre_cam = torch.from_numpy(gt.loc_cam - np.c_[0 * sp, gt.dims_hwl[:, 0] / 2, 0 * sp]).float()
+                    centre_velo = centre_cam @ T_velo_cam[:3, :3].T + T_velo_cam[:3, 3]
+                    _, tr = pseudo_gt_frame(centre_velo, torch.full((len(gt),), 0.5), positions, T, cfg, dense=True)
+                    u = tr.arrays["pgt_pixel"]
+                    iou = np.zeros(len(gt))
+                    if len(u):
+                        iou[u] = np.diag(bev_iou_cam(tr.arrays["pgt_boxes_cam"], gt.boxes_cam[u]))
+                    rows += list(zip(cls, moving, tr.arrays["positive"], iou, strict=True))
+                if args.no_start:
+                    continue
+                kappa = torch.full((pillars.shape[0],), 0.01)
+                _, tr = pseudo_gt_frame(pillars, kappa, positions, T, cfg, dense=True)
+                boxes = tr.arrays["pgt_boxes_cam"]
+                iou = bev_iou_cam(boxes, gt.boxes_cam) if len(boxes) and len(gt) else np.zeros((len(boxes), len(gt)))
+                for c in CLASSES:
+                    in_c = cls == c
+                    # A U+ box counts for the class of the GT box it overlaps most (unmatched: no class).
+                    if iou.size:
+                        best = iou.argmax(1)
+                        mine = in_c[best] & (iou.max(1) > 0)
+                        start[c][0] += int(mine.sum())
+                        start[c][1] += int((mine & (iou.max(1) >= 0.5)).sum())
+                        start[c][3] += int((iou.max(0)[in_c & moving] >= 0.5).sum())
+                    start[c][2] += int((in_c & moving).sum())
+        for c in CLASSES:
+            r = [x for x in rows if x[0] == c and x[1]]
+            if not r:
+                continue
+            pos = np.array([x[2] for x in r])
+            iou = np.array([x[3] for x in r])[pos]
+            rec = {
                 "bench": "pseudo_gt_quality",
-                "case": name,
-                "frames": len(frames),
-                "n_positive": n,
-                "precision_0.5": round(tp5 / max(n, 1), 3),
-                "precision_0.3": round(tp3 / max(n, 1), 3),
-                "recall_moving_0.5": round(found5 / max(moving, 1), 3),
-                "recall_moving_0.3": round(found3 / max(moving, 1), 3),
-                "n_moving_gt": moving,
+                "variant": variant,
+                "class": c,
+                "oracle_moving_gt": len(r),
+                "oracle_positive_rate": round(float(pos.mean()), 3),
+                "oracle_precision_0.5": round(float((iou >= 0.5).mean()), 3) if iou.size else None,
+                "oracle_median_iou": round(float(np.median(iou)), 3) if iou.size else None,
             }
-        )
+            if not args.no_start:
+                n, tp, mov, found = start[c]
+                rec.update(
+                    start_positive_boxes=n,
+                    start_precision_0_5=round(tp / n, 3) if n else None,
+                    start_recall_moving_0_5=round(found / mov, 3) if mov else None,
+                )
+            emit(rec)
 
 
 if __name__ == "__main__":

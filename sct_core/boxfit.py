@@ -230,3 +230,33 @@ def fit_amodal(
         visible_dims=visible.float(),
         completed_by=completed_by,
     )
+
+
+def consistent_members(
+    positions: torch.Tensor, set_id: torch.Tensor, point: torch.Tensor, n_sets: int, max_residual_m: float
+) -> torch.Tensor:
+    """Which (set, point) pairs moved with their set: (P,) bool.
+
+    A point's displacement from frame t to t+K is compared with the mean displacement of its set; pairs more than
+    ``max_residual_m`` away are dropped, then the mean is taken again over the survivors and the test repeated
+    (two rounds, so that a large minority does not drag the first mean). A track that slid onto the background
+    at a depth edge (the nearest depth pixel of a thin object is often behind it) jumps by metres while its set
+    moves by centimetres; left in, it stretches the set's boxes frame to frame and the inconsistency of
+    equation 4 rejects a real object.
+
+    Args:
+        positions: (K+1, M, 3) tracked positions, camera frame of t.
+        set_id, point: (P,) membership pairs sorted by set.
+        n_sets: S.
+        max_residual_m: largest distance between a point's and its set's displacement over the K frames.
+    """
+    disp = (positions[-1] - positions[0]).to(torch.float32)[point]  # (P, 3)
+    keep = torch.ones_like(set_id, dtype=torch.bool)
+    for _ in range(2):
+        w = keep.to(torch.float32)
+        lengths = torch.bincount(set_id, minlength=n_sets)
+        total = _segment_sum(disp * w[:, None], lengths)
+        count = _segment_sum(w, lengths).clamp(min=1.0)
+        mean = (total / count[:, None])[set_id]
+        keep = torch.linalg.norm(disp - mean, dim=1) <= max_residual_m
+    return keep

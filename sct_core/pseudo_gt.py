@@ -15,6 +15,8 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
     point_index (M,) int64       scan row of each candidate point
     positions (K+1, M, 3) float32   tracked point positions Q^(t~>k), camera frame of t
     member_set (E,), member_point (E,) int32   cropped sets: set s * A + a holds positions[:, member_point]
+    member_consistent (E,) bool  the member moved with its set (PseudoGTConfig.max_track_residual_m); boxes are
+                                 fitted to these only
     box_centre (P, A, K+1, 3), box_dims (P, A, K+1, 3) (length, height, width), box_ry (P, A, K+1), n_points (P, A)
     moving (P, A), inconsistency (P, A), kappa (P, A) (-inf: not a candidate)
     chosen_anchor (P,) int64 (-1: U-), positive (P,) bool (U+)
@@ -34,7 +36,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from sct_core.boxfit import FittedBoxes, fit_amodal, fit_boxes, motion_yaw
+from sct_core.boxfit import FittedBoxes, consistent_members, fit_amodal, fit_boxes, motion_yaw
 from sct_core.crop import crop_cylinders
 from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
@@ -69,6 +71,9 @@ class PseudoGTConfig:
     """Anchors whose kappa is below this are discarded."""
     min_points: int = 5
     """Smallest cropped set that can become a pseudo-GT box."""
+    max_track_residual_m: float | None = 1.0
+    """Drop the points of a set whose displacement over the K frames is more than this from the set's mean
+    (:func:`sct_core.boxfit.consistent_members`); None keeps every tracked point, as the paper."""
     yaw_pca: Literal["ground", "3d"] = "ground"
     """Principal axis in the ground plane (default) or in 3D."""
     box_centre: Literal["mean", "extent"] = "mean"
@@ -193,10 +198,14 @@ def pseudo_gt_frame(
     anchors = cfg.anchors(device)
     A = anchors.shape[0]
     crops = crop_cylinders(positions[0], centres_cam, anchors)
+    consistent = torch.ones_like(crops.set_id, dtype=torch.bool)
+    if cfg.max_track_residual_m is not None:
+        consistent = consistent_members(positions, crops.set_id, crops.point, crops.n_sets, cfg.max_track_residual_m)
+    set_id, point = crops.set_id[consistent], crops.point[consistent]
     boxes: FittedBoxes = fit_boxes(
         positions,
-        crops.set_id,
-        crops.point,
+        set_id,
+        point,
         crops.n_sets,
         centres_cam.repeat_interleave(A, dim=0),
         cfg.yaw_pca,
@@ -216,13 +225,13 @@ def pseudo_gt_frame(
         # The scores above judge the sets as the paper fits them; the training target of a chosen set is fitted
         # again, at frame t only, with the yaw of its motion and completed to an anchor's size.
         phi = motion_yaw(boxes.centre[set_of, 0], boxes.centre[set_of, -1]) if cfg.target_yaw == "motion" else -r0
-        keep = (crops.set_id % A) == chosen[crops.set_id // A]
+        keep = (set_id % A) == chosen[set_id // A]
         lwh = torch.stack([anchors[:, [0, 2]].amax(1), anchors[:, 1], anchors[:, [0, 2]].amin(1)], dim=-1)
         by_size = torch.argsort(lwh.prod(dim=1))
         refit = fit_amodal(
             positions[0],
-            crops.set_id[keep] // A,
-            crops.point[keep],
+            set_id[keep] // A,
+            point[keep],
             P,
             phi,
             lwh[by_size] if cfg.amodal else None,
@@ -260,6 +269,7 @@ def pseudo_gt_frame(
         "positions": n(positions).astype(np.float32),
         "member_set": n(crops.set_id).astype(np.int32),
         "member_point": n(crops.point).astype(np.int32),
+        "member_consistent": n(consistent),
         "box_centre": n(boxes.centre).reshape(P, A, -1, 3),
         "box_dims": n(boxes.dims).reshape(P, A, -1, 3),
         "box_ry": n(boxes.ry).reshape(P, A, -1),
