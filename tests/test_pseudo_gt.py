@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from sct_core.boxfit import fit_amodal, fit_boxes, motion_yaw
+from sct_core.boxfit import consistent_members, fit_amodal, fit_boxes, motion_yaw
 from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce
 from sct_core.depth import DepthLookup
 from sct_core.pseudo_gt import ANCHORS_CAM, PseudoGTConfig, Trace, boxes_fit_to_velo, pseudo_gt_frame
@@ -254,6 +254,26 @@ def test_amodal_keeps_seen_extents_and_leaves_sets_larger_than_every_anchor() ->
     torch.testing.assert_close(box.dims[0], torch.tensor([3.9, 1.63, 1.7]), atol=0.02, rtol=0)
     torch.testing.assert_close(box.dims[1], box.visible_dims[1])
     torch.testing.assert_close(box.centre[0], torch.tensor([0.0, -0.6 + 1.63 / 2, 11.95]), atol=0.02, rtol=0)
+
+
+def test_points_that_left_their_set_are_dropped() -> None:
+    """Set 0: 20 points moving 1.5 m along +z and 3 tracks that slid 6 m onto the background; set 1: five of
+    set 0's moving points with two points that moved 0.9 m and 1.2 m along x instead."""
+    K = 3
+    start = torch.zeros(25, 3)
+    end = torch.zeros(25, 3)
+    end[:20, 2] = 1.5
+    end[20:23, 2] = 6.0
+    end[23, 0], end[24, 0] = 0.9, 1.2
+    positions = torch.stack([start + (end - start) * k / K for k in range(K + 1)])
+    set_id = torch.tensor([0] * 23 + [1] * 2 + [1] * 5)
+    point = torch.cat([torch.arange(25), torch.arange(5)])  # set 1 also holds 5 of set 0's points
+    keep = consistent_members(positions, set_id, point, 2, 1.0)
+    assert keep[:20].all() and not keep[20:23].any()
+    # Set 1's first mean, (0.3, 0, 1.07), is nearer to its five z-movers (0.52 m) than to the two x-movers (1.23,
+    # 1.40 m): those two are dropped, and the second round, about (0, 0, 1.5), keeps the five.
+    assert keep[25:].all() and not keep[23:25].any()
+    assert consistent_members(positions, set_id, point, 2, 100.0).all()
 
 
 def test_amodal_empty_sets_and_no_anchors_give_the_plain_extents() -> None:
