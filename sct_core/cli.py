@@ -3,6 +3,12 @@
 Each subcommand is a plain function whose docstring is its ``--help``; ``entrypoint`` turns the expected failures
 (bad files, unknown sequences, bad arguments) into one clear line on stderr and exit status 2, and Ctrl-C into
 exit status 130 after the finished work has been kept.
+
+Ctrl-C: every long-running command shows a progress bar and writes its results in finished pieces (frames,
+sequences, epochs), each atomically; on Ctrl-C it stops, keeps those pieces, and prints one line on stderr saying
+what was kept and how to continue (run the same command again; ``train --resume``), then exits with status 130.
+Worker processes ignore Ctrl-C (the terminal sends it to them too) and leave the stopping to the main process, so
+no traceback is printed.
 """
 
 from __future__ import annotations
@@ -86,7 +92,7 @@ def synth(
 
     A street with buildings, trees, poles, parked and moving cars, cyclists and pedestrians, seen by an
     HDL-64E-like LiDAR and KITTI's left camera, with exact flow (flow_02/) and depth (depth_02/) beside the KITTI
-    files. Finished sequences are skipped unless --force.
+    files. Finished sequences are skipped unless --force; an interrupted one continues from its finished frames.
 
     Args:
         out: output root (training/ is created inside).
@@ -164,6 +170,7 @@ def pseudo_gt(
 
     Without a checkpoint the box centres come from an untrained model (offset 0 from the pillar centres), as at the
     start of training. With GT present, summary.json holds the pseudo-GT precision and the recall of moving objects.
+    Resumable: traces already in --out made with the same settings are reused (the draws of frame t are seeded by t).
 
     Args:
         seq: sequence, e.g. 0010.
@@ -340,6 +347,12 @@ COMMANDS = {
 }
 
 
+def _interrupted(exc: KeyboardInterrupt) -> str:
+    """The message a command attached to its KeyboardInterrupt (one line), else a generic one."""
+    msg = " ".join(str(exc).split()) if exc.args else ""
+    return msg or "interrupted; finished work is kept"
+
+
 def run(argv: list[str] | None = None) -> int:
     """Run one command; returns the exit status."""
     try:
@@ -349,8 +362,9 @@ def run(argv: list[str] | None = None) -> int:
             description="Sample, Crop, Track: self-supervised mobile 3D object detection.",
             args=argv,
         )
-    except KeyboardInterrupt:
-        print("sct-core: interrupted; finished work is kept", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        # Long-running commands re-raise Ctrl-C with a one-line account of what was kept (see _interrupted).
+        print(f"sct-core: {_interrupted(exc)}", file=sys.stderr, flush=True)
         return 130
     except (kitti.KittiFormatError, kitti.UnknownSequenceError, FileNotFoundError, FileExistsError, ValueError) as exc:
         print(f"sct-core: error: {exc}", file=sys.stderr)

@@ -120,7 +120,12 @@ def run_predict(
     split: str = "training",
     progress: bool = True,
 ) -> Path:
-    """Predict every frame of a sequence; writes ``out/SSSS.txt`` and returns its path."""
+    """Predict every frame of a sequence; writes ``out/SSSS.txt`` and returns its path.
+
+    The sequence is the unit of work: SSSS.txt is written whole (temporary file, rename) after the last frame, so
+    an existing file is never left half-rewritten. Ctrl-C raises KeyboardInterrupt with a one-line message saying
+    nothing of this sequence was written.
+    """
     from tqdm import tqdm
 
     from sct_core.train import load_model
@@ -130,12 +135,20 @@ def run_predict(
     model, _ = load_model(checkpoint, dev)
     seq = kitti.KittiTracking(root, split).sequence(seq_name)
     bev_cfg = BevConfig()
-    rows = [
-        predict_frame(model, seq.velodyne(t).points, seq.calib, t, bev_cfg, cfg, dev)
-        for t in tqdm(seq.frames("velodyne"), desc=f"predict {seq_name}", unit="frame", disable=not progress)
-    ]
-    labels = kitti.Labels.concat([r for r in rows if len(r)]) if any(len(r) for r in rows) else kitti.Labels.empty()
     path = Path(out) / f"{seq_name}.txt"
+    frames = seq.frames("velodyne")
+    rows: list[kitti.Labels] = []
+    try:
+        with tqdm(frames, desc=f"predict {seq_name}", unit="frame", disable=not progress) as bar:
+            for t in bar:
+                rows.append(predict_frame(model, seq.velodyne(t).points, seq.calib, t, bev_cfg, cfg, dev))
+    except KeyboardInterrupt:
+        before = "the earlier one is unchanged" if path.is_file() else "nothing was written"
+        raise KeyboardInterrupt(
+            f"interrupted after {len(rows)} of {len(frames)} frames of {seq_name}: {path} is written only once the "
+            f"sequence is done ({before}); run the same command again"
+        ) from None
+    labels = kitti.Labels.concat([r for r in rows if len(r)]) if any(len(r) for r in rows) else kitti.Labels.empty()
     tmp = path.with_name(f".{path.name}.tmp")
     kitti.write_labels(tmp, labels)
     tmp.replace(path)

@@ -15,14 +15,23 @@ Cache layout, under ``cache_dir(root)/<split>/<seq>/`` (see :mod:`sct_core.data`
     meta.json                    what was prepared, with which settings
 
 Every file is written to a temporary name and renamed, so an interrupted ``prepare`` leaves only whole files
-and the next run continues where it stopped.
+and the next run continues where it stopped. On Ctrl-C (worker processes ignore it and finish their current
+frame) :func:`prepare_sequence` raises KeyboardInterrupt with a one-line count of the frames kept.
+
+Malformed inputs are refused before anything is written, with the file named (see :func:`prepare_sequence`); the
+only skips are documented and counted in ``meta.json``: frames without a scan (``frames_without_scan``) and scan
+rows holding NaN / inf (``points_dropped_now``, dropped by :func:`sct_core.kitti.read_velodyne`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -96,11 +105,32 @@ class PreparedSequence:
         name = flow_cache_name(self.flow_spec)
         return None if name is None else self.cache / name / f"{t:06d}.png"
 
-    def compute_depth(self, t: int) -> np.ndarray:
-        """(H, W) float32 sparse depth D^(t) from scan t: nearest return per pixel, 0 elsewhere."""
+    def image(self, t: int) -> np.ndarray:
+        """image_02 of frame t, checked to have the sequence's size (that of its first image).
+
+        A differing image would give a flow field of another size than the depth images, and DIS's own check
+        names frame numbers, not the file.
+        """
+        image = self.seq.image(t)
+        w, h = self.image_size
+        if image.shape[:2] != (h, w):
+            raise kitti.KittiFormatError(
+                f"{self.seq.image_path(t)}: image is {image.shape[1]} x {image.shape[0]} pixels, but the first "
+                f"image of sequence {self.seq.name} is {w} x {h}; every image_02 frame must have the same size"
+            )
+        return image
+
+    def _depth_and_dropped(self, t: int) -> tuple[np.ndarray, int]:
         calib = self.seq.calib
-        points = self.seq.velodyne(t).points
-        return sparse_depth(points[:, :3], calib.T_cam_velo, calib.P2, self.image_size)
+        scan = self.seq.velodyne(t)
+        return sparse_depth(scan.points[:, :3], calib.T_cam_velo, calib.P2, self.image_size), scan.n_dropped
+
+    def compute_depth(self, t: int) -> np.ndarray:
+        """(H, W) float32 sparse depth D^(t) from scan t: nearest return per pixel, 0 elsewhere.
+
+        Scan rows holding NaN / inf were dropped by the reader (``Scan.n_dropped``); an empty scan gives D = 0.
+        """
+        return self._depth_and_dropped(t)[0]
 
     def depth(self, t: int) -> np.ndarray:
         """(H, W) float32 D^(t) (P2 projective depth in metres, 0 = no return)."""
@@ -119,7 +149,7 @@ class PreparedSequence:
             self._provider = make_flow_provider(
                 self.flow_spec,
                 flow_dir_exact=self.seq.split_dir / "flow_02" / self.seq.name,
-                image_loader=self.seq.image,
+                image_loader=self.image,
             )
         return self._provider
 
@@ -135,7 +165,14 @@ class PreparedSequence:
         """(T, 4, 4) camera-to-world poses (from the cache, else from OxTS / poses.txt)."""
         path = self.cache / "poses.npy"
         if path.is_file():
-            return np.load(path)
+            T = np.load(path)
+            # A cache written for another version of the sequence (or damaged) must not index out of range later.
+            if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) < self.seq.num_frames:
+                raise ValueError(
+                    f"{path}: cached poses have shape {T.shape}, expected ({self.seq.num_frames}, 4, 4) or more "
+                    "rows; delete it to recompute"
+                )
+            return T
         return self.seq.T_w_cam
 
     def T_t_tk(self, t: int, k: int) -> np.ndarray:
@@ -175,7 +212,23 @@ class PreparedSequence:
 _STATE: dict[str, PreparedSequence] = {}
 
 
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """Ignore Ctrl-C while worker processes start: forked or spawned, they inherit the ignored disposition, so a
+    Ctrl-C (sent by the terminal to the whole process group) stops only the main process, without worker
+    tracebacks."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+
+
 def _init(split_dir: str, name: str, cache: str, flow_spec: str) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a worker process: the main process handles Ctrl-C
     _STATE["p"] = PreparedSequence(kitti.TrackingSequence(Path(split_dir), name), Path(cache), flow_spec)
 
 
@@ -190,16 +243,44 @@ def _tracks_job(args: tuple[int, int]) -> int:
 
 
 def _job(t: int) -> int:
+    """Prepare frame t; returns the number of NaN / inf scan rows the reader dropped (0 if depth was cached)."""
     p = _STATE["p"]
+    dropped = 0
     dpath = p.depth_path(t)
     if not dpath.is_file():
-        depth = p.compute_depth(t)
+        depth, dropped = p._depth_and_dropped(t)
         _atomic_write(dpath, lambda tmp: write_depth_png(tmp, depth))
     fpath = p.flow_path(t)
     if fpath is not None and t + 1 < p.seq.num_frames and not fpath.is_file():
         flow, valid = p.provider.flow(t)
         _atomic_write(fpath, lambda tmp: write_flow_png(tmp, flow, valid))
-    return t
+    return dropped
+
+
+def _check_inputs(prepared: PreparedSequence, todo: list[int]) -> None:
+    """Refuse a malformed sequence before any work: calib, poses, scan sizes, and the images a computed flow needs.
+
+    Each check names the file; without it the same error would come after minutes of work, from a worker.
+    """
+    seq = prepared.seq
+    _ = seq.calib  # KittiFormatError (path:line, key) or FileNotFoundError
+    _ = prepared.T_w_cam  # a pose line per frame (kitti.TrackingSequence.T_w_cam)
+    for t in todo:
+        path = seq.velodyne_path(t)
+        if (size := path.stat().st_size) % 16:
+            raise kitti.KittiFormatError(f"{path}: size {size} bytes is not a multiple of 16 (4 float32 per point)")
+    if prepared.flow_path(0) is None:
+        return  # flow read from files: no images needed here
+    needed = sorted({u for t in todo if t + 1 < seq.num_frames for u in (t, t + 1)})
+    missing = sorted(set(needed) - set(seq.frames("image_02")))
+    if missing:
+        first = seq.image_path(missing[0])
+        raise FileNotFoundError(
+            errno.ENOENT,
+            f"{len(missing)} image_02 frame(s) needed for {prepared.flow_spec} flow are missing "
+            f"(frames {', '.join(map(str, missing[:10]))}{' ...' if len(missing) > 10 else ''}), the first",
+            str(first),
+        )
 
 
 def prepare_sequence(
@@ -213,7 +294,14 @@ def prepare_sequence(
     """Cache poses, D^(t) for every scan, (for computed flows) Phi^(t), and the point tracks of every frame with
     K frames after it (K = None: no tracks); skip whatever is already there.
 
-    Returns the summary also written to ``cache/meta.json``: frames, flow spec, counts done now and before.
+    Returns the summary also written to ``cache/meta.json``: frames, flow spec, counts done now and before,
+    ``frames_without_scan`` (frames in 0..num_frames-1 with no velodyne file: skipped, nothing cached for them)
+    and ``points_dropped_now`` (NaN / inf scan rows dropped by the reader in the frames prepared now).
+
+    Raises, before anything is written, naming the file: FileNotFoundError for a sequence without scans, a missing
+    calib or pose file, or (for computed flows) a missing image of a frame pair; KittiFormatError for a malformed
+    calib / oxts / poses file, fewer pose lines than frames, or a scan whose size is not a whole number of points.
+    Later, a corrupt image or one of another size than the first is a KittiFormatError naming it.
     """
     from tqdm import tqdm
 
@@ -224,34 +312,51 @@ def prepare_sequence(
     frames = seq.frames("velodyne")
     if not frames:
         raise FileNotFoundError(f"sequence {seq.name} has no velodyne scans under {seq.split_dir / 'velodyne'}")
-    poses_path = cache / "poses.npy"
-    if not poses_path.is_file():
-        T_w_cam = seq.T_w_cam
-        _atomic_write(poses_path, lambda tmp: np.save(tmp, T_w_cam))
 
     def done(t: int) -> bool:
         f = prepared.flow_path(t)
         return prepared.depth_path(t).is_file() and (f is None or t + 1 >= seq.num_frames or f.is_file())
 
     todo = [t for t in frames if not done(t)]
-    with tqdm(
-        total=len(frames),
-        initial=len(frames) - len(todo),
-        desc=f"prepare {seq.name}",
-        unit="frame",
-        disable=not progress,
-    ) as bar:
-        if workers <= 1 or len(todo) <= 1:
-            _STATE["p"] = prepared
-            for t in todo:
-                _job(t)
-                bar.update(1)
-        else:
-            with ProcessPoolExecutor(
-                workers, initializer=_init, initargs=(str(seq.split_dir), seq.name, str(cache), spec)
-            ) as pool:
-                for _ in pool.map(_job, todo):
+    _check_inputs(prepared, todo)
+    poses_path = cache / "poses.npy"
+    if not poses_path.is_file():
+        T_w_cam = seq.T_w_cam
+        _atomic_write(poses_path, lambda tmp: np.save(tmp, T_w_cam))
+    dropped = 0
+    try:
+        with tqdm(
+            total=len(frames),
+            initial=len(frames) - len(todo),
+            desc=f"prepare {seq.name}",
+            unit="frame",
+            disable=not progress,
+        ) as bar:
+            if workers <= 1 or len(todo) <= 1:
+                _STATE["p"] = prepared
+                for t in todo:
+                    dropped += _job(t)
                     bar.update(1)
+            else:
+                with _sigint_ignored():
+                    pool = ProcessPoolExecutor(
+                        workers, initializer=_init, initargs=(str(seq.split_dir), seq.name, str(cache), spec)
+                    )
+                    jobs = pool.map(_job, todo)  # submits every frame, starting the workers, with Ctrl-C ignored
+                try:
+                    for n in jobs:
+                        dropped += n
+                        bar.update(1)
+                except BaseException:
+                    pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C: running frames finish, no new ones
+                    raise
+                pool.shutdown(wait=True)
+    except KeyboardInterrupt:
+        kept = sum(done(t) for t in frames)
+        raise KeyboardInterrupt(
+            f"interrupted: {kept} of {len(frames)} frames of {seq.name} prepared in {cache}; "
+            "run the same command again to continue"
+        ) from None
     meta = {
         "seq": seq.name,
         "frames": len(frames),
@@ -259,6 +364,8 @@ def prepare_sequence(
         "flow_cache": flow_cache_name(spec),
         "prepared_now": len(todo),
         "prepared_before": len(frames) - len(todo),
+        "frames_without_scan": seq.num_frames - len(frames),
+        "points_dropped_now": dropped,
         "cache": str(cache),
     }
     _atomic_write(cache / "meta.json", lambda tmp: tmp.write_text(json.dumps(meta, indent=2)))

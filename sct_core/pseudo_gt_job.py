@@ -13,10 +13,18 @@ Outputs under ``--out``:
     summary.json                mode, frames, seconds_per_frame, |U+|/|U-|, anchors chosen, and with GT: precision
                                 of U+ boxes (BEV IoU >= 0.5 with a GT box) and recall of GT objects moving faster
                                 than 0.5 m/s, per class and overall
+
+Resumable: the draws of frame t are seeded by t (as in the viewer, :mod:`sct_viz.sources`), so a frame's trace
+does not depend on the frames before it. A trace written atomically per frame is the finished work: a rerun with
+the same settings (mode, K, config, flow, device, model and checkpoint file) reuses the traces it finds and
+computes only the others; SSSS.txt and summary.json, written at the end, are made from all of them and equal
+those of an uninterrupted run. On Ctrl-C :func:`run_pseudo_gt` raises KeyboardInterrupt with a one-line count of
+the traces kept.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import statistics
@@ -31,7 +39,7 @@ from sct_core.bev import BevConfig, encode_bev
 from sct_core.geometry import bev_iou_cam, boxes_cam_to_image
 from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence
-from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
+from sct_core.pseudo_gt import PseudoGTConfig, Trace, pseudo_gt_frame
 
 CLASS_OF_TYPE = {
     "Car": "Vehicle",
@@ -75,6 +83,27 @@ def gt_speeds(seq: kitti.TrackingSequence, labels: kitti.Labels) -> np.ndarray:
     return speed
 
 
+def _model_file(checkpoint: Path | None) -> str | None:
+    """Size and mtime of the checkpoint: a trace made with an older file at the same path is not reused."""
+    if checkpoint is None:
+        return None
+    st = Path(checkpoint).stat()
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
+def _reusable_trace(path: Path, expect: dict) -> Trace | None:
+    """The trace at ``path`` if an earlier run made it with the settings ``expect`` (and its timing), else None."""
+    if not path.is_file():
+        return None
+    try:
+        trace = Trace.load(path)
+    except Exception:  # unreadable (e.g. written by something else): compute it again
+        return None
+    if "seconds" not in trace.meta or any(trace.meta.get(k) != v for k, v in expect.items()):
+        return None
+    return trace
+
+
 def run_pseudo_gt(
     root: Path,
     seq_name: str,
@@ -110,51 +139,51 @@ def run_pseudo_gt(
     T_cam_velo = torch.tensor(calib.T_cam_velo, dtype=torch.float32, device=dev)
     out = Path(out)
     (out / "traces" / seq_name).mkdir(parents=True, exist_ok=True)
-    generator = torch.Generator().manual_seed(0)
     rows: list[kitti.Labels] = []
     times: list[float] = []
     n_pos = n_neg = 0
     anchors_chosen = np.zeros(len(cfg.anchor_names), dtype=np.int64)
-    for t in tqdm(range(a, b), desc=f"pseudo-gt {seq_name}", unit="frame", disable=not progress):
-        points = seq.velodyne(t).points
-        tracks = prepared.tracks(t, cfg.K)
-        with torch.no_grad():
-            bev = torch.from_numpy(encode_bev(points, bev_cfg))[None].to(dev)
-            decoded = decode(model(bev), model.cfg, bev_cfg)
-        centres = decoded["centre_velo"][0].reshape(-1, 3)
-        kappa = decoded["kappa"][0].reshape(-1)
-        positions = torch.from_numpy(tracks.positions).to(dev)
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-        start = time.perf_counter()
-        target, trace = pseudo_gt_frame(
-            centres,
-            kappa,
-            positions,
-            T_cam_velo,
-            cfg,
-            dense=dense,
-            generator=generator,
-            point_index=tracks.point_index,
-            meta={"seq": seq_name, "frame": t, "model": model_origin},
-        )
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - start)
-        assert trace is not None
-        trace.save(out / "traces" / seq_name / f"{t:06d}.npz")
-        pos = trace.arrays["positive"]
-        n_pos += int(pos.sum())
-        n_neg += int((~pos).sum())
-        chosen = trace.arrays["chosen_anchor"][pos]
-        anchors_chosen += np.bincount(chosen, minlength=len(cfg.anchor_names))
-        boxes = trace.arrays["pgt_boxes_cam"]
-        if len(boxes):
-            kap = trace.arrays["kappa"][pos, chosen]
-            bbox, _ = boxes_cam_to_image(boxes, calib.P2)
-            rows.append(
-                kitti.Labels.from_boxes_cam(t, boxes, [cfg.anchor_names[i] for i in chosen], score=kap, bbox=bbox)
-            )
+    settings = {
+        "mode": "dense" if dense else "sampled",
+        "K": cfg.K,
+        "config": json.loads(json.dumps(dataclasses.asdict(cfg))),  # as the trace stores it (lists, not tuples)
+        "seq": seq_name,
+        "model": model_origin,
+        "model_file": _model_file(checkpoint),
+        "flow": prepared.flow_spec,
+        "device": dev.type,
+    }
+    trace_dir = out / "traces" / seq_name
+    try:
+        with tqdm(range(a, b), desc=f"pseudo-gt {seq_name}", unit="frame", disable=not progress) as bar:
+            for t in bar:
+                trace_path = trace_dir / f"{t:06d}.npz"
+                trace = _reusable_trace(trace_path, {**settings, "frame": t})
+                if trace is None:
+                    trace = _frame_trace(
+                        seq, prepared, model, t, cfg, dense, bev_cfg, T_cam_velo, dev, {**settings, "frame": t}
+                    )
+                    trace.save(trace_path)
+                times.append(float(trace.meta["seconds"]))
+                pos = trace.arrays["positive"]
+                n_pos += int(pos.sum())
+                n_neg += int((~pos).sum())
+                chosen = trace.arrays["chosen_anchor"][pos]
+                anchors_chosen += np.bincount(chosen, minlength=len(cfg.anchor_names))
+                boxes = trace.arrays["pgt_boxes_cam"]
+                if len(boxes):
+                    kap = trace.arrays["kappa"][pos, chosen]
+                    bbox, _ = boxes_cam_to_image(boxes, calib.P2)
+                    rows.append(
+                        kitti.Labels.from_boxes_cam(
+                            t, boxes, [cfg.anchor_names[i] for i in chosen], score=kap, bbox=bbox
+                        )
+                    )
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt(
+            f"interrupted: traces of {len(times)} of {b - a} frames kept in {trace_dir}; {seq_name}.txt and "
+            "summary.json are written at the end: run the same command again to continue from the kept traces"
+        ) from None
     labels = kitti.Labels.concat(rows) if rows else kitti.Labels.empty()
     kitti.write_labels(out / f"{seq_name}.txt", labels)
     summary: dict = {
@@ -177,6 +206,48 @@ def run_pseudo_gt(
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, out / "summary.json")
     return summary
+
+
+def _frame_trace(
+    seq: kitti.TrackingSequence,
+    prepared: PreparedSequence,
+    model: SCTNet,
+    t: int,
+    cfg: PseudoGTConfig,
+    dense: bool,
+    bev_cfg: BevConfig,
+    T_cam_velo: torch.Tensor,
+    dev: torch.device,
+    meta: dict,
+) -> Trace:
+    """Pseudo-GT trace of frame t, its draws seeded by t; ``meta["seconds"]`` times pseudo_gt_frame alone."""
+    points = seq.velodyne(t).points
+    tracks = prepared.tracks(t, cfg.K)
+    with torch.no_grad():
+        bev = torch.from_numpy(encode_bev(points, bev_cfg))[None].to(dev)
+        decoded = decode(model(bev), model.cfg, bev_cfg)
+    centres = decoded["centre_velo"][0].reshape(-1, 3)
+    kappa = decoded["kappa"][0].reshape(-1)
+    positions = torch.from_numpy(tracks.positions).to(dev)
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    _, trace = pseudo_gt_frame(
+        centres,
+        kappa,
+        positions,
+        T_cam_velo,
+        cfg,
+        dense=dense,
+        generator=torch.Generator().manual_seed(t),
+        point_index=tracks.point_index,
+        meta=meta,
+    )
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+    assert trace is not None
+    trace.meta["seconds"] = time.perf_counter() - start
+    return trace
 
 
 def pseudo_gt_quality(seq: kitti.TrackingSequence, pgt: kitti.Labels, frames: range, iou_thr: float = 0.5) -> dict:

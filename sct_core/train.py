@@ -18,15 +18,30 @@ Run folder ``RUN/``:
 seeded by (seed, epoch, step), so a resumed run repeats the interrupted epoch with the same numbers an
 uninterrupted one computes. Under ``torchrun`` the same command trains data-parallel (DistributedDataParallel),
 rank 0 writing the run folder.
+
+Interruptions. A run killed at any instant (Ctrl-C, SIGKILL, a lost machine) keeps its last finished epoch:
+
+- checkpoint.pt and model.pt are only ever replaced by a rename (``_atomic_save``); Ctrl-C is held back while an
+  epoch's metrics line, checkpoint.pt and model.pt are written, so it never lands between them;
+- ``--resume`` first cuts metrics.jsonl back to the epochs of the checkpoint (a killed run may have logged steps
+  of the epoch it did not finish, or a half line), and rewrites model.pt if a kill left it an epoch behind; the
+  file then reads as one uninterrupted run, line for line (timings aside);
+- a new run (no checkpoint.pt yet) starts metrics.jsonl afresh, dropping what a first epoch killed early logged;
+- on Ctrl-C :func:`train` raises KeyboardInterrupt with a one-line message (what was kept; ``--resume``
+  continues) that ``sct-core`` prints before exiting with status 130.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -193,7 +208,7 @@ def training_loss(
         chosen = target.anchor[target.positive]
         anchors += torch.bincount(chosen.cpu(), minlength=len(cfg.pgt.anchor_names))
     cat = lambda key, parts: torch.cat([p[key] for p in parts])  # noqa: E731
-    pred = {k: cat(k, preds) for k in ("centre", "dims", "yaw", "kappa")}
+    pred = {k: cat(k, preds) for k in ("centre", "dims", "yaw", "kappa", "offset")}
     tgt = {k: cat(k, targets) for k in ("centre", "dims", "yaw", "kappa")}
     total, parts = sct_loss(pred, tgt, torch.cat(positives), cfg.loss)
     stats = {k: float(v.detach()) for k, v in parts.items()}
@@ -222,8 +237,64 @@ def _set_rng_state(state: dict) -> None:
 
 
 def _atomic_save(obj: object, path: Path) -> None:
+    """``torch.save`` to ``.NAME.tmp`` beside ``path``, fsync, then rename over ``path``.
+
+    The rename is atomic, so a process killed at any instant (even SIGKILL) leaves ``path`` either the old file or
+    the new one, never a mix; at worst a stale ``.NAME.tmp`` remains, which nothing reads and the next save
+    overwrites. The fsync orders the data before the rename, so a power cut cannot leave a renamed empty file.
+    """
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # Ctrl-C or a full disk mid-write: the old file stays, the partial one goes
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold Ctrl-C back for the body (the end-of-epoch writes) and raise it once they are done.
+
+    metrics line, checkpoint.pt and model.pt of an epoch are then either all written or (SIGKILL, power cut) cut
+    short in a way resuming repairs; a Ctrl-C never lands between them. Only the main thread may set handlers:
+    elsewhere the body runs unprotected (the atomic renames still hold).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
+def _metrics_upto(path: Path, last_epoch: int) -> None:
+    """Keep only the metrics lines of epochs ``<= last_epoch`` (atomically), for ``--resume``.
+
+    A killed run may have logged steps (or, killed between the two writes, the summary) of the epoch after its
+    last checkpoint, and SIGKILL may cut a line in half; the resumed run repeats that epoch, so without this the
+    file would hold two versions of it. After it, metrics.jsonl reads as one uninterrupted run.
+    """
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:  # the half-written last line of a killed run
+            continue
+        if int(rec.get("epoch", -1)) <= last_epoch:
+            keep.append(line)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(f"{line}\n" for line in keep))
     os.replace(tmp, path)
 
 
@@ -320,9 +391,11 @@ def train(
     progress: bool = True,
     max_steps: int | None = None,
 ) -> dict:
-    """Train (or resume) a run in ``out``; returns the last epoch's summary. ``max_steps`` stops early (tests)."""
-    from tqdm import tqdm
+    """Train (or resume) a run in ``out``; returns the last epoch's summary. ``max_steps`` stops early (tests).
 
+    Ctrl-C stops at once and keeps the last finished epoch (checkpoint.pt, model.pt, its metrics lines); the
+    KeyboardInterrupt raised then carries a one-line message saying what was kept and that ``--resume`` continues.
+    """
     rank, world, local_rank = _dist_info()
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -333,14 +406,16 @@ def train(
         torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     out = Path(out)
     ckpt_path = out / "checkpoint.pt"
+    metrics = out / "metrics.jsonl"
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         if not resume and ckpt_path.exists():
             raise FileExistsError(f"{out} already holds a run (checkpoint.pt); pass --resume or another --out")
-        if rank == 0:
-            for s in cfg.seqs:  # tracks once, before the first step, so no step ever recomputes them
-                seq = kitti.KittiTracking(root).sequence(s)
-                prepare_sequence(seq, cache_dir(root) / "training" / s, cfg.flow, progress=progress, K=cfg.pgt.K)
+        if resume and not ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        for s in cfg.seqs:  # tracks once, before the first step, so no step ever recomputes them
+            seq = kitti.KittiTracking(root).sequence(s)
+            prepare_sequence(seq, cache_dir(root) / "training" / s, cfg.flow, progress=progress, K=cfg.pgt.K)
     if world > 1:
         torch.distributed.barrier()
 
@@ -364,31 +439,119 @@ def train(
         start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
         _set_rng_state(state["rng"])
     if rank == 0:
+        if resume:
+            _metrics_upto(metrics, start_epoch - 1)  # drop what the killed run logged after its checkpoint
+            _repair_model_file(out / "model.pt", model, cfg, start_epoch - 1)
+        else:
+            # No checkpoint: whatever a killed first epoch logged belongs to no finished epoch.
+            metrics.unlink(missing_ok=True)
         (out / "config.json").write_text(
             json.dumps({**cfg.to_json(), "root": str(root), "device": str(dev), "world_size": world}, indent=2)
         )
     net: torch.nn.Module = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    metrics = out / "metrics.jsonl"
     summary: dict = {}
-    for epoch in range(start_epoch, cfg.train.epochs):
-        order = torch.Generator().manual_seed(cfg.train.seed * 1000003 + epoch)
-        perm = torch.randperm(len(dataset), generator=order).tolist()
-        # Every rank takes the same number of frames (wrapping around, as DistributedSampler does): DDP needs all
-        # ranks to run the same number of steps.
-        perm += perm[: (-len(perm)) % world]
-        perm = perm[rank::world]
-        loader = DataLoader(
-            torch.utils.data.Subset(dataset, perm),
-            batch_size=cfg.train.batch_size,
-            shuffle=False,
-            num_workers=cfg.train.num_workers,
-            collate_fn=collate,
-        )
-        net.train()
-        epoch_loss, epoch_pos, n_batches, t_epoch = 0.0, 0, 0, time.perf_counter()
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.train.epochs}", unit="step", disable=not progress or rank != 0)
+    last_done = start_epoch - 1  # the last epoch whose checkpoint is on disk
+    epoch = start_epoch
+    try:
+        for epoch in range(start_epoch, cfg.train.epochs):
+            summary = _train_epoch(
+                net,
+                model,
+                optimiser,
+                scheduler,
+                dataset,
+                cfg,
+                epoch,
+                step,
+                dev,
+                rank,
+                world,
+                metrics,
+                progress,
+                max_steps,
+            )
+            step = summary["step"]
+            if rank == 0:
+                with _sigint_deferred():
+                    with metrics.open("a") as f:
+                        f.write(json.dumps(summary) + "\n")
+                    _atomic_save(
+                        {
+                            "model": model.state_dict(),
+                            "optimiser": optimiser.state_dict(),
+                            "scheduler": scheduler.state_dict(),
+                            "epoch": epoch,
+                            "step": step,
+                            "rng": _rng_state(),
+                            "model_config": dataclasses.asdict(cfg.model),
+                            "experiment": cfg.to_json(),
+                        },
+                        ckpt_path,
+                    )
+                    save_model(out / "model.pt", model, cfg.model, {"epoch": epoch, "experiment": cfg.to_json()})
+                    last_done = epoch
+                    plot_curves(metrics, out / "curves.png")
+            if max_steps is not None and step >= max_steps:
+                break
+    except KeyboardInterrupt:
+        if world > 1 and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+        if last_done < 0:
+            msg = (
+                f"interrupted in the first epoch (of {cfg.train.epochs}): no epoch had finished, so there is nothing "
+                "to resume; run the same command again to start over"
+            )
+        else:
+            msg = (
+                f"interrupted: {last_done + 1} of {cfg.train.epochs} epochs finished and kept in {ckpt_path} (the "
+                "epoch under way is dropped); run the same command again with --resume to continue"
+            )
+        raise KeyboardInterrupt(msg) from None
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return summary
+
+
+def _train_epoch(
+    net: torch.nn.Module,
+    model: torch.nn.Module,
+    optimiser: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    dataset: FrameDataset,
+    cfg: ExperimentConfig,
+    epoch: int,
+    step: int,
+    dev: torch.device,
+    rank: int,
+    world: int,
+    metrics: Path,
+    progress: bool,
+    max_steps: int | None,
+) -> dict:
+    """One epoch from global step ``step``; logs step lines (rank 0) and returns the epoch summary."""
+    from tqdm import tqdm
+
+    order = torch.Generator().manual_seed(cfg.train.seed * 1000003 + epoch)
+    perm = torch.randperm(len(dataset), generator=order).tolist()
+    # Every rank takes the same number of frames (wrapping around, as DistributedSampler does): DDP needs all
+    # ranks to run the same number of steps.
+    perm += perm[: (-len(perm)) % world]
+    perm = perm[rank::world]
+    loader = DataLoader(
+        torch.utils.data.Subset(dataset, perm),
+        batch_size=cfg.train.batch_size,
+        shuffle=False,
+        num_workers=cfg.train.num_workers,
+        collate_fn=collate,
+    )
+    net.train()
+    epoch_loss, epoch_pos, n_batches, t_epoch = 0.0, 0, 0, time.perf_counter()
+    # A context manager, so that on Ctrl-C the bar is closed (its line ended) before the message is printed.
+    with tqdm(
+        loader, desc=f"epoch {epoch + 1}/{cfg.train.epochs}", unit="step", disable=not progress or rank != 0
+    ) as bar:
         for batch in bar:
             t0 = time.perf_counter()
             gen = torch.Generator(device="cpu").manual_seed(cfg.train.seed * 7919 + step * 31 + rank)
@@ -422,35 +585,22 @@ def train(
                     f.write(json.dumps(rec) + "\n")
             if max_steps is not None and step >= max_steps:
                 break
-        summary = {
-            "kind": "epoch",
-            "epoch": epoch,
-            "step": step,
-            "loss": epoch_loss / max(n_batches, 1),
-            "n_pos_per_frame": epoch_pos / max(n_batches * cfg.train.batch_size, 1),
-            "seconds": time.perf_counter() - t_epoch,
-            "lr": scheduler.get_last_lr()[0],
-        }
-        if rank == 0:
-            with metrics.open("a") as f:
-                f.write(json.dumps(summary) + "\n")
-            _atomic_save(
-                {
-                    "model": model.state_dict(),
-                    "optimiser": optimiser.state_dict(),
-                    "scheduler": scheduler.state_dict(),
-                    "epoch": epoch,
-                    "step": step,
-                    "rng": _rng_state(),
-                    "model_config": dataclasses.asdict(cfg.model),
-                    "experiment": cfg.to_json(),
-                },
-                ckpt_path,
-            )
-            save_model(out / "model.pt", model, cfg.model, {"epoch": epoch, "experiment": cfg.to_json()})
-            plot_curves(metrics, out / "curves.png")
-        if max_steps is not None and step >= max_steps:
-            break
-    if world > 1:
-        torch.distributed.destroy_process_group()
-    return summary
+    return {
+        "kind": "epoch",
+        "epoch": epoch,
+        "step": step,
+        "loss": epoch_loss / max(n_batches, 1),
+        "n_pos_per_frame": epoch_pos / max(n_batches * cfg.train.batch_size, 1),
+        "seconds": time.perf_counter() - t_epoch,
+        "lr": scheduler.get_last_lr()[0],
+    }
+
+
+def _repair_model_file(path: Path, model: torch.nn.Module, cfg: ExperimentConfig, epoch: int) -> None:
+    """Rewrite model.pt from the checkpoint when a kill fell between writing the two (model.pt one epoch older)."""
+    try:
+        have = torch.load(path, map_location="cpu", weights_only=True).get("epoch")
+    except Exception:  # missing or unreadable: rewrite
+        have = None
+    if have != epoch:
+        save_model(path, model, cfg.model, {"epoch": epoch, "experiment": cfg.to_json()})

@@ -107,8 +107,10 @@ def run(argv: list[str] | None = None) -> int:
             tyro.extras.subcommand_cli_from_dict(
                 commands, prog="sct-viz", args=args, description="Debugging and annotation-audit tool for SCT."
             )
-    except KeyboardInterrupt:
-        print("sct-viz: stopped", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        # render re-raises Ctrl-C with a one-line account of what was kept; serve just stops.
+        msg = " ".join(str(exc).split()) if exc.args else ""
+        print(f"sct-viz: {msg or 'stopped'}", file=sys.stderr, flush=True)
         return 130
     except (
         kitti.KittiFormatError,

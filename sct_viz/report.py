@@ -22,6 +22,9 @@ Outputs under ``OUT``:
 
 Missing modalities never stop a report: a frame without an image gets a placeholder camera panel, one without a
 trace a placeholder close-up, each with the reason in the page.
+
+Ctrl-C keeps every image already written (each PNG is a whole file) and the generated pseudo-GT traces, which a
+rerun reuses (:mod:`sct_core.pseudo_gt_job`); index.html and summary.json, written last, then cover all frames.
 """
 
 from __future__ import annotations
@@ -431,8 +434,9 @@ def run_render(
     view_seconds: dict[str, list[float]] = {"3d": [], "bev": [], "trace": []}
     records: list[dict] = []
     renderer = SceneRenderer(width, height)
+    bar = tqdm(frame_list, desc=f"render {name}", unit="frame", disable=not progress)
     try:
-        for t in tqdm(frame_list, desc=f"render {name}", unit="frame", disable=not progress):
+        for t in bar:
             arrays = Trace.load(trace_paths[t]).arrays if t in trace_paths else None
             fs = frame_scene(
                 sequence,
@@ -463,7 +467,15 @@ def run_render(
             if audit is not None:
                 rec["audit"] = [r for r in audit["rows"] if str(r["frame"]) == str(t)]
             records.append(rec)
+    except KeyboardInterrupt:
+        bar.close()  # end the bar's line before the message
+        raise KeyboardInterrupt(
+            f"interrupted: {len(records)} of {len(frame_list)} frames rendered into {out / 'frames'}; index.html and "
+            "summary.json are written at the end: run the same command again (pseudo-GT traces made for the "
+            "report are reused)"
+        ) from None
     finally:
+        bar.close()
         renderer.close()
 
     metrics = None

@@ -4,17 +4,27 @@
 the original tracking key style, oxts, label_02) plus the generator's exact ground truth (flow_02, depth_02, and
 ``synth/SSSS.json`` with the true ego poses and object tracks); see docs/conventions.md for the layout.
 
-A sequence is finished when its ``synth/SSSS.json`` exists (it is written last, atomically); an interrupted
-sequence is regenerated from scratch on the next call, finished ones are never touched again. Output is a pure
-function of (seed, sequence, number of frames): frames may be rendered by several worker processes.
+A sequence is finished when its ``synth/SSSS.json`` exists (it is written last, atomically); finished ones are
+never touched again. Output is a pure function of (seed, sequence, number of frames): frames may be rendered by
+several worker processes, and in any order. So an interrupted sequence continues where it stopped: every frame,
+once all its files are written, leaves a record (its label rows, ``synth/.partial/SSSS/NNNNNN.json``, written
+atomically, with the settings that made it); the next call renders only the frames without a record made by the
+same settings, then writes the label file and ``SSSS.json`` from all records and removes them. Ctrl-C (worker
+processes ignore it; the main process stops them after their current frame) raises KeyboardInterrupt with a
+one-line account of the sequences finished and the frames kept.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
+import itertools
 import json
 import multiprocessing
 import os
+import shutil
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -149,8 +159,26 @@ def _single_threaded_env() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _init_worker(scene: Scene, root: str, n_az: int, single_thread: bool = False) -> None:
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """Ignore Ctrl-C while worker processes start: they inherit the ignored disposition (Python keeps an ignored
+    SIGINT ignored), so a Ctrl-C, which the terminal sends to the whole process group, stops only the main process
+    and no worker prints a KeyboardInterrupt traceback."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+
+
+def _init_worker(
+    scene: Scene, root: str, n_az: int, single_thread: bool = False, record: tuple[str, dict] | None = None
+) -> None:
     if single_thread:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a worker process: the main process handles Ctrl-C
         cv2.setNumThreads(1)
     rig = Rig.kitti()
     _WORKER.update(
@@ -159,7 +187,50 @@ def _init_worker(scene: Scene, root: str, n_az: int, single_thread: bool = False
         rig=rig,
         lidar=LidarLayout.hdl64(n_az),
         camera=CameraLayout.from_P2(rig.P2),
+        record=record,
     )
+
+
+def _partial_dir(root: Path, seq: str) -> Path:
+    """Per-frame records of a sequence being generated (module docstring)."""
+    return Path(root) / "training" / "synth" / ".partial" / seq
+
+
+def _record_key(cfg: SynthConfig, seq: str) -> dict:
+    """Everything a frame's files depend on: a record made with another key is not reused."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "seq": seq,
+        "seed": cfg.seed,
+        "n_frames": cfg.n_frames(seq),
+        "azimuth_steps": cfg.azimuth_steps,
+    }
+
+
+def _write_record(folder: Path, key: dict, res: dict) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{res['frame']:06d}.json"
+    tmp = folder / f".{path.stem}.tmp.json"
+    tmp.write_text(json.dumps({"key": key, **res}))
+    os.replace(tmp, path)
+
+
+def _read_records(root: Path, seq: str, key: dict) -> dict[int, dict]:
+    """Frame -> result of the frames an interrupted run finished with the same settings."""
+    split = Path(root) / "training"
+    found: dict[int, dict] = {}
+    for path in sorted(_partial_dir(root, seq).glob("[0-9]*.json")):
+        try:
+            rec = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        frame = rec.get("frame")
+        if rec.pop("key", None) != key or not isinstance(frame, int) or not 0 <= frame < key["n_frames"]:
+            continue
+        if not (split / "velodyne" / seq / f"{frame:06d}.bin").is_file():
+            continue  # its files were removed since: render it again
+        found[frame] = rec
+    return found
 
 
 def _frame_job(frame: int) -> dict:
@@ -181,12 +252,16 @@ def _frame_job(frame: int) -> dict:
     if frame + 1 < scene.n_frames:
         write_flow_png(split / "flow_02" / scene.seq / f"{name}.png", fr.flow, fr.flow_valid)
     rows = frame_labels(scene, frame, rig, camera, fr.owner, fr.T_w_cam)
-    return {
+    res = {
         "frame": frame,
         "rows": rows,
         "n_points": int(fr.points_velo.shape[0]),
         "seconds": time.perf_counter() - t0,
     }
+    if _WORKER.get("record") is not None:  # after all the frame's files: the record says they are complete
+        folder, key = _WORKER["record"]  # type: ignore[misc]
+        _write_record(Path(folder), key, res)
+    return res
 
 
 def frame_labels(
@@ -269,8 +344,14 @@ def _silhouette_pixels(
 
 
 # ----------------------------------------------------------------------------------------------- sequences
-def generate_sequence(root: Path, seq: str, cfg: SynthConfig, on_frame: Callable[[int], None] | None = None) -> dict:
-    """Generate one sequence under ``root`` (KITTI tracking layout). Returns its summary (also in the JSON)."""
+def generate_sequence(
+    root: Path, seq: str, cfg: SynthConfig, on_frame: Callable[[int], None] | None = None, resume: bool = True
+) -> dict:
+    """Generate one sequence under ``root`` (KITTI tracking layout). Returns its summary (also in the JSON).
+
+    With ``resume``, frames an interrupted call finished (module docstring) are not rendered again; ``on_frame``
+    is called for the frames rendered now.
+    """
     root = Path(root)
     seq_index = int(seq)
     n_frames = cfg.n_frames(seq)
@@ -283,31 +364,51 @@ def generate_sequence(root: Path, seq: str, cfg: SynthConfig, on_frame: Callable
     T_w_imu = rig.T_w_imu(scene.ego_ground)
     kitti.write_oxts(split / "oxts" / f"{seq}.txt", kitti.poses_to_oxts(T_w_imu))
 
+    key = _record_key(cfg, seq)
+    partial = _partial_dir(root, seq)
+    if not resume:
+        shutil.rmtree(partial, ignore_errors=True)
+    done = _read_records(root, seq, key)
+    results: list[dict] = list(done.values())
+    todo = [f for f in range(n_frames) if f not in done]
+    record = (str(partial), key)
     workers = cfg.workers or (os.cpu_count() or 1)
-    workers = max(1, min(workers, n_frames))
-    results: list[dict] = []
+    workers = max(1, min(workers, len(todo)))
     if workers == 1:
-        _init_worker(scene, str(root), cfg.azimuth_steps)
-        for f in range(n_frames):
+        _init_worker(scene, str(root), cfg.azimuth_steps, record=record)
+        for f in todo:
             results.append(_frame_job(f))
             if on_frame:
                 on_frame(f)
-    else:
+    elif todo:
         # Each worker renders whole frames: one BLAS/OpenCV thread per process, or the workers fight for the cores.
         # Spawned (not forked) workers read the thread limits from the environment when numpy loads.
-        with (
-            _single_threaded_env(),
-            ProcessPoolExecutor(
+        with _single_threaded_env(), _sigint_ignored():
+            pool = ProcessPoolExecutor(
                 workers,
                 mp_context=multiprocessing.get_context("spawn"),
                 initializer=_init_worker,
-                initargs=(scene, str(root), cfg.azimuth_steps, True),
-            ) as pool,
-        ):
-            for res in pool.map(_frame_job, range(n_frames)):
-                results.append(res)
-                if on_frame:
-                    on_frame(res["frame"])
+                initargs=(scene, str(root), cfg.azimuth_steps, True, record),
+            )
+            # One frame per worker in flight (not pool.map, which queues more): on Ctrl-C the running frames finish
+            # and keep their records, and no queued one delays the exit. The first submits start the workers, with
+            # Ctrl-C ignored.
+            queue = iter(todo)
+            running = {pool.submit(_frame_job, f) for f in itertools.islice(queue, workers)}
+        try:
+            while running:
+                finished, running = concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
+                for job in finished:
+                    res = job.result()
+                    results.append(res)
+                    if on_frame:
+                        on_frame(res["frame"])
+                    if (f := next(queue, None)) is not None:
+                        running.add(pool.submit(_frame_job, f))
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
 
     # Track ids are numbered by first appearance, as in KITTI's label_02.
     track_of: dict[int, int] = {}
@@ -352,6 +453,7 @@ def generate_sequence(root: Path, seq: str, cfg: SynthConfig, on_frame: Callable
     tmp = out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(summary))
     os.replace(tmp, out)
+    shutil.rmtree(partial, ignore_errors=True)  # the sequence is complete: its records are in the files now
     return summary
 
 
@@ -398,7 +500,11 @@ def generate(
     progress: bool = True,
     force: bool = False,
 ) -> list[str]:
-    """Generate the sequences that are not complete yet; returns the ones generated. Ctrl-C keeps finished ones."""
+    """Generate the sequences that are not complete yet; returns the ones generated.
+
+    Ctrl-C keeps the finished sequences and the finished frames of the current one (the next call continues
+    there) and raises KeyboardInterrupt with a one-line message saying so.
+    """
     from tqdm import tqdm
 
     root = Path(root)
@@ -406,9 +512,23 @@ def generate(
     if not todo:
         return []
     total = sum(cfg.n_frames(s) for s in todo)
-    with tqdm(total=total, desc="synthesising KITTI sequences", unit="frame", disable=not progress) as bar:
-        for seq in todo:
-            bar.set_postfix_str(seq)
-            (root / "training" / "synth" / f"{seq}.json").unlink(missing_ok=True)
-            generate_sequence(root, seq, cfg, on_frame=lambda _f: bar.update(1))
+    resumed = 0 if force else sum(len(_read_records(root, s, _record_key(cfg, s))) for s in todo)
+    finished: list[str] = []
+    seq = todo[0]
+    try:
+        with tqdm(
+            total=total, initial=resumed, desc="synthesising KITTI sequences", unit="frame", disable=not progress
+        ) as bar:
+            for seq in todo:
+                bar.set_postfix_str(seq)
+                (root / "training" / "synth" / f"{seq}.json").unlink(missing_ok=True)
+                generate_sequence(root, seq, cfg, on_frame=lambda _f: bar.update(1), resume=not force)
+                finished.append(seq)
+    except KeyboardInterrupt:
+        kept = len(_read_records(root, seq, _record_key(cfg, seq)))
+        names = f" ({', '.join(finished)})" if finished else ""
+        raise KeyboardInterrupt(
+            f"interrupted: {len(finished)} of {len(todo)} sequence(s) finished{names} in {root}, and {kept} of "
+            f"{cfg.n_frames(seq)} frames of {seq} kept; run the same command again to continue"
+        ) from None
     return todo
