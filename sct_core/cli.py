@@ -259,6 +259,7 @@ def train(
     seqs: str | None = None,
     batch_size: int | None = None,
     workers: int | None = None,
+    flow: str | None = None,
 ) -> None:
     """Train the detector without labels: pseudo-GT generated online every step from the current model.
 
@@ -276,6 +277,8 @@ def train(
         seqs: training sequences (default 0000-0009).
         batch_size: frames per step (per GPU under torchrun); default from the preset.
         workers: data-loading worker processes; default from the preset.
+        flow: optic flow of the point tracks, as for `sct-core prepare` (synthetic, dis, dis:<preset> or a folder
+            of flow files); default: the generator's exact flow where the data set has it, else dis.
     """
     import dataclasses
 
@@ -294,7 +297,7 @@ def train(
     )
     if t.epochs < 1 or t.batch_size < 1:
         raise ValueError("--epochs and --batch-size must be at least 1")
-    cfg = dataclasses.replace(cfg, seqs=names, train=t)
+    cfg = dataclasses.replace(cfg, seqs=names, train=t, flow=flow or cfg.flow)
     data_root = ensure_sequences(resolve_root(root), list(names))
     summary = run_train(data_root.path, out, cfg, resume=resume, device=device)
     if summary:
