@@ -66,14 +66,17 @@ def load_model(checkpoint: Path | None, device: torch.device) -> tuple[SCTNet, s
 
 def gt_speeds(seq: kitti.TrackingSequence, labels: kitti.Labels) -> np.ndarray:
     """(N,) speed in m/s of each label's object at its frame, from its track's world positions (central
-    differences where both neighbours exist); NaN for DontCare and single-frame tracks."""
+    differences where both neighbours exist); NaN for DontCare, single-frame tracks and rows of frames past the
+    last pose (a label file longer than the sequence: those rows have no ego pose to place them in the world)."""
     T_w_cam = seq.T_w_cam
+    posed = labels.frame < len(T_w_cam)
+    frame = np.where(posed, labels.frame, 0)
     centre_cam = labels.loc_cam.copy()
     centre_cam[:, 1] -= labels.dims_hwl[:, 0] / 2
-    world = np.einsum("nij,nj->ni", T_w_cam[labels.frame][:, :3, :3], centre_cam) + T_w_cam[labels.frame][:, :3, 3]
+    world = np.einsum("nij,nj->ni", T_w_cam[frame][:, :3, :3], centre_cam) + T_w_cam[frame][:, :3, 3]
     speed = np.full(len(labels), np.nan)
-    for tid in np.unique(labels.track_id[labels.track_id >= 0]):
-        rows = np.nonzero(labels.track_id == tid)[0]
+    for tid in np.unique(labels.track_id[(labels.track_id >= 0) & posed]):
+        rows = np.nonzero((labels.track_id == tid) & posed)[0]
         rows = rows[np.argsort(labels.frame[rows])]
         f, p = labels.frame[rows], world[rows]
         if len(rows) < 2:

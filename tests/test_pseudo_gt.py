@@ -324,3 +324,30 @@ def test_boxes_fit_to_velo_with_an_axis_permutation() -> None:
         torch.tensor([[1.0, 2.0, 10.0]]), torch.tensor([[4.0, 1.5, 1.8]]), torch.tensor([0.0]), T_velo_cam
     )
     np.testing.assert_allclose(b[0].numpy(), [10.0, -1.0, -2.0, 4.0, 1.8, 1.5, -np.pi / 2], atol=1e-6)
+
+
+def test_gt_speeds_from_world_tracks_and_rows_without_a_pose() -> None:
+    from types import SimpleNamespace
+
+    from sct_core import kitti
+    from sct_core.pseudo_gt_job import gt_speeds
+
+    T_w_cam = np.repeat(np.eye(4)[None], 3, axis=0)
+    T_w_cam[:, 2, 3] = [0.0, 0.5, 1.0]  # the ego camera drives 0.5 m per frame along its z
+    # Track 7 holds still in the world (its camera z falls by 0.5 m per frame); track 8 drives 1 m per frame in
+    # the camera of each frame, 1.5 m per frame in the world; track 9 has one row; a row of frame 5 has no pose.
+    boxes = np.array(
+        [[0, 1.5, 10.0, 1.5, 1.6, 4.0, 0.0], [0, 1.5, 9.5, 1.5, 1.6, 4.0, 0.0], [0, 1.5, 9.0, 1.5, 1.6, 4.0, 0.0]]
+        + [[3, 1.5, 5.0, 1.5, 1.6, 4.0, 0.0], [3, 1.5, 6.0, 1.5, 1.6, 4.0, 0.0], [3, 1.5, 7.0, 1.5, 1.6, 4.0, 0.0]]
+        + [[5, 1.5, 5.0, 1.7, 0.6, 0.8, 0.0], [5, 1.5, 5.0, 1.7, 0.6, 0.8, 0.0]]
+    )
+    labels = kitti.Labels.from_boxes_cam(
+        np.array([0, 1, 2, 0, 1, 2, 1, 5]),
+        boxes,
+        ["Car"] * 6 + ["Pedestrian"] * 2,
+        track_id=np.array([7, 7, 7, 8, 8, 8, 9, 8]),
+    )
+    speed = gt_speeds(SimpleNamespace(T_w_cam=T_w_cam), labels)
+    np.testing.assert_allclose(speed[:3], 0.0, atol=1e-9)
+    np.testing.assert_allclose(speed[3:6], 15.0)
+    assert np.isnan(speed[6:]).all()
