@@ -21,7 +21,7 @@ from typing import Annotated, Literal
 import tyro
 
 from sct_core import kitti
-from sct_core.data import cache_dir, ensure_sequences, resolve_root
+from sct_core.data import cache_dir, ensure_sequences, parse_frames, resolve_root
 
 RootArg = Annotated[
     Path | None,
@@ -146,13 +146,13 @@ def prepare(
 
 
 def _frame_range(spec: str | None) -> tuple[int, int] | None:
+    """``--frames A:B`` of pseudo-gt (either end may be left out) as (A, B); B past the end means to the last."""
     if spec is None:
         return None
-    try:
-        a, b = spec.split(":")
-        return int(a or 0), int(b) if b else 1 << 30
-    except ValueError:
-        raise ValueError(f"--frames must look like A:B (frames A to B-1), got {spec!r}") from None
+    a, b, step = parse_frames(spec, open_end=True)
+    if step != 1:
+        raise ValueError(f"--frames takes A:B here (every frame from A to B-1), got {spec!r}")
+    return a, (1 << 30) if b is None else b
 
 
 def pseudo_gt(

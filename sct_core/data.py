@@ -86,3 +86,28 @@ def ensure_sequences(data_root: DataRoot, seqs: Iterable[str], progress: bool = 
                 f"sequence {s} not found under {ds.split_dir}; available: {', '.join(available) or 'none'}"
             )
     return data_root
+
+
+def parse_frames(spec: str, open_end: bool = False, option: str = "--frames") -> tuple[int, int | None, int]:
+    """A frame range ``"A:B"`` or ``"A:B:STEP"`` (B exclusive) as ``(A, B, STEP)``; ValueError naming the spec.
+
+    With ``open_end``, A or B may be left out (``":20"``, ``"5:"``): A defaults to 0 and B to None (to the last
+    frame).
+    """
+    parts = str(spec).strip().split(":")
+    ends = "A:B or A:B:STEP" + (" (A or B may be left out)" if open_end else "")
+    usage = f"{option} must be {ends} with integers 0 <= A < B and STEP >= 1 (B exclusive), got {spec!r}"
+    if len(parts) not in (2, 3):
+        raise ValueError(usage)
+    a_text, b_text, step_text = (*parts, "1")[:3]
+    if not open_end and not (a_text and b_text):
+        raise ValueError(usage)
+    try:
+        a = int(a_text) if a_text else 0
+        b = int(b_text) if b_text else None
+        step = int(step_text)
+    except ValueError:
+        raise ValueError(usage) from None
+    if a < 0 or (b is not None and b <= a) or step < 1:
+        raise ValueError(usage)
+    return a, b, step

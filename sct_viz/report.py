@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sct_core import kitti
+from sct_core import data, kitti
 
 VIEWS = ("3d", "bev", "camera", "trace")
 AUDIT_COLUMNS = ("seq", "frame", "box", "action", "note", "time", "client")
@@ -48,16 +48,8 @@ AUDIT_COLUMNS = ("seq", "frame", "box", "action", "note", "time", "client")
 # ------------------------------------------------------------------------------------------------- inputs
 def parse_frames(spec: str) -> tuple[int, int, int]:
     """``"A:B:STEP"`` (B exclusive; ``"A:B"`` means step 1) as ``(A, B, STEP)``; ValueError naming the spec."""
-    parts = str(spec).strip().split(":")
-    usage = f"--frames must be A:B or A:B:STEP with integers 0 <= A < B and STEP >= 1 (B exclusive), got {spec!r}"
-    if len(parts) not in (2, 3):
-        raise ValueError(usage)
-    try:
-        a, b, step = (int(p) for p in (*parts, "1")[:3])
-    except ValueError:
-        raise ValueError(usage) from None
-    if a < 0 or b <= a or step < 1:
-        raise ValueError(usage)
+    a, b, step = data.parse_frames(spec)
+    assert b is not None  # a closed range is required here
     return a, b, step
 
 

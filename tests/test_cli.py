@@ -112,3 +112,14 @@ def test_pseudo_gt_command_writes_results_traces_and_summary(
     assert len(labels) == summary["n_positive"]
     assert run(["pseudo-gt", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--out", str(out), "--frames", "5:9"]) == 2
     assert "--frames" in capsys.readouterr().err
+
+
+def test_frame_ranges_open_and_closed() -> None:
+    from sct_core.data import parse_frames
+
+    assert parse_frames("5:", open_end=True) == (5, None, 1)
+    assert parse_frames(":20", open_end=True) == (0, 20, 1)
+    assert parse_frames("0:30:3") == (0, 30, 3)
+    for bad, open_end in (("5:", False), ("4:2", True), ("x:3", True), ("1:2:0", False)):
+        with pytest.raises(ValueError, match="--frames must be"):
+            parse_frames(bad, open_end=open_end)
