@@ -314,6 +314,7 @@ def predict(
     root: RootArg = None,
     score_threshold: float = 0.1,
     nms_iou: float = 0.25,
+    vote_radius: float = 1.0,
     device: Literal["cpu", "cuda"] = "cpu",
     split: str = "training",
 ) -> None:
@@ -326,6 +327,8 @@ def predict(
         root: KITTI tracking root.
         score_threshold: smallest confidence kept.
         nms_iou: BEV IoU above which the lower-scored box is suppressed.
+        vote_radius: metres; each kept box becomes the confidence-weighted mean of the boxes predicted this close to
+            it (0: the peak's box alone).
         device: cpu or cuda.
         split: training or testing.
     """
@@ -334,7 +337,7 @@ def predict(
     name = _seq_name(seq)
     data_root = ensure_sequences(resolve_root(root), [name])
     Path(out).mkdir(parents=True, exist_ok=True)
-    cfg = DecodeConfig(score_threshold=score_threshold, nms_iou=nms_iou)
+    cfg = DecodeConfig(score_threshold=score_threshold, nms_iou=nms_iou, vote_radius_m=vote_radius)
     path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split)
     print(f"wrote {path}")
 

@@ -2,8 +2,11 @@
 
 The dense box image B~ is decoded CenterNet-style: confidence peaks (3 x 3 local maxima above a score threshold,
 at most ``max_boxes``), their boxes, then rotated non-maximum suppression in BEV (many pixels of one object predict
-nearly the same box). Each box gets the KITTI type of the nearest anchor size. ``run_predict`` writes a sequence's
-predictions as one KITTI results file (label_02 layout plus score), the input of ``sct-core evaluate``.
+nearly the same box). Each kept box is then replaced by the confidence-weighted mean of the boxes that pixels above
+the threshold predict within ``vote_radius_m`` of its centre (box voting): every pixel on an object regresses the
+same box, and their mean is steadier than the one box at the peak. Each box gets the KITTI type of the nearest
+anchor size. ``run_predict`` writes a sequence's predictions as one KITTI results file (label_02 layout plus
+score), the input of ``sct-core evaluate``.
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ class DecodeConfig:
     """Peaks kept per frame before NMS, highest first."""
     nms_iou: float = 0.25
     """BEV IoU above which the lower-scored of two boxes is dropped."""
+    vote_radius_m: float = 1.0
+    """Box voting: pixels whose predicted centre is this close (BEV) to a kept box's vote for it; 0 turns it off."""
 
 
 def nms_bev(boxes_velo: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -65,10 +70,40 @@ def decode_boxes(
     scores = kappa[cand[:, 0], cand[:, 1]]
     top = torch.argsort(scores, descending=True)[: cfg.max_boxes]
     cand, scores = cand[top], scores[top]
-    boxes = boxes_velo_from(decoded)[0][cand[:, 0], cand[:, 1]]  # (N, 7)
+    all_boxes = boxes_velo_from(decoded)[0]  # (h, w, 7)
+    boxes = all_boxes[cand[:, 0], cand[:, 1]]  # (N, 7)
     b, s = boxes.detach().cpu().numpy().astype(np.float64), scores.detach().cpu().numpy().astype(np.float64)
     keep = nms_bev(b, s, cfg.nms_iou)
-    return b[keep], s[keep]
+    b, s = b[keep], s[keep]
+    if cfg.vote_radius_m > 0 and len(b):
+        confident = kappa >= cfg.score_threshold
+        voters = all_boxes[confident].detach().cpu().numpy().astype(np.float64)  # (V, 7)
+        weights = kappa[confident].detach().cpu().numpy().astype(np.float64)
+        b = vote_boxes(b, voters, weights, cfg.vote_radius_m)
+    return b, s
+
+
+def vote_boxes(boxes_velo: np.ndarray, voters: np.ndarray, weights: np.ndarray, radius_m: float) -> np.ndarray:
+    """Each box (N, 7) replaced by the ``weights``-weighted mean of the ``voters`` (V, 7) whose centre lies within
+    ``radius_m`` of its own in BEV; a voter goes to its nearest box only. Yaw is averaged as a doubled angle
+    (a box is the same under a half turn) and kept in the convention of the box it replaces."""
+    if len(voters) == 0:
+        return boxes_velo
+    d = np.linalg.norm(voters[:, None, :2] - boxes_velo[None, :, :2], axis=2)  # (V, N)
+    nearest = d.argmin(axis=1)
+    near = d[np.arange(len(voters)), nearest] <= radius_m
+    out = boxes_velo.copy()
+    for k in range(len(boxes_velo)):
+        sel = near & (nearest == k)
+        if not sel.any():
+            continue
+        w = weights[sel] / weights[sel].sum()
+        out[k, :6] = w @ voters[sel, :6]
+        mean2 = np.arctan2(w @ np.sin(2 * voters[sel, 6]), w @ np.cos(2 * voters[sel, 6])) / 2
+        # Of the two headings of the averaged axis, keep the one nearer the original box's.
+        turn = np.round((boxes_velo[k, 6] - mean2) / np.pi) * np.pi
+        out[k, 6] = mean2 + turn
+    return out
 
 
 def anchor_types(dims_lwh: np.ndarray, model_cfg: ModelConfig) -> list[str]:

@@ -30,13 +30,19 @@ def test_decode_picks_confidence_peaks() -> None:
     raw[0, CHANNELS["kappa"], 40, 70] = 3.0
     raw[0, CHANNELS["kappa"], 41, 70] = 2.0  # a neighbour, not a peak
     raw[0, CHANNELS["kappa"], 100, 20] = 1.0
-    boxes, scores = decode_boxes(raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5))
+    boxes, scores = decode_boxes(raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=0.0))
     assert len(boxes) == 2 and scores[0] == pytest.approx(1 / (1 + np.exp(-3.0)), rel=1e-5)
     assert scores[1] == pytest.approx(1 / (1 + np.exp(-1.0)), rel=1e-5)
     bev = BevConfig()
     # The untrained offset is 0: the box sits on the pillar centre of its pixel.
     dx = (bev.x_range_m[1] - bev.x_range_m[0]) / bev.size[0] * 4
-    assert boxes[0, 0] == pytest.approx(bev.x_range_m[1] - (40 + 0.5) * dx, abs=1e-4)
+    x40, x41 = bev.x_range_m[1] - (40 + 0.5) * dx, bev.x_range_m[1] - (41 + 0.5) * dx
+    assert boxes[0, 0] == pytest.approx(x40, abs=1e-4)
+    # With box voting the neighbour (above the threshold, one pillar away) pulls the first box by its weight.
+    voted, _ = decode_boxes(raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=1.0))
+    k3, k2 = 1 / (1 + np.exp(-3.0)), 1 / (1 + np.exp(-2.0))
+    assert voted[0, 0] == pytest.approx((k3 * x40 + k2 * x41) / (k3 + k2), abs=1e-4)
+    np.testing.assert_allclose(voted[1], boxes[1], atol=1e-5)  # no other pixel near the second peak
 
 
 def test_anchor_types_by_nearest_size() -> None:
@@ -114,3 +120,25 @@ def test_predict_then_evaluate(
         )
         == 2
     )
+
+
+def test_box_voting_averages_the_voters_of_each_box() -> None:
+    from sct_core.predict import vote_boxes
+
+    boxes = np.array([[10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.1], [20.0, 5.0, -1.0, 0.8, 0.6, 1.7, 3.0]])
+    voters = np.array(
+        [
+            [10.4, 0.2, -1.0, 4.4, 1.8, 1.5, 0.3],  # near box 0
+            [9.8, -0.2, -1.0, 4.0, 2.0, 1.5, 0.1 - np.pi],  # near box 0, the same axis a half turn round
+            [20.2, 5.0, -1.0, 1.0, 0.6, 1.7, 3.0],  # near box 1
+            [15.0, 2.0, -1.0, 9.0, 9.0, 9.0, 0.0],  # near neither
+        ]
+    )
+    weights = np.array([1.0, 3.0, 1.0, 5.0])
+    out = vote_boxes(boxes, voters, weights, 1.0)
+    np.testing.assert_allclose(out[0, :6], (1 * voters[0, :6] + 3 * voters[1, :6]) / 4)
+    # Doubled-angle mean of 0.3 and 0.1 (weights 1, 3), in the half turn of the original yaw 0.1.
+    expected = np.arctan2(np.sin(0.6) + 3 * np.sin(0.2), np.cos(0.6) + 3 * np.cos(0.2)) / 2
+    assert out[0, 6] == pytest.approx(expected)
+    np.testing.assert_allclose(out[1], voters[2])
+    np.testing.assert_allclose(vote_boxes(boxes, voters[3:], weights[3:], 1.0), boxes)  # no voter near: unchanged
