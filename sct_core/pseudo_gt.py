@@ -89,6 +89,9 @@ class PseudoGTConfig:
     """How far (factor) the visible length and width may exceed an anchor's and still be completed by it."""
     amodal_min_seen: float = 0.6
     """A visible length or width under this fraction of the completing anchor's counts as unseen."""
+    recentre: int = 3
+    """Times the pseudo-GT box of a U+ pixel is fitted again to a crop (its chosen anchor's) centred on the box
+    fitted before (0: the box of the pixel's own crop). Only with ``target_yaw="motion"`` or ``amodal``."""
 
     def anchors(self, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.tensor(self.anchors_cam, dtype=torch.float32, device=device)
@@ -238,9 +241,43 @@ def pseudo_gt_frame(
             fit_margin=cfg.amodal_margin,
             min_seen=cfg.amodal_min_seen,
         )
-        c0, d0, r0 = refit.centre, refit.dims, refit.ry
-        done = (refit.completed_by >= 0) & pos
-        completed_by = torch.where(done, by_size[refit.completed_by.clamp(min=0)], -1)
+        c0, d0, r0 = refit.centre.clone(), refit.dims.clone(), refit.ry.clone()
+        comp = refit.completed_by.clone()
+        u = torch.nonzero(pos, as_tuple=True)[0]
+        for _ in range(cfg.recentre if u.numel() else 0):
+            # Crop again around the box just fitted: a crop off the object's centre cuts it, and its box is a
+            # part of the object (module docstring of boxfit.fit_amodal).
+            again = crop_cylinders(positions[0], c0[u], anchors)
+            own = (again.set_id % A) == chosen[u][again.set_id // A]
+            sid, pid = again.set_id[own] // A, again.point[own]
+            if cfg.max_track_residual_m is not None:
+                ok = consistent_members(positions, sid, pid, u.numel(), cfg.max_track_residual_m)
+                sid, pid = sid[ok], pid[ok]
+            seq_boxes = fit_boxes(positions, sid, pid, u.numel(), c0[u], cfg.yaw_pca, cfg.box_centre)
+            phi_u = (
+                motion_yaw(seq_boxes.centre[:, 0], seq_boxes.centre[:, -1])
+                if cfg.target_yaw == "motion"
+                else -seq_boxes.ry[:, 0]
+            )
+            re = fit_amodal(
+                positions[0],
+                sid,
+                pid,
+                u.numel(),
+                phi_u,
+                lwh[by_size] if cfg.amodal else None,
+                fit_margin=cfg.amodal_margin,
+                min_seen=cfg.amodal_min_seen,
+            )
+            big = seq_boxes.n_points >= cfg.min_points  # a re-crop that lost the object keeps the first box
+            c0[u[big]], d0[u[big]], r0[u[big]], comp[u[big]] = (
+                re.centre[big],
+                re.dims[big],
+                re.ry[big],
+                re.completed_by[big],
+            )
+        done = (comp >= 0) & pos
+        completed_by = torch.where(done, by_size[comp.clamp(min=0)], -1)
     velo = boxes_fit_to_velo(c0, d0, r0, T_velo_cam)
     result = PseudoGT(
         pixel_index=idx,

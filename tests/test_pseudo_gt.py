@@ -351,3 +351,24 @@ def test_gt_speeds_from_world_tracks_and_rows_without_a_pose() -> None:
     np.testing.assert_allclose(speed[:3], 0.0, atol=1e-9)
     np.testing.assert_allclose(speed[3:6], 15.0)
     assert np.isnan(speed[6:]).all()
+
+
+def test_recentred_crops_recover_a_car_the_first_crop_cut() -> None:
+    """The crop centre sits 1.8 m ahead of the car's: the Car cylinder (radius 2.47 m) cuts the car's rear 1.4 m
+    off, so the box of the first crop is 2.8 m long and 0.7 m off; re-cropping around each new box converges on
+    the whole car."""
+    rng = np.random.default_rng(5)
+    K = 3
+    car = box_surface_points(np.array([0.0, 0.9, 12.0]), np.array([4.2, 1.5, 1.8]), 0.0, 1500, rng)
+    positions = torch.tensor(np.stack([car + [0.8 * k, 0.0, 0.0] for k in range(K + 1)]), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centre_velo = torch.tensor([[1.8, 0.9, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    kappa = torch.tensor([0.5])
+    first, _ = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K, recentre=0), dense=True)
+    final, _ = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K, recentre=3), dense=True)
+    assert first.positive.tolist() == final.positive.tolist() == [True]
+    assert first.dims_lwh[0, 0].item() == pytest.approx(4.2 - 1.42, abs=0.1)
+    # velo x = cam z, velo y = -cam x: the car's centre is (12, 0) in velo x-y.
+    assert abs(first.centre_velo[0, 1].item() + 0.71) < 0.1
+    assert final.dims_lwh[0, 0].item() == pytest.approx(4.2, abs=0.05)
+    torch.testing.assert_close(final.centre_velo[0, :2], torch.tensor([12.0, 0.0]), atol=0.05, rtol=0)
