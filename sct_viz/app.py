@@ -9,9 +9,11 @@ requested state; the server's update loop builds the tab's :class:`~sct_viz.scen
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +22,11 @@ import numpy as np
 from sct_core import kitti
 from sct_viz.scene import FLAG_COLOUR, FrameScene, frame_scene
 from sct_viz.sources import Sources
+
+log = logging.getLogger(__name__)
+
+#: Frame switches timed per tab (:attr:`Session.switch_s`); bounded so a tab left open for days stays small.
+SWITCH_HISTORY = 10_000
 
 AUDIT_BUTTONS = {
     "gt": [
@@ -88,6 +95,11 @@ class Session:
         self.lock = threading.Lock()
         self.shown: FrameScene | None = None
         self.last_update_s: float | None = None
+        # Seconds from a frame request reaching the server (the GUI callback) to that frame's scene being pushed,
+        # waiting in the update loop behind other tabs included: what a person feels, unlike last_update_s alone.
+        # One float per switch (benchmarks/bench_viewer_load.py reads it).
+        self.switch_s: deque[float] = deque(maxlen=SWITCH_HISTORY)
+        self._requested_at: float | None = None
         self._build_gui()
 
     # ------------------------------------------------------------------------------------------------ GUI
@@ -153,23 +165,38 @@ class Session:
                     setattr(self.state, k, v)
                 self.state.dirty = True
 
+        # What a browser sends is only checked for its type by viser: a dropdown's value can be any string and a
+        # slider's any number (NaN included). Only the options this server offered, and numbers within the
+        # slider's range, go further.
+        def on_choice(handle: object, apply: object) -> None:
+            def cb(_e: object) -> None:
+                value = str(handle.value)  # type: ignore[attr-defined]
+                if value in handle.options:  # type: ignore[attr-defined]
+                    apply(value)  # type: ignore[operator]
+
+            handle.on_update(cb)  # type: ignore[attr-defined]
+
+        def bounded(handle: object) -> float:
+            value, lo, hi = float(handle.value), float(handle.min), float(handle.max)  # type: ignore[attr-defined]
+            return lo if not np.isfinite(value) else min(max(value, lo), hi)
+
         self.slider.on_update(lambda _e: self.request(int(self.slider.value)))
         nav.on_click(
             lambda e: self.request(self.state.frame + (1 if "Next" in e.target.value else -1), move_slider=True)
         )
         self.play.on_update(lambda _e: set_(playing=bool(self.play.value)))
-        fps.on_update(lambda _e: set_(fps=float(fps.value)))
+        fps.on_update(lambda _e: set_(fps=bounded(fps)))
         jump.on_click(lambda e: self.jump(str(e.target.value)))
         for key, box in toggles.items():
             box.on_update(lambda _e, k=key, b=box: (self.state.show.__setitem__(k, bool(b.value)), set_()))
-        colour.on_update(lambda _e: set_(colour_by=str(colour.value)))
-        score.on_update(lambda _e: set_(score_min=float(score.value)))
-        iou.on_update(lambda _e: set_(iou_threshold=float(iou.value)))
-        mode.on_update(lambda _e: set_(iou_mode=str(mode.value)))
-        self.pixel_dd.on_update(lambda _e: self.select_pixel_option(str(self.pixel_dd.value)))
+        on_choice(colour, lambda v: set_(colour_by=v))
+        score.on_update(lambda _e: set_(score_min=bounded(score)))
+        iou.on_update(lambda _e: set_(iou_threshold=bounded(iou)))
+        on_choice(mode, lambda v: set_(iou_mode=v))
+        on_choice(self.pixel_dd, self.select_pixel_option)
         for i, box in enumerate(anchor_boxes):
             box.on_update(lambda _e, i=i, b=box: (self.state.anchors.__setitem__(i, bool(b.value)), set_()))
-        self.box_dd.on_update(lambda _e: self.select_box(str(self.box_dd.value)))
+        on_choice(self.box_dd, self.select_box)
         for buttons in self.audit_buttons.values():
             for button, action in buttons:
                 button.on_click(lambda _e, a=action: self.audit(a))
@@ -184,13 +211,25 @@ class Session:
         frames = self.app.sources.frames
         frame = int(min(max(frame, frames[0]), frames[-1]))
         with self.lock:
-            if frame != self.state.frame:
+            changed = frame != self.state.frame
+            if changed:
                 self.state.frame, self.state.dirty = frame, True
                 self.state.selected_row, self.state.selected_box = None, None
+                if self._requested_at is None:  # the oldest request not yet drawn is the one that waited longest
+                    self._requested_at = time.perf_counter()
+        if changed:
+            # The selection is per frame (box ids are rows of one frame), so the dropdowns drop it too. Left showing
+            # the old entry, picking that same entry in the new frame sends nothing (the browser only reports a
+            # change) and the box could not be selected; and an entry missing from the new frame's options is reset
+            # by viser later, in the update loop, whose callback would cost a second redraw of the frame.
+            self.box_dd.value = "-"
+            self.pixel_dd.value = "-"
         if move_slider and int(self.slider.value) != frame:
             self.slider.value = frame
 
     def jump(self, what: str) -> None:
+        if what not in ("miss", "false alarm", "flag"):  # the label of a button of the group, sent by the browser
+            return
         src = self.app.sources
         later = [f for f in src.frames if f > self.state.frame]
         if what == "flag":
@@ -220,20 +259,27 @@ class Session:
         if store is None:
             self.audit_md.content = "_no audit database: start the app with --audit-db F_"
             return
-        box = self.state.selected_box or "frame"
+        # Frame and box read together: a frame step's callback can run at the same time (viser's thread pool), and
+        # reading them apart could record the old frame's box id on the new frame.
+        with self.lock:
+            frame, box = self.state.frame, self.state.selected_box or "frame"
         if action != "note" and box == "frame":
             self.audit_md.content = "_select a box first_"
             return
         fields = self._box_fields(box)
-        row = store.record(
-            self.app.sources.seq.name,
-            self.state.frame,
-            box,
-            action,
-            note=note,
-            client=f"tab-{self.client.client_id}",
-            box_fields=fields,
-        )  # type: ignore[attr-defined]
+        try:
+            row = store.record(
+                self.app.sources.seq.name,
+                frame,
+                box,
+                action,
+                note=note,
+                client=f"tab-{self.client.client_id}",
+                box_fields=fields,
+            )  # type: ignore[attr-defined]
+        except ValueError as exc:  # e.g. a note over the length limit: tell the auditor instead of failing silently
+            self.audit_md.content = f"_not saved: {exc}_"
+            return
         self.audit_md.content = f"saved #{row}: {action} on `{box}`"
         with self.lock:
             self.state.dirty = True
@@ -262,6 +308,7 @@ class Session:
             if not self.state.dirty:
                 return None
             self.state.dirty = False
+            requested, self._requested_at = self._requested_at, None
             st = ViewState(
                 **{
                     k: (dict(v) if isinstance(v, dict) else list(v) if isinstance(v, list) else v)
@@ -286,7 +333,10 @@ class Session:
         flags = self.app.audit.flags_for(src.seq.name, st.frame) if self.app.audit else {}
         self._draw(fs, st, trace, flags)
         self.shown = fs
-        self.last_update_s = time.perf_counter() - t0
+        done = time.perf_counter()
+        self.last_update_s = done - t0
+        if requested is not None:
+            self.switch_s.append(done - requested)
         src.prefetch(st.frame + 1)  # stepping and playing go forward
         return self.last_update_s
 
@@ -540,6 +590,8 @@ class App:
             try:
                 dt = s.update()
             except Exception as exc:  # one tab's bad frame must not stop the others
+                # ...but it is logged: shown only in that tab, a failure would leave no trace on the server.
+                log.exception("update of tab %s (frame %s) failed", getattr(s.client, "client_id", "?"), st.frame)
                 s.status.content = f"**error:** {exc}"
                 dt = None
             if dt is not None:
