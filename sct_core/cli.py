@@ -264,8 +264,9 @@ def train(
     """Train the detector without labels: pseudo-GT generated online every step from the current model.
 
     The kitti preset is the paper's (ResNet-18 + FPN, Adam 1e-3, cosine annealing, 300 epochs on 0000-0009); tiny
-    trains a narrow network in minutes on a CPU. Checkpoints are written every epoch; --resume continues a killed
-    run exactly. Under torchrun the same command trains on several GPUs (DistributedDataParallel).
+    trains a narrow network on a CPU (26 epochs, about an hour on 2 cores). Checkpoints are written every epoch;
+    --resume continues a killed run exactly. Under torchrun the same command trains on several GPUs
+    (DistributedDataParallel).
 
     Args:
         out: run folder (config.json, metrics.jsonl, curves.png, checkpoint.pt, model.pt).

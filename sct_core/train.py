@@ -105,10 +105,11 @@ class ExperimentConfig:
 
     @staticmethod
     def tiny() -> ExperimentConfig:
-        """A narrow network and a short schedule that train in minutes on a 2-core CPU."""
+        """A narrow network (0.76 M parameters) and a short schedule for a CPU: 26 epochs of every second frame of
+        0000-0009, about an hour on 2 cores; the checkpoint shipped in ``assets/`` is this preset's."""
         return ExperimentConfig(
             name="tiny",
-            train=TrainConfig(epochs=4, batch_size=2, frame_stride=2, log_every=5),
+            train=TrainConfig(epochs=26, batch_size=2, frame_stride=2, log_every=5),
             model=ModelConfig.tiny(),
         )
 
