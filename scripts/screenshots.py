@@ -18,8 +18,8 @@ from pathlib import Path
 from sct_core import kitti
 from sct_core.data import cache_dir, ensure_sequences, resolve_root
 from sct_core.prepare import PreparedSequence
+from sct_viz import DEFAULT_CHECKPOINT
 from sct_viz.browser import launch
-from sct_viz.cli import DEFAULT_CHECKPOINT
 
 
 def _free_port() -> int:

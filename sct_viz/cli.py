@@ -10,9 +10,7 @@ import tyro
 
 from sct_core import kitti
 from sct_core.data import cache_dir, data_dir, ensure_sequences, resolve_root
-
-ASSETS = Path(__file__).resolve().parents[1] / "assets"
-DEFAULT_CHECKPOINT = ASSETS / "sct_tiny.pt"
+from sct_viz import DEFAULT_CHECKPOINT
 
 RootArg = Annotated[
     Path | None,

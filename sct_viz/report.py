@@ -537,7 +537,8 @@ def render(
         frames: frames A:B:STEP (B exclusive; A:B means step 1); frames past the end of the sequence are skipped.
         predictions: folder holding SSSS.txt KITTI results files (score last) to compare with the GT.
         checkpoint: sct checkpoint; makes the predictions (into OUT/predictions) when --predictions is not given,
-            and drives the pseudo-GT sampling when traces are generated.
+            and drives the pseudo-GT sampling when traces are generated; default without --predictions: the
+            checkpoint shipped in assets/.
         traces: folder holding pseudo-GT traces SSSS/NNNNNN.npz (sct-core pseudo-gt's traces/); default: generate
             them for the rendered frames into OUT/pseudo_gt (sampled mode; untrained model without --checkpoint).
         audit_db: sqlite audit database (table actions) whose flags of this sequence the report lists; read only.
@@ -546,6 +547,7 @@ def render(
         iou_threshold: BEV IoU at which a prediction or pseudo-GT box matches a GT box (TP green, FP red).
     """
     from sct_core.data import ensure_sequences, resolve_root
+    from sct_viz import DEFAULT_CHECKPOINT
 
     try:
         name = f"{int(seq):04d}"
@@ -553,6 +555,8 @@ def render(
         raise ValueError(f"--seq must be a sequence number such as 0010, got {seq!r}") from None
     spec = parse_frames(frames)
     data_root = ensure_sequences(resolve_root(root), [name])
+    if checkpoint is None and predictions is None and DEFAULT_CHECKPOINT.is_file():
+        checkpoint = DEFAULT_CHECKPOINT
     summary = run_render(
         data_root.path,
         name,
