@@ -25,13 +25,11 @@ rows holding NaN / inf (``points_dropped_now``, dropped by :func:`sct_core.kitti
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import json
 import os
 import signal
-import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -42,6 +40,7 @@ from sct_core.bev import BevConfig
 from sct_core.depth import DepthLookup, read_depth_png, sparse_depth, write_depth_png
 from sct_core.flow import FlowProvider, make_flow_provider, read_flow_png, write_flow_png
 from sct_core.track import Tracks, candidate_points, track_points
+from sct_core.workers import sigint_ignored
 
 IMAGE_SIZE = (1242, 375)  # (W, H) of KITTI's image_02
 
@@ -212,21 +211,6 @@ class PreparedSequence:
 _STATE: dict[str, PreparedSequence] = {}
 
 
-@contextlib.contextmanager
-def _sigint_ignored() -> Iterator[None]:
-    """Ignore Ctrl-C while worker processes start: forked or spawned, they inherit the ignored disposition, so a
-    Ctrl-C (sent by the terminal to the whole process group) stops only the main process, without worker
-    tracebacks."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
-
-
 def _init(split_dir: str, name: str, cache: str, flow_spec: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a worker process: the main process handles Ctrl-C
     _STATE["p"] = PreparedSequence(kitti.TrackingSequence(Path(split_dir), name), Path(cache), flow_spec)
@@ -338,7 +322,7 @@ def prepare_sequence(
                     dropped += _job(t)
                     bar.update(1)
             else:
-                with _sigint_ignored():
+                with sigint_ignored():
                     pool = ProcessPoolExecutor(
                         workers, initializer=_init, initargs=(str(seq.split_dir), seq.name, str(cache), spec)
                     )

@@ -24,7 +24,6 @@ import multiprocessing
 import os
 import shutil
 import signal
-import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -52,6 +51,7 @@ from sct_core.synth.render import (
     render_frame,
 )
 from sct_core.synth.scene import Scene, make_scene
+from sct_core.workers import sigint_ignored
 
 FORMAT_VERSION = 1
 
@@ -157,21 +157,6 @@ def _single_threaded_env() -> Iterator[None]:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-
-
-@contextlib.contextmanager
-def _sigint_ignored() -> Iterator[None]:
-    """Ignore Ctrl-C while worker processes start: they inherit the ignored disposition (Python keeps an ignored
-    SIGINT ignored), so a Ctrl-C, which the terminal sends to the whole process group, stops only the main process
-    and no worker prints a KeyboardInterrupt traceback."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
 
 
 def _init_worker(
@@ -383,7 +368,7 @@ def generate_sequence(
     elif todo:
         # Each worker renders whole frames: one BLAS/OpenCV thread per process, or the workers fight for the cores.
         # Spawned (not forked) workers read the thread limits from the environment when numpy loads.
-        with _single_threaded_env(), _sigint_ignored():
+        with _single_threaded_env(), sigint_ignored():
             pool = ProcessPoolExecutor(
                 workers,
                 mp_context=multiprocessing.get_context("spawn"),
