@@ -28,12 +28,7 @@ def main(seq: str = "0010", root: Path | None = None, port: int = 8080) -> None:
     data_root = ensure_sequences(resolve_root(root), [name])
     app = App(kitti.KittiTracking(data_root.path).sequence(name), port=port)
     print(f"open {app.url}")
-    try:
-        app.run()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        app.stop()
+    app.serve_until_interrupted()
 
 
 if __name__ == "__main__":

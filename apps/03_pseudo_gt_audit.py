@@ -60,12 +60,7 @@ def main(
     sources = Sources(sequence, PreparedSequence(sequence, cache), None, checkpoint, out / "traces")
     app = App(sequence, port=port, sources=sources, audit_db=audit_db)
     print(f"open {app.url}  (Ctrl-C to stop)")
-    try:
-        app.run()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        app.stop()
+    app.serve_until_interrupted()
 
 
 if __name__ == "__main__":

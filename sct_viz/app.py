@@ -607,3 +607,12 @@ class App:
         self.server.stop()
         if self.audit is not None:
             self.audit.close()
+
+    def serve_until_interrupted(self) -> None:
+        """Run the update loop until Ctrl-C, then stop the server and close the audit store (the example apps)."""
+        try:
+            self.run()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.stop()
