@@ -213,6 +213,14 @@ def pseudo_gt(
 
         print(f"  precision (BEV IoU >= {q['iou_threshold_bev']}): {fmt(q['precision'])}")
         print(f"  recall of GT moving > {q['moving_mps']} m/s: {fmt(q['recall_moving'])}")
+        ig = q.get("ignored")
+        if ig and ig["n_ignored"]:
+            pct = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+            print(
+                f"  U- left out of the confidence loss: {ig['n_ignored']}, in a GT box {pct(ig['precision'])} "
+                f"(static {pct(ig['precision_static'])}); of the U- in static GT boxes {pct(ig['recall_static'])}, "
+                f"of those outside GT {pct(ig['false_rate'])}"
+            )
     print(f"  wrote {out}")
 
 

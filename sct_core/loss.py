@@ -204,6 +204,7 @@ def sct_loss(
     weights: LossWeights | None = None,
     normalise: Normalise = "mean_per_pixel",
     *,
+    ignore: Tensor | None = None,
     kappa_loss: KappaLoss = "squared",
     alpha: float = 0.5,
     gamma: float = 1.5,
@@ -218,6 +219,8 @@ def sct_loss(
         positive: (P,) bool, ``U+`` membership.
         weights: term weights (default all 1).
         normalise: ``"sum"`` (the paper) or ``"mean_per_pixel"`` (every term divided by ``max(P, 1)``).
+        ignore: (P,) bool, ``U-`` pixels whose confidence is not supervised
+            (:attr:`sct_core.pseudo_gt.PseudoGTConfig.static_ignore`); ignored where ``positive``. None: none.
         kappa_loss: ``"squared"`` ``(kappa~ - kappa)^2`` (default) or ``"abs"`` ``|kappa~ - kappa|``.
         alpha, gamma, beta: the balanced L1's parameters.
 
@@ -225,7 +228,8 @@ def sct_loss(
         ``(total, parts)``: ``total`` a scalar, ``sum_k weight_k * parts[k]`` over the loss terms; ``parts``:
         ``centre``, ``dims``, ``yaw`` (BL1 sums over U+, components summed), ``kappa_pos`` (confidence term over
         U+), ``kappa_neg`` (over U-), ``offset_prior`` (BL1 of the U- offsets, 0 without ``pred['offset']``),
-        each unweighted and normalised like ``total``; ``n_pos``, ``n_neg`` (int64 counts). Loss parts are
+        each unweighted and normalised like ``total``; ``n_pos``, ``n_neg``, ``n_ignored`` (int64 counts; ``n_neg``
+        includes the ignored pixels). Loss parts are
         float32 or the inputs' dtype if wider.
     """
     weights = weights if weights is not None else LossWeights()
@@ -237,6 +241,12 @@ def sct_loss(
     n = _check_inputs(pred, target, positive)
     positive = positive.to(pred["kappa"].device)
     negative = ~positive
+    if ignore is not None:
+        if tuple(ignore.shape) != (n,):
+            raise ValueError(f"ignore must have shape ({n},), got {tuple(ignore.shape)}")
+        ignore = ignore.to(positive.device, torch.bool) & negative
+    else:
+        ignore = torch.zeros_like(negative)
     dtype = torch.promote_types(pred["kappa"].dtype, torch.float32)
 
     def bl1_sum(diff: Tensor) -> Tensor:
@@ -248,7 +258,7 @@ def sct_loss(
     yaw = bl1_sum(wrap_half_turn(pred["yaw"][positive] - target["yaw"][positive]))
     dk = (pred["kappa"] - target["kappa"]).to(dtype)  # (P,)
     dk = dk.square() if kappa_loss == "squared" else dk.abs()
-    kappa_pos, kappa_neg = dk[positive].sum(), dk[negative].sum()
+    kappa_pos, kappa_neg = dk[positive].sum(), dk[negative & ~ignore].sum()
     offset_prior = bl1_sum(pred["offset"][negative]) if "offset" in pred else dk.sum() * 0.0
 
     scale = 1.0 / max(n, 1) if normalise == "mean_per_pixel" else 1.0
@@ -270,6 +280,7 @@ def sct_loss(
     n_pos = positive.sum()
     parts["n_pos"] = n_pos
     parts["n_neg"] = n - n_pos
+    parts["n_ignored"] = ignore.sum()
     return total, parts
 
 
@@ -296,7 +307,7 @@ class SCTLoss(nn.Module):
         self.alpha, self.gamma, self.beta = alpha, gamma, beta
 
     def forward(
-        self, pred: dict[str, Tensor], target: dict[str, Tensor], positive: Tensor
+        self, pred: dict[str, Tensor], target: dict[str, Tensor], positive: Tensor, ignore: Tensor | None = None
     ) -> tuple[Tensor, dict[str, Tensor]]:
         return sct_loss(
             pred,
@@ -304,6 +315,7 @@ class SCTLoss(nn.Module):
             positive,
             self.weights,
             self.normalise,
+            ignore=ignore,
             kappa_loss=self.kappa_loss,
             alpha=self.alpha,
             gamma=self.gamma,

@@ -20,6 +20,7 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
     box_centre (P, A, K+1, 3), box_dims (P, A, K+1, 3) (length, height, width), box_ry (P, A, K+1), n_points (P, A)
     moving (P, A), inconsistency (P, A), kappa (P, A) (-inf: not a candidate)
     chosen_anchor (P,) int64 (-1: U-), positive (P,) bool (U+)
+    ignored (P,) bool            U- pixels left out of the confidence loss (PseudoGTConfig.static_ignore)
     completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.amodal)
     pgt_pixel (U,) rows of P in U+, pgt_boxes_cam (U, 7) KITTI x,y,z,h,w,l,ry, pgt_boxes_velo (U, 7)
     meta: JSON string (seq, frame, mode, K, config)
@@ -92,6 +93,18 @@ class PseudoGTConfig:
     recentre: int = 3
     """Times the pseudo-GT box of a U+ pixel is fitted again to a crop (its chosen anchor's) centred on the box
     fitted before (0: the box of the pixel's own crop). Only with ``target_yaw="motion"`` or ``amodal``."""
+    static_ignore: bool = True
+    """Leave out of the confidence loss the U- pixels whose crop at frame t holds something of an anchor's shape
+    (:func:`object_like`): a parked car is not moving, so it is U-, yet it is the mobile object the detector must
+    find; pushed to 0 it teaches the network to tell parked from moving cars by where they stand. False: every
+    U- pixel's confidence is pulled to 0, as the paper."""
+    static_min_height: float = 0.5
+    """Smallest visible height, as a fraction of the anchor's, of an object-like crop (static_ignore)."""
+    static_context_m: float = 0.5
+    """The object-like test crops a wider cylinder than equation 1's: this much is added to both ends of each
+    horizontal anchor side, so that a crop which cut a larger structure sees it go on (static_ignore)."""
+    static_context_height: float = 2.0
+    """... and a taller one: the anchor's height times this, so that a wall shows more height than any anchor."""
 
     def anchors(self, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.tensor(self.anchors_cam, dtype=torch.float32, device=device)
@@ -101,12 +114,14 @@ class PseudoGTConfig:
 class PseudoGT:
     """Training targets at the P drawn pixels (velo frame, the model's output space).
 
-    ``pixel_index`` (P,), ``positive`` (P,) U+; for U+ rows: ``centre_velo`` (P, 3), ``dims_lwh`` (P, 3),
-    ``yaw_velo`` (P,) in [-pi/2, pi/2); ``kappa`` (P,) confidence target (1 for U+, 0 for U-).
+    ``pixel_index`` (P,), ``positive`` (P,) U+, ``ignore`` (P,) U- pixels left out of the confidence loss; for
+    U+ rows: ``centre_velo`` (P, 3), ``dims_lwh`` (P, 3), ``yaw_velo`` (P,) in [-pi/2, pi/2); ``kappa`` (P,)
+    confidence target (1 for U+, 0 for U-).
     """
 
     pixel_index: torch.Tensor
     positive: torch.Tensor
+    ignore: torch.Tensor
     centre_velo: torch.Tensor
     dims_lwh: torch.Tensor
     yaw_velo: torch.Tensor
@@ -161,6 +176,61 @@ def boxes_fit_to_velo(
     yaw = torch.remainder(yaw + torch.pi / 2, torch.pi) - torch.pi / 2
     length, height, width = dims.unbind(-1)
     return torch.cat([centre, torch.stack([length, width, height, yaw], dim=-1)], dim=-1)
+
+
+def anchors_lwh(anchors_cam: torch.Tensor) -> torch.Tensor:
+    """(A, 3) anchors (a_x, a_y, a_z), camera axes -> (A, 3) (length, height, width), length the longer side."""
+    return torch.stack([anchors_cam[:, [0, 2]].amax(1), anchors_cam[:, 1], anchors_cam[:, [0, 2]].amin(1)], dim=-1)
+
+
+def context_anchors(anchors_cam: torch.Tensor, cfg: PseudoGTConfig) -> torch.Tensor:
+    """(A, 3) crop sizes (camera axes) of the object-like test: each anchor widened by ``cfg.static_context_m``
+    at both ends of its horizontal sides and its height scaled by ``cfg.static_context_height``."""
+    ctx = anchors_cam.clone()
+    ctx[:, [0, 2]] += 2.0 * cfg.static_context_m
+    ctx[:, 1] *= cfg.static_context_height
+    return ctx
+
+
+def object_like(
+    points: torch.Tensor,
+    set_id: torch.Tensor,
+    point: torch.Tensor,
+    n_sets: int,
+    lwh: torch.Tensor,
+    cfg: PseudoGTConfig,
+) -> torch.Tensor:
+    """Which cropped sets look, at frame t alone, like an object of their anchor's size: (S,) bool.
+
+    The sets are context crops (:func:`context_anchors`: wider and taller than the anchor). The box fitted to a
+    set's points at frame t (principal axis in the ground plane) must hold at least ``cfg.min_points`` points;
+    its longer and shorter horizontal sides and its height must be at most ``cfg.amodal_margin`` times the
+    anchor's length, width and height; its longer side at least ``cfg.amodal_min_seen`` times the anchor's width
+    (a car seen from behind shows its width only) and its height at least ``cfg.static_min_height`` times the
+    anchor's. A wall, a tree or a pole goes on past the context crop, taller or wider than the anchor, and is not
+    object-like; nor is a handful of clutter points.
+
+    Args:
+        points: (M, 3) candidate points, camera frame of t.
+        set_id, point: (E,) membership pairs of the context crops, sets s * A + a (anchor a of crop s), as
+            :func:`crop_cylinders` gives.
+        n_sets: S = P * A.
+        lwh: (A, 3) anchors (length, height, width) (:func:`anchors_lwh`).
+        cfg: the stage's settings.
+    """
+    A = lwh.shape[0]
+    fit = fit_boxes(points[None], set_id, point, n_sets, points.new_zeros(n_sets, 3), cfg.yaw_pca, "extent")
+    d = fit.dims[:, 0]  # (S, 3) length, height, width
+    # Longer and shorter horizontal side: the principal axis is the one of most variance, not of most extent.
+    dims = torch.stack([d[:, [0, 2]].amax(1), d[:, 1], d[:, [0, 2]].amin(1)], dim=-1)
+    a = lwh.to(points.device, torch.float32).repeat(n_sets // A, 1)
+    m = cfg.amodal_margin
+    return (
+        (fit.n_points >= cfg.min_points)
+        & (dims <= a * m).all(dim=1)
+        & (dims[:, 0] >= cfg.amodal_min_seen * a[:, 2])
+        & (dims[:, 1] >= cfg.static_min_height * a[:, 1])
+    )
 
 
 def pseudo_gt_frame(
@@ -218,6 +288,13 @@ def pseudo_gt_frame(
     scores: Scores = score_boxes(boxes, A, volume, cfg.lambda_moving, cfg.lambda_inconsistency, cfg.eta, cfg.min_points)
     P = idx.numel()
     pos = scores.positive
+    lwh = anchors_lwh(anchors)
+    ignore = torch.zeros_like(pos)
+    if cfg.static_ignore:
+        # Frame t alone, every cropped point: a parked car's tracks are as noisy as the background's.
+        ctx = crop_cylinders(positions[0], centres_cam, context_anchors(anchors, cfg))
+        like = object_like(positions[0], ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
+        ignore = ~pos & like.view(P, A).any(dim=1)
     chosen = scores.anchor.clamp(min=0)
     set_of = torch.arange(P, device=device) * A + chosen
     c0 = boxes.centre[set_of, 0]
@@ -229,7 +306,6 @@ def pseudo_gt_frame(
         # again, at frame t only, with the yaw of its motion and completed to an anchor's size.
         phi = motion_yaw(boxes.centre[set_of, 0], boxes.centre[set_of, -1]) if cfg.target_yaw == "motion" else -r0
         keep = (set_id % A) == chosen[set_id // A]
-        lwh = torch.stack([anchors[:, [0, 2]].amax(1), anchors[:, 1], anchors[:, [0, 2]].amin(1)], dim=-1)
         by_size = torch.argsort(lwh.prod(dim=1))
         refit = fit_amodal(
             positions[0],
@@ -282,6 +358,7 @@ def pseudo_gt_frame(
     result = PseudoGT(
         pixel_index=idx,
         positive=pos,
+        ignore=ignore,
         centre_velo=velo[:, :3],
         dims_lwh=velo[:, 3:6],
         yaw_velo=velo[:, 6],
@@ -317,6 +394,7 @@ def pseudo_gt_frame(
         "chosen_anchor": n(scores.anchor),
         "completed_by": n(completed_by),
         "positive": n(pos),
+        "ignored": n(ignore),
         "pgt_pixel": n(u),
         "pgt_boxes_cam": n(boxes_fit_to_kitti(c0[u], d0[u], r0[u])),
         "pgt_boxes_velo": n(velo[u]),

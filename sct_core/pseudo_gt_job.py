@@ -36,7 +36,7 @@ import torch
 
 from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
-from sct_core.geometry import bev_iou_cam, boxes_cam_to_image
+from sct_core.geometry import bev_iou_cam, boxes_cam_to_image, boxes_cam_to_velo, points_in_boxes_velo
 from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence
 from sct_core.pseudo_gt import PseudoGTConfig, Trace, pseudo_gt_frame
@@ -144,7 +144,8 @@ def run_pseudo_gt(
     (out / "traces" / seq_name).mkdir(parents=True, exist_ok=True)
     rows: list[kitti.Labels] = []
     times: list[float] = []
-    n_pos = n_neg = 0
+    n_pos = n_neg = n_ign = 0
+    negatives: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame -> U- centres (velo), ignored
     anchors_chosen = np.zeros(len(cfg.anchor_names), dtype=np.int64)
     settings = {
         "mode": "dense" if dense else "sampled",
@@ -171,6 +172,9 @@ def run_pseudo_gt(
                 pos = trace.arrays["positive"]
                 n_pos += int(pos.sum())
                 n_neg += int((~pos).sum())
+                ignored = trace.arrays.get("ignored", np.zeros_like(pos))
+                n_ign += int(ignored.sum())
+                negatives[t] = (trace.arrays["centre_velo"][~pos], ignored[~pos])
                 chosen = trace.arrays["chosen_anchor"][pos]
                 anchors_chosen += np.bincount(chosen, minlength=len(cfg.anchor_names))
                 boxes = trace.arrays["pgt_boxes_cam"]
@@ -201,10 +205,12 @@ def run_pseudo_gt(
         "seconds_per_frame": statistics.median(times),
         "n_positive": n_pos,
         "n_negative": n_neg,
+        "n_ignored": n_ign,
         "anchors_chosen": dict(zip(cfg.anchor_names, anchors_chosen.tolist(), strict=True)),
     }
     if seq.has_labels:
         summary["quality"] = pseudo_gt_quality(seq, labels, range(a, b))
+        summary["quality"]["ignored"] = ignore_quality(seq, negatives)
     tmp = out / ".summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, out / "summary.json")
@@ -251,6 +257,54 @@ def _frame_trace(
     assert trace is not None
     trace.meta["seconds"] = time.perf_counter() - start
     return trace
+
+
+def ignore_quality(seq: kitti.TrackingSequence, negatives: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
+    """Where the U- pixels left out of the confidence loss (PseudoGTConfig.static_ignore) lie, against GT.
+
+    Args:
+        seq: a sequence with labels.
+        negatives: frame -> ((n, 3) predicted centres of its U- pixels, velo frame; (n,) bool ignored).
+
+    Returns:
+        ``precision``: fraction of ignored pixels whose centre lies in a GT box (bird's eye view) of a mobile
+        object, ``precision_static``: in one moving at most 0.5 m/s; ``recall_static``: fraction of the U- pixels
+        in static GT boxes that are ignored; ``false_rate``: fraction of the U- pixels outside every GT box that
+        are ignored; with the counts.
+    """
+    gt_all = seq.labels
+    speeds = gt_speeds(seq, gt_all)
+    T_velo_cam = seq.calib.T_velo_cam
+    n_ign = in_gt = in_static = n_static = static_ign = n_out = out_ign = 0
+    for t, (centres, ignored) in negatives.items():
+        keep = (gt_all.frame == t) & ~gt_all.dontcare & np.isin(gt_all.type, list(CLASS_OF_TYPE))
+        gt = gt_all.select(keep)
+        static = ~(speeds[keep] > MOVING_MPS)  # NaN (no pose after the object's last frame): counted static
+        if len(gt) and len(centres):
+            boxes = boxes_cam_to_velo(gt.boxes_cam, T_velo_cam)
+            boxes[:, 2], boxes[:, 5] = 0.0, np.inf  # bird's eye view: any height
+            flat = np.concatenate([centres[:, :2], np.zeros((len(centres), 1))], axis=1)
+            inside = points_in_boxes_velo(flat, boxes)  # (G, n)
+        else:
+            inside = np.zeros((len(gt), len(centres)), dtype=bool)
+        any_gt, any_static = inside.any(axis=0), inside[static].any(axis=0)
+        n_ign += int(ignored.sum())
+        in_gt += int((ignored & any_gt).sum())
+        in_static += int((ignored & any_static).sum())
+        n_static += int(any_static.sum())
+        static_ign += int((ignored & any_static).sum())
+        n_out += int((~any_gt).sum())
+        out_ign += int((ignored & ~any_gt).sum())
+    ratio = lambda a, b: a / b if b else None  # noqa: E731
+    return {
+        "n_ignored": n_ign,
+        "precision": ratio(in_gt, n_ign),
+        "precision_static": ratio(in_static, n_ign),
+        "recall_static": ratio(static_ign, n_static),
+        "false_rate": ratio(out_ign, n_out),
+        "n_negative_in_static_gt": n_static,
+        "n_negative_outside_gt": n_out,
+    }
 
 
 def pseudo_gt_quality(seq: kitti.TrackingSequence, pgt: kitti.Labels, frames: range, iou_thr: float = 0.5) -> dict:

@@ -182,7 +182,7 @@ def training_loss(
     decoded = decode(raw.float(), model_cfg, cfg.bev)
     B = raw.shape[0]
     w = raw.shape[-1]
-    preds, targets, positives = [], [], []
+    preds, targets, positives, ignores = [], [], [], []
     n_pos = n_neg = 0
     anchors = torch.zeros(len(cfg.pgt.anchor_names), dtype=torch.long)
     for b in range(B):
@@ -204,6 +204,7 @@ def training_loss(
             {"centre": target.centre_velo, "dims": target.dims_lwh, "yaw": target.yaw_velo, "kappa": target.kappa}
         )
         positives.append(target.positive)
+        ignores.append(target.ignore)
         n_pos += int(target.positive.sum())
         n_neg += int((~target.positive).sum())
         chosen = target.anchor[target.positive]
@@ -211,7 +212,7 @@ def training_loss(
     cat = lambda key, parts: torch.cat([p[key] for p in parts])  # noqa: E731
     pred = {k: cat(k, preds) for k in ("centre", "dims", "yaw", "kappa", "offset")}
     tgt = {k: cat(k, targets) for k in ("centre", "dims", "yaw", "kappa")}
-    total, parts = sct_loss(pred, tgt, torch.cat(positives), cfg.loss)
+    total, parts = sct_loss(pred, tgt, torch.cat(positives), cfg.loss, ignore=torch.cat(ignores))
     stats = {k: float(v.detach()) for k, v in parts.items()}
     stats.update(
         loss=float(total.detach()),

@@ -388,7 +388,7 @@ class Session:
             if "pgt" in c:
                 lines.append(
                     f"pseudo-GT {c['pgt']}: TP {c['pgt_tp']}, FP {c['pgt'] - c['pgt_tp']}; "
-                    f"sampled {c['sampled']}, U+ {c['positive']}"
+                    f"sampled {c['sampled']}, U+ {c['positive']}, U- ignored {c['ignored']}"
                 )
             if trace is None:
                 lines.append("_no trace for this frame (no K frames after it)_")
@@ -506,7 +506,7 @@ class Session:
             )
         self.pixel_md.content = (
             f"pixel {d.pixel} ({'high' if d.high else 'low'} set) · κ raw {d.kappa_raw:.3f}, "
-            f"robust {d.kappa_robust:.3f} · **{'U+' if d.positive else 'U-'}**\n\n"
+            f"robust {d.kappa_robust:.3f} · **{d.status}**\n\n"
             + "\n".join(rows)
             + "\n\ntracked sets and fitted boxes coloured by k = 0..K"
         )

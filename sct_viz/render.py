@@ -415,7 +415,7 @@ class SceneRenderer:
             chosen = d.table[d.chosen_anchor]["anchor"] if 0 <= d.chosen_anchor < len(d.table) else "-"
             title = (
                 f"frame {fs.frame}  pixel {d.pixel}  kappa {d.kappa_robust:.2f} (raw {d.kappa_raw:.2f})  "
-                f"{'U+' if d.positive else 'U-'}  anchor {chosen}"
+                f"{d.status}  anchor {chosen}"
             )
             items = [(f"{c.label}: crop", c.colour) for c in d.cylinders]
             if d.boxes and len(d.boxes[0]):

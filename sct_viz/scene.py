@@ -124,6 +124,12 @@ class PixelDetail:
     table: list[dict]  # per anchor: name, n_points, moving, inconsistency, kappa, chosen
     positive: bool
     chosen_anchor: int
+    ignored: bool = False  # U- left out of the confidence loss (PseudoGTConfig.static_ignore)
+
+    @property
+    def status(self) -> str:
+        """``U+``, ``U-`` or ``U- ignored`` (object-like but not moving: its confidence is not supervised)."""
+        return "U+" if self.positive else ("U- ignored" if self.ignored else "U-")
 
 
 @dataclass
@@ -344,6 +350,7 @@ def pixel_detail(trace_arrays: dict, row: int, T_velo_cam: np.ndarray, output_wi
         table=table,
         positive=bool(a["positive"][row]),
         chosen_anchor=int(a["chosen_anchor"][row]),
+        ignored=bool(a["ignored"][row]) if "ignored" in a else False,
     )
 
 
@@ -473,6 +480,7 @@ def frame_scene(
             pgt_tp=sum(f["match"] == "TP" for f in pgt.fields),
             sampled=int(len(trace_arrays["pixel_index"])),
             positive=int(trace_arrays["positive"].sum()),
+            ignored=int(trace_arrays["ignored"].sum()) if "ignored" in trace_arrays else 0,
         )
         markers, marker_colours = trace_markers(trace_arrays)
         marker_rows = np.arange(len(markers))

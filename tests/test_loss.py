@@ -318,3 +318,18 @@ def test_offset_prior_pulls_only_the_negatives_offsets_to_their_pillars() -> Non
     without = {k: v for k, v in pred.items() if k != "offset"}
     _, parts1 = sct_loss(without, target, positive)
     assert parts1["offset_prior"].item() == 0.0
+
+
+def test_ignored_negatives_are_left_out_of_the_confidence_term() -> None:
+    pred, target, positive = four_pixels()
+    ignore = torch.tensor([True, False, True, False])  # row 0 is U+: an ignore there is itself ignored
+    total, parts = sct_loss(pred, target, positive, normalise="sum", ignore=ignore)
+    assert parts["kappa_neg"].item() == pytest.approx(0.05**2, rel=1e-6)
+    assert parts["kappa_pos"].item() == pytest.approx(0.5**2 + 0.3**2, rel=1e-6)
+    assert parts["n_ignored"].item() == 1 and parts["n_neg"].item() == 2
+    total.backward()
+    assert pred["kappa"].grad[2] == 0 and pred["kappa"].grad[3] != 0 and pred["kappa"].grad[0] != 0
+    plain, _ = sct_loss(*four_pixels(requires_grad=False), normalise="sum")
+    assert plain.item() - total.item() == pytest.approx(0.2**2, rel=1e-5)
+    with pytest.raises(ValueError, match=r"ignore must have shape \(4,\)"):
+        sct_loss(pred, target, positive, ignore=torch.zeros(3, dtype=torch.bool))

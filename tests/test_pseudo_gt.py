@@ -305,6 +305,7 @@ def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
     # Every face of this car is sampled, so length and width are measured (the extents at the motion's yaw);
     # the height is completed to the Car anchor's 1.63 m, since a scan never sees the lowest part of an object.
     assert trace.arrays["completed_by"].tolist() == [2, -1, -1]
+    assert trace.arrays["ignored"].tolist() == [False, False, False]  # a wall is larger than every anchor
     np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"][0, 3:6], [1.63, 1.8, 4.2], atol=0.02)  # h, w, l
     np.testing.assert_allclose(target.dims_lwh[0].numpy(), [4.2, 1.8, 1.63], atol=0.02)
     assert abs(float(target.yaw_velo[0]) + np.pi / 2) < 0.03 or abs(float(target.yaw_velo[0]) - np.pi / 2) < 0.03
@@ -372,3 +373,27 @@ def test_recentred_crops_recover_a_car_the_first_crop_cut() -> None:
     assert abs(first.centre_velo[0, 1].item() + 0.71) < 0.1
     assert final.dims_lwh[0, 0].item() == pytest.approx(4.2, abs=0.05)
     torch.testing.assert_close(final.centre_velo[0, :2], torch.tensor([12.0, 0.0]), atol=0.05, rtol=0)
+
+
+def test_a_parked_car_is_left_out_of_the_confidence_loss_a_wall_and_a_pole_are_not() -> None:
+    rng = np.random.default_rng(7)
+    K = 3
+    # Seen from behind (the sensor at the origin): a face as wide as the car, a few centimetres deep.
+    parked = box_surface_points(np.array([3.0, 0.8, 15.0]), np.array([0.05, 1.4, 1.8]), 0.0, 400, rng)
+    wall = box_surface_points(np.array([-7.0, -0.5, 14.0]), np.array([8.0, 4.0, 0.3]), np.pi / 2, 800, rng)
+    pole = box_surface_points(np.array([-2.0, -1.5, 10.0]), np.array([0.2, 6.0, 0.2]), 0.0, 300, rng)
+    litter = box_surface_points(np.array([6.0, 1.4, 8.0]), np.array([0.3, 0.2, 0.3]), 0.0, 40, rng)
+    scene = np.concatenate([parked, wall, pole, litter])
+    noise = [rng.normal(0.0, 0.3, scene.shape) * (k > 0) for k in range(K + 1)]  # parked tracks are noisy
+    positions = torch.tensor(np.stack([scene + n for n in noise]), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    cam_centres = torch.tensor([[3.0, 0.8, 15.0], [-7.0, -0.5, 14.0], [-2.0, -1.5, 10.0], [6.0, 1.4, 8.0]])
+    centres_velo = cam_centres @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    kappa = torch.full((4,), 0.01)
+    target, trace = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    assert not target.positive.any()
+    assert target.ignore.tolist() == [True, False, False, False]
+    assert trace.arrays["ignored"].tolist() == [True, False, False, False]
+    off = PseudoGTConfig(K=K, static_ignore=False)
+    target, _ = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, off, dense=True)
+    assert not target.ignore.any()

@@ -1,0 +1,108 @@
+"""Where a detector's predictions fall against moving and parked GT objects (docs/method.md, "Where the detector
+falls short").
+
+For predictions written by ``sct-core predict`` on sequences with GT, prints one JSON line per sequence set:
+
+- ``found_moving`` / ``found_static``, per class: the share of GT objects in the TCR region, moving faster than
+  0.5 m/s or not, that some prediction overlaps at BEV IoU >= 0.5 (any score);
+- ``moving_only``: the tcr BEV mAP against the moving GT objects alone, with the predictions that overlap a static
+  GT object (BEV IoU >= 0.1) left out: how well the detector does on what its pseudo-GT can teach it;
+- ``all``: the tcr BEV mAP against every GT object, as ``sct-core evaluate`` gives it.
+
+    .venv/bin/python benchmarks/detector_diagnostics.py --predictions preds --seqs 0010,0011 [--root DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sct_core import kitti  # noqa: E402
+from sct_core.data import resolve_root  # noqa: E402
+from sct_core.evaluate import EvalConfig, evaluate_frames, filter_gt, load_predictions  # noqa: E402
+from sct_core.geometry import bev_iou_cam  # noqa: E402
+from sct_core.pseudo_gt_job import CLASS_OF_TYPE, MOVING_MPS, gt_speeds  # noqa: E402
+
+CLASSES = ("Vehicle", "Pedestrian", "Cyclist")
+
+
+def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None = None) -> dict:
+    """The diagnostics of the module docstring for ``seqs`` of ``root``'s training split."""
+    cfg = cfg if cfg is not None else EvalConfig()
+    ds = kitti.KittiTracking(root, "training")
+    found = {m: {c: [0, 0] for c in CLASSES} for m in ("moving", "static")}  # [found, total]
+    gt_all_frames: dict = {}
+    gt_moving_frames: dict = {}
+    pred_all: dict = {}
+    pred_moving: dict = {}
+    P2s: dict = {}
+    for name in seqs:
+        seq = ds.sequence(name)
+        labels = seq.labels
+        if labels is None:
+            raise FileNotFoundError(f"sequence {name} of {root} has no label_02 file: nothing to diagnose against")
+        P2s[name] = seq.calib.P2
+        speeds = gt_speeds(seq, labels)
+        preds = load_predictions(pred_dir, name)
+        for t in range(seq.num_frames - 1):
+            rows = np.nonzero((labels.frame == t) & ~labels.dontcare)[0]
+            gt = labels.select(rows)
+            moving = speeds[rows] > MOVING_MPS  # NaN: static
+            mobile = np.isin(gt.type, list(CLASS_OF_TYPE))
+            p = preds.at_frame(t)
+            gt_all_frames[(name, t)] = gt
+            gt_moving_frames[(name, t)] = gt.select(np.nonzero(moving | ~mobile)[0])
+            pred_all[(name, t)] = p
+            static = gt.select(np.nonzero(mobile & ~moving)[0])
+            if len(p) and len(static):
+                near_static = bev_iou_cam(p.boxes_cam, static.boxes_cam).max(axis=1) >= 0.1
+                pred_moving[(name, t)] = p.select(np.nonzero(~near_static)[0])
+            else:
+                pred_moving[(name, t)] = p
+            region = filter_gt(gt, cfg)
+            keep = np.isin(region.type, list(CLASS_OF_TYPE))
+            region = region.select(np.nonzero(keep)[0])
+            if not len(region):
+                continue
+            iou = bev_iou_cam(region.boxes_cam, p.boxes_cam) if len(p) else np.zeros((len(region), 0))
+            hit = iou.max(axis=1) >= 0.5 if len(p) else np.zeros(len(region), bool)
+            # The region filter keeps rows in order, so the speeds of its rows are found by track and frame.
+            sp = {int(tid): s for tid, s in zip(gt.track_id, speeds[rows], strict=True)}
+            for j in range(len(region)):
+                mode = "moving" if sp.get(int(region.track_id[j]), np.nan) > MOVING_MPS else "static"
+                c = CLASS_OF_TYPE[str(region.type[j])]
+                found[mode][c][0] += int(hit[j])
+                found[mode][c][1] += 1
+    all_m = evaluate_frames(gt_all_frames, pred_all, P2s, cfg)
+    mov_m = evaluate_frames(gt_moving_frames, pred_moving, P2s, cfg)
+    share = lambda f, n: round(f / n, 3) if n else None  # noqa: E731
+    return {
+        "seqs": seqs,
+        "predictions": str(pred_dir),
+        "found_moving": {c: share(*found["moving"][c]) for c in CLASSES},
+        "found_static": {c: share(*found["static"][c]) for c in CLASSES},
+        "n_moving": {c: found["moving"][c][1] for c in CLASSES},
+        "n_static": {c: found["static"][c][1] for c in CLASSES},
+        "all": {k: round(v, 3) for k, v in all_m["tcr"]["bev"].items()},
+        "moving_only": {k: round(v, 3) for k, v in mov_m["tcr"]["bev"].items()},
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--predictions", type=Path, required=True, help="folder of SSSS.txt KITTI results files")
+    ap.add_argument("--seqs", default="0010,0011", help="comma-separated sequences (default: 0010,0011)")
+    ap.add_argument("--root", type=Path, default=None, help="KITTI tracking root (default: the embedded data)")
+    args = ap.parse_args()
+    root = resolve_root(args.root).path
+    print(json.dumps(diagnose(root, [s.strip() for s in args.seqs.split(",")], args.predictions)))
+
+
+if __name__ == "__main__":
+    main()
