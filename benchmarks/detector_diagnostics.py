@@ -4,7 +4,8 @@ falls short").
 For predictions written by ``sct-core predict`` on sequences with GT, prints one JSON line per sequence set:
 
 - ``found_moving`` / ``found_static``, per class: the share of GT objects in the TCR region, moving faster than
-  0.5 m/s or not, that some prediction overlaps at BEV IoU >= 0.5 (any score);
+  0.5 m/s or not, that some prediction overlaps at BEV IoU >= 0.5 (any score); ``found_*_at`` the same for
+  Vehicle at IoU 0.1 / 0.3 / 0.5 / 0.7 (is an object missed, or found with a poor box?);
 - ``moving_only``: the tcr BEV mAP against the moving GT objects alone, with the predictions that overlap a static
   GT object (BEV IoU >= 0.1) left out: how well the detector does on what its pseudo-GT can teach it;
 - ``all``: the tcr BEV mAP against every GT object, as ``sct-core evaluate`` gives it.
@@ -37,6 +38,8 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
     cfg = cfg if cfg is not None else EvalConfig()
     ds = kitti.KittiTracking(root, "training")
     found = {m: {c: [0, 0] for c in CLASSES} for m in ("moving", "static")}  # [found, total]
+    levels = (0.1, 0.3, 0.5, 0.7)
+    vehicle_at = {m: np.zeros(len(levels), dtype=np.int64) for m in ("moving", "static")}
     gt_all_frames: dict = {}
     gt_moving_frames: dict = {}
     pred_all: dict = {}
@@ -71,7 +74,8 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
             if not len(region):
                 continue
             iou = bev_iou_cam(region.boxes_cam, p.boxes_cam) if len(p) else np.zeros((len(region), 0))
-            hit = iou.max(axis=1) >= 0.5 if len(p) else np.zeros(len(region), bool)
+            best = iou.max(axis=1) if len(p) else np.zeros(len(region))
+            hit = best >= 0.5
             # The region filter keeps rows in order, so the speeds of its rows are found by track and frame.
             sp = {int(tid): s for tid, s in zip(gt.track_id, speeds[rows], strict=True)}
             for j in range(len(region)):
@@ -79,6 +83,8 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
                 c = CLASS_OF_TYPE[str(region.type[j])]
                 found[mode][c][0] += int(hit[j])
                 found[mode][c][1] += 1
+                if c == "Vehicle":
+                    vehicle_at[mode] += best[j] >= np.array(levels)
     all_m = evaluate_frames(gt_all_frames, pred_all, P2s, cfg)
     mov_m = evaluate_frames(gt_moving_frames, pred_moving, P2s, cfg)
     share = lambda f, n: round(f / n, 3) if n else None  # noqa: E731
@@ -87,6 +93,12 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
         "predictions": str(pred_dir),
         "found_moving": {c: share(*found["moving"][c]) for c in CLASSES},
         "found_static": {c: share(*found["static"][c]) for c in CLASSES},
+        "found_moving_at": {
+            str(t): share(n, found["moving"]["Vehicle"][1]) for t, n in zip(levels, vehicle_at["moving"], strict=True)
+        },
+        "found_static_at": {
+            str(t): share(n, found["static"]["Vehicle"][1]) for t, n in zip(levels, vehicle_at["static"], strict=True)
+        },
         "n_moving": {c: found["moving"][c][1] for c in CLASSES},
         "n_static": {c: found["static"][c][1] for c in CLASSES},
         "all": {k: round(v, 3) for k, v in all_m["tcr"]["bev"].items()},

@@ -105,7 +105,16 @@ def test_pseudo_gt_command_writes_results_traces_and_summary(
     assert summary["n_frames"] == SYNTH_FRAMES - 3 and summary["seconds_per_frame"] > 0
     assert summary["n_positive"] + summary["n_negative"] == 60 * summary["n_frames"]
     assert set(summary["quality"]["precision"]) == {"Vehicle", "Pedestrian", "Cyclist", "all"}
-    trace = Trace.load(out / "traces" / SYNTH_SEQ / "000000.npz")
+    traces = [Trace.load(f) for f in sorted((out / "traces" / SYNTH_SEQ).glob("*.npz"))]
+    ignored = sum(int(t.arrays["ignored"].sum()) for t in traces)
+    assert all(not (t.arrays["ignored"] & t.arrays["positive"]).any() for t in traces)  # only U- is ignored
+    ig = summary["quality"]["ignored"]
+    assert summary["n_ignored"] == ignored == ig["n_ignored"]
+    n_neg = ig["n_negative_in_static_gt"] + ig["n_negative_outside_gt"]
+    assert 0 < n_neg <= summary["n_negative"]
+    if ignored:
+        assert 0.0 <= ig["precision_static"] <= ig["precision"] <= 1.0
+    trace = traces[0]
     assert trace.meta["frame"] == 0 and trace.arrays["pixel_index"].shape == (60,)
     assert trace.arrays["box_centre"].shape == (60, 3, 4, 3)
     labels = kitti.read_labels(out / f"{SYNTH_SEQ}.txt")
