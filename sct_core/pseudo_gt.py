@@ -88,8 +88,11 @@ class PseudoGTConfig:
     sensor (:func:`sct_core.boxfit.fit_amodal`); False: the extents of the visible points, as the paper."""
     amodal_margin: float = 1.25
     """How far (factor) the visible length and width may exceed an anchor's and still be completed by it."""
-    amodal_min_seen: float = 0.6
-    """A visible length or width under this fraction of the completing anchor's counts as unseen."""
+    amodal_min_seen: float = 1.0
+    """A visible length or width under this fraction of the completing anchor's counts as unseen and is grown to
+    the anchor's. 1: every box is at least its anchor's size; a car seen from a rear quarter shows 2.8-4 m of its
+    length, and keeping that as measured gives the same car targets from 1.8 to 4.6 m long, of which the network
+    learns the mean (3.2 m at the U+ pixels after 10 epochs, against GT 4.1 m)."""
     recentre: int = 3
     """Times the pseudo-GT box of a U+ pixel is fitted again to a crop (its chosen anchor's) centred on the box
     fitted before (0: the box of the pixel's own crop). Only with ``target_yaw="motion"`` or ``amodal``."""
@@ -98,6 +101,9 @@ class PseudoGTConfig:
     (:func:`object_like`): a parked car is not moving, so it is U-, yet it is the mobile object the detector must
     find; pushed to 0 it teaches the network to tell parked from moving cars by where they stand. False: every
     U- pixel's confidence is pulled to 0, as the paper."""
+    static_min_side: float = 0.6
+    """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
+    from behind shows its width only; static_ignore)."""
     static_min_height: float = 0.5
     """Smallest visible height, as a fraction of the anchor's, of an object-like crop (static_ignore)."""
     static_context_m: float = 0.5
@@ -205,7 +211,7 @@ def object_like(
     The sets are context crops (:func:`context_anchors`: wider and taller than the anchor). The box fitted to a
     set's points at frame t (principal axis in the ground plane) must hold at least ``cfg.min_points`` points;
     its longer and shorter horizontal sides and its height must be at most ``cfg.amodal_margin`` times the
-    anchor's length, width and height; its longer side at least ``cfg.amodal_min_seen`` times the anchor's width
+    anchor's length, width and height; its longer side at least ``cfg.static_min_side`` times the anchor's width
     (a car seen from behind shows its width only) and its height at least ``cfg.static_min_height`` times the
     anchor's. A wall, a tree or a pole goes on past the context crop, taller or wider than the anchor, and is not
     object-like; nor is a handful of clutter points.
@@ -228,7 +234,7 @@ def object_like(
     return (
         (fit.n_points >= cfg.min_points)
         & (dims <= a * m).all(dim=1)
-        & (dims[:, 0] >= cfg.amodal_min_seen * a[:, 2])
+        & (dims[:, 0] >= cfg.static_min_side * a[:, 2])
         & (dims[:, 1] >= cfg.static_min_height * a[:, 1])
     )
 
