@@ -36,8 +36,6 @@ Choices that the paper leaves open, and what this module does:
   then held no points, no pixel became U+ again and the confidence map collapsed. When ``pred`` has an ``offset``
   (P, 3) entry, ``offset_prior`` times the BL1 of the U- offsets towards 0 keeps every pixel without evidence
   centred on its own pillar (the paper's footnote on the offset asks exactly that of the start of training).
-  Ignored U- pixels (``ignore``: object-like, static) are left out of it as of the confidence term: a pixel on a
-  parked car must point at the car's centre as one on a moving car does, not at its own pillar.
 
 Everything is NaN-free for ``P = 0`` or no positives: empty sums are 0, still connected to ``pred`` so that
 ``.backward()`` works.
@@ -229,8 +227,7 @@ def sct_loss(
     Returns:
         ``(total, parts)``: ``total`` a scalar, ``sum_k weight_k * parts[k]`` over the loss terms; ``parts``:
         ``centre``, ``dims``, ``yaw`` (BL1 sums over U+, components summed), ``kappa_pos`` (confidence term over
-        U+), ``kappa_neg`` (over U-), ``offset_prior`` (BL1 of the U- offsets, 0 without ``pred['offset']``; both
-        without the ignored pixels),
+        U+), ``kappa_neg`` (over U-), ``offset_prior`` (BL1 of the U- offsets, 0 without ``pred['offset']``),
         each unweighted and normalised like ``total``; ``n_pos``, ``n_neg``, ``n_ignored`` (int64 counts; ``n_neg``
         includes the ignored pixels). Loss parts are
         float32 or the inputs' dtype if wider.
@@ -262,7 +259,7 @@ def sct_loss(
     dk = (pred["kappa"] - target["kappa"]).to(dtype)  # (P,)
     dk = dk.square() if kappa_loss == "squared" else dk.abs()
     kappa_pos, kappa_neg = dk[positive].sum(), dk[negative & ~ignore].sum()
-    offset_prior = bl1_sum(pred["offset"][negative & ~ignore]) if "offset" in pred else dk.sum() * 0.0
+    offset_prior = bl1_sum(pred["offset"][negative]) if "offset" in pred else dk.sum() * 0.0
 
     scale = 1.0 / max(n, 1) if normalise == "mean_per_pixel" else 1.0
     parts = {

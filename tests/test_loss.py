@@ -318,16 +318,6 @@ def test_offset_prior_pulls_only_the_negatives_offsets_to_their_pillars() -> Non
     without = {k: v for k, v in pred.items() if k != "offset"}
     _, parts1 = sct_loss(without, target, positive)
     assert parts1["offset_prior"].item() == 0.0
-    # An ignored U- pixel (object-like, static) keeps its offset: only pixel 1 is pulled.
-    pred["offset"].grad = None
-    ignored, parts2 = sct_loss(
-        pred, target, positive, LossWeights(offset_prior=0.1), ignore=positive.logical_not() & (torch.arange(n) == 2)
-    )
-    assert parts2["offset_prior"].item() == pytest.approx(
-        balanced_l1_loss(torch.tensor(0.5), torch.tensor(0.0)).item() / n, rel=1e-6
-    )
-    ignored.backward()
-    assert pred["offset"].grad[2].abs().sum() == 0 and pred["offset"].grad[1, 0] > 0
 
 
 def test_ignored_negatives_are_left_out_of_the_confidence_term() -> None:
