@@ -88,11 +88,12 @@ class PseudoGTConfig:
     sensor (:func:`sct_core.boxfit.fit_amodal`); False: the extents of the visible points, as the paper."""
     amodal_margin: float = 1.25
     """How far (factor) the visible length and width may exceed an anchor's and still be completed by it."""
-    amodal_min_seen: float = 1.0
+    amodal_min_seen: float = 0.6
     """A visible length or width under this fraction of the completing anchor's counts as unseen and is grown to
-    the anchor's. 1: every box is at least its anchor's size; a car seen from a rear quarter shows 2.8-4 m of its
-    length, and keeping that as measured gives the same car targets from 1.8 to 4.6 m long, of which the network
-    learns the mean (3.2 m at the U+ pixels after 10 epochs, against GT 4.1 m)."""
+    the anchor's. 1 makes every box at least its anchor's size: a car seen from a rear quarter shows 2.8-4 m of
+    its length, so with 0.6 the same car gets targets from 1.8 to 4.6 m long and the network learns their mean
+    (boxes about 1 m short); 1 halved that error after 10 epochs but not after 26, where it scored lower
+    (docs/method.md, "Where the detector falls short")."""
     recentre: int = 3
     """Times the pseudo-GT box of a U+ pixel is fitted again to a crop (its chosen anchor's) centred on the box
     fitted before (0: the box of the pixel's own crop). Only with ``target_yaw="motion"`` or ``amodal``."""

@@ -302,18 +302,16 @@ def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
     target, trace = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     assert target.positive.tolist() == [True, False, False]
     assert target.anchor.tolist()[0] == 2 and target.kappa.tolist() == [1.0, 0.0, 0.0]
-    # Completed to the Car anchor: every box is at least its anchor's size (amodal_min_seen = 1), so the
-    # 4.2 x 1.8 m car gets the anchor's 4.58 x 1.88 m, and the height the anchor's 1.63 m (a scan never sees
-    # the lowest part of an object).
+    # Every face of this car is sampled, so length and width are measured (the extents at the motion's yaw);
+    # the height is completed to the Car anchor's 1.63 m, since a scan never sees the lowest part of an object.
     assert trace.arrays["completed_by"].tolist() == [2, -1, -1]
     assert trace.arrays["ignored"].tolist() == [False, False, False]  # a wall is larger than every anchor
-    np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"][0, 3:6], [1.63, 1.88, 4.58], atol=0.02)  # h, w, l
-    np.testing.assert_allclose(target.dims_lwh[0].numpy(), [4.58, 1.88, 1.63], atol=0.02)
-    # With extents seen at 60% of the anchor's kept as measured, every face of this car being sampled, its
-    # length and width are the extents at the motion's yaw.
-    seen = PseudoGTConfig(K=K, amodal_min_seen=0.6)
-    _, trace06 = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, seen, dense=True)
-    np.testing.assert_allclose(trace06.arrays["pgt_boxes_cam"][0, 3:6], [1.63, 1.8, 4.2], atol=0.02)
+    np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"][0, 3:6], [1.63, 1.8, 4.2], atol=0.02)  # h, w, l
+    np.testing.assert_allclose(target.dims_lwh[0].numpy(), [4.2, 1.8, 1.63], atol=0.02)
+    # With amodal_min_seen = 1 every box is at least its anchor's size: the anchor's 4.58 x 1.88 m.
+    grown = PseudoGTConfig(K=K, amodal_min_seen=1.0)
+    _, trace1 = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, grown, dense=True)
+    np.testing.assert_allclose(trace1.arrays["pgt_boxes_cam"][0, 3:6], [1.63, 1.88, 4.58], atol=0.02)
     assert abs(float(target.yaw_velo[0]) + np.pi / 2) < 0.03 or abs(float(target.yaw_velo[0]) - np.pi / 2) < 0.03
     assert trace.arrays["moving"][0, 2] == pytest.approx(2.4, abs=1e-3)
     # The trace survives a round trip, and a set can be re-assembled from it.
