@@ -229,8 +229,7 @@ def sct_loss(
         ``centre``, ``dims``, ``yaw`` (BL1 sums over U+, components summed), ``kappa_pos`` (confidence term over
         U+), ``kappa_neg`` (over U-), ``offset_prior`` (BL1 of the U- offsets, 0 without ``pred['offset']``),
         each unweighted and normalised like ``total``; ``n_pos``, ``n_neg``, ``n_ignored`` (int64 counts; ``n_neg``
-        includes the ignored pixels). Loss parts are
-        float32 or the inputs' dtype if wider.
+        includes the ignored pixels). Loss parts are float32 or the inputs' dtype if wider.
     """
     weights = weights if weights is not None else LossWeights()
     if normalise not in ("sum", "mean_per_pixel"):
