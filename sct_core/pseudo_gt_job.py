@@ -275,7 +275,7 @@ def ignore_quality(seq: kitti.TrackingSequence, negatives: dict[int, tuple[np.nd
     gt_all = seq.labels
     speeds = gt_speeds(seq, gt_all)
     T_velo_cam = seq.calib.T_velo_cam
-    n_ign = in_gt = in_static = n_static = static_ign = n_out = out_ign = 0
+    n_ign = in_gt = in_static = n_static = n_out = out_ign = 0
     for t, (centres, ignored) in negatives.items():
         keep = (gt_all.frame == t) & ~gt_all.dontcare & np.isin(gt_all.type, list(CLASS_OF_TYPE))
         gt = gt_all.select(keep)
@@ -292,7 +292,6 @@ def ignore_quality(seq: kitti.TrackingSequence, negatives: dict[int, tuple[np.nd
         in_gt += int((ignored & any_gt).sum())
         in_static += int((ignored & any_static).sum())
         n_static += int(any_static.sum())
-        static_ign += int((ignored & any_static).sum())
         n_out += int((~any_gt).sum())
         out_ign += int((ignored & ~any_gt).sum())
     ratio = lambda a, b: a / b if b else None  # noqa: E731
@@ -300,7 +299,7 @@ def ignore_quality(seq: kitti.TrackingSequence, negatives: dict[int, tuple[np.nd
         "n_ignored": n_ign,
         "precision": ratio(in_gt, n_ign),
         "precision_static": ratio(in_static, n_ign),
-        "recall_static": ratio(static_ign, n_static),
+        "recall_static": ratio(in_static, n_static),
         "false_rate": ratio(out_ign, n_out),
         "n_negative_in_static_gt": n_static,
         "n_negative_outside_gt": n_out,
