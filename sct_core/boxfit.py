@@ -177,7 +177,8 @@ def fit_amodal(
         set_id, point: (P,) membership pairs sorted by set (see :func:`fit_boxes`).
         n_sets: S.
         phi: (S,) yaw of each box (length axis (cos phi, 0, sin phi)).
-        anchor_dims: (A, 3) anchor (length, height, width), smallest first; None: no completion.
+        anchor_dims: (A, 3) anchor (length, height, width), smallest first, shared by every set, or (S, A, 3)
+            per set; None: no completion.
         sensor: (3,) sensor position in the same frame (default: the origin, the camera of t).
         fit_margin: tolerance of the visible extents over an anchor's.
         min_seen: fraction of an anchor's length or width under which that extent counts as unseen.
@@ -202,12 +203,14 @@ def fit_amodal(
     visible = hi - lo
     completed_by = torch.full((n_sets,), -1, dtype=torch.long, device=dev)
     if anchor_dims is not None and anchor_dims.numel():
-        a = anchor_dims.to(dev, torch.float32)  # (A, 3)
-        fits = (visible[:, None, 0] <= a[None, :, 0] * fit_margin) & (visible[:, None, 2] <= a[None, :, 2] * fit_margin)
+        a = anchor_dims.to(dev, torch.float32)
+        a = (a[None] if a.dim() == 2 else a).expand(n_sets, -1, -1)  # (S, A, 3)
+        fits = (visible[:, None, 0] <= a[..., 0] * fit_margin) & (visible[:, None, 2] <= a[..., 2] * fit_margin)
         first = torch.argmax(fits.to(torch.int8), dim=1)  # smallest fitting anchor (argmax takes the first True)
         has = fits.any(dim=1) & (lengths > 0)
         completed_by = torch.where(has, first, completed_by)
-        want = torch.where(has[:, None], a[first], torch.zeros_like(visible))
+        picked = a[torch.arange(n_sets, device=dev), first]  # (S, 3)
+        want = torch.where(has[:, None], picked, torch.zeros_like(visible))
         o = (sensor.to(dev, torch.float32) if sensor is not None else torch.zeros(3, device=dev)) - mean
         o_local = torch.stack([c * o[:, 0] + s * o[:, 2], o[:, 1], -s * o[:, 0] + c * o[:, 2]], dim=-1)
         unseen = visible < min_seen * want

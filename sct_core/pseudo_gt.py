@@ -20,7 +20,8 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
     box_centre (P, A, K+1, 3), box_dims (P, A, K+1, 3) (length, height, width), box_ry (P, A, K+1), n_points (P, A)
     moving (P, A), inconsistency (P, A), kappa (P, A) (-inf: not a candidate)
     chosen_anchor (P,) int64 (-1: U-), positive (P,) bool (U+)
-    ignored (P,) bool            U- pixels left out of the confidence loss (PseudoGTConfig.static_ignore)
+    ignored (P,) bool            pixels left out of the confidence loss (PseudoGTConfig.static_ignore, .oversize)
+    oversized (P,) bool          of those, the sets that passed as U+ but no anchor holds (PseudoGTConfig.oversize)
     completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.amodal)
     pgt_pixel (U,) rows of P in U+, pgt_boxes_cam (U, 7) KITTI x,y,z,h,w,l,ry, pgt_boxes_velo (U, 7)
     meta: JSON string (seq, frame, mode, K, config)
@@ -94,6 +95,14 @@ class PseudoGTConfig:
     its length, so with 0.6 the same car gets targets from 1.8 to 4.6 m long and the network learns their mean
     (boxes about 1 m short); 1 halved that error after 10 epochs but not after 26, where it scored lower
     (docs/method.md, "Where the detector falls short")."""
+    amodal_anchor: Literal["smallest", "chosen"] = "smallest"
+    """Anchor a box is completed to: the smallest whose length and width hold the visible extents, or the anchor
+    whose crop became U+ (chosen), provided it holds them. A car seen over a 1.5 m stretch of its side fits the
+    Cyclist anchor, and "smallest" makes it a 1.75 m box (docs/method.md, "Where the detector falls short")."""
+    oversize: Literal["keep", "ignore"] = "keep"
+    """A U+ set that no anchor (amodal_anchor) holds: "keep" its measured box as the target; "ignore" it, neither
+    U+ nor U- (no box target, out of the confidence loss). At 10 m the Car crop of a car also holds the side of
+    the car in the next lane, and the two move alike over K frames (only with ``amodal``)."""
     recentre: int = 3
     """Times the pseudo-GT box of a U+ pixel is fitted again to a crop (its chosen anchor's) centred on the box
     fitted before (0: the box of the pixel's own crop). Only with ``target_yaw="motion"`` or ``amodal``."""
@@ -121,7 +130,8 @@ class PseudoGTConfig:
 class PseudoGT:
     """Training targets at the P drawn pixels (velo frame, the model's output space).
 
-    ``pixel_index`` (P,), ``positive`` (P,) U+, ``ignore`` (P,) U- pixels left out of the confidence loss; for
+    ``pixel_index`` (P,), ``positive`` (P,) U+, ``ignore`` (P,) pixels left out of the confidence loss (object-like
+    static U-, U+ sets no anchor holds: PseudoGTConfig.static_ignore, .oversize); for
     U+ rows: ``centre_velo`` (P, 3), ``dims_lwh`` (P, 3), ``yaw_velo`` (P,) in [-pi/2, pi/2); ``kappa`` (P,)
     confidence target (1 for U+, 0 for U-).
     """
@@ -308,19 +318,27 @@ def pseudo_gt_frame(
     d0 = boxes.dims[set_of, 0]
     r0 = boxes.ry[set_of, 0]
     completed_by = torch.full((P,), -1, dtype=torch.long, device=device)
+    oversized = torch.zeros_like(pos)
     if cfg.target_yaw == "motion" or cfg.amodal:
         # The scores above judge the sets as the paper fits them; the training target of a chosen set is fitted
         # again, at frame t only, with the yaw of its motion and completed to an anchor's size.
         phi = motion_yaw(boxes.centre[set_of, 0], boxes.centre[set_of, -1]) if cfg.target_yaw == "motion" else -r0
         keep = (set_id % A) == chosen[set_id // A]
         by_size = torch.argsort(lwh.prod(dim=1))
+
+        def completing(rows: torch.Tensor) -> torch.Tensor | None:
+            # (A, 3) every anchor, smallest first, or (R, 1, 3) each row's chosen anchor.
+            if not cfg.amodal:
+                return None
+            return lwh[by_size] if cfg.amodal_anchor == "smallest" else lwh[chosen[rows]][:, None, :]
+
         refit = fit_amodal(
             positions[0],
             set_id[keep] // A,
             point[keep],
             P,
             phi,
-            lwh[by_size] if cfg.amodal else None,
+            completing(torch.arange(P, device=device)),
             fit_margin=cfg.amodal_margin,
             min_seen=cfg.amodal_min_seen,
         )
@@ -348,7 +366,7 @@ def pseudo_gt_frame(
                 pid,
                 u.numel(),
                 phi_u,
-                lwh[by_size] if cfg.amodal else None,
+                completing(u),
                 fit_margin=cfg.amodal_margin,
                 min_seen=cfg.amodal_min_seen,
             )
@@ -360,7 +378,11 @@ def pseudo_gt_frame(
                 re.completed_by[big],
             )
         done = (comp >= 0) & pos
-        completed_by = torch.where(done, by_size[comp.clamp(min=0)], -1)
+        completed_by = torch.where(done, by_size[comp.clamp(min=0)] if cfg.amodal_anchor == "smallest" else chosen, -1)
+        if cfg.amodal and cfg.oversize == "ignore":
+            oversized = pos & (comp < 0)
+            pos = pos & ~oversized
+            ignore = ignore | oversized
     velo = boxes_fit_to_velo(c0, d0, r0, T_velo_cam)
     result = PseudoGT(
         pixel_index=idx,
@@ -402,6 +424,7 @@ def pseudo_gt_frame(
         "completed_by": n(completed_by),
         "positive": n(pos),
         "ignored": n(ignore),
+        "oversized": n(oversized),
         "pgt_pixel": n(u),
         "pgt_boxes_cam": n(boxes_fit_to_kitti(c0[u], d0[u], r0[u])),
         "pgt_boxes_velo": n(velo[u]),

@@ -10,9 +10,9 @@ Outputs under ``--out``:
     SSSS.txt                    pseudo-GT boxes of U+ in label_02 results layout (type from the chosen anchor,
                                 track id -1, score = kappa of the chosen anchor)
     traces/SSSS/NNNNNN.npz      the trace of every frame (sct_core.pseudo_gt module docstring)
-    summary.json                mode, frames, seconds_per_frame, |U+|/|U-|, anchors chosen, and with GT: precision
-                                of U+ boxes (BEV IoU >= 0.5 with a GT box) and recall of GT objects moving faster
-                                than 0.5 m/s, per class and overall
+    summary.json                mode, frames, seconds_per_frame, |U+|/|U-|/oversized, anchors chosen, and with GT:
+                                precision of U+ boxes (BEV IoU >= 0.5 with a GT box) and recall of GT objects moving
+                                faster than 0.5 m/s, per class and overall
 
 Resumable: the draws of frame t are seeded by t (as in the viewer, :mod:`sct_viz.sources`), so a frame's trace
 does not depend on the frames before it. A trace written atomically per frame is the finished work: a rerun with
@@ -144,7 +144,7 @@ def run_pseudo_gt(
     (out / "traces" / seq_name).mkdir(parents=True, exist_ok=True)
     rows: list[kitti.Labels] = []
     times: list[float] = []
-    n_pos = n_neg = n_ign = 0
+    n_pos = n_neg = n_ign = n_over = 0
     negatives: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame -> U- centres (velo), ignored
     anchors_chosen = np.zeros(len(cfg.anchor_names), dtype=np.int64)
     settings = {
@@ -170,11 +170,15 @@ def run_pseudo_gt(
                     trace.save(trace_path)
                 times.append(float(trace.meta["seconds"]))
                 pos = trace.arrays["positive"]
+                # Oversized sets passed as U+ but no anchor holds them: neither U+ nor U- (PseudoGTConfig.oversize).
+                over = trace.arrays.get("oversized", np.zeros_like(pos))
+                neg = ~pos & ~over
                 n_pos += int(pos.sum())
-                n_neg += int((~pos).sum())
-                ignored = trace.arrays.get("ignored", np.zeros_like(pos))
+                n_neg += int(neg.sum())
+                n_over += int(over.sum())
+                ignored = trace.arrays.get("ignored", np.zeros_like(pos)) & ~over
                 n_ign += int(ignored.sum())
-                negatives[t] = (trace.arrays["centre_velo"][~pos], ignored[~pos])
+                negatives[t] = (trace.arrays["centre_velo"][neg], ignored[neg])
                 chosen = trace.arrays["chosen_anchor"][pos]
                 anchors_chosen += np.bincount(chosen, minlength=len(cfg.anchor_names))
                 boxes = trace.arrays["pgt_boxes_cam"]
@@ -206,6 +210,7 @@ def run_pseudo_gt(
         "n_positive": n_pos,
         "n_negative": n_neg,
         "n_ignored": n_ign,
+        "n_oversized": n_over,
         "anchors_chosen": dict(zip(cfg.anchor_names, anchors_chosen.tolist(), strict=True)),
     }
     if seq.has_labels:

@@ -269,7 +269,7 @@ def _count_rows(counts: dict) -> list[tuple[str, str]]:
         rows += [
             ("pseudo-GT TP / FP", f"{tp} / {counts['pgt'] - tp}"),
             ("|U+| (of sampled)", f"{counts.get('positive', 0)} ({counts.get('sampled', 0)})"),
-            ("U- ignored (object-like, static)", str(counts.get("ignored", 0))),
+            ("ignored (object-like static, or no anchor holds it)", str(counts.get("ignored", 0))),
         ]
     return rows
 

@@ -124,12 +124,18 @@ class PixelDetail:
     table: list[dict]  # per anchor: name, n_points, moving, inconsistency, kappa, chosen
     positive: bool
     chosen_anchor: int
-    ignored: bool = False  # U- left out of the confidence loss (PseudoGTConfig.static_ignore)
+    ignored: bool = False  # left out of the confidence loss (PseudoGTConfig.static_ignore, .oversize)
+    oversized: bool = False  # passed as U+, but no anchor holds its set (PseudoGTConfig.oversize)
 
     @property
     def status(self) -> str:
-        """``U+``, ``U-`` or ``U- ignored`` (object-like but not moving: its confidence is not supervised)."""
-        return "U+" if self.positive else ("U- ignored" if self.ignored else "U-")
+        """``U+``, ``U-``, ``U- ignored`` (object-like but not moving) or ``ignored: no anchor holds it`` (a U+
+        set larger than every anchor): the confidence of the last two is not supervised."""
+        if self.positive:
+            return "U+"
+        if self.oversized:
+            return "ignored: no anchor holds it"
+        return "U- ignored" if self.ignored else "U-"
 
 
 @dataclass
@@ -351,6 +357,7 @@ def pixel_detail(trace_arrays: dict, row: int, T_velo_cam: np.ndarray, output_wi
         positive=bool(a["positive"][row]),
         chosen_anchor=int(a["chosen_anchor"][row]),
         ignored=bool(a["ignored"][row]) if "ignored" in a else False,
+        oversized=bool(a["oversized"][row]) if "oversized" in a else False,
     )
 
 

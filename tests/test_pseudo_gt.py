@@ -256,6 +256,27 @@ def test_amodal_keeps_seen_extents_and_leaves_sets_larger_than_every_anchor() ->
     torch.testing.assert_close(box.centre[0], torch.tensor([0.0, -0.6 + 1.63 / 2, 11.95]), atol=0.02, rtol=0)
 
 
+def test_amodal_per_set_anchors_complete_a_short_side_to_the_car() -> None:
+    """1.5 m of a car's side, 10 m ahead, the rest occluded. Shared anchors complete it to the smallest that holds
+    it, the Cyclist's, and keep the 1.5 m seen (over 0.6 of 1.75 m); a per-set Car anchor grows it to 4.58 m."""
+    rng = np.random.default_rng(2)
+    side = np.c_[rng.uniform(-0.03, 0.03, 300), rng.uniform(-0.6, 0.6, 300), rng.uniform(10.0, 11.5, 300)]
+    pts = torch.tensor(side, dtype=torch.float32)
+    set_id, point = _pairs([300])
+    phi = torch.tensor([np.pi / 2])  # the length runs along +z
+    shared = fit_amodal(pts, set_id, point, 1, phi, LWH)
+    assert shared.completed_by.tolist() == [1]
+    torch.testing.assert_close(shared.dims[0, [0, 2]], torch.tensor([1.5, 0.54]), atol=0.02, rtol=0)
+    own = fit_amodal(pts, set_id, point, 1, phi, LWH[2:3][None])  # (S, 1, 3): this set's anchor only
+    assert own.completed_by.tolist() == [0]
+    torch.testing.assert_close(own.dims[0], LWH[2], atol=1e-4, rtol=0)
+    assert own.centre[0, 2].item() == pytest.approx(10.0 + 4.58 / 2, abs=0.02)  # the near end stays at z = 10
+    # A per-set anchor that cannot hold the set leaves it as measured.
+    tiny = fit_amodal(pts, set_id, point, 1, phi, LWH[0:1][None])
+    assert tiny.completed_by.tolist() == [-1]
+    torch.testing.assert_close(tiny.dims[0], tiny.visible_dims[0])
+
+
 def test_points_that_left_their_set_are_dropped() -> None:
     """Set 0: 20 points moving 1.5 m along +z and 3 tracks that slid 6 m onto the background; set 1: five of
     set 0's moving points with two points that moved 0.9 m and 1.2 m along x instead."""
@@ -356,6 +377,58 @@ def test_gt_speeds_from_world_tracks_and_rows_without_a_pose() -> None:
     np.testing.assert_allclose(speed[:3], 0.0, atol=1e-9)
     np.testing.assert_allclose(speed[3:6], 15.0)
     assert np.isnan(speed[6:]).all()
+
+
+def _two_lanes(gap_z: float, K: int, rng: np.random.Generator) -> torch.Tensor:
+    """(K+1, M, 3) two cars (4.2 x 1.5 x 1.8 m) side by side, gap_z apart (camera z), driving along +x alike."""
+    a = box_surface_points(np.array([1.0, 0.9, 12.0]), np.array([4.2, 1.5, 1.8]), 0.0, 1500, rng)
+    b = box_surface_points(np.array([1.0, 0.9, 12.0 + gap_z]), np.array([4.2, 1.5, 1.8]), 0.0, 1500, rng)
+    scene = np.concatenate([a, b])
+    return torch.tensor(np.stack([scene + [0.8 * k, 0.0, 0.0] for k in range(K + 1)]), dtype=torch.float32)
+
+
+def test_a_crop_holding_two_cars_is_ignored_with_oversize_ignore() -> None:
+    """The Car cylinder (radius 2.47 m) about a car also holds the near side of the car in the next lane, 3 m
+    away, and both move alike: the set is 3.3 m wide, more than any anchor holds. "keep" makes that box the
+    target, "ignore" leaves the pixel out of the loss."""
+    K = 3
+    positions = _two_lanes(3.0, K, np.random.default_rng(8))
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centre_velo = torch.tensor([[1.0, 0.9, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    kappa = torch.tensor([0.5])
+    keep, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    assert keep.positive.tolist() == [True] and trace.arrays["completed_by"].tolist() == [-1]
+    assert keep.dims_lwh[0, 1].item() > 1.88 * 1.25  # velo width: both cars' near sides
+    cfg = PseudoGTConfig(K=K, oversize="ignore")
+    dropped, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
+    assert dropped.positive.tolist() == [False] and dropped.ignore.tolist() == [True]
+    assert dropped.kappa.tolist() == [0.0] and trace.arrays["pgt_pixel"].size == 0
+    assert trace.arrays["oversized"].tolist() == [True] and trace.arrays["ignored"].tolist() == [True]
+    # Lanes 6 m apart: the crop holds one car, which stays U+.
+    apart = _two_lanes(6.0, K, np.random.default_rng(8))
+    one, trace = pseudo_gt_frame(centre_velo, kappa, apart, T_cam_velo, cfg, dense=True)
+    assert one.positive.tolist() == [True] and trace.arrays["oversized"].tolist() == [False]
+    np.testing.assert_allclose(one.dims_lwh[0].numpy(), [4.2, 1.8, 1.63], atol=0.03)
+
+
+def test_a_short_stretch_of_a_moving_car_is_completed_to_the_chosen_anchor() -> None:
+    """1.5 m of a car's side moving along its length: the Car crop is chosen (the largest anchor that passes).
+    "smallest" completes it to the Cyclist anchor that holds it; "chosen" to the Car anchor."""
+    rng = np.random.default_rng(9)
+    K = 3
+    side = np.c_[rng.uniform(-0.6, 0.6, 400) * 1.25, rng.uniform(0.2, 1.2, 400), rng.uniform(11.97, 12.03, 400)]
+    positions = torch.tensor(np.stack([side + [0.8 * k, 0.0, 0.0] for k in range(K + 1)]), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centre_velo = torch.tensor([[0.0, 0.7, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    kappa = torch.tensor([0.5])
+    small, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    assert small.positive.tolist() == [True] and small.anchor.tolist() == [2]
+    assert trace.arrays["completed_by"].tolist() == [1]
+    np.testing.assert_allclose(small.dims_lwh[0, :2].numpy(), [1.5, 0.54], atol=0.02)
+    cfg = PseudoGTConfig(K=K, amodal_anchor="chosen")
+    chosen, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
+    assert chosen.positive.tolist() == [True] and trace.arrays["completed_by"].tolist() == [2]
+    np.testing.assert_allclose(chosen.dims_lwh[0].numpy(), [4.58, 1.88, 1.63], atol=0.02)
 
 
 def test_recentred_crops_recover_a_car_the_first_crop_cut() -> None:

@@ -11,7 +11,7 @@ import pytest
 from sct_core import kitti
 from sct_core.geometry import box_corners_velo, boxes_cam_to_velo
 from sct_core.synth.generate import kitti_calib
-from sct_viz.scene import BOX_EDGES, TYPE_COLOURS, frame_scene, gt_boxes, height_colours
+from sct_viz.scene import BOX_EDGES, TYPE_COLOURS, PixelDetail, frame_scene, gt_boxes, height_colours
 
 from .conftest import SYNTH_SEQ
 
@@ -74,6 +74,17 @@ def test_serve_unknown_sequence_lists_available(synth_root: Path, capsys: pytest
 
     assert run(["serve", "--root", str(synth_root), "--seq", "0003", "--port", str(_free_port())]) == 2
     assert f"available: {SYNTH_SEQ}" in capsys.readouterr().err
+
+
+def test_pixel_status_names_why_a_pixel_is_left_out() -> None:
+    def status(positive: bool, ignored: bool, oversized: bool) -> str:
+        d = PixelDetail(0, (0, 0), True, 0.5, 0.5, [], [], [], [], positive, 2, ignored, oversized)
+        return d.status
+
+    assert status(True, False, False) == "U+"
+    assert status(False, False, False) == "U-"
+    assert status(False, True, False) == "U- ignored"
+    assert status(False, True, True) == "ignored: no anchor holds it"
 
 
 def test_tp_fp_fn_sets_of_a_hand_built_frame() -> None:
