@@ -28,7 +28,7 @@ from sct_core import kitti  # noqa: E402
 from sct_core.data import resolve_root  # noqa: E402
 from sct_core.evaluate import EvalConfig, evaluate_frames, filter_gt, load_predictions  # noqa: E402
 from sct_core.geometry import bev_iou_cam  # noqa: E402
-from sct_core.pseudo_gt_job import CLASS_OF_TYPE, MOVING_MPS, gt_speeds  # noqa: E402
+from sct_core.pseudo_gt_job import CLASS_OF_TYPE, gt_by_frame  # noqa: E402
 
 CLASSES = ("Vehicle", "Pedestrian", "Cyclist")
 
@@ -47,17 +47,11 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
     P2s: dict = {}
     for name in seqs:
         seq = ds.sequence(name)
-        labels = seq.labels
-        if labels is None:
-            raise FileNotFoundError(f"sequence {name} of {root} has no label_02 file: nothing to diagnose against")
         P2s[name] = seq.calib.P2
-        speeds = gt_speeds(seq, labels)
+        frames_gt = gt_by_frame(seq, range(seq.num_frames - 1))
         preds = load_predictions(pred_dir, name)
-        for t in range(seq.num_frames - 1):
-            rows = np.nonzero((labels.frame == t) & ~labels.dontcare)[0]
-            gt = labels.select(rows)
-            moving = speeds[rows] > MOVING_MPS  # NaN: static
-            mobile = np.isin(gt.type, list(CLASS_OF_TYPE))
+        for t, g in frames_gt.items():
+            gt, moving, mobile = g.labels, g.moving, g.mobile
             p = preds.at_frame(t)
             gt_all_frames[(name, t)] = gt
             gt_moving_frames[(name, t)] = gt.select(np.nonzero(moving | ~mobile)[0])
@@ -76,10 +70,10 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
             iou = bev_iou_cam(region.boxes_cam, p.boxes_cam) if len(p) else np.zeros((len(region), 0))
             best = iou.max(axis=1) if len(p) else np.zeros(len(region))
             hit = best >= 0.5
-            # The region filter keeps rows in order, so the speeds of its rows are found by track and frame.
-            sp = {int(tid): s for tid, s in zip(gt.track_id, speeds[rows], strict=True)}
+            # The region filter keeps a subset of the rows: whether each moves is found by its track.
+            is_moving = {int(tid): bool(m) for tid, m in zip(gt.track_id, moving, strict=True)}
             for j in range(len(region)):
-                mode = "moving" if sp.get(int(region.track_id[j]), np.nan) > MOVING_MPS else "static"
+                mode = "moving" if is_moving.get(int(region.track_id[j]), False) else "static"
                 c = CLASS_OF_TYPE[str(region.type[j])]
                 found[mode][c][0] += int(hit[j])
                 found[mode][c][1] += 1

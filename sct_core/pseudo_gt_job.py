@@ -29,6 +29,8 @@ import json
 import os
 import statistics
 import time
+from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +86,41 @@ def gt_speeds(seq: kitti.TrackingSequence, labels: kitti.Labels) -> np.ndarray:
         v = np.gradient(p, f, axis=0) / 0.1  # KITTI's 10 Hz
         speed[rows] = np.linalg.norm(v, axis=1)
     return speed
+
+
+@dataclass(frozen=True)
+class FrameGT:
+    """The GT objects of one frame, DontCare rows left out, with each one's speed."""
+
+    labels: kitti.Labels
+    speed: np.ndarray  # (n,) m/s (gt_speeds); NaN where unknown
+
+    @property
+    def mobile(self) -> np.ndarray:
+        """(n,) bool: of a mobile class (CLASS_OF_TYPE)."""
+        return np.isin(self.labels.type, list(CLASS_OF_TYPE))
+
+    @property
+    def moving(self) -> np.ndarray:
+        """(n,) bool: faster than MOVING_MPS; an unknown speed counts as static."""
+        return np.nan_to_num(self.speed, nan=0.0) > MOVING_MPS
+
+    def select(self, mask: np.ndarray) -> FrameGT:
+        rows = np.nonzero(mask)[0]
+        return FrameGT(self.labels.select(rows), self.speed[rows])
+
+
+def gt_by_frame(seq: kitti.TrackingSequence, frames: Iterable[int]) -> dict[int, FrameGT]:
+    """The GT of each of ``frames`` (:class:`FrameGT`), the speeds computed once for the whole sequence."""
+    labels = seq.labels
+    if labels is None:
+        raise FileNotFoundError(f"{seq.label_path} not found: sequence {seq.name} has no GT to compare with")
+    speeds = gt_speeds(seq, labels)
+    out = {}
+    for t in frames:
+        rows = np.nonzero((labels.frame == t) & ~labels.dontcare)[0]
+        out[t] = FrameGT(labels.select(rows), speeds[rows])
+    return out
 
 
 def _model_file(checkpoint: Path | None) -> str | None:
@@ -214,8 +251,9 @@ def run_pseudo_gt(
         "anchors_chosen": dict(zip(cfg.anchor_names, anchors_chosen.tolist(), strict=True)),
     }
     if seq.has_labels:
-        summary["quality"] = pseudo_gt_quality(seq, labels, range(a, b))
-        summary["quality"]["ignored"] = ignore_quality(seq, negatives)
+        gt = gt_by_frame(seq, range(a, b))
+        summary["quality"] = pseudo_gt_quality(seq, labels, range(a, b), gt=gt)
+        summary["quality"]["ignored"] = ignore_quality(seq, negatives, gt=gt)
     tmp = out / ".summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, out / "summary.json")
@@ -264,12 +302,17 @@ def _frame_trace(
     return trace
 
 
-def ignore_quality(seq: kitti.TrackingSequence, negatives: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
+def ignore_quality(
+    seq: kitti.TrackingSequence,
+    negatives: dict[int, tuple[np.ndarray, np.ndarray]],
+    gt: dict[int, FrameGT] | None = None,
+) -> dict:
     """Where the U- pixels left out of the confidence loss (PseudoGTConfig.static_ignore) lie, against GT.
 
     Args:
         seq: a sequence with labels.
         negatives: frame -> ((n, 3) predicted centres of its U- pixels, velo frame; (n,) bool ignored).
+        gt: :func:`gt_by_frame` of those frames, if already made.
 
     Returns:
         ``precision``: fraction of ignored pixels whose centre lies in a GT box (bird's eye view) of a mobile
@@ -277,21 +320,19 @@ def ignore_quality(seq: kitti.TrackingSequence, negatives: dict[int, tuple[np.nd
         in static GT boxes that are ignored; ``false_rate``: fraction of the U- pixels outside every GT box that
         are ignored; with the counts.
     """
-    gt_all = seq.labels
-    speeds = gt_speeds(seq, gt_all)
+    gt = gt if gt is not None else gt_by_frame(seq, negatives)
     T_velo_cam = seq.calib.T_velo_cam
     n_ign = in_gt = in_static = n_static = n_out = out_ign = 0
     for t, (centres, ignored) in negatives.items():
-        keep = (gt_all.frame == t) & ~gt_all.dontcare & np.isin(gt_all.type, list(CLASS_OF_TYPE))
-        gt = gt_all.select(keep)
-        static = ~(speeds[keep] > MOVING_MPS)  # NaN (no pose after the object's last frame): counted static
-        if len(gt) and len(centres):
-            boxes = boxes_cam_to_velo(gt.boxes_cam, T_velo_cam)
+        g = gt[t].select(gt[t].mobile)
+        static = ~g.moving
+        if len(g.labels) and len(centres):
+            boxes = boxes_cam_to_velo(g.labels.boxes_cam, T_velo_cam)
             boxes[:, 2], boxes[:, 5] = 0.0, np.inf  # bird's eye view: any height
             flat = np.concatenate([centres[:, :2], np.zeros((len(centres), 1))], axis=1)
             inside = points_in_boxes_velo(flat, boxes)  # (G, n)
         else:
-            inside = np.zeros((len(gt), len(centres)), dtype=bool)
+            inside = np.zeros((len(g.labels), len(centres)), dtype=bool)
         any_gt, any_static = inside.any(axis=0), inside[static].any(axis=0)
         n_ign += int(ignored.sum())
         in_gt += int((ignored & any_gt).sum())
@@ -311,20 +352,25 @@ def ignore_quality(seq: kitti.TrackingSequence, negatives: dict[int, tuple[np.nd
     }
 
 
-def pseudo_gt_quality(seq: kitti.TrackingSequence, pgt: kitti.Labels, frames: range, iou_thr: float = 0.5) -> dict:
+def pseudo_gt_quality(
+    seq: kitti.TrackingSequence,
+    pgt: kitti.Labels,
+    frames: range,
+    iou_thr: float = 0.5,
+    gt: dict[int, FrameGT] | None = None,
+) -> dict:
     """Precision of pseudo-GT boxes (BEV IoU >= ``iou_thr`` with a GT box) and recall of GT objects moving faster
-    than 0.5 m/s, overall and per class (Vehicle, Pedestrian, Cyclist)."""
-    gt_all = seq.labels
-    speeds = gt_speeds(seq, gt_all)
+    than 0.5 m/s, overall and per class (Vehicle, Pedestrian, Cyclist); ``gt``: :func:`gt_by_frame` of ``frames``,
+    if already made."""
+    gt_frames = gt if gt is not None else gt_by_frame(seq, frames)
     classes = ("Vehicle", "Pedestrian", "Cyclist")
     tp = {c: 0 for c in (*classes, "all")}
     n_pgt = {c: 0 for c in (*classes, "all")}
     found = {c: 0 for c in (*classes, "all")}
     n_moving = {c: 0 for c in (*classes, "all")}
     for t in frames:
-        keep = (gt_all.frame == t) & ~gt_all.dontcare & np.isin(gt_all.type, list(CLASS_OF_TYPE))
-        gt = gt_all.select(keep)
-        sp = speeds[keep]
+        g = gt_frames[t].select(gt_frames[t].mobile)
+        gt, moving = g.labels, g.moving
         p = pgt.at_frame(t)
         iou = bev_iou_cam(p.boxes_cam, gt.boxes_cam) if len(p) and len(gt) else np.zeros((len(p), len(gt)))
         best_gt = iou.argmax(axis=1) if len(gt) else np.zeros(len(p), dtype=int)
@@ -340,9 +386,7 @@ def pseudo_gt_quality(seq: kitti.TrackingSequence, pgt: kitti.Labels, frames: ra
                 n_pgt[c] += 1
                 tp[c] += int(hit[i])
         covered = iou.max(axis=0) >= iou_thr if len(p) else np.zeros(len(gt), bool)
-        for j in range(len(gt)):
-            if not np.isfinite(sp[j]) or sp[j] <= MOVING_MPS:
-                continue
+        for j in np.nonzero(moving)[0]:
             for c in (CLASS_OF_TYPE[str(gt.type[j])], "all"):
                 n_moving[c] += 1
                 found[c] += int(covered[j])
