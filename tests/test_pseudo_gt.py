@@ -352,11 +352,11 @@ def test_boxes_fit_to_velo_with_an_axis_permutation() -> None:
     np.testing.assert_allclose(b[0].numpy(), [10.0, -1.0, -2.0, 4.0, 1.8, 1.5, -np.pi / 2], atol=1e-6)
 
 
-def test_gt_speeds_from_world_tracks_and_rows_without_a_pose() -> None:
+def test_gt_speeds_from_world_tracks_and_the_gt_of_each_frame() -> None:
     from types import SimpleNamespace
 
     from sct_core import kitti
-    from sct_core.pseudo_gt_job import gt_speeds
+    from sct_core.pseudo_gt_job import gt_by_frame, gt_speeds
 
     T_w_cam = np.repeat(np.eye(4)[None], 3, axis=0)
     T_w_cam[:, 2, 3] = [0.0, 0.5, 1.0]  # the ego camera drives 0.5 m per frame along its z
@@ -377,6 +377,17 @@ def test_gt_speeds_from_world_tracks_and_rows_without_a_pose() -> None:
     np.testing.assert_allclose(speed[:3], 0.0, atol=1e-9)
     np.testing.assert_allclose(speed[3:6], 15.0)
     assert np.isnan(speed[6:]).all()
+    # Per frame: frame 1 holds the still car, the moving car and the one-row pedestrian (speed unknown: static).
+    dontcare = kitti.Labels.from_boxes_cam(np.array([1]), boxes[:1], ["DontCare"], track_id=np.array([-1]))
+    seq = SimpleNamespace(T_w_cam=T_w_cam, labels=kitti.Labels.concat([labels, dontcare]), name="0000")
+    frames = gt_by_frame(seq, [1, 4])
+    one = frames[1]
+    assert one.labels.track_id.tolist() == [7, 8, 9]  # DontCare left out
+    assert one.moving.tolist() == [False, True, False] and one.mobile.all()
+    assert frames[4].select(frames[4].mobile).labels.track_id.size == 0
+    missing = SimpleNamespace(labels=None, name="0003", label_path=Path("/data/label_02/0003.txt"))
+    with pytest.raises(FileNotFoundError, match="label_02/0003.txt"):
+        gt_by_frame(missing, [0])
 
 
 def _two_lanes(gap_z: float, K: int, rng: np.random.Generator) -> torch.Tensor:
