@@ -8,7 +8,10 @@ For predictions written by ``sct-core predict`` on sequences with GT, prints one
   Vehicle at IoU 0.1 / 0.3 / 0.5 / 0.7 (is an object missed, or found with a poor box?);
 - ``moving_only``: the tcr BEV mAP against the moving GT objects alone, with the predictions that overlap a static
   GT object (BEV IoU >= 0.1) left out: how well the detector does on what its pseudo-GT can teach it;
-- ``all``: the tcr BEV mAP against every GT object, as ``sct-core evaluate`` gives it.
+- ``all``: the tcr BEV mAP against every GT object, as ``sct-core evaluate`` gives it;
+- ``ceiling``: the same mAP of a perfect detector of a subset of the GT objects (their own boxes as predictions,
+  score 1): ``moving`` every moving object, ``vehicles`` every vehicle, ``no_pedestrians`` every object but the
+  pedestrians. What a detector that only ever finds that subset can score at most.
 
     .venv/bin/python benchmarks/detector_diagnostics.py --predictions preds --seqs 0010,0011 [--root DIR]
 """
@@ -16,6 +19,7 @@ For predictions written by ``sct-core predict`` on sequences with GT, prints one
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -44,6 +48,7 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
     gt_moving_frames: dict = {}
     pred_all: dict = {}
     pred_moving: dict = {}
+    oracle: dict = {"moving": {}, "vehicles": {}, "no_pedestrians": {}}
     P2s: dict = {}
     for name in seqs:
         seq = ds.sequence(name)
@@ -55,6 +60,14 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
             p = preds.at_frame(t)
             gt_all_frames[(name, t)] = gt
             gt_moving_frames[(name, t)] = gt.select(np.nonzero(moving | ~mobile)[0])
+            cls = np.array([CLASS_OF_TYPE.get(str(x), "") for x in gt.type])
+            for what, keep in (
+                ("moving", mobile & moving),
+                ("vehicles", cls == "Vehicle"),
+                ("no_pedestrians", mobile & (cls != "Pedestrian")),
+            ):
+                sub = gt.select(np.nonzero(keep)[0])
+                oracle[what][(name, t)] = dataclasses.replace(sub, score=np.ones(len(sub)))
             pred_all[(name, t)] = p
             static = gt.select(np.nonzero(mobile & ~moving)[0])
             if len(p) and len(static):
@@ -97,6 +110,10 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
         "n_static": {c: found["static"][c][1] for c in CLASSES},
         "all": {k: round(v, 3) for k, v in all_m["tcr"]["bev"].items()},
         "moving_only": {k: round(v, 3) for k, v in mov_m["tcr"]["bev"].items()},
+        "ceiling": {
+            what: round(evaluate_frames(gt_all_frames, preds, P2s, cfg)["tcr"]["bev"]["0.5"], 3)
+            for what, preds in oracle.items()
+        },
     }
 
 
