@@ -95,14 +95,16 @@ class PseudoGTConfig:
     its length, so with 0.6 the same car gets targets from 1.8 to 4.6 m long and the network learns their mean
     (boxes about 1 m short); 1 halved that error after 10 epochs but not after 26, where it scored lower
     (docs/method.md, "Where the detector falls short")."""
-    amodal_anchor: Literal["smallest", "chosen"] = "smallest"
-    """Anchor a box is completed to: the smallest whose length and width hold the visible extents, or the anchor
-    whose crop became U+ (chosen), provided it holds them. A car seen over a 1.5 m stretch of its side fits the
-    Cyclist anchor, and "smallest" makes it a 1.75 m box (docs/method.md, "Where the detector falls short")."""
+    amodal_anchor: Literal["smallest", "chosen"] = "chosen"
+    """Anchor a box is completed to: the one whose crop became U+ (chosen), provided it holds the visible extents,
+    or the smallest whose length and width hold them. A car whose crop holds a 1.5 m stretch of it fits the
+    Cyclist anchor, and "smallest" made 0.09 of the car targets 1.75 m boxes; the network then predicted cars
+    about 1 m short (docs/method.md, "Where the detector falls short", cause 1)."""
     oversize: Literal["keep", "ignore"] = "keep"
     """A U+ set that no anchor (amodal_anchor) holds: "keep" its measured box as the target; "ignore" it, neither
     U+ nor U- (no box target, out of the confidence loss). At 10 m the Car crop of a car also holds the side of
-    the car in the next lane, and the two move alike over K frames (only with ``amodal``)."""
+    the car in the next lane, and the two move alike over K frames. "ignore" raised the pseudo-GT precision but
+    trained a weaker detector (docs/method.md, runs F and G; only with ``amodal``)."""
     recentre: int = 3
     """Times the pseudo-GT box of a U+ pixel is fitted again to a crop (its chosen anchor's) centred on the box
     fitted before (0: the box of the pixel's own crop). Only with ``target_yaw="motion"`` or ``amodal``."""

@@ -424,7 +424,7 @@ def test_a_crop_holding_two_cars_is_ignored_with_oversize_ignore() -> None:
 
 def test_a_short_stretch_of_a_moving_car_is_completed_to_the_chosen_anchor() -> None:
     """1.5 m of a car's side moving along its length: the Car crop is chosen (the largest anchor that passes).
-    "smallest" completes it to the Cyclist anchor that holds it; "chosen" to the Car anchor."""
+    "smallest" completes it to the Cyclist anchor that holds it; "chosen" (the default) to the Car anchor."""
     rng = np.random.default_rng(9)
     K = 3
     side = np.c_[rng.uniform(-0.6, 0.6, 400) * 1.25, rng.uniform(0.2, 1.2, 400), rng.uniform(11.97, 12.03, 400)]
@@ -432,12 +432,12 @@ def test_a_short_stretch_of_a_moving_car_is_completed_to_the_chosen_anchor() -> 
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centre_velo = torch.tensor([[0.0, 0.7, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     kappa = torch.tensor([0.5])
-    small, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    cfg = PseudoGTConfig(K=K, amodal_anchor="smallest")
+    small, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
     assert small.positive.tolist() == [True] and small.anchor.tolist() == [2]
     assert trace.arrays["completed_by"].tolist() == [1]
     np.testing.assert_allclose(small.dims_lwh[0, :2].numpy(), [1.5, 0.54], atol=0.02)
-    cfg = PseudoGTConfig(K=K, amodal_anchor="chosen")
-    chosen, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
+    chosen, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     assert chosen.positive.tolist() == [True] and trace.arrays["completed_by"].tolist() == [2]
     np.testing.assert_allclose(chosen.dims_lwh[0].numpy(), [4.58, 1.88, 1.63], atol=0.02)
 
