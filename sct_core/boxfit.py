@@ -168,9 +168,10 @@ def fit_amodal(
     times the completing anchor's is taken as unseen and set to the anchor's, growing away from the sensor (the
     visible face stays where it was measured); an extent seen at least that long is kept, so a car seen from the
     side keeps its measured length. The height grows downwards to at least the anchor's (the roof is seen, the
-    lowest 0.2 m are removed with the ground). The completing anchor is the smallest (rows are in increasing
-    size) whose length and width are at least the visible ones divided by ``fit_margin``; a set larger than every
-    anchor is left as measured.
+    lowest 0.2 m are removed with the ground). The completing anchor is the smallest of the set's rows (in
+    increasing size) whose length and width are at least the visible ones divided by ``fit_margin``; a set larger
+    than each of them is left as measured. The pseudo-GT passes one row per set, the anchor whose crop was chosen
+    (``PseudoGTConfig.amodal_anchor``).
 
     Args:
         points: (M, 3) point positions, camera frame of t (x right, y down, z forward).

@@ -19,7 +19,7 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
                                  fitted to these only
     box_centre (P, A, K+1, 3), box_dims (P, A, K+1, 3) (length, height, width), box_ry (P, A, K+1), n_points (P, A)
     moving (P, A), inconsistency (P, A), kappa (P, A) (-inf: not a candidate)
-    chosen_anchor (P,) int64 (-1: U-), positive (P,) bool (U+)
+    chosen_anchor (P,) int64 (-1: U-; an oversized row keeps its anchor), positive (P,) bool (U+)
     ignored (P,) bool            pixels left out of the confidence loss (PseudoGTConfig.static_ignore, .oversize)
     oversized (P,) bool          of those, the sets that passed as U+ but no anchor holds (PseudoGTConfig.oversize)
     completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.amodal)
@@ -85,16 +85,14 @@ class PseudoGTConfig:
     axis of frame t ("pca", the paper's fit). docs/method.md: the principal axis of a car seen from behind runs
     along its width."""
     amodal: bool = True
-    """Complete the pseudo-GT box to the smallest anchor that holds its visible extents, growing it away from the
-    sensor (:func:`sct_core.boxfit.fit_amodal`); False: the extents of the visible points, as the paper."""
+    """Complete the pseudo-GT box to an anchor's size where a side was not seen (``amodal_anchor``), growing it away
+    from the sensor (:func:`sct_core.boxfit.fit_amodal`); False: the extents of the visible points, as the paper."""
     amodal_margin: float = 1.25
     """How far (factor) the visible length and width may exceed an anchor's and still be completed by it."""
     amodal_min_seen: float = 0.6
     """A visible length or width under this fraction of the completing anchor's counts as unseen and is grown to
-    the anchor's. 1 makes every box at least its anchor's size: a car seen from a rear quarter shows 2.8-4 m of
-    its length, so with 0.6 the same car gets targets from 1.8 to 4.6 m long and the network learns their mean
-    (boxes about 1 m short); 1 halved that error after 10 epochs but not after 26, where it scored lower
-    (docs/method.md, "Where the detector falls short")."""
+    the anchor's. 1 makes every box at least its anchor's size; with boxes completed to the chosen anchor it
+    scored no better than 0.6 after 26 epochs (docs/method.md, "Where the detector falls short", runs H and I)."""
     amodal_anchor: Literal["smallest", "chosen"] = "chosen"
     """Anchor a box is completed to: the one whose crop became U+ (chosen), provided it holds the visible extents,
     or the smallest whose length and width hold them. A car whose crop holds a 1.5 m stretch of it fits the
