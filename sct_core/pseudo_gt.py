@@ -99,10 +99,11 @@ class PseudoGTConfig:
     Cyclist anchor, and "smallest" made 0.09 of the car targets 1.75 m boxes; the network then predicted cars
     about 1 m short (docs/method.md, "Where the detector falls short", cause 1)."""
     oversize: Literal["keep", "ignore"] = "keep"
-    """A U+ set that no anchor (amodal_anchor) holds: "keep" its measured box as the target; "ignore" it, neither
-    U+ nor U- (no box target, out of the confidence loss). At 10 m the Car crop of a car also holds the side of
-    the car in the next lane, and the two move alike over K frames. "ignore" raised the pseudo-GT precision but
-    trained a weaker detector (docs/method.md, runs F and G; only with ``amodal``)."""
+    """A U+ set that no anchor (amodal_anchor) holds: "keep" its measured box as the target; "ignore" it: not U+
+    (no box target) and out of the confidence loss; the offset prior holds it as it holds every U- pixel. At 10 m
+    the Car crop of a car also holds the side of the car in the next lane, and the two move alike over K frames.
+    "ignore" raised the pseudo-GT precision but trained a weaker detector (docs/method.md, runs F and G; only with
+    ``amodal``)."""
     recentre: int = 3
     """Times the pseudo-GT box of a U+ pixel is fitted again to a crop (its chosen anchor's) centred on the box
     fitted before (0: the box of the pixel's own crop). Only with ``target_yaw="motion"`` or ``amodal``."""
