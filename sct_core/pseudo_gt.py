@@ -38,7 +38,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from sct_core.boxfit import FittedBoxes, consistent_members, fit_amodal, fit_boxes, motion_yaw
+from sct_core.boxfit import AmodalBoxes, FittedBoxes, consistent_members, fit_amodal, fit_boxes, motion_yaw
 from sct_core.crop import crop_cylinders
 from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
@@ -112,6 +112,15 @@ class PseudoGTConfig:
     (:func:`object_like`): a parked car is not moving, so it is U-, yet it is the mobile object the detector must
     find; pushed to 0 it teaches the network to tell parked from moving cars by where they stand. False: every
     U- pixel's confidence is pulled to 0, as the paper."""
+    static_confident: float | None = None
+    """Of the object-like static U- pixels (static_ignore), those whose robust confidence is above this get a
+    confidence target of 1 instead of being left out (no box target): what the network already finds and has an
+    anchor's shape stays found. None: all are left out."""
+    static_box: bool = False
+    """Also give the held pixels (static_confident) a box target: fitted to frame t's points of the largest anchor's
+    crop that looks like an object, at the principal axis (turned a quarter where the axis is no longer than the
+    anchor's width: a car seen from behind), completed to that anchor and re-cropped ``recentre`` times. They
+    become U+ with that anchor."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""
@@ -251,6 +260,50 @@ def object_like(
     )
 
 
+def static_boxes(
+    points: torch.Tensor,
+    centres_cam: torch.Tensor,
+    anchor_row: torch.Tensor,
+    anchors: torch.Tensor,
+    cfg: PseudoGTConfig,
+) -> tuple[AmodalBoxes, torch.Tensor]:
+    """Boxes of R static objects from frame t alone (PseudoGTConfig.static_box).
+
+    Args:
+        points: (M, 3) candidate points, camera frame of t.
+        centres_cam: (R, 3) crop centres, same frame.
+        anchor_row: (R,) anchor of each object (row of ``anchors``).
+        anchors: (A, 3) anchors (a_x, a_y, a_z), camera axes.
+        cfg: the stage's settings.
+
+    Returns:
+        (:class:`sct_core.boxfit.AmodalBoxes` of R rows, (R,) points in each final crop).
+    """
+    A = anchors.shape[0]
+    lwh = anchors_lwh(anchors)[anchor_row]  # (R, 3)
+    R = centres_cam.shape[0]
+    centre = centres_cam
+    box, n_pts = None, torch.zeros(R, dtype=torch.long, device=points.device)
+    for _ in range(1 + cfg.recentre):
+        crops = crop_cylinders(points, centre, anchors)
+        own = (crops.set_id % A) == anchor_row[crops.set_id // A]
+        sid, pid = crops.set_id[own] // A, crops.point[own]
+        fit = fit_boxes(points[None], sid, pid, R, centre, cfg.yaw_pca, "extent")
+        phi = -fit.ry[:, 0]
+        seen = fit_amodal(points, sid, pid, R, phi, None).visible_dims
+        # A principal axis no longer than the anchor's width runs along the object's width: the rear of a car.
+        across = seen[:, 0] <= lwh[:, 2] * cfg.amodal_margin
+        phi = torch.where(across, phi + torch.pi / 2, phi)
+        phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
+        box = fit_amodal(
+            points, sid, pid, R, phi, lwh[:, None, :], fit_margin=cfg.amodal_margin, min_seen=cfg.amodal_min_seen
+        )
+        n_pts = fit.n_points
+        centre = torch.where((n_pts >= cfg.min_points)[:, None], box.centre, centre)
+    assert box is not None
+    return box, n_pts
+
+
 def pseudo_gt_frame(
     centres_velo: torch.Tensor,
     kappa: torch.Tensor,
@@ -313,6 +366,10 @@ def pseudo_gt_frame(
         ctx = crop_cylinders(positions[0], centres_cam, context_anchors(anchors, cfg))
         like = object_like(positions[0], ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
         ignore = ~pos & like.view(P, A).any(dim=1)
+    held = torch.zeros_like(pos)
+    if cfg.static_ignore and cfg.static_confident is not None:
+        held = ignore & (robust.detach() > cfg.static_confident)
+        ignore = ignore & ~held
     chosen = scores.anchor.clamp(min=0)
     set_of = torch.arange(P, device=device) * A + chosen
     c0 = boxes.centre[set_of, 0]
@@ -384,6 +441,21 @@ def pseudo_gt_frame(
             oversized = pos & (comp < 0)
             pos = pos & ~oversized
             ignore = ignore | oversized
+    anchor = scores.anchor.clone()
+    if cfg.static_box and bool(held.any()):
+        h = torch.nonzero(held, as_tuple=True)[0]
+        vol = lwh.prod(dim=1)
+        # The largest anchor the crop looks like, as the paper picks the largest of several surviving anchors.
+        a_h = torch.argmax(torch.where(like.view(P, A)[h], vol, -1.0), dim=1)
+        box, n_pts = static_boxes(positions[0], centres_cam[h], a_h, anchors, cfg)
+        ok = (box.completed_by >= 0) & (n_pts >= cfg.min_points)
+        hb = h[ok]
+        c0, d0, r0 = c0.clone(), d0.clone(), r0.clone()
+        c0[hb], d0[hb], r0[hb] = box.centre[ok], box.dims[ok], box.ry[ok]
+        completed_by[hb] = a_h[ok]
+        anchor[hb] = a_h[ok]
+        pos = pos.clone()
+        pos[hb] = True
     velo = boxes_fit_to_velo(c0, d0, r0, T_velo_cam)
     result = PseudoGT(
         pixel_index=idx,
@@ -392,9 +464,9 @@ def pseudo_gt_frame(
         centre_velo=velo[:, :3],
         dims_lwh=velo[:, 3:6],
         yaw_velo=velo[:, 6],
-        kappa=pos.float(),
+        kappa=(pos | held).float(),
         kappa_robust_pred=robust,
-        anchor=scores.anchor,
+        anchor=anchor,
     )
     if not with_trace:
         return result, None
@@ -421,7 +493,7 @@ def pseudo_gt_frame(
         "moving": n(scores.moving),
         "inconsistency": n(scores.inconsistency),
         "kappa": n(scores.kappa),
-        "chosen_anchor": n(scores.anchor),
+        "chosen_anchor": n(anchor),
         "completed_by": n(completed_by),
         "positive": n(pos),
         "ignored": n(ignore),

@@ -53,7 +53,7 @@ from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.data import cache_dir
 from sct_core.loss import LossWeights, gather_pixels, sct_loss
-from sct_core.model import ModelConfig, SCTNet, decode
+from sct_core.model import CHANNELS, ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence, prepare_sequence
 from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
 
@@ -82,6 +82,9 @@ class TrainConfig:
     """Steps between metrics lines."""
     grad_clip: float = 10.0
     """Gradient norm clip (0: off)."""
+    flip_y: float = 0.0
+    """Probability that a frame is seen mirrored (velo y -> -y, the BEV's columns reversed) in a step
+    (:func:`mirror_y_raw`); the pseudo-GT and the loss see the output mapped back, so nothing else changes."""
 
 
 @dataclass(frozen=True)
@@ -166,6 +169,20 @@ def collate(items: list[dict]) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------------- steps
+def mirror_y_raw(raw: torch.Tensor) -> torch.Tensor:
+    """The raw output for a scene mirrored in the velo x-z plane (y -> -y), rewritten for the scene itself.
+
+    The grid's y range is symmetric (BevConfig: -18..18 m), so mirroring the scene reverses the columns of the BEV
+    image and of the (B, 8, h, w) output exactly (pillar centre y of column w-1-c is minus that of column c). The
+    y offset and the yaw change sign; lengths, widths, heights and confidences do not. Applied to the network's
+    output for a mirrored BEV image, it gives boxes in the frame of the real scan.
+    """
+    sign = torch.ones(raw.shape[1], dtype=raw.dtype, device=raw.device)
+    sign[CHANNELS["offset"].start + 1] = -1.0
+    sign[CHANNELS["yaw"]] = -1.0
+    return raw.flip(-1) * sign.view(1, -1, 1, 1)
+
+
 def training_loss(
     model: torch.nn.Module,
     batch: dict,
@@ -177,8 +194,16 @@ def training_loss(
     """One batch: forward, online pseudo-GT per frame, loss. Returns (loss, statistics)."""
     bev = batch["bev"].to(device, non_blocking=True)
     use_amp = cfg.train.amp and device.type == "cuda"
+    flip = None
+    if cfg.train.flip_y > 0:
+        if cfg.bev.y_range_m[0] != -cfg.bev.y_range_m[1]:
+            raise ValueError(f"train.flip_y needs a grid symmetric in y, got bev.y_range_m={cfg.bev.y_range_m}")
+        flip = (torch.rand(bev.shape[0], generator=generator) < cfg.train.flip_y).to(device).view(-1, 1, 1, 1)
+        bev = torch.where(flip, bev.flip(-1), bev)
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
         raw = model(bev)  # (B, 8, 152, 152)
+    if flip is not None:
+        raw = torch.where(flip, mirror_y_raw(raw.float()), raw.float())
     decoded = decode(raw.float(), model_cfg, cfg.bev)
     B = raw.shape[0]
     w = raw.shape[-1]

@@ -488,3 +488,45 @@ def test_a_parked_car_is_left_out_of_the_confidence_loss_a_wall_and_a_pole_are_n
     off = PseudoGTConfig(K=K, static_ignore=False)
     target, _ = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, off, dense=True)
     assert not target.ignore.any()
+
+
+def test_a_parked_car_the_network_finds_keeps_a_confidence_target_of_one() -> None:
+    """static_confident: an object-like static U- pixel above the threshold is pulled up, not left out."""
+    rng = np.random.default_rng(7)
+    K = 3
+    parked = box_surface_points(np.array([3.0, 0.8, 15.0]), np.array([0.05, 1.4, 1.8]), 0.0, 400, rng)
+    wall = box_surface_points(np.array([-7.0, -0.5, 14.0]), np.array([8.0, 4.0, 0.3]), np.pi / 2, 800, rng)
+    positions = torch.tensor(np.stack([np.concatenate([parked, wall])] * (K + 1)), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centres_velo = torch.tensor([[3.0, 0.8, 15.0], [-7.0, -0.5, 14.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    cfg = PseudoGTConfig(K=K, static_confident=0.3)
+    for kappa, held in ((0.6, [True, False]), (0.1, [False, False])):
+        target, _ = pseudo_gt_frame(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
+        assert not target.positive.any()
+        assert target.kappa.tolist() == [float(h) for h in held]
+        # Held pixels are supervised (not ignored); below the threshold the parked car is left out as before.
+        assert target.ignore.tolist() == [not held[0], False]
+
+
+def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> None:
+    """static_box: one car shows a 1.8 m face (its rear), the other a 4.2 m side; both are static and held. The
+    rear's box runs across the face, grown to the Car anchor away from the sensor; the side keeps its length."""
+    rng = np.random.default_rng(7)
+    K = 3
+    rear = box_surface_points(np.array([3.0, 0.8, 15.0]), np.array([0.05, 1.4, 1.8]), 0.0, 400, rng)
+    side = box_surface_points(np.array([-4.0, 0.8, 15.0]), np.array([4.2, 1.4, 0.05]), np.pi / 2, 400, rng)
+    positions = torch.tensor(np.stack([np.concatenate([rear, side])] * (K + 1)), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centres_velo = torch.tensor([[3.0, 0.8, 15.5], [-4.0, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
+    target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
+    assert target.positive.tolist() == [True, True] and target.anchor.tolist() == [2, 2]
+    boxes = trace.arrays["pgt_boxes_cam"]  # x, y, z, h, w, l, ry
+    np.testing.assert_allclose(boxes[:, 5], [4.58, 4.2], atol=0.02)
+    # The rear face lies in the plane x = 3 (normal along x): the car extends from it along +x, away from the
+    # sensor; the side lies along z.
+    assert boxes[0, 0] == pytest.approx(3.0 + 4.58 / 2, abs=0.05) and abs(np.sin(boxes[0, 6])) < 0.05
+    assert boxes[1, 2] == pytest.approx(15.0, abs=0.05) and abs(np.cos(boxes[1, 6])) < 0.05
+    without = PseudoGTConfig(K=K, static_confident=0.3)
+    target, _ = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
+    assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0]

@@ -6,6 +6,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -134,3 +135,50 @@ def test_torchrun_trains_data_parallel_on_cpu(synth_root: Path, tmp_path: Path) 
     epochs = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [e["epoch"] for e in epochs if e["kind"] == "epoch"] == [0]
     load_model(run_dir / "model.pt")
+
+
+def test_a_mirrored_output_decodes_to_the_mirrored_boxes() -> None:
+    from sct_core.model import ModelConfig, boxes_velo_from, decode
+    from sct_core.train import mirror_y_raw
+
+    raw = torch.randn(2, 8, 152, 152, generator=torch.Generator().manual_seed(0))
+    boxes = boxes_velo_from(decode(raw, ModelConfig.tiny()))  # (2, 152, 152, 7)
+    mirrored = boxes_velo_from(decode(mirror_y_raw(raw), ModelConfig.tiny()))
+    expect = boxes.flip(2).clone()
+    expect[..., 1] *= -1.0  # velo y
+    expect[..., 6] *= -1.0  # yaw about z
+    diff = mirrored - expect
+    diff[..., 6] = torch.remainder(diff[..., 6] + torch.pi, 2 * torch.pi) - torch.pi
+    assert diff.abs().max().item() < 1e-4
+    # A column's pillar centre mirrors onto the reversed column's: y = 0 lies between columns 75 and 76.
+    assert mirrored[0, 10, 75, 1].item() == pytest.approx(-boxes[0, 10, 76, 1].item(), abs=1e-4)
+
+
+def test_flip_y_trains_on_the_mirrored_frame_seen_through_the_mirrored_output() -> None:
+    """With flip_y = 1 the loss of a network is the loss, without flipping, of the network that mirrors its input
+    and mirrors its output back; the flip draw comes first from the step's generator."""
+    from sct_core.model import SCTNet
+    from sct_core.train import mirror_y_raw, training_loss
+
+    base = ExperimentConfig.tiny()
+    torch.manual_seed(0)
+    net = SCTNet(base.model).eval()
+
+    class Mirrored(torch.nn.Module):
+        def forward(self, bev: torch.Tensor) -> torch.Tensor:
+            return mirror_y_raw(net(bev.flip(-1)))
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-15, -2, 5], [15, 1.5, 35], (3000, 3)).astype(np.float32)
+    positions = torch.tensor(np.stack([pts + [0.3 * k, 0, 0] for k in range(base.pgt.K + 1)]))
+    T = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    batch = {"bev": torch.rand(1, 3, 608, 608), "positions": [positions], "T_cam_velo": [T]}
+    flip = dataclasses.replace(base, train=dataclasses.replace(base.train, flip_y=1.0))
+    with torch.no_grad():
+        a, sa = training_loss(net, batch, flip, torch.Generator().manual_seed(3), torch.device("cpu"), base.model)
+        gen = torch.Generator().manual_seed(3)
+        torch.rand(1, generator=gen)
+        b, sb = training_loss(Mirrored(), batch, base, gen, torch.device("cpu"), base.model)
+        c, _ = training_loss(net, batch, base, torch.Generator().manual_seed(3), torch.device("cpu"), base.model)
+    assert a.item() == pytest.approx(b.item(), rel=1e-5) and sa["n_pos"] == sb["n_pos"]
+    assert a.item() != pytest.approx(c.item(), rel=1e-3)
