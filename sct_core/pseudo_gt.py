@@ -22,6 +22,9 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
     chosen_anchor (P,) int64 (-1: U-; an oversized row keeps its anchor), positive (P,) bool (U+)
     ignored (P,) bool            pixels left out of the confidence loss (PseudoGTConfig.static_ignore, .oversize)
     oversized (P,) bool          of those, the sets that passed as U+ but no anchor holds (PseudoGTConfig.oversize)
+    held (P,) bool               object-like static pixels with a confidence target of 1
+                                 (PseudoGTConfig.static_confident); the positive ones have a box from frame t
+                                 (PseudoGTConfig.static_box)
     completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.amodal)
     pgt_pixel (U,) rows of P in U+, pgt_boxes_cam (U, 7) KITTI x,y,z,h,w,l,ry, pgt_boxes_velo (U, 7)
     meta: JSON string (seq, frame, mode, K, config)
@@ -498,6 +501,7 @@ def pseudo_gt_frame(
         "positive": n(pos),
         "ignored": n(ignore),
         "oversized": n(oversized),
+        "held": n(held),
         "pgt_pixel": n(u),
         "pgt_boxes_cam": n(boxes_fit_to_kitti(c0[u], d0[u], r0[u])),
         "pgt_boxes_velo": n(velo[u]),

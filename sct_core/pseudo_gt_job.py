@@ -10,7 +10,7 @@ Outputs under ``--out``:
     SSSS.txt                    pseudo-GT boxes of U+ in label_02 results layout (type from the chosen anchor,
                                 track id -1, score = kappa of the chosen anchor)
     traces/SSSS/NNNNNN.npz      the trace of every frame (sct_core.pseudo_gt module docstring)
-    summary.json                mode, frames, seconds_per_frame, |U+|/|U-|/oversized, anchors chosen, and with GT:
+    summary.json                mode, frames, seconds_per_frame, |U+|/|U-|/oversized/held, anchors chosen, and with GT:
                                 precision of U+ boxes (BEV IoU >= 0.5 with a GT box) and recall of GT objects moving
                                 faster than 0.5 m/s, per class and overall
 
@@ -181,7 +181,7 @@ def run_pseudo_gt(
     (out / "traces" / seq_name).mkdir(parents=True, exist_ok=True)
     rows: list[kitti.Labels] = []
     times: list[float] = []
-    n_pos = n_neg = n_ign = n_over = 0
+    n_pos = n_neg = n_ign = n_over = n_held = 0
     negatives: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame -> U- centres (velo), ignored
     anchors_chosen = np.zeros(len(cfg.anchor_names), dtype=np.int64)
     settings = {
@@ -213,6 +213,7 @@ def run_pseudo_gt(
                 n_pos += int(pos.sum())
                 n_neg += int(neg.sum())
                 n_over += int(over.sum())
+                n_held += int(trace.arrays.get("held", np.zeros_like(pos)).sum())
                 ignored = trace.arrays.get("ignored", np.zeros_like(pos)) & ~over
                 n_ign += int(ignored.sum())
                 negatives[t] = (trace.arrays["centre_velo"][neg], ignored[neg])
@@ -248,6 +249,7 @@ def run_pseudo_gt(
         "n_negative": n_neg,
         "n_ignored": n_ign,
         "n_oversized": n_over,
+        "n_held": n_held,
         "anchors_chosen": dict(zip(cfg.anchor_names, anchors_chosen.tolist(), strict=True)),
     }
     if seq.has_labels:

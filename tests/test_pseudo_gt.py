@@ -521,6 +521,7 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
     target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
     assert target.positive.tolist() == [True, True] and target.anchor.tolist() == [2, 2]
+    assert trace.arrays["held"].tolist() == [True, True]
     boxes = trace.arrays["pgt_boxes_cam"]  # x, y, z, h, w, l, ry
     np.testing.assert_allclose(boxes[:, 5], [4.58, 4.2], atol=0.02)
     # The rear face lies in the plane x = 3 (normal along x): the car extends from it along +x, away from the
