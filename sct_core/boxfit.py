@@ -137,6 +137,47 @@ def motion_yaw(centre_first: torch.Tensor, centre_last: torch.Tensor) -> torch.T
     return torch.where(phi <= -torch.pi / 2, phi + torch.pi, phi)
 
 
+def lshape_yaw(
+    points: torch.Tensor, set_id: torch.Tensor, point: torch.Tensor, n_sets: int, steps: int = 90
+) -> torch.Tensor:
+    """Edge direction of each set's footprint by L-shape fitting: (S,) angle phi in [0, pi/2), camera x-z plane.
+
+    A LiDAR sees a parked car as one or two of its faces; the principal axis of such an L runs between the two
+    faces, not along either. The closeness criterion of L-shape fitting (Zhang et al., "Efficient L-shape fitting
+    for vehicle detection using laser scanners", IV 2017) scores each candidate rectangle orientation by how near
+    the points lie to its nearest edge, sum of 1 / max(d, 0.01 m), over ``steps`` angles in [0, pi/2) (a rectangle
+    repeats every quarter turn); the best angle is an edge direction, either the length or the width.
+
+    Args:
+        points: (M, 3) positions, camera frame (x right, y down, z forward).
+        set_id, point: (P,) membership pairs sorted by set (see :func:`fit_boxes`).
+        n_sets: S.
+        steps: candidate angles.
+
+    Returns:
+        (S,) phi, edge axis (cos phi, 0, sin phi); 0 for empty sets.
+    """
+    dev = points.device
+    if set_id.numel() > 1 and bool((set_id[1:] < set_id[:-1]).any()):
+        order = torch.argsort(set_id, stable=True)
+        set_id, point = set_id[order], point[order]
+    theta = torch.arange(steps, device=dev, dtype=torch.float32) * (torch.pi / 2 / steps)  # (T,)
+    xz = points.to(torch.float32)[point][:, [0, 2]]  # (P, 2)
+    c1 = xz[:, :1] * torch.cos(theta) + xz[:, 1:] * torch.sin(theta)  # (P, T) along the edge
+    c2 = -xz[:, :1] * torch.sin(theta) + xz[:, 1:] * torch.cos(theta)  # (P, T) across it
+    lengths = torch.bincount(set_id, minlength=n_sets)
+    if not bool((lengths > 0).any()):
+        return torch.zeros(n_sets, device=dev)
+    near = []
+    for c in (c1, c2):
+        hi = torch.repeat_interleave(_segment_extreme(c, lengths, "max"), lengths, dim=0)
+        lo = torch.repeat_interleave(_segment_extreme(c, lengths, "min"), lengths, dim=0)
+        near.append(torch.minimum(hi - c, c - lo))
+    d = torch.minimum(near[0], near[1]).clamp(min=0.01)
+    score = _segment_sum(1.0 / d, lengths)  # (S, T)
+    return theta[score.argmax(dim=1)] * (lengths > 0)
+
+
 @dataclass(frozen=True)
 class AmodalBoxes:
     """Boxes of S sets in one frame: ``centre`` (S, 3), ``dims`` (S, 3) = (length, height, width), ``ry`` (S,),

@@ -41,7 +41,15 @@ from typing import Literal
 import numpy as np
 import torch
 
-from sct_core.boxfit import AmodalBoxes, FittedBoxes, consistent_members, fit_amodal, fit_boxes, motion_yaw
+from sct_core.boxfit import (
+    AmodalBoxes,
+    FittedBoxes,
+    consistent_members,
+    fit_amodal,
+    fit_boxes,
+    lshape_yaw,
+    motion_yaw,
+)
 from sct_core.crop import crop_cylinders
 from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
@@ -121,9 +129,9 @@ class PseudoGTConfig:
     anchor's shape stays found. None: all are left out."""
     static_box: bool = False
     """Also give the held pixels (static_confident) a box target: fitted to frame t's points of the largest anchor's
-    crop that looks like an object, at the principal axis (turned a quarter where the axis is no longer than the
-    anchor's width: a car seen from behind), completed to that anchor and re-cropped ``recentre`` times. They
-    become U+ with that anchor."""
+    crop that looks like an object, at the edge direction of L-shape fitting (:func:`sct_core.boxfit.lshape_yaw`;
+    the longer visible side is the length unless it is no longer than the anchor's width: a car seen from
+    behind), completed to that anchor and re-cropped ``recentre`` times. They become U+ with that anchor."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""
@@ -291,17 +299,18 @@ def static_boxes(
         crops = crop_cylinders(points, centre, anchors)
         own = (crops.set_id % A) == anchor_row[crops.set_id // A]
         sid, pid = crops.set_id[own] // A, crops.point[own]
-        fit = fit_boxes(points[None], sid, pid, R, centre, cfg.yaw_pca, "extent")
-        phi = -fit.ry[:, 0]
+        n_pts = torch.bincount(sid, minlength=R)
+        phi = lshape_yaw(points, sid, pid, R)  # an edge direction, in [0, pi/2)
         seen = fit_amodal(points, sid, pid, R, phi, None).visible_dims
-        # A principal axis no longer than the anchor's width runs along the object's width: the rear of a car.
-        across = seen[:, 0] <= lwh[:, 2] * cfg.amodal_margin
-        phi = torch.where(across, phi + torch.pi / 2, phi)
+        # The longer visible side is the length, unless it is no longer than the anchor's width: a car seen from
+        # behind shows its width only.
+        longer = torch.where(seen[:, 0] >= seen[:, 2], seen[:, 0], seen[:, 2])
+        along = (seen[:, 0] >= seen[:, 2]) == (longer > lwh[:, 2] * cfg.amodal_margin)
+        phi = torch.where(along, phi, phi + torch.pi / 2)
         phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
         box = fit_amodal(
             points, sid, pid, R, phi, lwh[:, None, :], fit_margin=cfg.amodal_margin, min_seen=cfg.amodal_min_seen
         )
-        n_pts = fit.n_points
         centre = torch.where((n_pts >= cfg.min_points)[:, None], box.centre, centre)
     assert box is not None
     return box, n_pts

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from sct_core.boxfit import consistent_members, fit_amodal, fit_boxes, motion_yaw
+from sct_core.boxfit import consistent_members, fit_amodal, fit_boxes, lshape_yaw, motion_yaw
 from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce
 from sct_core.depth import DepthLookup
 from sct_core.pseudo_gt import ANCHORS_CAM, PseudoGTConfig, Trace, boxes_fit_to_velo, pseudo_gt_frame
@@ -531,3 +531,30 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     without = PseudoGTConfig(K=K, static_confident=0.3)
     target, _ = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
     assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0]
+
+
+def test_lshape_yaw_finds_the_edges_of_an_l_where_the_principal_axis_runs_between_them() -> None:
+    """Two faces of a 4.4 x 1.8 m car turned 0.5 rad, seen from the corner between them: the principal axis of
+    the L lies between the faces, the L-shape fit on an edge (phi or phi + pi/2)."""
+    rng = np.random.default_rng(3)
+    phi = 0.5
+    e1, e2 = np.array([np.cos(phi), np.sin(phi)]), np.array([-np.sin(phi), np.cos(phi)])
+    corner = np.array([2.0, 12.0])
+    side = corner + rng.uniform(0, 4.4, (300, 1)) * e1 + rng.normal(0, 0.02, (300, 1)) * e2
+    rear = corner + rng.uniform(0, 1.8, (150, 1)) * e2 + rng.normal(0, 0.02, (150, 1)) * e1
+    xz = np.concatenate([side, rear])
+    pts = np.stack([xz[:, 0], rng.uniform(0, 1.4, len(xz)), xz[:, 1]], axis=1)
+    points = torch.tensor(pts, dtype=torch.float32)
+    members = torch.arange(len(pts))
+    got = lshape_yaw(points, torch.zeros_like(members), members, 1).item()
+    assert got == pytest.approx(phi, abs=np.deg2rad(2))
+    pca = -fit_boxes(points[None], torch.zeros_like(members), members, 1, torch.zeros(1, 3)).ry[0, 0].item()
+    assert abs(pca - phi) > np.deg2rad(8)  # the principal axis is not an edge
+    # An empty set gets 0; a second set's points do not move the first's edge.
+    two = lshape_yaw(
+        points,
+        torch.cat([torch.zeros_like(members), torch.ones(1, dtype=torch.long)]),
+        torch.cat([members, torch.tensor([0])]),
+        3,
+    )
+    assert two[0].item() == pytest.approx(got) and two[2].item() == 0.0
