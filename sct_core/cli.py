@@ -215,6 +215,9 @@ def pseudo_gt(
 
         print(f"  precision (BEV IoU >= {q['iou_threshold_bev']}): {fmt(q['precision'])}")
         print(f"  recall of GT moving > {q['moving_mps']} m/s: {fmt(q['recall_moving'])}")
+        st = q.get("static_boxes")
+        if st:
+            print(f"  of them static boxes from frame t ({st['n']['all']}): precision {fmt(st['precision'])}")
         ig = q.get("ignored")
         if ig and ig["n_ignored"]:
             pct = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731

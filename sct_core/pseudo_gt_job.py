@@ -8,11 +8,12 @@ Only that call is timed (``seconds_per_frame``); loading scans, tracks and runni
 Outputs under ``--out``:
 
     SSSS.txt                    pseudo-GT boxes of U+ in label_02 results layout (type from the chosen anchor,
-                                track id -1, score = kappa of the chosen anchor)
+                                track id -1, score = kappa of the chosen anchor, 0 for a static box)
     traces/SSSS/NNNNNN.npz      the trace of every frame (sct_core.pseudo_gt module docstring)
     summary.json                mode, frames, seconds_per_frame, |U+|/|U-|/oversized/held, anchors chosen, and with GT:
                                 precision of U+ boxes (BEV IoU >= 0.5 with a GT box) and recall of GT objects moving
-                                faster than 0.5 m/s, per class and overall
+                                faster than 0.5 m/s, per class and overall; the precision of the static boxes
+                                alone (PseudoGTConfig.static_box) where there are any
 
 Resumable: the draws of frame t are seeded by t (as in the viewer, :mod:`sct_viz.sources`), so a frame's trace
 does not depend on the frames before it. A trace written atomically per frame is the finished work: a rerun with
@@ -180,6 +181,7 @@ def run_pseudo_gt(
     out = Path(out)
     (out / "traces" / seq_name).mkdir(parents=True, exist_ok=True)
     rows: list[kitti.Labels] = []
+    static_rows: list[kitti.Labels] = []  # the static boxes among rows (PseudoGTConfig.static_box)
     times: list[float] = []
     n_pos = n_neg = n_ign = n_over = n_held = 0
     negatives: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame -> U- centres (velo), ignored
@@ -221,13 +223,17 @@ def run_pseudo_gt(
                 anchors_chosen += np.bincount(chosen, minlength=len(cfg.anchor_names))
                 boxes = trace.arrays["pgt_boxes_cam"]
                 if len(boxes):
-                    kap = trace.arrays["kappa"][pos, chosen]
+                    # A static box (PseudoGTConfig.static_box) did not pass equation 5: its score is 0.
+                    static = trace.arrays.get("held", np.zeros_like(pos))[pos]
+                    kap = np.where(static, 0.0, trace.arrays["kappa"][pos, chosen])
                     bbox, _ = boxes_cam_to_image(boxes, calib.P2)
                     rows.append(
                         kitti.Labels.from_boxes_cam(
                             t, boxes, [cfg.anchor_names[i] for i in chosen], score=kap, bbox=bbox
                         )
                     )
+                    if static.any():
+                        static_rows.append(rows[-1].select(np.nonzero(static)[0]))
     except KeyboardInterrupt:
         raise KeyboardInterrupt(
             f"interrupted: traces of {len(times)} of {b - a} frames kept in {trace_dir}; {seq_name}.txt and "
@@ -256,6 +262,9 @@ def run_pseudo_gt(
         gt = gt_by_frame(seq, range(a, b))
         summary["quality"] = pseudo_gt_quality(seq, labels, range(a, b), gt=gt)
         summary["quality"]["ignored"] = ignore_quality(seq, negatives, gt=gt)
+        if static_rows:
+            static = pseudo_gt_quality(seq, kitti.Labels.concat(static_rows), range(a, b), gt=gt)
+            summary["quality"]["static_boxes"] = {"precision": static["precision"], "n": static["n_pseudo_gt"]}
     tmp = out / ".summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, out / "summary.json")
