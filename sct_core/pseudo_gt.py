@@ -123,15 +123,18 @@ class PseudoGTConfig:
     (:func:`object_like`): a parked car is not moving, so it is U-, yet it is the mobile object the detector must
     find; pushed to 0 it teaches the network to tell parked from moving cars by where they stand. False: every
     U- pixel's confidence is pulled to 0, as the paper."""
-    static_confident: float | None = None
+    static_confident: float | None = 0.3
     """Of the object-like static U- pixels (static_ignore), those whose robust confidence is above this get a
-    confidence target of 1 instead of being left out (no box target): what the network already finds and has an
-    anchor's shape stays found. None: all are left out."""
-    static_box: bool = False
+    confidence target of 1 instead of being left out ("held"): what the network already finds and has an anchor's
+    shape stays found. Left out, the parked cars were found early in training and lost late (docs/method.md, runs
+    H and K). None: all are left out."""
+    static_box: bool = True
     """Also give the held pixels (static_confident) a box target: fitted to frame t's points of the largest anchor's
     crop that looks like an object, at the edge direction of L-shape fitting (:func:`sct_core.boxfit.lshape_yaw`;
     the longer visible side is the length unless it is no longer than the anchor's width: a car seen from
-    behind), completed to that anchor and re-cropped ``recentre`` times. They become U+ with that anchor."""
+    behind), completed to that anchor and re-cropped ``recentre`` times. They become U+ with that anchor. False:
+    held pixels have a confidence target only, and a parked car's box is never supervised (docs/method.md, runs K
+    and M)."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""

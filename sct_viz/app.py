@@ -388,7 +388,8 @@ class Session:
             if "pgt" in c:
                 lines.append(
                     f"pseudo-GT {c['pgt']}: TP {c['pgt_tp']}, FP {c['pgt'] - c['pgt_tp']}; "
-                    f"sampled {c['sampled']}, U+ {c['positive']}, ignored {c['ignored']}"
+                    f"sampled {c['sampled']}, U+ {c['positive']}, ignored {c['ignored']}, "
+                    f"static held {c.get('held', 0)}"
                 )
             if trace is None:
                 lines.append("_no trace for this frame (no K frames after it)_")

@@ -493,6 +493,7 @@ def frame_scene(
             sampled=int(len(trace_arrays["pixel_index"])),
             positive=int(trace_arrays["positive"].sum()),
             ignored=int(trace_arrays["ignored"].sum()) if "ignored" in trace_arrays else 0,
+            held=int(trace_arrays["held"].sum()) if "held" in trace_arrays else 0,
         )
         markers, marker_colours = trace_markers(trace_arrays)
         marker_rows = np.arange(len(markers))

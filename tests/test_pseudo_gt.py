@@ -499,7 +499,7 @@ def test_a_parked_car_the_network_finds_keeps_a_confidence_target_of_one() -> No
     positions = torch.tensor(np.stack([np.concatenate([parked, wall])] * (K + 1)), dtype=torch.float32)
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centres_velo = torch.tensor([[3.0, 0.8, 15.0], [-7.0, -0.5, 14.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    cfg = PseudoGTConfig(K=K, static_confident=0.3)
+    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
     for kappa, held in ((0.6, [True, False]), (0.1, [False, False])):
         target, _ = pseudo_gt_frame(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
         assert not target.positive.any()
@@ -528,7 +528,7 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     # sensor; the side lies along z.
     assert boxes[0, 0] == pytest.approx(3.0 + 4.58 / 2, abs=0.05) and abs(np.sin(boxes[0, 6])) < 0.05
     assert boxes[1, 2] == pytest.approx(15.0, abs=0.05) and abs(np.cos(boxes[1, 6])) < 0.05
-    without = PseudoGTConfig(K=K, static_confident=0.3)
+    without = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
     target, _ = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
     assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0]
 
