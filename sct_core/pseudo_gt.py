@@ -274,6 +274,15 @@ def object_like(
     )
 
 
+def pgt_scores(arrays: dict) -> np.ndarray:
+    """(U,) score of each pseudo-GT box of a trace's arrays (rows ``pgt_pixel``): the kappa of equation 5 of its
+    chosen anchor, 0 for a static box (PseudoGTConfig.static_box), which passed no motion test."""
+    rows = arrays["pgt_pixel"]
+    kappa = arrays["kappa"][rows, arrays["chosen_anchor"][rows]]
+    static = arrays["held"][rows] if "held" in arrays else np.zeros(len(rows), bool)
+    return np.where(static, 0.0, kappa)
+
+
 def static_boxes(
     points: torch.Tensor,
     centres_cam: torch.Tensor,

@@ -42,7 +42,7 @@ from sct_core.bev import BevConfig, encode_bev
 from sct_core.geometry import bev_iou_cam, boxes_cam_to_image, boxes_cam_to_velo, points_in_boxes_velo
 from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence
-from sct_core.pseudo_gt import PseudoGTConfig, Trace, pseudo_gt_frame
+from sct_core.pseudo_gt import PseudoGTConfig, Trace, pgt_scores, pseudo_gt_frame
 
 CLASS_OF_TYPE = {
     "Car": "Vehicle",
@@ -223,13 +223,11 @@ def run_pseudo_gt(
                 anchors_chosen += np.bincount(chosen, minlength=len(cfg.anchor_names))
                 boxes = trace.arrays["pgt_boxes_cam"]
                 if len(boxes):
-                    # A static box (PseudoGTConfig.static_box) did not pass equation 5: its score is 0.
                     static = trace.arrays.get("held", np.zeros_like(pos))[pos]
-                    kap = np.where(static, 0.0, trace.arrays["kappa"][pos, chosen])
                     bbox, _ = boxes_cam_to_image(boxes, calib.P2)
                     rows.append(
                         kitti.Labels.from_boxes_cam(
-                            t, boxes, [cfg.anchor_names[i] for i in chosen], score=kap, bbox=bbox
+                            t, boxes, [cfg.anchor_names[i] for i in chosen], score=pgt_scores(trace.arrays), bbox=bbox
                         )
                     )
                     if static.any():

@@ -28,6 +28,7 @@ from sct_core.geometry import (
     boxes_cam_to_velo,
     iou2d,
 )
+from sct_core.pseudo_gt import pgt_scores
 
 #: Box colours per KITTI type (RGB, 0-255).
 TYPE_COLOURS: dict[str, tuple[int, int, int]] = {
@@ -373,14 +374,14 @@ def best_pixel(trace_arrays: dict) -> int:
 
 
 def pgt_labels(trace_arrays: dict, frame: int) -> kitti.Labels:
-    """The trace's pseudo-GT boxes as labels (type = chosen anchor, score = its kappa)."""
+    """The trace's pseudo-GT boxes as labels (type = chosen anchor, score = its kappa, 0 for a static box)."""
     a = trace_arrays
     rows = a["pgt_pixel"]
     if len(rows) == 0:
         return kitti.Labels.empty()
     chosen = a["chosen_anchor"][rows]
     names = [str(a["anchor_names"][c]) for c in chosen]
-    return kitti.Labels.from_boxes_cam(frame, a["pgt_boxes_cam"], names, score=a["kappa"][rows, chosen])
+    return kitti.Labels.from_boxes_cam(frame, a["pgt_boxes_cam"], names, score=pgt_scores(a))
 
 
 # ------------------------------------------------------------------------------------------------------ image

@@ -11,7 +11,7 @@ import torch
 from sct_core.boxfit import consistent_members, fit_amodal, fit_boxes, lshape_yaw, motion_yaw
 from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce
 from sct_core.depth import DepthLookup
-from sct_core.pseudo_gt import ANCHORS_CAM, PseudoGTConfig, Trace, boxes_fit_to_velo, pseudo_gt_frame
+from sct_core.pseudo_gt import ANCHORS_CAM, PseudoGTConfig, Trace, boxes_fit_to_velo, pgt_scores, pseudo_gt_frame
 from sct_core.sampling import _knn_bruteforce, knn_indices, robust_confidence, sample_pixels
 from sct_core.score import score_boxes
 from sct_core.track import track_points
@@ -522,6 +522,8 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
     assert target.positive.tolist() == [True, True] and target.anchor.tolist() == [2, 2]
     assert trace.arrays["held"].tolist() == [True, True]
+    # They passed no motion test: their kappa of equation 5 is not their score.
+    assert pgt_scores(trace.arrays).tolist() == [0.0, 0.0]
     boxes = trace.arrays["pgt_boxes_cam"]  # x, y, z, h, w, l, ry
     np.testing.assert_allclose(boxes[:, 5], [4.58, 4.2], atol=0.02)
     # The rear face lies in the plane x = 3 (normal along x): the car extends from it along +x, away from the
