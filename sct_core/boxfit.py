@@ -47,6 +47,14 @@ def _segment_extreme(values: torch.Tensor, lengths: torch.Tensor, reduce: str) -
     return torch.where((lengths > 0).view(-1, *([1] * (values.dim() - 1))), out, torch.zeros_like(out))
 
 
+def _sorted_by_set(set_id: torch.Tensor, point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Membership pairs (P,) sorted by set (stable), as the segment reductions need; already sorted pairs pass."""
+    if set_id.numel() > 1 and bool((set_id[1:] < set_id[:-1]).any()):
+        order = torch.argsort(set_id, stable=True)
+        set_id, point = set_id[order], point[order]
+    return set_id, point
+
+
 def fit_boxes(
     positions: torch.Tensor,
     set_id: torch.Tensor,
@@ -73,9 +81,7 @@ def fit_boxes(
     k1 = positions.shape[0]
     dev = positions.device
     # (P, K+1, 3); float32 is enough: moments are taken about each set's mean (two passes), never raw squares.
-    if set_id.numel() > 1 and bool((set_id[1:] < set_id[:-1]).any()):
-        order = torch.argsort(set_id, stable=True)
-        set_id, point = set_id[order], point[order]
+    set_id, point = _sorted_by_set(set_id, point)
     q = positions.permute(1, 0, 2).to(torch.float32)[point]  # contiguous (P, K+1, 3), one gather
     lengths = torch.bincount(set_id, minlength=n_sets)  # (S,)
     n = lengths.to(torch.float32)
@@ -158,9 +164,7 @@ def lshape_yaw(
         (S,) phi, edge axis (cos phi, 0, sin phi); 0 for empty sets.
     """
     dev = points.device
-    if set_id.numel() > 1 and bool((set_id[1:] < set_id[:-1]).any()):
-        order = torch.argsort(set_id, stable=True)
-        set_id, point = set_id[order], point[order]
+    set_id, point = _sorted_by_set(set_id, point)
     theta = torch.arange(steps, device=dev, dtype=torch.float32) * (torch.pi / 2 / steps)  # (T,)
     xz = points.to(torch.float32)[point][:, [0, 2]]  # (P, 2)
     c1 = xz[:, :1] * torch.cos(theta) + xz[:, 1:] * torch.sin(theta)  # (P, T) along the edge
@@ -229,9 +233,7 @@ def fit_amodal(
         :class:`AmodalBoxes`; empty sets get zero dims at the origin.
     """
     dev = points.device
-    if set_id.numel() > 1 and bool((set_id[1:] < set_id[:-1]).any()):
-        order = torch.argsort(set_id, stable=True)
-        set_id, point = set_id[order], point[order]
+    set_id, point = _sorted_by_set(set_id, point)
     q = points.to(torch.float32)[point]  # (P, 3)
     lengths = torch.bincount(set_id, minlength=n_sets)
     n_safe = lengths.clamp(min=1).to(torch.float32)[:, None]

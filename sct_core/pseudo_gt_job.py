@@ -215,7 +215,8 @@ def run_pseudo_gt(
                 n_pos += int(pos.sum())
                 n_neg += int(neg.sum())
                 n_over += int(over.sum())
-                n_held += int(trace.arrays.get("held", np.zeros_like(pos)).sum())
+                held = trace.arrays.get("held", np.zeros_like(pos))
+                n_held += int(held.sum())
                 ignored = trace.arrays.get("ignored", np.zeros_like(pos)) & ~over
                 n_ign += int(ignored.sum())
                 negatives[t] = (trace.arrays["centre_velo"][neg], ignored[neg])
@@ -223,7 +224,7 @@ def run_pseudo_gt(
                 anchors_chosen += np.bincount(chosen, minlength=len(cfg.anchor_names))
                 boxes = trace.arrays["pgt_boxes_cam"]
                 if len(boxes):
-                    static = trace.arrays.get("held", np.zeros_like(pos))[pos]
+                    static = held[pos]
                     bbox, _ = boxes_cam_to_image(boxes, calib.P2)
                     rows.append(
                         kitti.Labels.from_boxes_cam(
