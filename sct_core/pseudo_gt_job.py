@@ -43,6 +43,7 @@ from sct_core.geometry import bev_iou_cam, boxes_cam_to_image, boxes_cam_to_velo
 from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence
 from sct_core.pseudo_gt import PseudoGTConfig, Trace, pgt_scores, pseudo_gt_frame
+from sct_core.workers import sigint_deferred
 
 CLASS_OF_TYPE = {
     "Car": "Vehicle",
@@ -202,12 +203,16 @@ def run_pseudo_gt(
             for t in bar:
                 trace_path = trace_dir / f"{t:06d}.npz"
                 trace = _reusable_trace(trace_path, {**settings, "frame": t})
-                if trace is None:
+                fresh = trace is None
+                if fresh:
                     trace = _frame_trace(
                         seq, prepared, model, t, cfg, dense, bev_cfg, T_cam_velo, dev, {**settings, "frame": t}
                     )
-                    trace.save(trace_path)
-                times.append(float(trace.meta["seconds"]))
+                # saved and counted together: the Ctrl-C message counts exactly the traces on disk
+                with sigint_deferred():
+                    if fresh:
+                        trace.save(trace_path)
+                    times.append(float(trace.meta["seconds"]))
                 pos = trace.arrays["positive"]
                 # Oversized sets passed as U+ but no anchor holds them: neither U+ nor U- (PseudoGTConfig.oversize).
                 over = trace.arrays.get("oversized", np.zeros_like(pos))

@@ -33,15 +33,11 @@ Interruptions. A run killed at any instant (Ctrl-C, SIGKILL, a lost machine) kee
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
 import os
-import signal
-import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,6 +52,7 @@ from sct_core.loss import LossWeights, gather_pixels, sct_loss
 from sct_core.model import CHANNELS, ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence, prepare_sequence
 from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
+from sct_core.workers import sigint_deferred
 
 TRAIN_SEQS = tuple(f"{i:04d}" for i in range(10))
 
@@ -282,27 +279,6 @@ def _atomic_save(obj: object, path: Path) -> None:
         raise
 
 
-@contextlib.contextmanager
-def _sigint_deferred() -> Iterator[None]:
-    """Hold Ctrl-C back for the body (the end-of-epoch writes) and raise it once they are done.
-
-    metrics line, checkpoint.pt and model.pt of an epoch are then either all written or (SIGKILL, power cut) cut
-    short in a way resuming repairs; a Ctrl-C never lands between them. Only the main thread may set handlers:
-    elsewhere the body runs unprotected (the atomic renames still hold).
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, _frame: caught.append(signum))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
-    if caught:
-        raise KeyboardInterrupt
-
-
 def _metrics_upto(path: Path, last_epoch: int) -> None:
     """Keep only the metrics lines of epochs ``<= last_epoch`` (atomically), for ``--resume``.
 
@@ -501,7 +477,7 @@ def train(
             )
             step = summary["step"]
             if rank == 0:
-                with _sigint_deferred():
+                with sigint_deferred():
                     with metrics.open("a") as f:
                         f.write(json.dumps(summary) + "\n")
                     _atomic_save(

@@ -446,11 +446,23 @@ def render_close_up(fs: FrameScene, detail_row: int | None = None, renderer: Sce
 
 
 def write_png(path: str, image: np.ndarray) -> None:
-    """Write an (H, W, 3) uint8 RGB image as PNG (parent folders created)."""
+    """Write an (H, W, 3) uint8 RGB image as PNG (parent folders created).
+
+    Encoded in memory and renamed into place, so a PNG at ``path`` is always whole: a killed render leaves the
+    previous image or none, never a cut one.
+    """
     import os
 
     import cv2
 
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    if not cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1])):
-        raise OSError(f"cannot write {path}")
+    try:
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
+    except cv2.error:  # an empty or malformed array: OpenCV raises instead of returning False
+        ok = False
+    if not ok:
+        raise OSError(f"cannot encode {path} as PNG (image of shape {image.shape}, dtype {image.dtype})")
+    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.path.basename(path)}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(buf.tobytes())
+    os.replace(tmp, path)

@@ -399,6 +399,7 @@ def run_render(
 
     from sct_core.evaluate import EvalConfig, evaluate_sequences, markdown_table
     from sct_core.pseudo_gt import Trace
+    from sct_core.workers import sigint_deferred
     from sct_viz.render import SceneRenderer, placeholder, write_png
     from sct_viz.scene import best_pixel, frame_scene
 
@@ -454,12 +455,16 @@ def run_render(
                 if view in view_seconds:
                     view_seconds[view].append(time.perf_counter() - start)
                 rel = f"frames/{t:06d}_{view}.png"
-                write_png(str(out / rel), img)
-                images[view] = rel
-            rec = {"frame": t, "images": images, "counts": fs.counts, "notes": frame_notes}
-            if audit is not None:
-                rec["audit"] = [r for r in audit["rows"] if str(r["frame"]) == str(t)]
-            records.append(rec)
+                # a Ctrl-C waits until the image is written and, after the last view, the frame is recorded: the
+                # message below then counts exactly the frames whose four images are on disk
+                with sigint_deferred():
+                    write_png(str(out / rel), img)
+                    images[view] = rel
+                    if len(images) == len(VIEWS):
+                        rec = {"frame": t, "images": images, "counts": fs.counts, "notes": frame_notes}
+                        if audit is not None:
+                            rec["audit"] = [r for r in audit["rows"] if str(r["frame"]) == str(t)]
+                        records.append(rec)
     except KeyboardInterrupt:
         bar.close()  # end the bar's line before the message
         raise KeyboardInterrupt(

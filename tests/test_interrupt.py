@@ -266,3 +266,36 @@ def test_render_ctrl_c_keeps_finished_images_and_the_rerun_reuses_the_traces(
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == [0, 1, 2] and len(summary["images"]) == 12
     assert (out / "index.html").is_file()
+
+
+# ----------------------------------------------------------------------------------------------------- helpers
+def test_sigint_deferred_raises_after_the_body_not_inside_it() -> None:
+    from sct_core.workers import sigint_deferred
+
+    done: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        with sigint_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # the handler has run by now: without the deferral the interrupt would land here
+            done.append("body")
+    assert done == ["body"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    with sigint_deferred():  # no Ctrl-C: nothing raised
+        done.append("again")
+    assert done == ["body", "again"]
+
+
+def test_write_png_replaces_whole_files_and_leaves_no_temporary(tmp_path: Path) -> None:
+    import cv2
+
+    from sct_viz.render import write_png
+
+    path = tmp_path / "sub" / "a.png"
+    for value in (10, 200):
+        write_png(str(path), np.full((4, 6, 3), value, np.uint8))
+        img = cv2.imread(str(path))
+        assert img is not None and img.shape == (4, 6, 3) and (img == value).all()
+    assert sorted(p.name for p in path.parent.iterdir()) == ["a.png"]
+    with pytest.raises(OSError, match="cannot encode .*b.png"):
+        write_png(str(tmp_path / "b.png"), np.zeros((0, 0, 3), np.uint8))
+    assert not (tmp_path / "b.png").exists()
