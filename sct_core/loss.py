@@ -174,6 +174,11 @@ class LossWeights:
     kappa: float = 1.0
     """Weight of the confidence term, on U+ and U- alike."""
 
+    static_box: float = 1.0
+    """Weight of the three box terms at the U+ pixels whose box comes from frame t alone (``box_weight`` of
+    :func:`sct_loss`; :attr:`sct_core.pseudo_gt.PseudoGTConfig.static_box`); the moving ones keep weight 1. Not in
+    the paper."""
+
     offset_prior: float = 0.1
     """Weight of the BL1 pulling the centre offsets of U- pixels to 0 (their own pillar); not in the paper, 0 turns
     it off (module docstring)."""
@@ -205,6 +210,7 @@ def sct_loss(
     normalise: Normalise = "mean_per_pixel",
     *,
     ignore: Tensor | None = None,
+    box_weight: Tensor | None = None,
     kappa_loss: KappaLoss = "squared",
     alpha: float = 0.5,
     gamma: float = 1.5,
@@ -221,6 +227,8 @@ def sct_loss(
         normalise: ``"sum"`` (the paper) or ``"mean_per_pixel"`` (every term divided by ``max(P, 1)``).
         ignore: (P,) bool, ``U-`` pixels whose confidence is not supervised
             (:attr:`sct_core.pseudo_gt.PseudoGTConfig.static_ignore`); ignored where ``positive``. None: none.
+        box_weight: (P,) float, a factor on each U+ pixel's box terms (read where ``positive``; for instance
+            :attr:`LossWeights.static_box` at static boxes). None: 1 everywhere.
         kappa_loss: ``"squared"`` ``(kappa~ - kappa)^2`` (default) or ``"abs"`` ``|kappa~ - kappa|``.
         alpha, gamma, beta: the balanced L1's parameters.
 
@@ -247,14 +255,26 @@ def sct_loss(
     else:
         ignore = torch.zeros_like(negative)
     dtype = torch.promote_types(pred["kappa"].dtype, torch.float32)
+    if box_weight is not None:
+        if tuple(box_weight.shape) != (n,):
+            raise ValueError(f"box_weight must have shape ({n},), got {tuple(box_weight.shape)}")
+        w_pos = box_weight.to(positive.device, dtype)[positive]
+    else:
+        w_pos = None
 
     def bl1_sum(diff: Tensor) -> Tensor:
         return _balanced_l1_of_diff(diff.to(dtype), alpha, gamma, beta).sum()
 
+    def box_sum(diff: Tensor) -> Tensor:  # (U,) or (U, 3) differences at U+ -> weighted sum
+        if w_pos is None:
+            return bl1_sum(diff)
+        per = _balanced_l1_of_diff(diff.to(dtype), alpha, gamma, beta)
+        return ((per.sum(-1) if per.ndim == 2 else per) * w_pos).sum()
+
     # Boolean indexing (not multiplying by the mask): U- targets may be NaN and must not reach the graph.
-    centre = bl1_sum(pred["centre"][positive] - target["centre"][positive])
-    dims = bl1_sum(pred["dims"][positive] - target["dims"][positive])
-    yaw = bl1_sum(wrap_half_turn(pred["yaw"][positive] - target["yaw"][positive]))
+    centre = box_sum(pred["centre"][positive] - target["centre"][positive])
+    dims = box_sum(pred["dims"][positive] - target["dims"][positive])
+    yaw = box_sum(wrap_half_turn(pred["yaw"][positive] - target["yaw"][positive]))
     dk = (pred["kappa"] - target["kappa"]).to(dtype)  # (P,)
     dk = dk.square() if kappa_loss == "squared" else dk.abs()
     kappa_pos, kappa_neg = dk[positive].sum(), dk[negative & ~ignore].sum()

@@ -135,6 +135,12 @@ class PseudoGTConfig:
     behind), completed to that anchor and re-cropped ``recentre`` times. They become U+ with that anchor. False:
     held pixels have a confidence target only, and a parked car's box is never supervised (docs/method.md, runs K
     and M)."""
+    static_short_face: Literal["width", "skip"] = "width"
+    """A static box whose longer visible side is no longer than the anchor's width (times amodal_margin) shows one
+    short face: a car's rear, or a side cut short by the crop or an occluder, which frame t alone cannot tell apart.
+    "width": take it as the width (the rear); "skip": give the pixel no box (it stays held, with a confidence target
+    only). With run M's model on synthetic 0001/0004/0007, 0.41 of the car boxes so decided were turned a quarter,
+    against 0.02 of the others (docs/method.md)."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""
@@ -157,7 +163,8 @@ class PseudoGT:
     ``pixel_index`` (P,), ``positive`` (P,) U+, ``ignore`` (P,) pixels left out of the confidence loss (object-like
     static U-, U+ sets no anchor holds: PseudoGTConfig.static_ignore, .oversize); for
     U+ rows: ``centre_velo`` (P, 3), ``dims_lwh`` (P, 3), ``yaw_velo`` (P,) in [-pi/2, pi/2); ``kappa`` (P,)
-    confidence target (1 for U+, 0 for U-).
+    confidence target (1 for U+, 0 for U-); ``static`` (P,) the U+ pixels whose box comes from frame t alone
+    (PseudoGTConfig.static_box).
     """
 
     pixel_index: torch.Tensor
@@ -169,6 +176,7 @@ class PseudoGT:
     kappa: torch.Tensor
     kappa_robust_pred: torch.Tensor
     anchor: torch.Tensor
+    static: torch.Tensor
 
 
 @dataclass
@@ -289,7 +297,7 @@ def static_boxes(
     anchor_row: torch.Tensor,
     anchors: torch.Tensor,
     cfg: PseudoGTConfig,
-) -> tuple[AmodalBoxes, torch.Tensor]:
+) -> tuple[AmodalBoxes, torch.Tensor, torch.Tensor]:
     """Boxes of R static objects from frame t alone (PseudoGTConfig.static_box).
 
     Args:
@@ -300,13 +308,16 @@ def static_boxes(
         cfg: the stage's settings.
 
     Returns:
-        (:class:`sct_core.boxfit.AmodalBoxes` of R rows, (R,) points in each final crop).
+        (:class:`sct_core.boxfit.AmodalBoxes` of R rows, (R,) points in each final crop, (R,) bool: the longer
+        visible side of the final crop is no longer than the anchor's width times amodal_margin, and was taken as
+        the width (PseudoGTConfig.static_short_face)).
     """
     A = anchors.shape[0]
     lwh = anchors_lwh(anchors)[anchor_row]  # (R, 3)
     R = centres_cam.shape[0]
     centre = centres_cam
     box, n_pts = None, torch.zeros(R, dtype=torch.long, device=points.device)
+    short = torch.zeros(R, dtype=torch.bool, device=points.device)
     for _ in range(1 + cfg.recentre):
         crops = crop_cylinders(points, centre, anchors)
         own = (crops.set_id % A) == anchor_row[crops.set_id // A]
@@ -317,7 +328,8 @@ def static_boxes(
         # The longer visible side is the length, unless it is no longer than the anchor's width: a car seen from
         # behind shows its width only.
         longer = torch.where(seen[:, 0] >= seen[:, 2], seen[:, 0], seen[:, 2])
-        along = (seen[:, 0] >= seen[:, 2]) == (longer > lwh[:, 2] * cfg.amodal_margin)
+        short = longer <= lwh[:, 2] * cfg.amodal_margin
+        along = (seen[:, 0] >= seen[:, 2]) != short
         phi = torch.where(along, phi, phi + torch.pi / 2)
         phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
         box = fit_amodal(
@@ -325,7 +337,7 @@ def static_boxes(
         )
         centre = torch.where((n_pts >= cfg.min_points)[:, None], box.centre, centre)
     assert box is not None
-    return box, n_pts
+    return box, n_pts, short
 
 
 def pseudo_gt_frame(
@@ -466,13 +478,16 @@ def pseudo_gt_frame(
             pos = pos & ~oversized
             ignore = ignore | oversized
     anchor = scores.anchor.clone()
+    static = torch.zeros_like(pos)
     if cfg.static_box and bool(held.any()):
         h = torch.nonzero(held, as_tuple=True)[0]
         vol = lwh.prod(dim=1)
         # The largest anchor the crop looks like, as the paper picks the largest of several surviving anchors.
         a_h = torch.argmax(torch.where(like.view(P, A)[h], vol, -1.0), dim=1)
-        box, n_pts = static_boxes(positions[0], centres_cam[h], a_h, anchors, cfg)
+        box, n_pts, short = static_boxes(positions[0], centres_cam[h], a_h, anchors, cfg)
         ok = (box.completed_by >= 0) & (n_pts >= cfg.min_points)
+        if cfg.static_short_face == "skip":
+            ok = ok & ~short
         hb = h[ok]
         c0, d0, r0 = c0.clone(), d0.clone(), r0.clone()
         c0[hb], d0[hb], r0[hb] = box.centre[ok], box.dims[ok], box.ry[ok]
@@ -480,6 +495,7 @@ def pseudo_gt_frame(
         anchor[hb] = a_h[ok]
         pos = pos.clone()
         pos[hb] = True
+        static[hb] = True
     velo = boxes_fit_to_velo(c0, d0, r0, T_velo_cam)
     result = PseudoGT(
         pixel_index=idx,
@@ -491,6 +507,7 @@ def pseudo_gt_frame(
         kappa=(pos | held).float(),
         kappa_robust_pred=robust,
         anchor=anchor,
+        static=static,
     )
     if not with_trace:
         return result, None

@@ -204,7 +204,7 @@ def training_loss(
     decoded = decode(raw.float(), model_cfg, cfg.bev)
     B = raw.shape[0]
     w = raw.shape[-1]
-    preds, targets, positives, ignores = [], [], [], []
+    preds, targets, positives, ignores, statics = [], [], [], [], []
     n_pos = n_neg = 0
     anchors = torch.zeros(len(cfg.pgt.anchor_names), dtype=torch.long)
     for b in range(B):
@@ -227,6 +227,7 @@ def training_loss(
         )
         positives.append(target.positive)
         ignores.append(target.ignore)
+        statics.append(target.static)
         n_pos += int(target.positive.sum())
         n_neg += int((~target.positive).sum())
         chosen = target.anchor[target.positive]
@@ -234,7 +235,9 @@ def training_loss(
     cat = lambda key, parts: torch.cat([p[key] for p in parts])  # noqa: E731
     pred = {k: cat(k, preds) for k in ("centre", "dims", "yaw", "kappa", "offset")}
     tgt = {k: cat(k, targets) for k in ("centre", "dims", "yaw", "kappa")}
-    total, parts = sct_loss(pred, tgt, torch.cat(positives), cfg.loss, ignore=torch.cat(ignores))
+    static = torch.cat(statics)
+    box_weight = None if cfg.loss.static_box == 1.0 else torch.where(static, cfg.loss.static_box, 1.0)
+    total, parts = sct_loss(pred, tgt, torch.cat(positives), cfg.loss, ignore=torch.cat(ignores), box_weight=box_weight)
     stats = {k: float(v.detach()) for k, v in parts.items()}
     stats.update(
         loss=float(total.detach()),

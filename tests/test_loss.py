@@ -333,3 +333,25 @@ def test_ignored_negatives_are_left_out_of_the_confidence_term() -> None:
     assert plain.item() - total.item() == pytest.approx(0.2**2, rel=1e-5)
     with pytest.raises(ValueError, match=r"ignore must have shape \(4,\)"):
         sct_loss(pred, target, positive, ignore=torch.zeros(3, dtype=torch.bool))
+
+
+def test_box_weight_scales_each_positive_pixels_box_terms_only() -> None:
+    pred, target, positive = four_pixels()
+    plain, pp = sct_loss(pred, target, positive, normalise="sum")
+    # pixel 0 (U+) at 0.25, pixel 1 (U+) at 1; the weights of the U- pixels are never read
+    w = torch.tensor([0.25, 1.0, 7.0, float("nan")])
+    total, parts = sct_loss(pred, target, positive, normalise="sum", box_weight=w)
+    assert parts["centre"].item() == pytest.approx(0.25 * bl1_reference(0.5) + bl1_reference(2.0), rel=1e-6)
+    assert parts["dims"].item() == pytest.approx(0.25 * bl1_reference(0.5), rel=1e-6)
+    assert parts["yaw"].item() == pytest.approx(pp["yaw"].item() - 0.75 * bl1_reference(0.0), rel=1e-4)
+    assert parts["kappa_pos"].item() == pp["kappa_pos"].item() and parts["kappa_neg"].item() == pp["kappa_neg"].item()
+    total.backward()
+    p2, t2, pos2 = four_pixels()
+    sct_loss(p2, t2, pos2, normalise="sum")[0].backward()
+    torch.testing.assert_close(pred["centre"].grad[0], 0.25 * p2["centre"].grad[0])
+    torch.testing.assert_close(pred["centre"].grad[1:], p2["centre"].grad[1:])
+    torch.testing.assert_close(pred["kappa"].grad, p2["kappa"].grad)
+    ones, _ = sct_loss(pred, target, positive, normalise="sum", box_weight=torch.ones(4))
+    assert ones.item() == pytest.approx(plain.item(), rel=1e-6)
+    with pytest.raises(ValueError, match=r"box_weight must have shape \(4,\)"):
+        sct_loss(pred, target, positive, box_weight=torch.ones(3))

@@ -530,9 +530,17 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     # sensor; the side lies along z.
     assert boxes[0, 0] == pytest.approx(3.0 + 4.58 / 2, abs=0.05) and abs(np.sin(boxes[0, 6])) < 0.05
     assert boxes[1, 2] == pytest.approx(15.0, abs=0.05) and abs(np.cos(boxes[1, 6])) < 0.05
+    assert target.static.tolist() == [True, True]
     without = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
     target, _ = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
-    assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0]
+    assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0] and not target.static.any()
+    # static_short_face="skip": the 1.8 m face could be a rear or a cut side, so that car gets no box; it stays
+    # held at 1. The 4.2 m side is longer than any width: boxed as before.
+    skip = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="skip")
+    target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, skip, dense=True)
+    assert target.positive.tolist() == [False, True] and target.static.tolist() == [False, True]
+    assert target.kappa.tolist() == [1.0, 1.0] and trace.arrays["held"].tolist() == [True, True]
+    np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"], boxes[1:], atol=1e-6)
 
 
 def test_lshape_yaw_finds_the_edges_of_an_l_where_the_principal_axis_runs_between_them() -> None:

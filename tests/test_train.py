@@ -182,3 +182,41 @@ def test_flip_y_trains_on_the_mirrored_frame_seen_through_the_mirrored_output() 
         c, _ = training_loss(net, batch, base, torch.Generator().manual_seed(3), torch.device("cpu"), base.model)
     assert a.item() == pytest.approx(b.item(), rel=1e-5) and sa["n_pos"] == sb["n_pos"]
     assert a.item() != pytest.approx(c.item(), rel=1e-3)
+
+
+def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pytest.MonkeyPatch) -> None:
+    """loss.static_box scales the box terms of the U+ pixels pseudo_gt_frame marks ``static`` and nothing else.
+    The frame here moves as a whole, so its U+ pixels are moving ones; the wrapper marks them static."""
+    import sct_core.train as train_mod
+    from sct_core.model import SCTNet
+    from sct_core.train import training_loss
+
+    real = train_mod.pseudo_gt_frame
+
+    def all_static(*args: object, **kwargs: object) -> tuple:
+        target, trace = real(*args, **kwargs)
+        target.static = target.positive.clone()
+        return target, trace
+
+    base = ExperimentConfig.tiny()
+    torch.manual_seed(0)
+    net = SCTNet(base.model).eval()
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-15, -2, 5], [15, 1.5, 35], (3000, 3)).astype(np.float32)
+    positions = torch.tensor(np.stack([pts + [0.3 * k, 0, 0] for k in range(base.pgt.K + 1)]))
+    T = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    batch = {"bev": torch.rand(1, 3, 608, 608), "positions": [positions], "T_cam_velo": [T]}
+
+    def parts(cfg: ExperimentConfig) -> dict:
+        with torch.no_grad():
+            return training_loss(net, batch, cfg, torch.Generator().manual_seed(3), torch.device("cpu"), base.model)[1]
+
+    plain = parts(base)
+    assert plain["n_pos"] > 0 and plain["centre"] > 0
+    monkeypatch.setattr(train_mod, "pseudo_gt_frame", all_static)
+    for w in (1.0, 0.25):
+        cfg = dataclasses.replace(base, loss=dataclasses.replace(base.loss, static_box=w))
+        got = parts(cfg)
+        for k in ("centre", "dims", "yaw"):
+            assert got[k] == pytest.approx(w * plain[k], rel=1e-5), (w, k)
+        assert got["kappa_pos"] == plain["kappa_pos"] and got["kappa_neg"] == plain["kappa_neg"]
