@@ -139,8 +139,8 @@ class PseudoGTConfig:
     """A static box whose longer visible side is no longer than the anchor's width (times amodal_margin) shows one
     short face: a car's rear, or a side cut short by the crop or an occluder, which frame t alone cannot tell apart.
     "width": take it as the width (the rear); "skip": give the pixel no box (it stays held, with a confidence target
-    only). With run M's model on synthetic 0001/0004/0007, 0.41 of the car boxes so decided were turned a quarter,
-    against 0.02 of the others (docs/method.md)."""
+    only). With run M's model on synthetic 0001/0004/0007, 0.40 of the 351 car boxes so decided were turned a
+    quarter, against 0.02 of the other 763 (docs/method.md, cause 2)."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""

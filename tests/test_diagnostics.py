@@ -44,3 +44,43 @@ def test_perfect_moving_predictions_score_the_moving_ceiling(synth_root: Path, t
     assert out["all"]["0.5"] == out["ceiling"]["moving"] < 1.0
     # Perfect boxes of more of the GT never score less: the vehicles are a subset of all but the pedestrians.
     assert 0.0 < out["ceiling"]["vehicles"] <= out["ceiling"]["no_pedestrians"] < 1.0
+
+
+def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() -> None:
+    """benchmarks/static_boxes.py on one frame whose answer is known: a static car showing its 1.8 m rear (a short
+    face) and one showing its 4.2 m side, both held and boxed. Against GT equal to the first box and to the second
+    turned a quarter: IoU 1 and not turned, then turned."""
+    import torch
+
+    from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
+
+    from .test_pseudo_gt import box_surface_points
+
+    spec = importlib.util.spec_from_file_location("static_boxes", BENCH.with_name("static_boxes.py"))
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rng = np.random.default_rng(7)
+    K = 3
+    rear = box_surface_points(np.array([3.0, 0.8, 15.0]), np.array([0.05, 1.4, 1.8]), 0.0, 400, rng)
+    side = box_surface_points(np.array([-4.0, 0.8, 15.0]), np.array([4.2, 1.4, 0.05]), np.pi / 2, 400, rng)
+    positions = torch.tensor(np.stack([np.concatenate([rear, side])] * (K + 1)), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centres_velo = torch.tensor([[3.0, 0.8, 15.5], [-4.0, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
+    _, trace = pseudo_gt_frame(
+        centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True, meta={"frame": 0}
+    )
+    boxes = trace.arrays["pgt_boxes_cam"].copy()
+    gt_boxes = boxes.copy()
+    gt_boxes[1, 6] += np.pi / 2
+    gt = kitti.Labels.from_boxes_cam(0, gt_boxes, ["Car", "Van"])
+    recs = bench.frame_rows(trace, gt)
+    assert [r["short"] for r in recs] == [True, False]
+    assert recs[0]["iou"] == pytest.approx(1.0, abs=1e-4) and recs[0]["dyaw"] < 1e-4 and recs[0]["cls"] == "Vehicle"
+    assert 0.0 < recs[1]["iou"] < 0.5 and recs[1]["dyaw"] == pytest.approx(np.pi / 2, abs=1e-4)
+    out = bench.summarise(recs, n_held=2)
+    assert out["n_boxed"] == 2 and out["turned"] == 0.5 and out["short_face"]["turned"] == 0.0
+    assert out["short_face"]["turned_rest"] == 1.0 and out["short_face"]["share"] == 0.5
+    trace.arrays["pgt_boxes_cam"][0, 0] += 0.5  # a stored box the settings do not give: refused
+    with pytest.raises(ValueError, match="recomputed differ"):
+        bench.frame_rows(trace, gt)
