@@ -131,16 +131,17 @@ class PseudoGTConfig:
     static_box: bool = True
     """Also give the held pixels (static_confident) a box target: fitted to frame t's points of the largest anchor's
     crop that looks like an object, at the edge direction of L-shape fitting (:func:`sct_core.boxfit.lshape_yaw`;
-    the longer visible side is the length unless it is no longer than the anchor's width: a car seen from
-    behind), completed to that anchor and re-cropped ``recentre`` times. They become U+ with that anchor. False:
+    the longer visible side is the length; one no longer than the anchor's width is left to static_short_face),
+    completed to that anchor and re-cropped ``recentre`` times. They become U+ with that anchor. False:
     held pixels have a confidence target only, and a parked car's box is never supervised (docs/method.md, runs K
     and M)."""
-    static_short_face: Literal["width", "skip"] = "width"
+    static_short_face: Literal["width", "skip"] = "skip"
     """A static box whose longer visible side is no longer than the anchor's width (times amodal_margin) shows one
     short face: a car's rear, or a side cut short by the crop or an occluder, which frame t alone cannot tell apart.
-    "width": take it as the width (the rear); "skip": give the pixel no box (it stays held, with a confidence target
-    only). With run M's model on synthetic 0001/0004/0007, 0.40 of the 351 car boxes so decided were turned a
-    quarter, against 0.02 of the other 763 (docs/method.md, cause 2)."""
+    "skip": give the pixel no box (it stays held, with a confidence target only); "width": take the face as the
+    width (the rear). With run M's model on synthetic 0001/0004/0007, 0.40 of the 351 car boxes so decided were
+    turned a quarter, against 0.02 of the other 763, and training with "skip" (run T) found more of the moving
+    vehicles at IoU 0.5 (0.52 against 0.31; docs/method.md, cause 2)."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""

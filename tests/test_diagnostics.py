@@ -66,7 +66,7 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
     positions = torch.tensor(np.stack([np.concatenate([rear, side])] * (K + 1)), dtype=torch.float32)
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centres_velo = torch.tensor([[3.0, 0.8, 15.5], [-4.0, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
+    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
     _, trace = pseudo_gt_frame(
         centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True, meta={"frame": 0}
     )

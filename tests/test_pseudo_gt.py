@@ -518,7 +518,7 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     positions = torch.tensor(np.stack([np.concatenate([rear, side])] * (K + 1)), dtype=torch.float32)
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centres_velo = torch.tensor([[3.0, 0.8, 15.5], [-4.0, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
+    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
     target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
     assert target.positive.tolist() == [True, True] and target.anchor.tolist() == [2, 2]
     assert trace.arrays["held"].tolist() == [True, True]
@@ -534,9 +534,9 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     without = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
     target, _ = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
     assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0] and not target.static.any()
-    # static_short_face="skip": the 1.8 m face could be a rear or a cut side, so that car gets no box; it stays
-    # held at 1. The 4.2 m side is longer than any width: boxed as before.
-    skip = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="skip")
+    # static_short_face="skip" (the default): the 1.8 m face could be a rear or a cut side, so that car gets no
+    # box; it stays held at 1. The 4.2 m side is longer than any width: boxed as before.
+    skip = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
     target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, skip, dense=True)
     assert target.positive.tolist() == [False, True] and target.static.tolist() == [False, True]
     assert target.kappa.tolist() == [1.0, 1.0] and trace.arrays["held"].tolist() == [True, True]
