@@ -220,3 +220,23 @@ def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pyt
         for k in ("centre", "dims", "yaw"):
             assert got[k] == pytest.approx(w * plain[k], rel=1e-5), (w, k)
         assert got["kappa_pos"] == plain["kappa_pos"] and got["kappa_neg"] == plain["kappa_neg"]
+
+
+def test_the_shipped_checkpoint_is_the_tiny_preset_with_todays_defaults() -> None:
+    """assets/README.md says `sct-core train --preset tiny` made assets/sct_tiny.pt: its stored experiment config
+    is the preset's as the code defines it now (a changed default needs a new checkpoint, or a note there)."""
+    import json
+
+    path = Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt"
+    stored = torch.load(path, map_location="cpu", weights_only=True)["experiment"]
+    want = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig.tiny())))
+    stored = json.loads(json.dumps(stored))
+    diff = {
+        f"{sec}.{k}": (stored.get(sec, {}).get(k), v)
+        for sec, fields in want.items()
+        if isinstance(fields, dict)
+        for k, v in fields.items()
+        if stored.get(sec, {}).get(k) != v
+    }
+    diff.update({k: (stored.get(k), v) for k, v in want.items() if not isinstance(v, dict) and stored.get(k) != v})
+    assert diff == {}, f"assets/sct_tiny.pt was trained with other settings (stored, now): {diff}"
