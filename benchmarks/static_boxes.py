@@ -74,7 +74,9 @@ def frame_rows(trace: Trace, gt: kitti.Labels) -> list[dict]:
     )
     stored = a["pgt_boxes_cam"][boxed]
     again = boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy()
-    if not np.allclose(again, stored, atol=1e-3):
+    if not np.allclose(again, stored, atol=1e-3) or (
+        "short_face" in a and not np.array_equal(a["short_face"][r], short.numpy())
+    ):
         raise ValueError(f"frame {trace.meta.get('frame')}: the static boxes recomputed differ from the trace's")
     out = []
     iou = bev_iou_cam(stored, gt.boxes_cam) if len(gt) else np.zeros((len(stored), 0))

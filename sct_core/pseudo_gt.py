@@ -25,6 +25,8 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
     held (P,) bool               object-like static pixels with a confidence target of 1
                                  (PseudoGTConfig.static_confident); the positive ones have a box from frame t
                                  (PseudoGTConfig.static_box)
+    short_face (P,) bool         held pixels whose crop showed one face no longer than the anchor's width: no box
+                                 with PseudoGTConfig.static_short_face="skip", a box across it with "width"
     completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.amodal)
     pgt_pixel (U,) rows of P in U+, pgt_boxes_cam (U, 7) KITTI x,y,z,h,w,l,ry, pgt_boxes_velo (U, 7)
     meta: JSON string (seq, frame, mode, K, config)
@@ -480,12 +482,14 @@ def pseudo_gt_frame(
             ignore = ignore | oversized
     anchor = scores.anchor.clone()
     static = torch.zeros_like(pos)
+    short_face = torch.zeros_like(pos)
     if cfg.static_box and bool(held.any()):
         h = torch.nonzero(held, as_tuple=True)[0]
         vol = lwh.prod(dim=1)
         # The largest anchor the crop looks like, as the paper picks the largest of several surviving anchors.
         a_h = torch.argmax(torch.where(like.view(P, A)[h], vol, -1.0), dim=1)
         box, n_pts, short = static_boxes(positions[0], centres_cam[h], a_h, anchors, cfg)
+        short_face[h] = short
         ok = (box.completed_by >= 0) & (n_pts >= cfg.min_points)
         if cfg.static_short_face == "skip":
             ok = ok & ~short
@@ -541,6 +545,7 @@ def pseudo_gt_frame(
         "ignored": n(ignore),
         "oversized": n(oversized),
         "held": n(held),
+        "short_face": n(short_face),
         "pgt_pixel": n(u),
         "pgt_boxes_cam": n(boxes_fit_to_kitti(c0[u], d0[u], r0[u])),
         "pgt_boxes_velo": n(velo[u]),

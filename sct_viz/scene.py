@@ -128,16 +128,19 @@ class PixelDetail:
     ignored: bool = False  # left out of the confidence loss (PseudoGTConfig.static_ignore, .oversize)
     oversized: bool = False  # passed as U+, but no anchor holds its set (PseudoGTConfig.oversize)
     held: bool = False  # object-like, static and found: confidence target 1 (PseudoGTConfig.static_confident)
+    short_face: bool = False  # held, and its crop showed one face no longer than the anchor's width
 
     @property
     def status(self) -> str:
         """``U+``, ``U-``, ``U- ignored`` (object-like but not moving) or ``ignored: no anchor holds it`` (a U+
         set larger than every anchor): the confidence of the last two is not supervised. A static object-like
-        pixel the network found is ``U+ static`` (with a box from frame t) or ``U- held at 1`` (confidence only)."""
+        pixel the network found is ``U+ static`` (with a box from frame t) or ``U- held at 1`` (confidence only;
+        ``U- held at 1, one short face`` when its crop showed a face that may be a rear or a cut side: no box,
+        PseudoGTConfig.static_short_face)."""
         if self.positive:
             return "U+ static" if self.held else "U+"
         if self.held:
-            return "U- held at 1"
+            return "U- held at 1, one short face" if self.short_face else "U- held at 1"
         if self.oversized:
             return "ignored: no anchor holds it"
         return "U- ignored" if self.ignored else "U-"
@@ -364,6 +367,7 @@ def pixel_detail(trace_arrays: dict, row: int, T_velo_cam: np.ndarray, output_wi
         ignored=bool(a["ignored"][row]) if "ignored" in a else False,
         oversized=bool(a["oversized"][row]) if "oversized" in a else False,
         held=bool(a["held"][row]) if "held" in a else False,
+        short_face=bool(a["short_face"][row]) if "short_face" in a else False,
     )
 
 

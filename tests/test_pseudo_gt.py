@@ -540,6 +540,7 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, skip, dense=True)
     assert target.positive.tolist() == [False, True] and target.static.tolist() == [False, True]
     assert target.kappa.tolist() == [1.0, 1.0] and trace.arrays["held"].tolist() == [True, True]
+    assert trace.arrays["short_face"].tolist() == [True, False]
     np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"], boxes[1:], atol=1e-6)
 
 

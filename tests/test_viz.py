@@ -77,8 +77,8 @@ def test_serve_unknown_sequence_lists_available(synth_root: Path, capsys: pytest
 
 
 def test_pixel_status_names_why_a_pixel_is_left_out() -> None:
-    def status(positive: bool, ignored: bool, oversized: bool, held: bool = False) -> str:
-        d = PixelDetail(0, (0, 0), True, 0.5, 0.5, [], [], [], [], positive, 2, ignored, oversized, held)
+    def status(positive: bool, ignored: bool, oversized: bool, held: bool = False, short: bool = False) -> str:
+        d = PixelDetail(0, (0, 0), True, 0.5, 0.5, [], [], [], [], positive, 2, ignored, oversized, held, short)
         return d.status
 
     assert status(True, False, False) == "U+"
@@ -86,6 +86,7 @@ def test_pixel_status_names_why_a_pixel_is_left_out() -> None:
     assert status(False, True, False) == "U- ignored"
     assert status(False, True, True) == "ignored: no anchor holds it"
     assert status(False, False, False, held=True) == "U- held at 1"
+    assert status(False, False, False, held=True, short=True) == "U- held at 1, one short face"
     assert status(True, False, False, held=True) == "U+ static"
 
 
