@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -137,13 +138,18 @@ class PseudoGTConfig:
     completed to that anchor and re-cropped ``recentre`` times. They become U+ with that anchor. False:
     held pixels have a confidence target only, and a parked car's box is never supervised (docs/method.md, runs K
     and M)."""
-    static_short_face: Literal["width", "skip"] = "skip"
+    static_short_face: Literal["width", "skip", "sight"] = "skip"
     """A static box whose longer visible side is no longer than the anchor's width (times amodal_margin) shows one
     short face: a car's rear, or a side cut short by the crop or an occluder, which frame t alone cannot tell apart.
     "skip": give the pixel no box (it stays held, with a confidence target only); "width": take the face as the
-    width (the rear). With run M's model on synthetic 0001/0004/0007, 0.40 of the 351 car boxes so decided were
-    turned a quarter, against 0.02 of the other 763, and training with "skip" (run T) found more of the moving
-    vehicles at IoU 0.5 (0.52 against 0.31; docs/method.md, cause 2)."""
+    width (the rear); "sight": the length if the face runs within static_sight_deg of the line of sight (a side seen
+    at a grazing angle shows only its near part), else the width (a face seen face-on shows all of itself). With
+    run M's model on synthetic 0001/0004/0007, 0.40 of the 351 car boxes taken as widths were turned a quarter,
+    against 0.02 of the other 763, and training with "skip" (run T) found more of the moving vehicles at IoU 0.5
+    (0.52 against 0.31); on those crops the line of sight told side from rear for 0.97 of them (docs/method.md,
+    cause 2)."""
+    static_sight_deg: float = 45.0
+    """static_short_face="sight": a short face within this angle of the line of sight (BEV) is taken as a side."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""
@@ -329,10 +335,17 @@ def static_boxes(
         phi = lshape_yaw(points, sid, pid, R)  # an edge direction, in [0, pi/2)
         seen = fit_amodal(points, sid, pid, R, phi, None).visible_dims
         # The longer visible side is the length, unless it is no longer than the anchor's width: a car seen from
-        # behind shows its width only.
-        longer = torch.where(seen[:, 0] >= seen[:, 2], seen[:, 0], seen[:, 2])
+        # behind shows its width only ("width"), or ("sight") unless it runs across the line of sight.
+        first = seen[:, 0] >= seen[:, 2]  # the longer visible side runs along phi
+        longer = torch.where(first, seen[:, 0], seen[:, 2])
         short = longer <= lwh[:, 2] * cfg.amodal_margin
-        along = (seen[:, 0] >= seen[:, 2]) != short
+        along = first != short
+        if cfg.static_short_face == "sight":
+            face = torch.where(first, phi, phi + torch.pi / 2)  # KITTI ry: direction (cos, -sin) in (x, z)
+            sight = torch.nn.functional.normalize(centre[:, [0, 2]], dim=1)
+            cos_to_sight = (torch.cos(face) * sight[:, 0] - torch.sin(face) * sight[:, 1]).abs()
+            grazing = cos_to_sight >= math.cos(math.radians(cfg.static_sight_deg))
+            along = torch.where(short, first == grazing, along)
         phi = torch.where(along, phi, phi + torch.pi / 2)
         phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
         box = fit_amodal(

@@ -569,3 +569,29 @@ def test_lshape_yaw_finds_the_edges_of_an_l_where_the_principal_axis_runs_betwee
         3,
     )
     assert two[0].item() == pytest.approx(got) and two[2].item() == 0.0
+
+
+def test_static_short_face_by_line_of_sight_tells_a_rear_from_a_cut_side() -> None:
+    """static_short_face="sight": two static 1.8 m faces. One runs across the line of sight (a car's rear seen
+    from behind): the width, the box grown away from the sensor along the line of sight. The other runs along the
+    line of sight (a side seen at a grazing angle, cut short): the length, so the box runs along it."""
+    rng = np.random.default_rng(3)
+    K = 3
+    rear = box_surface_points(np.array([4.0, 0.8, 20.0]), np.array([1.8, 1.4, 0.05]), 0.0, 400, rng)  # spans x
+    side = box_surface_points(np.array([-4.0, 0.8, 15.0]), np.array([0.05, 1.4, 1.8]), 0.0, 400, rng)  # spans z
+    positions = torch.tensor(np.stack([np.concatenate([rear, side])] * (K + 1)), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centres_velo = torch.tensor([[4.0, 0.8, 20.5], [-4.3, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="sight")
+    target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
+    assert target.positive.tolist() == [True, True] and target.static.tolist() == [True, True]
+    assert trace.arrays["short_face"].tolist() == [True, True]
+    boxes = trace.arrays["pgt_boxes_cam"]  # x, y, z, h, w, l, ry; length along (cos ry, -sin ry) in (x, z)
+    # the rear: length along z (|sin ry| = 1), grown from the face at z = 20 away from the sensor
+    assert abs(np.sin(boxes[0, 6])) > 0.99 and boxes[0, 2] == pytest.approx(20.0 + 4.58 / 2, abs=0.1)
+    # the cut side: length along z too, the box beside the face, away from the sensor in x
+    assert abs(np.sin(boxes[1, 6])) > 0.99 and boxes[1, 0] == pytest.approx(-4.0 - 1.88 / 2, abs=0.1)
+    # "width" takes both as rears: the side's box turns a quarter
+    width = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
+    _, trace_w = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, width, dense=True)
+    assert abs(np.cos(trace_w.arrays["pgt_boxes_cam"][1, 6])) > 0.99
