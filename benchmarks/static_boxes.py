@@ -11,7 +11,10 @@ in BEV. Prints one JSON object:
   length and width swapped), and ``turned_by_class`` per GT class;
 - ``short_face``: the boxes whose crop showed one face no longer than the anchor's width times amodal_margin,
   which frame t alone cannot tell from a side cut short (``PseudoGTConfig.static_short_face``): their share, and
-  ``turned`` / ``iou_at_least_0.5`` for them and for the rest.
+  ``turned`` / ``iou_at_least_0.5`` for them and for the rest, and ``by_length_to_sight``: their number and
+  ``turned`` share by the angle between the box's length and the line of sight (BEV, below or above 45 degrees).
+  With ``static_short_face="width"`` a short face along the line of sight gives a box whose length runs across
+  it; whether those are the turned ones is what ``"sight"`` relies on.
 
 The short-face flag is recomputed with :func:`sct_core.pseudo_gt.static_boxes` from the trace's frame-t points and
 crop centres, the same call the pseudo-GT stage makes, and the recomputed boxes are checked against the stored
@@ -85,7 +88,11 @@ def frame_rows(trace: Trace, gt: kitti.Labels) -> list[dict]:
         best = float(iou[i, j]) if j >= 0 else 0.0
         dyaw = float(abs((stored[i, 6] - gt.boxes_cam[j, 6] + np.pi / 2) % np.pi - np.pi / 2)) if j >= 0 else np.nan
         cls = CLASS_OF_TYPE.get(str(gt.type[j]), "other") if j >= 0 and best > 0 else "none"
-        out.append({"iou": best, "dyaw": dyaw, "short": bool(short[i]), "cls": cls})
+        # KITTI ry: the length runs along (cos ry, -sin ry) in (x, z)
+        c = stored[i, [0, 2]] / max(float(np.hypot(*stored[i, [0, 2]])), 1e-6)
+        cos_sight = abs(np.cos(stored[i, 6]) * c[0] - np.sin(stored[i, 6]) * c[1])
+        deg = float(np.degrees(np.arccos(min(1.0, cos_sight))))
+        out.append({"iou": best, "dyaw": dyaw, "short": bool(short[i]), "cls": cls, "length_to_sight_deg": deg})
     return out
 
 
@@ -93,6 +100,7 @@ def summarise(recs: list[dict], n_held: int) -> dict:
     iou = np.array([r["iou"] for r in recs])
     dyaw = np.array([r["dyaw"] for r in recs])
     short = np.array([r["short"] for r in recs], dtype=bool)
+    sight = np.array([r["length_to_sight_deg"] for r in recs], dtype=float)
     over = iou > 0
     turned = over & (dyaw > TURNED_RAD)
     share = lambda m, of: round(float(m[of].mean()), 3) if of.any() else None  # noqa: E731
@@ -113,6 +121,10 @@ def summarise(recs: list[dict], n_held: int) -> dict:
             "turned_rest": share(turned, over & ~short),
             "iou_at_least_0.5": share(iou >= 0.5, short),
             "iou_at_least_0.5_rest": share(iou >= 0.5, ~short),
+            "by_length_to_sight": {
+                name: {"n": int((short & m).sum()), "turned": share(turned, over & short & m)}
+                for name, m in (("under_45", sight < 45.0), ("45_or_more", sight >= 45.0))
+            },
         },
     }
 

@@ -146,8 +146,8 @@ class PseudoGTConfig:
     at a grazing angle shows only its near part), else the width (a face seen face-on shows all of itself). With
     run M's model on synthetic 0001/0004/0007, 0.40 of the 351 car boxes taken as widths were turned a quarter,
     against 0.02 of the other 763, and training with "skip" (run T) found more of the moving vehicles at IoU 0.5
-    (0.52 against 0.31); on those crops the line of sight told side from rear for 0.97 of them (docs/method.md,
-    cause 2)."""
+    (0.52 against 0.31); on those crops the line of sight tells side from rear for about 0.96 of them
+    (benchmarks/static_boxes.py; docs/method.md, cause 2)."""
     static_sight_deg: float = 45.0
     """static_short_face="sight": a short face within this angle of the line of sight (BEV) is taken as a side."""
     static_min_side: float = 0.6

@@ -81,6 +81,12 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
     out = bench.summarise(recs, n_held=2)
     assert out["n_boxed"] == 2 and out["turned"] == 0.5 and out["short_face"]["turned"] == 0.0
     assert out["short_face"]["turned_rest"] == 1.0 and out["short_face"]["share"] == 0.5
+    # the short face runs along the line of sight (x = 3 m, z about 15 m), so its box's length runs across it
+    assert recs[0]["length_to_sight_deg"] > 60.0
+    assert out["short_face"]["by_length_to_sight"] == {
+        "under_45": {"n": 0, "turned": None},
+        "45_or_more": {"n": 1, "turned": 0.0},
+    }
     trace.arrays["pgt_boxes_cam"][0, 0] += 0.5  # a stored box the settings do not give: refused
     with pytest.raises(ValueError, match="recomputed differ"):
         bench.frame_rows(trace, gt)
