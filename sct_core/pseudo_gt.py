@@ -58,6 +58,9 @@ from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
 
 ANCHOR_NAMES = ("Pedestrian", "Cyclist", "Car")
+SIGHT_DEG = 45.0
+"""PseudoGTConfig.static_short_face="sight": a short face within this angle of the line of sight (BEV) is a side:
+the turned short faces of docs/method.md (cause 2) lie within it, the others beyond it."""
 #: The paper's anchors (a_x, a_y, a_z) in metres, rectified camera axes (width, height, length for ry = 0 is
 #: rotated: a_z runs forward), in the order of ANCHOR_NAMES.
 ANCHORS_CAM = ((0.45, 1.70, 0.27), (0.54, 1.90, 1.75), (1.88, 1.63, 4.58))
@@ -142,14 +145,12 @@ class PseudoGTConfig:
     """A static box whose longer visible side is no longer than the anchor's width (times amodal_margin) shows one
     short face: a car's rear, or a side cut short by the crop or an occluder, which frame t alone cannot tell apart.
     "skip": give the pixel no box (it stays held, with a confidence target only); "width": take the face as the
-    width (the rear); "sight": the length if the face runs within static_sight_deg of the line of sight (a side seen
+    width (the rear); "sight": the length if the face runs within SIGHT_DEG of the line of sight (a side seen
     at a grazing angle shows only its near part), else the width (a face seen face-on shows all of itself). With
     run M's model on synthetic 0001/0004/0007, 0.40 of the 351 car boxes taken as widths were turned a quarter,
     against 0.02 of the other 763, and training with "skip" (run T) found more of the moving vehicles at IoU 0.5
     (0.52 against 0.31); on those crops the line of sight tells side from rear for about 0.96 of them
     (benchmarks/static_boxes.py; docs/method.md, cause 2)."""
-    static_sight_deg: float = 45.0
-    """static_short_face="sight": a short face within this angle of the line of sight (BEV) is taken as a side."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""
@@ -344,7 +345,7 @@ def static_boxes(
             face = torch.where(first, phi, phi + torch.pi / 2)  # KITTI ry: direction (cos, -sin) in (x, z)
             sight = torch.nn.functional.normalize(centre[:, [0, 2]], dim=1)
             cos_to_sight = (torch.cos(face) * sight[:, 0] - torch.sin(face) * sight[:, 1]).abs()
-            grazing = cos_to_sight >= math.cos(math.radians(cfg.static_sight_deg))
+            grazing = cos_to_sight >= math.cos(math.radians(SIGHT_DEG))
             along = torch.where(short, first == grazing, along)
         phi = torch.where(along, phi, phi + torch.pi / 2)
         phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
