@@ -54,18 +54,12 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
 
     from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
 
-    from .test_pseudo_gt import box_surface_points
+    from .test_pseudo_gt import rear_and_side_scene
 
     spec = importlib.util.spec_from_file_location("static_boxes", BENCH.with_name("static_boxes.py"))
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    rng = np.random.default_rng(7)
-    K = 3
-    rear = box_surface_points(np.array([3.0, 0.8, 15.0]), np.array([0.05, 1.4, 1.8]), 0.0, 400, rng)
-    side = box_surface_points(np.array([-4.0, 0.8, 15.0]), np.array([4.2, 1.4, 0.05]), np.pi / 2, 400, rng)
-    positions = torch.tensor(np.stack([np.concatenate([rear, side])] * (K + 1)), dtype=torch.float32)
-    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    centres_velo = torch.tensor([[3.0, 0.8, 15.5], [-4.0, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
     cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
     _, trace = pseudo_gt_frame(
         centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True, meta={"frame": 0}

@@ -508,9 +508,9 @@ def test_a_parked_car_the_network_finds_keeps_a_confidence_target_of_one() -> No
         assert target.ignore.tolist() == [not held[0], False]
 
 
-def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> None:
-    """static_box: one car shows a 1.8 m face (its rear), the other a 4.2 m side; both are static and held. The
-    rear's box runs across the face, grown to the Car anchor away from the sensor; the side keeps its length."""
+def rear_and_side_scene() -> tuple[int, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Two static cars at 15 m: one shows a 1.8 m face, the other a 4.2 m side. Returns K, the candidate points'
+    positions (K+1, M, 3) in the camera frame, T_cam_velo (4, 4) and the two crop centres (2, 3) in velo."""
     rng = np.random.default_rng(7)
     K = 3
     rear = box_surface_points(np.array([3.0, 0.8, 15.0]), np.array([0.05, 1.4, 1.8]), 0.0, 400, rng)
@@ -518,6 +518,13 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     positions = torch.tensor(np.stack([np.concatenate([rear, side])] * (K + 1)), dtype=torch.float32)
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centres_velo = torch.tensor([[3.0, 0.8, 15.5], [-4.0, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    return K, positions, T_cam_velo, centres_velo
+
+
+def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> None:
+    """static_box: one car shows a 1.8 m face (its rear), the other a 4.2 m side; both are static and held. The
+    rear's box runs across the face, grown to the Car anchor away from the sensor; the side keeps its length."""
+    K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
     cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
     target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
     assert target.positive.tolist() == [True, True] and target.anchor.tolist() == [2, 2]
