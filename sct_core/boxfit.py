@@ -182,6 +182,14 @@ def lshape_yaw(
     return theta[score.argmax(dim=1)] * (lengths > 0)
 
 
+GROUND_GAP_M = 0.2
+"""Height above the road plane under which candidate points are removed (``sct_core.track.candidate_points``'s
+``ground_m``): the lowest point of an object standing on the road lies about this far above its bottom."""
+
+WINDOW_EDGE_M = 0.1
+"""A set whose lowest point lies within this of its crop's lower bound was cut there (:func:`fit_amodal`)."""
+
+
 @dataclass(frozen=True)
 class AmodalBoxes:
     """Boxes of S sets in one frame: ``centre`` (S, 3), ``dims`` (S, 3) = (length, height, width), ``ry`` (S,),
@@ -205,6 +213,7 @@ def fit_amodal(
     sensor: torch.Tensor | None = None,
     fit_margin: float = 1.25,
     min_seen: float = 0.6,
+    window_y: torch.Tensor | None = None,
 ) -> AmodalBoxes:
     """Box of each set at a given yaw, completed to an anchor's size where a side was not seen.
 
@@ -212,8 +221,14 @@ def fit_amodal(
     as the car and a few centimetres long. When ``anchor_dims`` is given, a horizontal extent under ``min_seen``
     times the completing anchor's is taken as unseen and set to the anchor's, growing away from the sensor (the
     visible face stays where it was measured); an extent seen at least that long is kept, so a car seen from the
-    side keeps its measured length. The height grows downwards to at least the anchor's (the roof is seen, the
-    lowest 0.2 m are removed with the ground). The completing anchor is the smallest of the set's rows (in
+    side keeps its measured length. Vertically, the lowest :data:`GROUND_GAP_M` are removed with the ground, so the
+    bottom is never seen as such. With ``window_y`` (the height band each set's crop admitted), a set whose lowest
+    point is not at the band's lower bound stands on the road: its bottom is put :data:`GROUND_GAP_M` below that
+    point and the box grows upwards to at least the anchor's height. A set cut by the band's lower bound, or any
+    set without ``window_y``, keeps its highest point (the roof) and grows downwards to at least the anchor's
+    height. (Growing down from the highest point alone has no fixed point when the crop's band sits too low on an
+    object: the band's upper bound then is the highest point, and the box is the band itself whatever the height
+    of the object.) The completing anchor is the smallest of the set's rows (in
     increasing size) whose length and width are at least the visible ones divided by ``fit_margin``; a set larger
     than each of them is left as measured. The pseudo-GT passes one row per set, the anchor whose crop was chosen
     (``PseudoGTConfig.amodal_anchor``).
@@ -228,6 +243,7 @@ def fit_amodal(
         sensor: (3,) sensor position in the same frame (default: the origin, the camera of t).
         fit_margin: tolerance of the visible extents over an anchor's.
         min_seen: fraction of an anchor's length or width under which that extent counts as unseen.
+        window_y: (S, 2) camera-y bounds (upper, lower; y points down) of each set's crop, or None.
 
     Returns:
         :class:`AmodalBoxes`; empty sets get zero dims at the origin.
@@ -264,9 +280,17 @@ def fit_amodal(
         near_low = o_local < (hi + lo) / 2
         new_hi = torch.where(near_low, hi + grow, hi)
         new_lo = torch.where(near_low, lo, lo - grow)
-        # Height (camera y points down): the top stays, the box grows downwards.
+        # Height (camera y points down): the top stays, the box grows downwards ...
         new_hi[:, 1] = hi[:, 1] + grow[:, 1]
         new_lo[:, 1] = lo[:, 1]
+        if window_y is not None:
+            # ... unless the bottom is in the crop: then the box stands on the road and grows upwards.
+            lowest = mean[:, 1] + hi[:, 1]
+            on_road = (lowest < window_y.to(dev, torch.float32)[:, 1] - WINDOW_EDGE_M) & (lengths > 0)
+            bottom = hi[:, 1] + GROUND_GAP_M
+            top = torch.minimum(lo[:, 1], bottom - want[:, 1])
+            new_hi[:, 1] = torch.where(on_road, bottom, new_hi[:, 1])
+            new_lo[:, 1] = torch.where(on_road, top, new_lo[:, 1])
         hi, lo = new_hi, new_lo
     mid = (hi + lo) / 2
     centre = mean + torch.stack([c * mid[:, 0] - s * mid[:, 2], mid[:, 1], s * mid[:, 0] + c * mid[:, 2]], dim=-1)

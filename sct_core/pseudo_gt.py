@@ -301,6 +301,12 @@ def pgt_scores(arrays: dict) -> np.ndarray:
     return np.where(static, 0.0, kappa)
 
 
+def crop_band_y(centres_cam: torch.Tensor, heights: torch.Tensor) -> torch.Tensor:
+    """(S, 2) camera-y band (upper, lower bound) of crops about ``centres_cam`` (S, 3) with anchor heights
+    ``heights`` (S,) (:func:`sct_core.crop.crop_cylinders`: ``|p_y - c_y| < a_y / 2``)."""
+    return torch.stack([centres_cam[:, 1] - heights / 2, centres_cam[:, 1] + heights / 2], dim=-1)
+
+
 def static_boxes(
     points: torch.Tensor,
     centres_cam: torch.Tensor,
@@ -350,7 +356,15 @@ def static_boxes(
         phi = torch.where(along, phi, phi + torch.pi / 2)
         phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
         box = fit_amodal(
-            points, sid, pid, R, phi, lwh[:, None, :], fit_margin=cfg.amodal_margin, min_seen=cfg.amodal_min_seen
+            points,
+            sid,
+            pid,
+            R,
+            phi,
+            lwh[:, None, :],
+            fit_margin=cfg.amodal_margin,
+            min_seen=cfg.amodal_min_seen,
+            window_y=crop_band_y(centre, anchors[anchor_row, 1]),
         )
         centre = torch.where((n_pts >= cfg.min_points)[:, None], box.centre, centre)
     assert box is not None
@@ -452,6 +466,7 @@ def pseudo_gt_frame(
             completing(torch.arange(P, device=device)),
             fit_margin=cfg.amodal_margin,
             min_seen=cfg.amodal_min_seen,
+            window_y=crop_band_y(centres_cam, anchors[chosen, 1]),
         )
         c0, d0, r0 = refit.centre.clone(), refit.dims.clone(), refit.ry.clone()
         comp = refit.completed_by.clone()
@@ -480,6 +495,7 @@ def pseudo_gt_frame(
                 completing(u),
                 fit_margin=cfg.amodal_margin,
                 min_seen=cfg.amodal_min_seen,
+                window_y=crop_band_y(c0[u], anchors[chosen[u], 1]),
             )
             big = seq_boxes.n_points >= cfg.min_points  # a re-crop that lost the object keeps the first box
             c0[u[big]], d0[u[big]], r0[u[big]], comp[u[big]] = (

@@ -240,6 +240,34 @@ def test_amodal_box_of_a_car_seen_from_behind_grows_away_from_the_sensor() -> No
     assert box.centre[0, 2].item() == pytest.approx(10.05 - 4.58 / 2, abs=0.01)
 
 
+def test_amodal_box_stands_on_the_road_when_its_crop_holds_the_bottom() -> None:
+    """The side of a 1.5 m tall car standing on the road (cam y = 1.7 at its bottom, the roof at 0.2), 10 m to the
+    right; the ground removal left its points from 0.25 m above the road. A crop band that sits 0.9 m too low
+    holds only the car's lower part: growing down from that part's top would give the band itself, 0.9 m low.
+    With the band known, the bottom in it is put 0.2 m below the lowest point and the box grows up to the
+    anchor's 1.63 m. A band cut at its lower bound keeps the old rule (the roof stays, the box grows down)."""
+    rng = np.random.default_rng(4)
+    side = np.c_[rng.uniform(10.0, 10.05, 2000), rng.uniform(0.2, 1.45, 2000), rng.uniform(8.0, 12.5, 2000)]
+    car = LWH[2:3][None]
+    phi = torch.tensor([np.pi / 2])
+    for band_top, band_bottom, want_top, want_bottom in (
+        (0.1 + 0.9, 1.73 + 0.9, 1.45 + 0.2 - 1.63, 1.45 + 0.2),  # band too low: on the road
+        (0.1, 1.73, 1.45 + 0.2 - 1.63, 1.45 + 0.2),  # a band that holds all of it
+        (-0.6, 1.0, 0.2, 0.2 + 1.63),  # band too high, cut at its lower bound: grows down from the roof
+    ):
+        keep = (side[:, 1] > band_top) & (side[:, 1] < band_bottom)
+        pts = torch.tensor(side[keep], dtype=torch.float32)
+        set_id, point = _pairs([int(keep.sum())])
+        window = torch.tensor([[band_top, band_bottom]])
+        box = fit_amodal(pts, set_id, point, 1, phi, car, window_y=window)
+        top = box.centre[0, 1].item() - box.dims[0, 1].item() / 2
+        bottom = box.centre[0, 1].item() + box.dims[0, 1].item() / 2
+        assert (top, bottom) == pytest.approx((want_top, want_bottom), abs=0.02), (band_top, band_bottom)
+        if band_top > 0.5:  # without the band the box is the band's part of the car grown down: 0.9 m low
+            plain = fit_amodal(pts, set_id, point, 1, phi, car)
+            assert plain.centre[0, 1].item() - plain.dims[0, 1].item() / 2 == pytest.approx(band_top, abs=0.02)
+
+
 def test_amodal_keeps_seen_extents_and_leaves_sets_larger_than_every_anchor() -> None:
     rng = np.random.default_rng(1)
     # An L-shape: the side (3.9 m) and the rear (1.7 m) of a car are seen, so nothing horizontal is completed.
