@@ -8,8 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from sct_core import kitti
+from sct_core.bev import BevConfig, pillar_centres
+from sct_core.geometry import boxes_cam_to_velo, points_in_boxes_velo, se3_inverse
+from sct_core.model import ModelConfig
 from sct_core.pseudo_gt_job import gt_by_frame
 
 from .conftest import SYNTH_SEQ
@@ -84,3 +88,62 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
     trace.arrays["pgt_boxes_cam"][0, 0] += 0.5  # a stored box the settings do not give: refused
     with pytest.raises(ValueError, match="recomputed differ"):
         bench.frame_rows(trace, gt)
+
+
+def _box_field():
+    path = BENCH.parent / "box_field.py"
+    spec = importlib.util.spec_from_file_location("box_field", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+class _FieldOf(torch.nn.Module):
+    """A stand-in network whose output is a fixed raw image (the box field under test), whatever the scan."""
+
+    def __init__(self, raw: torch.Tensor) -> None:
+        super().__init__()
+        self.cfg = ModelConfig.tiny()
+        self.raw = raw
+
+    def forward(self, bev: torch.Tensor) -> torch.Tensor:
+        return self.raw
+
+
+def test_box_field_reach_is_one_for_the_exact_field_and_zero_for_pillars(synth_root: Path) -> None:
+    """benchmarks/box_field.py on frame 0 with two known fields: every footprint pixel predicting its vehicle's GT
+    box exactly (IoU 1, reach 1), and every pixel predicting a box at its own pillar (reach 0)."""
+    bf = _box_field()
+    seq = kitti.KittiTracking(synth_root, "training").sequence(SYNTH_SEQ)
+    bev_cfg = BevConfig()
+    cfg = ModelConfig.tiny()
+    lab = seq.labels
+    sel = np.nonzero((lab.frame == 0) & np.isin(lab.type, ["Car", "Van"]))[0]
+    if not len(sel):
+        pytest.skip("frame 0 of the short synthetic sequence has no vehicle")
+    gt = boxes_cam_to_velo(lab.select(sel).boxes_cam, se3_inverse(seq.calib.T_cam_velo))
+    pillars = pillar_centres(bev_cfg).reshape(-1, 3).astype(np.float64)
+    h, w = bev_cfg.output_size
+    raw = np.zeros((h * w, 8))
+    ref = np.asarray(cfg.reference_dims_lwh)
+    for g in gt:
+        flat = pillars.copy()
+        flat[:, 2] = g[2]
+        k = points_in_boxes_velo(flat, g[None])[0]
+        raw[k, 0:3] = cfg.max_offset_m * np.arctanh((g[:3] - pillars[k]) / cfg.max_offset_m)
+        raw[k, 3:6] = np.log(g[3:6] / ref)
+        raw[k, 6] = g[6]
+    exact = torch.tensor(raw.T.reshape(1, 8, h, w), dtype=torch.float32)
+    rows = bf.field_rows(_FieldOf(exact), bev_cfg, seq, every=10**6, max_range_m=1e3)
+    assert len(rows) > 0
+    np.testing.assert_allclose(rows[:, 0], 1.0, atol=1e-3)  # IoU
+    np.testing.assert_allclose(rows[:, 2], 1.0, atol=1e-3)  # reach
+    at_pillars = exact.clone()
+    at_pillars[:, 0:3] = 0.0
+    rows0 = bf.field_rows(_FieldOf(at_pillars), bev_cfg, seq, every=10**6, max_range_m=1e3)
+    assert len(rows0) == len(rows)
+    np.testing.assert_allclose(rows0[:, 2], 0.0, atol=1e-6)
+    assert np.median(rows0[rows0[:, 1] > 1.0, 0]) < 0.9  # off-centre boxes overlap their vehicle less
+    summary = bf.summarise(rows)
+    n = sum(b["n"] for part in ("moving", "parked") for b in summary[part]["by_distance_m"].values())
+    assert n == sum(rows[:, 1] < bf.BINS_M[-1]) and summary["moving"]["n"] + summary["parked"]["n"] == len(rows)
