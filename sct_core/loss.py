@@ -180,9 +180,10 @@ class LossWeights:
     :func:`sct_loss`; :attr:`sct_core.pseudo_gt.PseudoGTConfig.static_box`); the moving ones keep weight 1. Not in
     the paper."""
 
-    offset_prior: float = 0.1
+    offset_prior: float = 0.02
     """Weight of the BL1 pulling the centre offsets of U- pixels to 0 (their own pillar); not in the paper, 0 turns
-    it off (module docstring)."""
+    it off (module docstring). 0.1 held the offsets of the pixels near objects back as well; 0.02 trained better
+    boxes at IoU 0.7 with no collapse (docs/method.md, run X)."""
 
     offset_prior_on: OffsetPriorOn = "all"
     """Which U- pixels the offset prior holds: ``"all"``, or ``"background"``: not those whose crop looks like an
