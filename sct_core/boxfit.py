@@ -222,16 +222,16 @@ def fit_amodal(
     times the completing anchor's is taken as unseen and set to the anchor's, growing away from the sensor (the
     visible face stays where it was measured); an extent seen at least that long is kept, so a car seen from the
     side keeps its measured length. Vertically, the lowest :data:`GROUND_GAP_M` are removed with the ground, so the
-    bottom is never seen as such. With ``window_y`` (the height band each set's crop admitted), a set whose lowest
-    point is not at the band's lower bound stands on the road: its bottom is put :data:`GROUND_GAP_M` below that
-    point and the box grows upwards to at least the anchor's height. A set cut by the band's lower bound, or any
-    set without ``window_y``, keeps its highest point (the roof) and grows downwards to at least the anchor's
-    height. (Growing down from the highest point alone has no fixed point when the crop's band sits too low on an
-    object: the band's upper bound then is the highest point, and the box is the band itself whatever the height
-    of the object.) The completing anchor is the smallest of the set's rows (in
-    increasing size) whose length and width are at least the visible ones divided by ``fit_margin``; a set larger
-    than each of them is left as measured. The pseudo-GT passes one row per set, the anchor whose crop was chosen
-    (``PseudoGTConfig.amodal_anchor``).
+    bottom is never seen as such. With ``anchor_dims`` and ``window_y`` (the height band each set's crop
+    admitted), a set whose lowest point is not at the band's lower bound stands on the road: its bottom is put
+    :data:`GROUND_GAP_M` below that point and the box grows upwards to at least the anchor's height. A set cut by
+    the band's lower bound, or any set without ``window_y``, keeps its highest point (the roof) and grows
+    downwards to at least the anchor's height. (Growing down from the highest point alone has no fixed point when
+    the crop's band sits too low on an object: the band's upper bound then is the highest point, and the box is
+    the band itself whatever the height of the object.) The completing anchor is the smallest of the set's rows
+    (in increasing size) whose length and width are at least the visible ones divided by ``fit_margin``; a set
+    larger than each of them is left as measured. The pseudo-GT passes one row per set, the anchor whose crop was
+    chosen (``PseudoGTConfig.amodal_anchor``).
 
     Args:
         points: (M, 3) point positions, camera frame of t (x right, y down, z forward).
