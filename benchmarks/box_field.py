@@ -20,7 +20,6 @@ Prints one JSON object.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -40,15 +39,6 @@ from sct_core.train import load_model  # noqa: E402
 
 BINS_M = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
 MOVING_MPS = 0.5
-
-
-def _bev_config(state: dict) -> BevConfig:
-    """The grid the checkpoint was trained on (lists back to tuples); the default grid without a stored one."""
-    stored = state.get("experiment", {}).get("bev")
-    if not stored:
-        return BevConfig()
-    names = {f.name for f in dataclasses.fields(BevConfig)}
-    return BevConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in stored.items() if k in names})
 
 
 def field_rows(
@@ -121,8 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.every < 1:
         ap.error(f"--every must be at least 1, got {args.every}")
-    model, state = load_model(args.checkpoint)
-    bev_cfg = _bev_config(state)
+    model, _ = load_model(args.checkpoint)
+    bev_cfg = BevConfig()  # the grid `sct-core predict` and the viewer encode scans on
     ds = kitti.KittiTracking(resolve_root(args.root).path, "training")
     rows = np.concatenate(
         [field_rows(model, bev_cfg, ds.sequence(s), args.every, args.max_range) for s in args.seqs.split(",")]

@@ -139,6 +139,12 @@ def crop_cylinders(
     return Crops(set_id[perm], point[perm], n_sets)
 
 
+def crop_band_y(centres_cam: torch.Tensor, heights: torch.Tensor) -> torch.Tensor:
+    """(S, 2) camera-y band (upper, lower bound; y points down) that :func:`crop_cylinders` admits about each of
+    ``centres_cam`` (S, 3) for anchor heights ``heights`` (S,): ``|p_y - c_y| < a_y / 2``."""
+    return torch.stack([centres_cam[:, 1] - heights / 2, centres_cam[:, 1] + heights / 2], dim=-1)
+
+
 def crop_cylinders_bruteforce(points_cam: torch.Tensor, centres_cam: torch.Tensor, anchors: torch.Tensor) -> Crops:
     """Reference implementation of equation 1 by an (S, A, N) mask (tests; small inputs only)."""
     d = points_cam[None, :, :].float() - centres_cam[:, None, :].float()  # (S, N, 3)

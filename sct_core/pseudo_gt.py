@@ -53,7 +53,7 @@ from sct_core.boxfit import (
     lshape_yaw,
     motion_yaw,
 )
-from sct_core.crop import crop_cylinders
+from sct_core.crop import crop_band_y, crop_cylinders
 from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
 
@@ -299,12 +299,6 @@ def pgt_scores(arrays: dict) -> np.ndarray:
     kappa = arrays["kappa"][rows, arrays["chosen_anchor"][rows]]
     static = arrays["held"][rows] if "held" in arrays else np.zeros(len(rows), bool)
     return np.where(static, 0.0, kappa)
-
-
-def crop_band_y(centres_cam: torch.Tensor, heights: torch.Tensor) -> torch.Tensor:
-    """(S, 2) camera-y band (upper, lower bound) of crops about ``centres_cam`` (S, 3) with anchor heights
-    ``heights`` (S,) (:func:`sct_core.crop.crop_cylinders`: ``|p_y - c_y| < a_y / 2``)."""
-    return torch.stack([centres_cam[:, 1] - heights / 2, centres_cam[:, 1] + heights / 2], dim=-1)
 
 
 def static_boxes(

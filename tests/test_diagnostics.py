@@ -18,11 +18,12 @@ from sct_core.pseudo_gt_job import gt_by_frame
 
 from .conftest import SYNTH_SEQ
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "detector_diagnostics.py"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-def _diagnostics():
-    spec = importlib.util.spec_from_file_location("detector_diagnostics", BENCH)
+def _bench(name: str):
+    """The script ``benchmarks/NAME.py`` as a module (the benchmarks are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -40,7 +41,7 @@ def test_perfect_moving_predictions_score_the_moving_ceiling(synth_root: Path, t
     preds = tmp_path / "preds"
     preds.mkdir()
     kitti.write_labels(preds / f"{SYNTH_SEQ}.txt", dataclasses.replace(moving, score=np.ones(len(moving))))
-    out = _diagnostics().diagnose(synth_root, [SYNTH_SEQ], preds)
+    out = _bench("detector_diagnostics").diagnose(synth_root, [SYNTH_SEQ], preds)
     assert out["found_moving_at"]["0.7"] == 1.0 and out["found_static_at"]["0.1"] == 0.0
     # Exact boxes score the same at every IoU; a moving pedestrian beside a static one (BEV IoU >= 0.1) has its
     # prediction left out of moving_only with the static one's, so that is not quite 1 here.
@@ -60,9 +61,7 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
 
     from .test_pseudo_gt import rear_and_side_scene
 
-    spec = importlib.util.spec_from_file_location("static_boxes", BENCH.with_name("static_boxes.py"))
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _bench("static_boxes")
     K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
     cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
     _, trace = pseudo_gt_frame(
@@ -90,14 +89,6 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
         bench.frame_rows(trace, gt)
 
 
-def _box_field():
-    path = BENCH.parent / "box_field.py"
-    spec = importlib.util.spec_from_file_location("box_field", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 class _FieldOf(torch.nn.Module):
     """A stand-in network whose output is a fixed raw image (the box field under test), whatever the scan."""
 
@@ -113,7 +104,7 @@ class _FieldOf(torch.nn.Module):
 def test_box_field_reach_is_one_for_the_exact_field_and_zero_for_pillars(synth_root: Path) -> None:
     """benchmarks/box_field.py on frame 0 with two known fields: every footprint pixel predicting its vehicle's GT
     box exactly (IoU 1, reach 1), and every pixel predicting a box at its own pillar (reach 0)."""
-    bf = _box_field()
+    bf = _bench("box_field")
     seq = kitti.KittiTracking(synth_root, "training").sequence(SYNTH_SEQ)
     bev_cfg = BevConfig()
     cfg = ModelConfig.tiny()
