@@ -29,6 +29,7 @@ import errno
 import json
 import os
 import signal
+import uuid
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -59,10 +60,17 @@ def flow_cache_name(spec: str) -> str | None:
 
 
 def _atomic_write(path: Path, writer: Callable[[Path], None]) -> None:
+    """``writer(tmp)`` then rename ``tmp`` over ``path``: a reader never sees a half-written file. The temporary
+    name is the process's own (pid and a random token; the suffix stays, the writers pick the format by it), so
+    two runs preparing the same cache at once do not rename each other's file away."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    writer(tmp)
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    try:
+        writer(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _image_size(seq: kitti.TrackingSequence) -> tuple[int, int]:

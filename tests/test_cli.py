@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
 
 from sct_core.cli import run
 from sct_core.data import cache_dir, resolve_root
+from sct_core.prepare import _atomic_write
 
 from .conftest import SYNTH_FRAMES, SYNTH_SEQ
 
@@ -52,6 +54,40 @@ def test_prepare_is_resumable(
     assert "1 now" in capsys.readouterr().out
     assert run(["prepare", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--flow", "dis:slow"]) == 2
     assert "dis:slow" in capsys.readouterr().err
+
+
+def test_two_writers_of_one_cache_file_do_not_collide(tmp_path: Path) -> None:
+    """Two training runs started together prepare the same cache: each write goes through its own temporary
+    file, so neither renames the other's away, and a writer that fails leaves nothing behind."""
+    target = tmp_path / "seq" / "meta.json"
+    both_written = threading.Barrier(2, timeout=10)
+    errors: list[BaseException] = []
+
+    def write(text: str) -> None:
+        def writer(tmp: Path) -> None:
+            tmp.write_text(text)
+            both_written.wait()  # both temporary files exist before either is renamed
+
+        try:
+            _atomic_write(target, writer)
+        except BaseException as e:  # noqa: BLE001 - reported by the assertion below
+            errors.append(e)
+
+    threads = [threading.Thread(target=write, args=(t,)) for t in ('{"a": 1}', '{"a": 2}')]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and json.loads(target.read_text()) in ({"a": 1}, {"a": 2})
+    assert [f.name for f in target.parent.iterdir()] == ["meta.json"]
+
+    def failing(tmp: Path) -> None:
+        tmp.write_text("half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        _atomic_write(target, failing)
+    assert [f.name for f in target.parent.iterdir()] == ["meta.json"] and "half" not in target.read_text()
 
 
 def test_synth_rejects_bad_frames(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
