@@ -329,6 +329,7 @@ def predict(
     score_threshold: float = 0.1,
     nms_iou: float = 0.25,
     vote_radius: float = 1.0,
+    support: bool = False,
     device: Literal["cpu", "cuda"] = "cpu",
     split: str = "training",
 ) -> None:
@@ -343,6 +344,7 @@ def predict(
         nms_iou: BEV IoU above which the lower-scored box is suppressed.
         vote_radius: metres; each kept box becomes the confidence-weighted mean of the boxes predicted this close to
             it (0: the peak's box alone).
+        support: score each box by its confidence times the share of its footprint's pixels that predict it.
         device: cpu or cuda.
         split: training or testing.
     """
@@ -351,7 +353,7 @@ def predict(
     name = _seq_name(seq)
     data_root = ensure_sequences(resolve_root(root), [name])
     Path(out).mkdir(parents=True, exist_ok=True)
-    cfg = DecodeConfig(score_threshold=score_threshold, nms_iou=nms_iou, vote_radius_m=vote_radius)
+    cfg = DecodeConfig(score_threshold=score_threshold, nms_iou=nms_iou, vote_radius_m=vote_radius, support=support)
     path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split)
     print(f"wrote {path}")
 

@@ -37,6 +37,12 @@ class DecodeConfig:
     """BEV IoU above which the lower-scored of two boxes is dropped."""
     vote_radius_m: float = 1.0
     """Box voting: pixels whose predicted centre is this close (BEV) to a kept box's vote for it; 0 turns it off."""
+    support: bool = False
+    """Score each peak, before NMS, by its confidence times ``s / (1 + s)``, with ``s`` its support
+    (:func:`box_support`): the confidence-weighted count of pixels above the threshold whose predicted centre lies
+    within ``vote_radius_m`` of the peak's, in units of the box's footprint in output pixels. Every pixel on and
+    around an object predicts its box; a box that few pixels agree on is one beside the object, which the
+    confidence map, broad around each object, still rates high (docs/method.md, "Support")."""
 
 
 def nms_bev(boxes_velo: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -73,14 +79,32 @@ def decode_boxes(
     all_boxes = boxes_velo_from(decoded)[0]  # (h, w, 7)
     boxes = all_boxes[cand[:, 0], cand[:, 1]]  # (N, 7)
     b, s = boxes.detach().cpu().numpy().astype(np.float64), scores.detach().cpu().numpy().astype(np.float64)
+    confident = kappa >= cfg.score_threshold
+    voters = all_boxes[confident].detach().cpu().numpy().astype(np.float64)  # (V, 7)
+    weights = kappa[confident].detach().cpu().numpy().astype(np.float64)
+    if cfg.support and len(b):
+        pixel_area = bev_cfg.pixel_size_x_m * bev_cfg.pixel_size_y_m * bev_cfg.stride**2  # one output pixel
+        support = box_support(b, voters, weights, cfg.vote_radius_m, pixel_area)
+        s = s * support / (1.0 + support)
     keep = nms_bev(b, s, cfg.nms_iou)
     b, s = b[keep], s[keep]
     if cfg.vote_radius_m > 0 and len(b):
-        confident = kappa >= cfg.score_threshold
-        voters = all_boxes[confident].detach().cpu().numpy().astype(np.float64)  # (V, 7)
-        weights = kappa[confident].detach().cpu().numpy().astype(np.float64)
         b = vote_boxes(b, voters, weights, cfg.vote_radius_m)
     return b, s
+
+
+def box_support(
+    boxes_velo: np.ndarray, voters: np.ndarray, weights: np.ndarray, radius_m: float, pixel_area_m2: float
+) -> np.ndarray:
+    """(N,) support of each box (N, 7) (velo): the sum of ``weights`` (V,) of the ``voters`` (V, 7) whose centre
+    lies within ``radius_m`` of the box's in BEV, over the box's footprint in output pixels (l * w /
+    ``pixel_area_m2``, at least 1) (DecodeConfig.support). A voter may support several boxes."""
+    if len(voters) == 0:
+        return np.zeros(len(boxes_velo))
+    d = np.linalg.norm(voters[None, :, :2] - boxes_velo[:, None, :2], axis=2)  # (N, V)
+    mass = (weights[None, :] * (d <= radius_m)).sum(axis=1)
+    footprint = np.maximum(boxes_velo[:, 3] * boxes_velo[:, 4] / pixel_area_m2, 1.0)
+    return mass / footprint
 
 
 def vote_boxes(boxes_velo: np.ndarray, voters: np.ndarray, weights: np.ndarray, radius_m: float) -> np.ndarray:

@@ -142,3 +142,41 @@ def test_box_voting_averages_the_voters_of_each_box() -> None:
     assert out[0, 6] == pytest.approx(expected)
     np.testing.assert_allclose(out[1], voters[2])
     np.testing.assert_allclose(vote_boxes(boxes, voters[3:], weights[3:], 1.0), boxes)  # no voter near: unchanged
+
+
+def test_box_support_counts_the_confidence_that_agrees_with_each_box_per_footprint_pixel() -> None:
+    from sct_core.predict import box_support
+
+    boxes = np.array([[10.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0], [20.0, 5.0, -1.0, 0.5, 0.5, 1.7, 0.0]])
+    voters = np.array(
+        [[10.5, 0.5, 0, 0, 0, 0, 0]] * 40 + [[12.0, 0.0, 0, 0, 0, 0, 0]] * 7 + [[20.0, 5.0, 0, 0, 0, 0, 0]]
+    )
+    weights = np.full(len(voters), 0.5)
+    # Footprints of 4 x 2 m and 0.5 x 0.5 m in 0.25 m^2 pixels: 32 and 1 (the floor).
+    got = box_support(boxes, voters, weights, 1.0, 0.25)
+    np.testing.assert_allclose(got, [40 * 0.5 / 32, 0.5])
+    np.testing.assert_allclose(box_support(boxes, voters[:0], weights[:0], 1.0, 0.25), [0.0, 0.0])
+
+
+def test_support_ranks_the_box_many_pixels_predict_over_a_lone_peak() -> None:
+    """Two equal peaks: one in a 9 x 9 patch of confident pixels (their boxes agree: the offsets are 0 and the
+    pixels lie within the vote radius), one alone. With support the lone one scores lower, and its score is the
+    confidence times s / (1 + s)."""
+    cfg = ModelConfig.tiny()
+    raw = torch.zeros(1, 8, 152, 152)
+    raw[0, CHANNELS["kappa"]] = -6.0
+    r, c = torch.meshgrid(torch.arange(36, 45), torch.arange(66, 75), indexing="ij")
+    raw[0, CHANNELS["kappa"], r, c] = 3.0 - 0.2 * ((r - 40).abs() + (c - 70).abs()).float()  # one peak, (40, 70)
+    raw[0, CHANNELS["kappa"], 100, 20] = 3.0  # alone
+    plain, s_plain = decode_boxes(raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=0.0))
+    assert len(plain) == 2 and s_plain[0] == pytest.approx(s_plain[1])
+    boxes, scores = decode_boxes(
+        raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=1.0, support=True)
+    )
+    bev = BevConfig()
+    px = bev.pixel_size_x_m * 4
+    assert len(boxes) == 2 and scores[0] > scores[1]
+    assert boxes[0, 0] == pytest.approx(bev.x_range_m[1] - 40.5 * px, abs=0.05)
+    k = 1 / (1 + np.exp(-3.0))
+    s_lone = k / max(boxes[1, 3] * boxes[1, 4] / (bev.pixel_size_x_m * bev.pixel_size_y_m * 16), 1.0)
+    assert scores[1] == pytest.approx(k * s_lone / (1 + s_lone), rel=1e-5)
