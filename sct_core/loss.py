@@ -47,15 +47,21 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor, nn
+
+from sct_core.geometry import bev_intersection_area_pairs
 
 __all__ = [
     "BalancedL1Loss",
     "LossWeights",
     "SCTLoss",
     "balanced_l1_loss",
+    "footprint_box_loss",
+    "footprint_pixels",
     "gather_pixels",
+    "iou_kappa_target",
     "sct_loss",
     "wrap_half_turn",
 ]
@@ -64,6 +70,7 @@ Reduction = Literal["none", "mean", "sum"]
 Normalise = Literal["sum", "mean_per_pixel"]
 KappaLoss = Literal["squared", "abs"]
 OffsetPriorOn = Literal["all", "background"]
+KappaTarget = Literal["one", "iou"]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -184,6 +191,20 @@ class LossWeights:
     """Weight of the BL1 pulling the centre offsets of U- pixels to 0 (their own pillar); not in the paper, 0 turns
     it off (module docstring). 0.1 held the offsets of the pixels near objects back as well; 0.02 trained better
     boxes at IoU 0.7 with no collapse (docs/method.md, run X)."""
+
+    footprint: float = 0.0
+    """Weight of the box terms (the three BL1s) at every output pixel whose pillar centre lies inside the BEV
+    footprint of a U+ pixel's pseudo-GT box (:func:`footprint_pixels`, :func:`footprint_box_loss`), each box's
+    pixels sharing a weight of 1 between them. The paper supervises boxes at the drawn pixels only, about 12 U+
+    a frame, and every pixel on an object must learn to reach the object's centre from them: dense targets on
+    the footprint, as CenterNet and FCOS regress, teach the whole offset field. 0: the paper's loss."""
+
+    kappa_target: KappaTarget = "one"
+    """Confidence target of a U+ pixel: ``"one"`` (the pseudo-GT's kappa: 1 for every U+ and held pixel), or
+    ``"iou"``: the BEV IoU of the pixel's predicted box with its pseudo-GT box (:func:`iou_kappa_target`), as
+    IoU-aware detectors train their scores (VarifocalNet, Zhang et al., CVPR 2021; GFL, Li et al., NeurIPS 2020).
+    A pixel whose box lies beside the object its crop caught then scores low, and the boxes decoding keeps are the
+    ones that fit. Held pixels without a box keep their target of 1."""
 
     offset_prior_on: OffsetPriorOn = "all"
     """Which U- pixels the offset prior holds: ``"all"``, or ``"background"``: not those whose crop looks like an
@@ -356,6 +377,80 @@ class SCTLoss(nn.Module):
 
 # ----------------------------------------------------------------------------------------------------------------
 # Picking predictions at the sampled pixels
+
+
+def footprint_pixels(boxes_velo: Tensor, pillars_velo: Tensor) -> tuple[Tensor, Tensor]:
+    """Output pixels inside each box's BEV footprint (LossWeights.footprint).
+
+    Args:
+        boxes_velo: (U, 7) boxes ``x, y, z, l, w, h, yaw`` (velo frame).
+        pillars_velo: (h, w, 3) pillar centres of the output grid (velo frame, :func:`sct_core.model.decode`'s).
+
+    Returns:
+        ``(box, pixel)``: (E,) int64 pairs, box index and row-major pixel index, sorted by box.
+    """
+    xy = pillars_velo.reshape(-1, 3)[:, :2].to(boxes_velo.device, torch.float32)  # (hw, 2)
+    b = boxes_velo.detach().to(torch.float32)
+    d = xy[None, :, :] - b[:, None, :2]  # (U, hw, 2)
+    c, s = torch.cos(b[:, 6])[:, None], torch.sin(b[:, 6])[:, None]
+    along, across = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+    inside = (along.abs() <= b[:, 3:4] / 2) & (across.abs() <= b[:, 4:5] / 2)
+    box, pixel = torch.nonzero(inside, as_tuple=True)
+    return box, pixel
+
+
+def footprint_box_loss(
+    pred: dict[str, Tensor],
+    target: dict[str, Tensor],
+    box: Tensor,
+    alpha: float = 0.5,
+    gamma: float = 1.5,
+    beta: float = 1.0,
+) -> Tensor:
+    """Sum of the three box BL1s over footprint pairs (LossWeights.footprint), each box's pairs weighted 1 / its
+    pair count (a box weighs 1 however large).
+
+    Args:
+        pred: ``centre`` (E, 3), ``dims`` (E, 3), ``yaw`` (E,) at the pairs' pixels (:func:`gather_pixels`).
+        target: the same keys, each pair's box (velo frame).
+        box: (E,) the pairs' box index (:func:`footprint_pixels`).
+    """
+    if box.numel() == 0:
+        return pred["centre"].sum() * 0.0
+    _check_bl1_params(alpha, gamma, beta)
+    w = 1.0 / torch.bincount(box).to(pred["centre"].dtype)[box]  # (E,)
+
+    def bl1(diff: Tensor) -> Tensor:
+        per = _balanced_l1_of_diff(diff.float(), alpha, gamma, beta)
+        return per.sum(-1) if per.ndim == 2 else per
+
+    per_pair = (
+        bl1(pred["centre"] - target["centre"])
+        + bl1(pred["dims"] - target["dims"])
+        + bl1(wrap_half_turn(pred["yaw"] - target["yaw"]))
+    )
+    return (per_pair * w).sum()
+
+
+def iou_kappa_target(pred: dict[str, Tensor], target: dict[str, Tensor], positive: Tensor) -> Tensor:
+    """(P,) confidence targets of :attr:`LossWeights.kappa_target` ``"iou"``: at U+ pixels the BEV IoU (velo x-y
+    plane, rotated) of the predicted box (``pred`` ``centre``, ``dims`` (l, w, h), ``yaw``) with the pseudo-GT box
+    (``target``, same keys, velo frame), elsewhere ``target["kappa"]``. No gradient flows through the IoU."""
+    kappa = target["kappa"].detach().clone()
+    rows = torch.nonzero(positive.to(kappa.device), as_tuple=True)[0]
+    if rows.numel() == 0:
+        return kappa
+
+    def rects(d: dict[str, Tensor]) -> np.ndarray:  # (U, 5) x, y, l, w, yaw
+        c, dims, yaw = (d[k].detach()[rows].double().cpu() for k in ("centre", "dims", "yaw"))
+        return torch.cat([c[:, :2], dims[:, :2].clamp(min=0), yaw[:, None]], dim=1).numpy()
+
+    ra, rb = rects(pred), rects(target)
+    inter = bev_intersection_area_pairs(ra, rb)
+    union = ra[:, 2] * ra[:, 3] + rb[:, 2] * rb[:, 3] - inter
+    iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+    kappa[rows] = torch.from_numpy(iou).to(kappa)
+    return kappa
 
 
 def gather_pixels(

@@ -48,7 +48,14 @@ from torch.utils.data import DataLoader, Dataset
 from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.data import cache_dir
-from sct_core.loss import LossWeights, gather_pixels, sct_loss
+from sct_core.loss import (
+    LossWeights,
+    footprint_box_loss,
+    footprint_pixels,
+    gather_pixels,
+    iou_kappa_target,
+    sct_loss,
+)
 from sct_core.model import CHANNELS, ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence, prepare_sequence
 from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
@@ -205,6 +212,7 @@ def training_loss(
     B = raw.shape[0]
     w = raw.shape[-1]
     preds, targets, positives, ignores, statics = [], [], [], [], []
+    footprint = raw.new_zeros(())
     n_pos = n_neg = 0
     anchors = torch.zeros(len(cfg.pgt.anchor_names), dtype=torch.long)
     for b in range(B):
@@ -226,6 +234,13 @@ def training_loss(
             {"centre": target.centre_velo, "dims": target.dims_lwh, "yaw": target.yaw_velo, "kappa": target.kappa}
         )
         positives.append(target.positive)
+        if cfg.loss.footprint > 0 and bool(target.positive.any()):
+            u = torch.nonzero(target.positive, as_tuple=True)[0]
+            boxes = torch.cat([target.centre_velo[u], target.dims_lwh[u], target.yaw_velo[u, None]], dim=1)
+            box, pix = footprint_pixels(boxes, decoded["centre_velo"][b] - decoded["offset"][b])
+            at = gather_pixels(raw.float(), decoded, torch.full_like(pix, b), pix // w, pix % w)
+            fp_target = {"centre": boxes[box, :3], "dims": boxes[box, 3:6], "yaw": boxes[box, 6]}
+            footprint = footprint + footprint_box_loss(at, fp_target, box)
         ignores.append(target.ignore)
         statics.append(target.static)
         n_pos += int(target.positive.sum())
@@ -235,9 +250,16 @@ def training_loss(
     cat = lambda key, parts: torch.cat([p[key] for p in parts])  # noqa: E731
     pred = {k: cat(k, preds) for k in ("centre", "dims", "yaw", "kappa", "offset")}
     tgt = {k: cat(k, targets) for k in ("centre", "dims", "yaw", "kappa")}
+    if cfg.loss.kappa_target == "iou":
+        tgt["kappa"] = iou_kappa_target(pred, tgt, torch.cat(positives))
+    elif cfg.loss.kappa_target != "one":
+        raise ValueError(f"loss.kappa_target must be 'one' or 'iou', got {cfg.loss.kappa_target!r}")
     static = torch.cat(statics)
     box_weight = None if cfg.loss.static_box == 1.0 else torch.where(static, cfg.loss.static_box, 1.0)
     total, parts = sct_loss(pred, tgt, torch.cat(positives), cfg.loss, ignore=torch.cat(ignores), box_weight=box_weight)
+    if cfg.loss.footprint > 0:
+        parts["footprint"] = footprint / max(pred["kappa"].numel(), 1)  # normalised as sct_loss's terms
+        total = total + cfg.loss.footprint * parts["footprint"]
     stats = {k: float(v.detach()) for k, v in parts.items()}
     stats.update(
         loss=float(total.detach()),

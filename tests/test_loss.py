@@ -15,6 +15,7 @@ from sct_core.loss import (
     SCTLoss,
     balanced_l1_loss,
     gather_pixels,
+    iou_kappa_target,
     sct_loss,
     wrap_half_turn,
 )
@@ -386,3 +387,67 @@ def test_box_weight_scales_each_positive_pixels_box_terms_only() -> None:
     assert ones.item() == pytest.approx(plain.item(), rel=1e-6)
     with pytest.raises(ValueError, match=r"box_weight must have shape \(4,\)"):
         sct_loss(pred, target, positive, box_weight=torch.ones(3))
+
+
+def test_iou_kappa_target_is_the_bev_iou_of_each_positive_pixels_box() -> None:
+    """A 4 x 2 m box against itself (1), shifted 2 m along its length (overlap 4 of 12 m^2: 1/3), turned a
+    quarter about its centre (2 x 2 of 12: 1/3), shifted a whole length (0); U- pixels keep their target, the
+    height and z do not count, and no gradient reaches the prediction through the IoU."""
+    target = {
+        "centre": torch.tensor([[10.0, 0.0, -1.0]] * 5),
+        "dims": torch.tensor([[4.0, 2.0, 1.5]] * 5),
+        "yaw": torch.zeros(5),
+        "kappa": torch.tensor([1.0, 1.0, 1.0, 1.0, 0.0]),
+    }
+    centre = torch.tensor([[10.0, 0.0, -0.4], [12.0, 0.0, -1.0], [10.0, 0.0, -1.0], [14.0, 0.0, -1.0], [10.0, 0, -1]])
+    pred = {
+        "centre": centre.requires_grad_(),
+        "dims": torch.tensor([[4.0, 2.0, 0.9]] + [[4.0, 2.0, 1.5]] * 4),
+        "yaw": torch.tensor([math.pi, 0.0, math.pi / 2, 0.0, 0.0]),  # a half turn is the same box
+        "kappa": torch.full((5,), 0.5),
+    }
+    positive = torch.tensor([True, True, True, True, False])
+    kappa = iou_kappa_target(pred, target, positive)
+    torch.testing.assert_close(kappa, torch.tensor([1.0, 1 / 3, 1 / 3, 0.0, 0.0]), atol=1e-6, rtol=0)
+    assert not kappa.requires_grad and target["kappa"].tolist() == [1.0, 1.0, 1.0, 1.0, 0.0]
+    none = iou_kappa_target(pred, target, torch.zeros(5, dtype=torch.bool))
+    assert none.tolist() == target["kappa"].tolist()
+
+
+def test_footprint_pixels_are_the_pillars_inside_each_rotated_box() -> None:
+    from sct_core.loss import footprint_pixels
+
+    # A 5 x 5 grid of pillars 1 m apart, x and y in -2..2.
+    g = torch.arange(-2.0, 3.0)
+    xs, ys = torch.meshgrid(g, g, indexing="ij")
+    pillars = torch.stack([xs, ys, torch.zeros_like(xs)], dim=-1)  # (5, 5, 3)
+    boxes = torch.tensor(
+        [
+            [0.0, 0.0, -1.0, 2.5, 0.5, 1.5, 0.0],  # along x: (-1, 0), (0, 0), (1, 0)
+            [0.0, 0.0, -1.0, 2.5, 0.5, 1.5, math.pi / 2],  # the same turned onto y
+            [10.0, 10.0, -1.0, 2.0, 2.0, 1.5, 0.0],  # off the grid
+        ]
+    )
+    box, pixel = footprint_pixels(boxes, pillars)
+    rows, cols = pixel // 5, pixel % 5
+    got = {(int(b), float(g[r]), float(g[c])) for b, r, c in zip(box, rows, cols, strict=True)}
+    assert got == {(0, -1.0, 0.0), (0, 0.0, 0.0), (0, 1.0, 0.0), (1, 0.0, -1.0), (1, 0.0, 0.0), (1, 0.0, 1.0)}
+    assert box.tolist() == sorted(box.tolist())
+
+
+def test_footprint_box_loss_weighs_each_box_as_one_whatever_its_size() -> None:
+    from sct_core.loss import footprint_box_loss
+
+    tgt = {"centre": torch.zeros(4, 3), "dims": torch.ones(4, 3), "yaw": torch.zeros(4)}
+    centre = torch.zeros(4, 3)
+    centre[:, 0] = 0.5  # each pair off by 0.5 m in x
+    pred = {"centre": centre.requires_grad_(), "dims": torch.ones(4, 3), "yaw": torch.full((4,), math.pi)}
+    # Box 0 covers three pixels, box 1 one: both weigh 1, so the sum is twice one pair's BL1 of 0.5.
+    loss = footprint_box_loss(pred, tgt, torch.tensor([0, 0, 0, 1]))
+    assert loss.item() == pytest.approx(2 * bl1_reference(0.5), rel=1e-5)
+    loss.backward()
+    assert pred["centre"].grad[3, 0] == pytest.approx(3 * pred["centre"].grad[0, 0].item(), rel=1e-5)
+    empty = footprint_box_loss(
+        {k: v[:0] for k, v in pred.items()}, {k: v[:0] for k, v in tgt.items()}, box=torch.zeros(0, dtype=torch.long)
+    )
+    assert empty.item() == 0.0

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from sct_core.model import CHANNELS
 from sct_core.train import ExperimentConfig, TrainConfig, load_model, train
 
 from .conftest import SYNTH_SEQ
@@ -231,12 +232,49 @@ def test_the_shipped_checkpoint_is_the_tiny_preset_with_todays_defaults() -> Non
     stored = torch.load(path, map_location="cpu", weights_only=True)["experiment"]
     want = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig.tiny())))
     stored = json.loads(json.dumps(stored))
+    # Fields added after the checkpoint was trained, at a default that is the code path it was trained with.
+    neutral_new = {"loss": {"kappa_target": "one", "footprint": 0.0}}
     diff = {
         f"{sec}.{k}": (stored.get(sec, {}).get(k), v)
         for sec, fields in want.items()
         if isinstance(fields, dict)
         for k, v in fields.items()
-        if stored.get(sec, {}).get(k) != v
+        if stored.get(sec, {}).get(k, neutral_new.get(sec, {}).get(k)) != v
     }
     diff.update({k: (stored.get(k), v) for k, v in want.items() if not isinstance(v, dict) and stored.get(k) != v})
     assert diff == {}, f"assets/sct_tiny.pt was trained with other settings (stored, now): {diff}"
+
+
+def test_loss_footprint_supervises_the_box_of_every_pixel_in_a_target_footprint() -> None:
+    """loss.footprint: the box channels get a gradient at the pixels inside each U+ target's footprint, not only
+    at the drawn U+ pixels; the part is added to the total with its weight."""
+    from sct_core.train import training_loss
+
+    base = ExperimentConfig.tiny()
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-15, -2, 5], [15, 1.5, 35], (3000, 3)).astype(np.float32)
+    positions = torch.tensor(np.stack([pts + [0.3 * k, 0, 0] for k in range(base.pgt.K + 1)]))
+    T = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    batch = {"bev": torch.zeros(1, 3, 608, 608), "positions": [positions], "T_cam_velo": [T]}
+
+    class Fixed(torch.nn.Module):  # the raw output itself is the parameter: its gradient shows which pixels learn
+        def __init__(self) -> None:
+            super().__init__()
+            self.raw = torch.nn.Parameter(torch.zeros(1, 8, 152, 152))
+
+        def forward(self, bev: torch.Tensor) -> torch.Tensor:
+            return self.raw
+
+    def run(weight: float) -> tuple[torch.Tensor, dict, int]:
+        net = Fixed()
+        cfg = dataclasses.replace(base, loss=dataclasses.replace(base.loss, footprint=weight))
+        total, stats = training_loss(net, batch, cfg, torch.Generator().manual_seed(3), torch.device("cpu"), cfg.model)
+        total.backward()
+        dims_grad = net.raw.grad[0, CHANNELS["dims"]].abs().sum(0)  # (152, 152): box terms only
+        return total, stats, int((dims_grad > 0).sum())
+
+    plain, s0, n0 = run(0.0)
+    dense, s1, n1 = run(2.0)
+    assert s0["n_pos"] == s1["n_pos"] > 0 and "footprint" not in s0
+    assert n0 <= s0["n_pos"] and n1 > 20 * s1["n_pos"]
+    assert dense.item() == pytest.approx(plain.item() + 2.0 * s1["footprint"], rel=1e-5) and s1["footprint"] > 0
