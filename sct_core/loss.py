@@ -37,6 +37,13 @@ Choices that the paper leaves open, and what this module does:
   (P, 3) entry, ``offset_prior`` times the BL1 of the U- offsets towards 0 keeps every pixel without evidence
   centred on its own pillar (the paper's footnote on the offset asks exactly that of the start of training).
 
+- **Confidence targets** (:func:`iou_kappa_target`, ``LossWeights.kappa_target``): the training loop replaces the
+  pseudo-GT's target of 1 at U+ pixels by the BEV IoU of the predicted box with the pseudo-GT box, so that the
+  confidence says how good the pixel's box is, not only that its crop caught an object.
+- **Box targets on the footprint** (:func:`footprint_pixels`, :func:`footprint_box_loss`,
+  ``LossWeights.footprint``): every output pixel inside a U+ pseudo-GT box's BEV footprint regresses that box too,
+  each box weighing 1 over its pixels; the training loop adds the term, normalised like the others.
+
 Everything is NaN-free for ``P = 0`` or no positives: empty sums are 0, still connected to ``pred`` so that
 ``.backward()`` works.
 """
@@ -192,19 +199,21 @@ class LossWeights:
     it off (module docstring). 0.1 held the offsets of the pixels near objects back as well; 0.02 trained better
     boxes at IoU 0.7 with no collapse (docs/method.md, run X)."""
 
-    footprint: float = 0.0
+    footprint: float = 1.0
     """Weight of the box terms (the three BL1s) at every output pixel whose pillar centre lies inside the BEV
     footprint of a U+ pixel's pseudo-GT box (:func:`footprint_pixels`, :func:`footprint_box_loss`), each box's
     pixels sharing a weight of 1 between them. The paper supervises boxes at the drawn pixels only, about 12 U+
     a frame, and every pixel on an object must learn to reach the object's centre from them: dense targets on
-    the footprint, as CenterNet and FCOS regress, teach the whole offset field. 0: the paper's loss."""
+    the footprint, as CenterNet and FCOS regress, teach the whole offset field. 0: the paper's loss. Not in the
+    paper; docs/method.md, runs O and P."""
 
-    kappa_target: KappaTarget = "one"
-    """Confidence target of a U+ pixel: ``"one"`` (the pseudo-GT's kappa: 1 for every U+ and held pixel), or
-    ``"iou"``: the BEV IoU of the pixel's predicted box with its pseudo-GT box (:func:`iou_kappa_target`), as
-    IoU-aware detectors train their scores (VarifocalNet, Zhang et al., CVPR 2021; GFL, Li et al., NeurIPS 2020).
-    A pixel whose box lies beside the object its crop caught then scores low, and the boxes decoding keeps are the
-    ones that fit. Held pixels without a box keep their target of 1."""
+    kappa_target: KappaTarget = "iou"
+    """Confidence target of a U+ pixel: ``"iou"``, the BEV IoU of the pixel's predicted box with its pseudo-GT box
+    (:func:`iou_kappa_target`), as IoU-aware detectors train their scores (VarifocalNet, Zhang et al., CVPR 2021;
+    GFL, Li et al., NeurIPS 2020), or ``"one"``: the pseudo-GT's kappa, 1 for every U+ pixel. The crop of a pixel
+    whose box lies beside an object still catches the object, so with ``"one"`` such a pixel is trained to full
+    confidence, and decoding keeps its box; with ``"iou"`` it scores what its box is worth. Held pixels without a
+    box keep their target of 1. Not in the paper; docs/method.md, runs N and P."""
 
     offset_prior_on: OffsetPriorOn = "all"
     """Which U- pixels the offset prior holds: ``"all"``, or ``"background"``: not those whose crop looks like an

@@ -232,14 +232,12 @@ def test_the_shipped_checkpoint_is_the_tiny_preset_with_todays_defaults() -> Non
     stored = torch.load(path, map_location="cpu", weights_only=True)["experiment"]
     want = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig.tiny())))
     stored = json.loads(json.dumps(stored))
-    # Fields added after the checkpoint was trained, at a default that is the code path it was trained with.
-    neutral_new = {"loss": {"kappa_target": "one", "footprint": 0.0}}
     diff = {
         f"{sec}.{k}": (stored.get(sec, {}).get(k), v)
         for sec, fields in want.items()
         if isinstance(fields, dict)
         for k, v in fields.items()
-        if stored.get(sec, {}).get(k, neutral_new.get(sec, {}).get(k)) != v
+        if stored.get(sec, {}).get(k) != v
     }
     diff.update({k: (stored.get(k), v) for k, v in want.items() if not isinstance(v, dict) and stored.get(k) != v})
     assert diff == {}, f"assets/sct_tiny.pt was trained with other settings (stored, now): {diff}"
