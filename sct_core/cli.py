@@ -344,7 +344,8 @@ def predict(
         nms_iou: BEV IoU above which the lower-scored box is suppressed.
         vote_radius: metres; each kept box becomes the confidence-weighted mean of the boxes predicted this close to
             it (0: the peak's box alone).
-        support: score each box by its confidence times the share of its footprint's pixels that predict it.
+        support: score each box by its confidence times s / (1 + s), s the confidence of the pixels that predict its
+            centre per pixel of its footprint.
         device: cpu or cuda.
         split: training or testing.
     """

@@ -190,9 +190,9 @@ class LossWeights:
     """Weight of the confidence term, on U+ and U- alike."""
 
     static_box: float = 1.0
-    """Weight of the three box terms at the U+ pixels whose box comes from frame t alone (``box_weight`` of
-    :func:`sct_loss`; :attr:`sct_core.pseudo_gt.PseudoGTConfig.static_box`); the moving ones keep weight 1. Not in
-    the paper."""
+    """Weight of the three box terms at the U+ pixels whose box comes from frame t alone, and of those boxes'
+    footprint terms (``box_weight`` of :func:`sct_loss` and :func:`footprint_box_loss`;
+    :attr:`sct_core.pseudo_gt.PseudoGTConfig.static_box`); the moving ones keep weight 1. Not in the paper."""
 
     offset_prior: float = 0.02
     """Weight of the BL1 pulling the centre offsets of U- pixels to 0 (their own pillar); not in the paper, 0 turns
@@ -412,22 +412,26 @@ def footprint_box_loss(
     pred: dict[str, Tensor],
     target: dict[str, Tensor],
     box: Tensor,
+    box_weight: Tensor | None = None,
     alpha: float = 0.5,
     gamma: float = 1.5,
     beta: float = 1.0,
 ) -> Tensor:
     """Sum of the three box BL1s over footprint pairs (LossWeights.footprint), each box's pairs weighted 1 / its
-    pair count (a box weighs 1 however large).
+    pair count (a box weighs 1 however large), times the box's ``box_weight``.
 
     Args:
         pred: ``centre`` (E, 3), ``dims`` (E, 3), ``yaw`` (E,) at the pairs' pixels (:func:`gather_pixels`).
         target: the same keys, each pair's box (velo frame).
         box: (E,) the pairs' box index (:func:`footprint_pixels`).
+        box_weight: (U,) a factor per box (as :func:`sct_loss`'s, e.g. LossWeights.static_box), or None: 1.
     """
     if box.numel() == 0:
         return pred["centre"].sum() * 0.0
     _check_bl1_params(alpha, gamma, beta)
     w = 1.0 / torch.bincount(box).to(pred["centre"].dtype)[box]  # (E,)
+    if box_weight is not None:
+        w = w * box_weight.to(w)[box]
 
     def bl1(diff: Tensor) -> Tensor:
         per = _balanced_l1_of_diff(diff.float(), alpha, gamma, beta)

@@ -240,7 +240,8 @@ def training_loss(
             box, pix = footprint_pixels(boxes, decoded["centre_velo"][b] - decoded["offset"][b])
             at = gather_pixels(raw.float(), decoded, torch.full_like(pix, b), pix // w, pix % w)
             fp_target = {"centre": boxes[box, :3], "dims": boxes[box, 3:6], "yaw": boxes[box, 6]}
-            footprint = footprint + footprint_box_loss(at, fp_target, box)
+            weight = None if cfg.loss.static_box == 1.0 else torch.where(target.static[u], cfg.loss.static_box, 1.0)
+            footprint = footprint + footprint_box_loss(at, fp_target, box, weight)
         ignores.append(target.ignore)
         statics.append(target.static)
         n_pos += int(target.positive.sum())

@@ -447,6 +447,8 @@ def test_footprint_box_loss_weighs_each_box_as_one_whatever_its_size() -> None:
     assert loss.item() == pytest.approx(2 * bl1_reference(0.5), rel=1e-5)
     loss.backward()
     assert pred["centre"].grad[3, 0] == pytest.approx(3 * pred["centre"].grad[0, 0].item(), rel=1e-5)
+    halved = footprint_box_loss(pred, tgt, torch.tensor([0, 0, 0, 1]), torch.tensor([1.0, 0.5]))
+    assert halved.item() == pytest.approx(1.5 * bl1_reference(0.5), rel=1e-5)
     empty = footprint_box_loss(
         {k: v[:0] for k, v in pred.items()}, {k: v[:0] for k, v in tgt.items()}, box=torch.zeros(0, dtype=torch.long)
     )

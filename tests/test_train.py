@@ -213,12 +213,12 @@ def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pyt
             return training_loss(net, batch, cfg, torch.Generator().manual_seed(3), torch.device("cpu"), base.model)[1]
 
     plain = parts(base)
-    assert plain["n_pos"] > 0 and plain["centre"] > 0
+    assert plain["n_pos"] > 0 and plain["centre"] > 0 and plain["footprint"] > 0
     monkeypatch.setattr(train_mod, "pseudo_gt_frame", all_static)
     for w in (1.0, 0.25):
         cfg = dataclasses.replace(base, loss=dataclasses.replace(base.loss, static_box=w))
         got = parts(cfg)
-        for k in ("centre", "dims", "yaw"):
+        for k in ("centre", "dims", "yaw", "footprint"):
             assert got[k] == pytest.approx(w * plain[k], rel=1e-5), (w, k)
         assert got["kappa_pos"] == plain["kappa_pos"] and got["kappa_neg"] == plain["kappa_neg"]
 
