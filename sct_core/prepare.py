@@ -206,6 +206,15 @@ class PreparedSequence:
         positions, valid = track_points(cam, flows, depths, poses, calib.P2)
         return Tracks(point_index=idx, positions=positions, valid=valid)
 
+    def frame_points(self, t: int, bev: BevConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Every candidate point of frame t, tracked or not: (M',) scan rows and (M', 3) float32 rectified camera
+        frame (track.candidate_points, as compute_tracks crops them)."""
+        calib = self.seq.calib
+        idx, cam = candidate_points(
+            self.seq.velodyne(t).points, calib.T_cam_velo, calib.P2, self.image_size, bev or BevConfig()
+        )
+        return idx, cam.astype(np.float32)
+
     def tracks(self, t: int, K: int) -> Tracks:
         """Valid tracks of frame t (from the cache when prepared)."""
         path = self.tracks_path(t, K)

@@ -151,6 +151,14 @@ class PseudoGTConfig:
     against 0.02 of the other 763, and training with "skip" (run T) found more of the moving vehicles at IoU 0.5
     (0.52 against 0.31); on those crops the line of sight tells side from rear for about 0.96 of them
     (benchmarks/static_boxes.py; docs/method.md, cause 2)."""
+    box_points: Literal["tracked", "all"] = "tracked"
+    """Which points of frame t the target boxes are fitted to (the refit of the chosen sets, the static boxes and
+    the object-like test): "tracked", the candidate points whose tracks survived (``positions[0]``), or "all",
+    every candidate point of frame t in the crop (``points_t`` of :func:`pseudo_gt_frame`), as the paper's
+    Q^(t) is every point of P^(t) in the cylinder. Tracks end at depth edges (track.track_points), and on the
+    synthetic training split only 0.11-0.57 of the points on oncoming vehicles and 0.27-0.76 of those on parked
+    ones keep one, so with "tracked" a box is fitted to a fragment (a roof without its front) and completed from
+    the wrong end. The motion and consistency scores always use the tracked points (docs/method.md, cause 4)."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""
@@ -376,6 +384,7 @@ def pseudo_gt_frame(
     point_index: np.ndarray | None = None,
     meta: dict | None = None,
     with_trace: bool = True,
+    points_t: torch.Tensor | None = None,
 ) -> tuple[PseudoGT, Trace | None]:
     """Pseudo-GT of one frame.
 
@@ -390,8 +399,18 @@ def pseudo_gt_frame(
         point_index: (M,) scan rows of the candidate points (stored in the trace).
         meta: extra fields for the trace (sequence, frame).
         with_trace: also return the trace.
+        points_t: (M', 3) every candidate point of frame t (tracked or not), camera frame of t: what the target
+            boxes are fitted to with ``cfg.box_points == "all"`` (required then); ignored with "tracked".
     """
     device = centres_velo.device
+    if cfg.box_points == "all":
+        if points_t is None:
+            raise ValueError('PseudoGTConfig.box_points="all" needs points_t, every candidate point of frame t')
+        frame_pts = points_t.to(device=device, dtype=torch.float32)
+    elif cfg.box_points == "tracked":
+        frame_pts = positions[0]
+    else:
+        raise ValueError(f"PseudoGTConfig.box_points must be 'tracked' or 'all', got {cfg.box_points!r}")
     if positions.shape[0] != cfg.K + 1:
         raise ValueError(f"positions hold {positions.shape[0] - 1} tracked frames, the config says K = {cfg.K}")
     T_cam_velo = T_cam_velo.to(device=device, dtype=torch.float32)
@@ -424,8 +443,8 @@ def pseudo_gt_frame(
     ignore = torch.zeros_like(pos)
     if cfg.static_ignore:
         # Frame t alone, every cropped point: a parked car's tracks are as noisy as the background's.
-        ctx = crop_cylinders(positions[0], centres_cam, context_anchors(anchors, cfg))
-        like = object_like(positions[0], ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
+        ctx = crop_cylinders(frame_pts, centres_cam, context_anchors(anchors, cfg))
+        like = object_like(frame_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
         ignore = ~pos & like.view(P, A).any(dim=1)
     held = torch.zeros_like(pos)
     if cfg.static_ignore and cfg.static_confident is not None:
@@ -442,7 +461,13 @@ def pseudo_gt_frame(
         # The scores above judge the sets as the paper fits them; the training target of a chosen set is fitted
         # again, at frame t only, with the yaw of its motion and completed to an anchor's size.
         phi = motion_yaw(boxes.centre[set_of, 0], boxes.centre[set_of, -1]) if cfg.target_yaw == "motion" else -r0
-        keep = (set_id % A) == chosen[set_id // A]
+        if cfg.box_points == "all":
+            at_t = crop_cylinders(frame_pts, centres_cam, anchors)
+            keep = (at_t.set_id % A) == chosen[at_t.set_id // A]
+            fit_set, fit_point = at_t.set_id[keep] // A, at_t.point[keep]
+        else:
+            keep = (set_id % A) == chosen[set_id // A]
+            fit_set, fit_point = set_id[keep] // A, point[keep]
         by_size = torch.argsort(lwh.prod(dim=1))
 
         def completing(rows: torch.Tensor) -> torch.Tensor | None:
@@ -452,9 +477,9 @@ def pseudo_gt_frame(
             return lwh[by_size] if cfg.amodal_anchor == "smallest" else lwh[chosen[rows]][:, None, :]
 
         refit = fit_amodal(
-            positions[0],
-            set_id[keep] // A,
-            point[keep],
+            frame_pts,
+            fit_set,
+            fit_point,
             P,
             phi,
             completing(torch.arange(P, device=device)),
@@ -480,8 +505,12 @@ def pseudo_gt_frame(
                 if cfg.target_yaw == "motion"
                 else -seq_boxes.ry[:, 0]
             )
+            if cfg.box_points == "all":
+                again_t = crop_cylinders(frame_pts, c0[u], anchors)
+                own_t = (again_t.set_id % A) == chosen[u][again_t.set_id // A]
+                sid, pid = again_t.set_id[own_t] // A, again_t.point[own_t]
             re = fit_amodal(
-                positions[0],
+                frame_pts,
                 sid,
                 pid,
                 u.numel(),
@@ -512,7 +541,7 @@ def pseudo_gt_frame(
         vol = lwh.prod(dim=1)
         # The largest anchor the crop looks like, as the paper picks the largest of several surviving anchors.
         a_h = torch.argmax(torch.where(like.view(P, A)[h], vol, -1.0), dim=1)
-        box, n_pts, short = static_boxes(positions[0], centres_cam[h], a_h, anchors, cfg)
+        box, n_pts, short = static_boxes(frame_pts, centres_cam[h], a_h, anchors, cfg)
         short_face[h] = short
         ok = (box.completed_by >= 0) & (n_pts >= cfg.min_points)
         if cfg.static_short_face == "skip":

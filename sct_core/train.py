@@ -153,13 +153,16 @@ class FrameDataset(Dataset):
         p = self.prepared[s]
         points = p.seq.velodyne(t).points
         tracks = p.tracks(t, self.cfg.pgt.K)
-        return {
+        item = {
             "bev": torch.from_numpy(encode_bev(points, self.cfg.bev)),
             "positions": torch.from_numpy(tracks.positions),
             "T_cam_velo": torch.from_numpy(p.seq.calib.T_cam_velo).float(),
             "seq": s,
             "frame": t,
         }
+        if self.cfg.pgt.box_points == "all":
+            item["points_t"] = torch.from_numpy(p.frame_points(t, self.cfg.bev)[1])
+        return item
 
 
 def collate(items: list[dict]) -> dict:
@@ -169,6 +172,7 @@ def collate(items: list[dict]) -> dict:
         "T_cam_velo": [it["T_cam_velo"] for it in items],
         "seq": [it["seq"] for it in items],
         "frame": [it["frame"] for it in items],
+        **({"points_t": [it["points_t"] for it in items]} if "points_t" in items[0] else {}),
     }
 
 
@@ -224,6 +228,7 @@ def training_loss(
             cfg.pgt,
             generator=generator,
             with_trace=False,
+            points_t=batch["points_t"][b].to(device) if "points_t" in batch else None,
         )
         idx = target.pixel_index
         rows, cols = idx // w, idx % w

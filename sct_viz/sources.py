@@ -169,6 +169,11 @@ class Sources:
                     self.pgt_cfg,
                     generator=torch.Generator().manual_seed(frame),
                     point_index=tracks.point_index,
+                    points_t=(
+                        torch.from_numpy(self.prepared.frame_points(frame)[1])
+                        if self.pgt_cfg.box_points == "all"
+                        else None
+                    ),
                 )
             return trace.arrays  # type: ignore[union-attr]
 

@@ -630,3 +630,30 @@ def test_static_short_face_by_line_of_sight_tells_a_rear_from_a_cut_side() -> No
     width = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
     _, trace_w = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, width, dense=True)
     assert abs(np.cos(trace_w.arrays["pgt_boxes_cam"][1, 6])) > 0.99
+
+
+def test_target_boxes_fitted_to_every_point_of_frame_t_recover_a_car_whose_front_lost_its_tracks() -> None:
+    """An oncoming car 14 m ahead whose front half lost its tracks (track.track_points ends a track that lands on
+    a nearer surface at a depth edge): the motion score needs only the tracked rear half, but the box of that half
+    is a 2.1 m fragment completed to the anchor from its near end, 2 m past the car. box_points="all" fits the box
+    to every point of frame t in the crop: the whole car."""
+    rng = np.random.default_rng(11)
+    K = 3
+    car = box_surface_points(np.array([0.0, 0.9, 14.0]), np.array([4.2, 1.5, 1.8]), -np.pi / 2, 1500, rng)
+    rear = car[car[:, 2] > 14.0]
+    positions = torch.tensor(np.stack([rear + [0.0, 0.0, -0.8 * k] for k in range(K + 1)]), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centre_velo = torch.tensor([[0.0, 0.9, 14.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    kappa = torch.tensor([0.5])
+    tracked, _ = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    cfg = PseudoGTConfig(K=K, box_points="all")
+    every, _ = pseudo_gt_frame(
+        centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=torch.tensor(car, dtype=torch.float32)
+    )
+    assert tracked.positive.tolist() == every.positive.tolist() == [True]
+    # velo x = cam z: the car's centre is (14, 0) in velo x-y.
+    assert tracked.centre_velo[0, 0].item() > 15.0
+    torch.testing.assert_close(every.centre_velo[0, :2], torch.tensor([14.0, 0.0]), atol=0.05, rtol=0)
+    assert every.dims_lwh[0, 0].item() == pytest.approx(4.2, abs=0.05)
+    with pytest.raises(ValueError, match="points_t"):
+        pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)

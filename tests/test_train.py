@@ -223,6 +223,31 @@ def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pyt
         assert got["kappa_pos"] == plain["kappa_pos"] and got["kappa_neg"] == plain["kappa_neg"]
 
 
+def test_frames_carry_every_candidate_point_when_boxes_are_fitted_to_them(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """pgt.box_points="all": each training frame carries every candidate point of frame t (tracked or not), the
+    tracked ones among them, and training runs on them; "tracked" carries none."""
+    from sct_core.train import FrameDataset, collate
+
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    base = _cfg(ExperimentConfig.tiny(), epochs=1)
+    cfg = dataclasses.replace(base, pgt=dataclasses.replace(base.pgt, box_points="all"))
+    item = FrameDataset(synth_root, cfg.seqs, cfg)[0]
+    pts, tracked = item["points_t"].numpy(), item["positions"][0].numpy()
+    assert pts.shape[1] == 3 and len(pts) > len(tracked) > 0
+    # every tracked point is one of them (same frame, same camera frame)
+    nearest = np.abs(pts[None, :, :] - tracked[:50, None, :]).sum(-1).min(axis=1)
+    assert float(nearest.max()) < 1e-4
+    assert "points_t" in collate([item]) and "points_t" not in FrameDataset(synth_root, base.seqs, base)[0]
+    summary = train(synth_root, tmp_path / "run", cfg, device="cpu", progress=False, max_steps=1)
+    assert summary["step"] >= 1
+
+
+ADDED_AFTER_THE_CHECKPOINT = {"pgt.box_points": "tracked"}
+"""Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
+
+
 def test_the_shipped_checkpoint_is_the_tiny_preset_with_todays_defaults() -> None:
     """assets/README.md says `sct-core train --preset tiny` made assets/sct_tiny.pt: its stored experiment config
     is the preset's as the code defines it now (a changed default needs a new checkpoint, or a note there)."""
@@ -232,6 +257,11 @@ def test_the_shipped_checkpoint_is_the_tiny_preset_with_todays_defaults() -> Non
     stored = torch.load(path, map_location="cpu", weights_only=True)["experiment"]
     want = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig.tiny())))
     stored = json.loads(json.dumps(stored))
+    # Settings added after the checkpoint was trained: absent from its config, and today's default must be the
+    # value that does what the code did before they existed.
+    for key, before in ADDED_AFTER_THE_CHECKPOINT.items():
+        sec, k = key.split(".")
+        stored.setdefault(sec, {}).setdefault(k, before)
     diff = {
         f"{sec}.{k}": (stored.get(sec, {}).get(k), v)
         for sec, fields in want.items()
