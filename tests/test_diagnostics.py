@@ -138,3 +138,46 @@ def test_box_field_reach_is_one_for_the_exact_field_and_zero_for_pillars(synth_r
     summary = bf.summarise(rows)
     n = sum(b["n"] for part in ("moving", "parked") for b in summary[part]["by_distance_m"].values())
     assert n == sum(rows[:, 1] < bf.BINS_M[-1]) and summary["moving"]["n"] + summary["parked"]["n"] == len(rows)
+
+
+def test_box_errors_signs_a_box_pushed_past_the_object_as_away_from_the_sensor() -> None:
+    """benchmarks/box_errors.py: a car 20 m ahead heading away (its rear to the sensor) and one heading towards it,
+    each predicted 0.5 m farther along its length, 0.2 m farther across and 0.3 m longer: both read along +0.5,
+    across +0.2, d_length +0.3, whichever end they show; the cosine with the line of sight tells the ends apart."""
+    errors = _bench("box_errors").signed_errors
+    for ry, sign in ((-np.pi / 2, 1.0), (np.pi / 2, -1.0)):  # ry -pi/2: heading +z (away); +pi/2: towards
+        gt = kitti.Labels.from_boxes_cam(0, np.array([[2.0, 1.7, 20.0, 1.5, 1.8, 4.2, ry]]), "Car")
+        heading = np.array([np.cos(ry), -np.sin(ry)])  # in the cam x-z plane
+        side = np.array([np.sin(ry), np.cos(ry)])
+        # "Away" along the length is +z for both; across, away from the sensor is +x (the car sits at x = 2).
+        shift = 0.5 * heading * sign + 0.2 * side * np.sign(side[0])
+        box = gt.boxes_cam.copy()
+        box[0, [0, 2]] += shift
+        box[0, 5] += 0.3
+        pred = kitti.Labels.from_boxes_cam(0, box, "Car", score=1.0)
+        along, across, d_length, d_width, cos_sight = errors(gt, 0, pred, 0)
+        assert along == pytest.approx(0.5) and across == pytest.approx(0.2)
+        assert d_length == pytest.approx(0.3) and d_width == pytest.approx(0.0)
+        assert np.sign(cos_sight) == sign
+
+
+def test_track_survival_counts_the_points_inside_each_vehicle_and_those_tracked(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """benchmarks/track_survival.py: in_box keeps the points inside a rotated GT box (not those beside it or on
+    the road under it); over the short synthetic sequence every group's tracked points are some of its points."""
+    from sct_core.data import cache_dir
+    from sct_core.prepare import PreparedSequence
+
+    bench = _bench("track_survival")
+    car = kitti.Labels.from_boxes_cam(0, np.array([[2.0, 1.7, 15.0, 1.5, 1.8, 4.2, -np.pi / 2]]), "Car")
+    pts = np.array([[2.0, 1.0, 16.9], [2.0, 1.0, 17.3], [2.8, 0.5, 15.0], [3.1, 0.5, 15.0], [2.0, 1.65, 15.0]])
+    assert bench.in_box(pts, car, 0).tolist() == [True, False, True, False, False]
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    seq = kitti.KittiTracking(synth_root, "training").sequence(SYNTH_SEQ)
+    out = bench.survival(PreparedSequence(seq, cache_dir(synth_root) / "training" / SYNTH_SEQ, None), every=1)
+    assert set(out) == set(bench.GROUPS)
+    counted = [g for g in out.values() if g["points"]]
+    assert counted and all(
+        0 <= g["tracked"] <= g["points"] and g["share"] == round(g["tracked"] / g["points"], 3) for g in counted
+    )
