@@ -156,9 +156,11 @@ class PseudoGTConfig:
     the object-like test): "tracked", the candidate points whose tracks survived (``positions[0]``), or "all",
     every candidate point of frame t in the crop (``points_t`` of :func:`pseudo_gt_frame`), as the paper's
     Q^(t) is every point of P^(t) in the cylinder. Tracks end at depth edges (track.track_points), and on the
-    synthetic training split only 0.11-0.57 of the points on oncoming vehicles and 0.27-0.76 of those on parked
-    ones keep one, so with "tracked" a box is fitted to a fragment (a roof without its front) and completed from
-    the wrong end. The motion and consistency scores always use the tracked points (docs/method.md, cause 4)."""
+    synthetic sequences only 0.11-0.57 of the points on oncoming vehicles and 0.27-0.76 of those on parked ones
+    keep one (benchmarks/track_survival.py), so with "tracked" a box is fitted to a fragment (a roof without its
+    front) and completed from the wrong end. The motion and consistency scores always use the tracked points.
+    Trained with "all" (run AC), the tiny preset scores within a seed's spread of "tracked" in tcr BEV mAP, so
+    "tracked" stays the default (docs/method.md, cause 4)."""
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""
