@@ -39,8 +39,12 @@ def in_box(points_cam: np.ndarray, labels: kitti.Labels, j: int) -> np.ndarray:
     return (np.abs(d @ heading) <= length / 2) & (np.abs(d @ side) <= w / 2) & (y < c[1] - 0.1) & (y > c[1] - h)
 
 
-def survival(prepared: PreparedSequence, K: int = 3, every: int = 3, min_points: int = 5) -> dict:
-    """Per group: tracked points, candidate points, and their ratio, over the frames of one sequence."""
+def survival(
+    prepared: PreparedSequence, K: int = 3, every: int = 3, min_points: int = 5, match: str | None = None
+) -> dict:
+    """Per group: tracked points, candidate points, and their ratio, over the frames of one sequence. ``match``:
+    None, the prepared tracks; "image" or "depth", tracks computed now with that depth match
+    (track.track_points)."""
     seq = prepared.seq
     last = seq.num_frames - K
     frames = gt_by_frame(seq, range(0, last, every))
@@ -48,7 +52,11 @@ def survival(prepared: PreparedSequence, K: int = 3, every: int = 3, min_points:
     for t, g in frames.items():
         labels = g.labels
         idx, cam = prepared.frame_points(t)
-        tracked = np.isin(idx, prepared.tracks(t, K).point_index)
+        if match is None:
+            tracked = np.isin(idx, prepared.tracks(t, K).point_index)
+        else:
+            tracks = prepared.compute_tracks(t, K, match=match)
+            tracked = np.isin(idx, tracks.point_index[tracks.valid])
         for j in range(len(labels)):
             if CLASS_OF_TYPE.get(str(labels.type[j])) != "Vehicle":
                 continue
@@ -69,6 +77,9 @@ def main() -> None:
     ap.add_argument("--seqs", default="0000-0011", help="sequences, e.g. 0000-0009 or 0010,0011 (default 0000-0011)")
     ap.add_argument("--every", type=int, default=3, help="every n-th frame (default 3)")
     ap.add_argument("--root", type=Path, default=None, help="KITTI tracking root (default: the embedded data)")
+    ap.add_argument(
+        "--match", choices=("image", "depth"), default=None, help="compute the tracks with this depth match"
+    )
     a = ap.parse_args()
     if a.every < 1:
         ap.error(f"--every must be at least 1, got {a.every}")
@@ -77,7 +88,7 @@ def main() -> None:
     ds = kitti.KittiTracking(root, "training")
     for s in seqs:
         prepared = PreparedSequence(ds.sequence(s), cache_dir(root) / "training" / s, None)
-        print(json.dumps({"seq": s, **survival(prepared, every=a.every)}), flush=True)
+        print(json.dumps({"seq": s, "match": a.match, **survival(prepared, every=a.every, match=a.match)}), flush=True)
 
 
 if __name__ == "__main__":

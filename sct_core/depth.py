@@ -231,6 +231,53 @@ class DepthLookup:
         dist[ok] = np.hypot(q[:, 0] - nc, q[:, 1] - nr)
         return uv_valid, depth, dist
 
+    def lookup_near_depth(
+        self, uv: np.ndarray, expected: np.ndarray, radius_px: float = 4.0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Of the valid pixels within ``radius_px`` of each query, the one whose depth is nearest ``expected``.
+
+        The nearest valid pixel of :meth:`lookup` lies on whichever surface is closest in the image, so a query
+        beside a depth edge lands on the nearer object in front of it; the point being tracked is at about its
+        previous depth, and the candidate nearest that depth is on its own surface. Queries with no valid pixel
+        within the radius fall back to :meth:`lookup`'s answer (its distance tells the caller).
+
+        Args:
+            uv: (N, 2) continuous pixel coordinates (``u`` column, ``v`` row).
+            expected: (N,) depth (m) each query's surface should have, e.g. the tracked point's previous depth.
+            radius_px: search radius in pixels.
+
+        Returns:
+            As :meth:`lookup`: uv_valid (N, 2) int64, depth (N,) float32, dist_px (N,) float32.
+        """
+        uv_valid, depth, dist = self.lookup(uv)
+        expected = np.asarray(expected, np.float64)
+        if expected.shape != (len(uv_valid),):
+            raise ValueError(f"expected must be ({len(uv_valid)},), got shape {expected.shape}")
+        ok = np.isfinite(dist) & np.isfinite(expected)
+        if not ok.any():
+            return uv_valid, depth, dist
+        h, w = self.depth.shape
+        q = np.asarray(uv, np.float64)[ok]
+        r = int(np.ceil(radius_px))
+        du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
+        base_c = np.floor(q[:, 0] + 0.5).astype(np.int64)[:, None]
+        base_r = np.floor(q[:, 1] + 0.5).astype(np.int64)[:, None]
+        cols, rows = base_c + du.ravel()[None], base_r + dv.ravel()[None]  # (n, (2r+1)^2)
+        inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+        d = np.where(inside, self.depth[rows.clip(0, h - 1), cols.clip(0, w - 1)], 0.0)
+        px = np.hypot(q[:, :1] - cols, q[:, 1:] - rows)
+        usable = inside & (d > 0) & (px <= radius_px)
+        cost = np.where(usable, np.abs(d - expected[ok][:, None]), np.inf)
+        best = cost.argmin(axis=1)
+        found = np.isfinite(cost[np.arange(len(q)), best])
+        idx = np.nonzero(ok)[0][found]
+        b = best[found]
+        sel = np.arange(len(q))[found]
+        uv_valid[idx] = np.column_stack([cols[sel, b], rows[sel, b]])
+        depth[idx] = d[sel, b]
+        dist[idx] = px[sel, b]
+        return uv_valid, depth, dist
+
 
 def write_depth_png(path: str | Path, depth: np.ndarray) -> None:
     """Write a KITTI depth PNG: uint16 ``round(depth * 256)``, 0 = invalid.

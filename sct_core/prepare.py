@@ -190,8 +190,9 @@ class PreparedSequence:
         flow = (flow_cache_name(self.flow_spec) or f"flow-{Path(self.flow_spec).name}").removeprefix("flow-")
         return self.cache / f"tracks-{flow}-K{K}" / f"{t:06d}.npz"
 
-    def compute_tracks(self, t: int, K: int, bev: BevConfig | None = None) -> Tracks:
-        """Tracks of the candidate points of frame t through frames t+1..t+K (paper: "Tracking")."""
+    def compute_tracks(self, t: int, K: int, bev: BevConfig | None = None, match: str = "image") -> Tracks:
+        """Tracks of the candidate points of frame t through frames t+1..t+K (paper: "Tracking"); ``match`` as
+        :func:`sct_core.track.track_points`' (the cache holds "image" tracks)."""
         if t + K >= self.seq.num_frames:
             raise ValueError(
                 f"frame {t} of sequence {self.seq.name} has no {K} frames after it ({self.seq.num_frames} frames)"
@@ -203,7 +204,7 @@ class PreparedSequence:
         flows = [self.flow(t + k) for k in range(K)]
         depths = [self.depth_lookup(t + k + 1) for k in range(K)]
         poses = [self.T_t_tk(t, k + 1) for k in range(K)]
-        positions, valid = track_points(cam, flows, depths, poses, calib.P2)
+        positions, valid = track_points(cam, flows, depths, poses, calib.P2, match=match)  # type: ignore[arg-type]
         return Tracks(point_index=idx, positions=positions, valid=valid)
 
     def frame_points(self, t: int, bev: BevConfig | None = None) -> tuple[np.ndarray, np.ndarray]:

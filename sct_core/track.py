@@ -20,6 +20,7 @@ fitted to the same points.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -153,6 +154,7 @@ def track_points(
     P2: np.ndarray,
     max_match_px: float = 4.0,
     max_step_m: float = 3.0,
+    match: Literal["image", "depth"] = "image",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Track points K frames forward.
 
@@ -168,10 +170,16 @@ def track_points(
         max_step_m: a step that moves the point farther than this (in the camera frame of t, ego-motion removed)
             ends the track: 3 m per 0.1 s is 108 km/h, faster than anything in a street, so such a step is a jump
             to the background through a depth edge, not motion.
+        match: "image", the paper's nearest valid pixel to the flowed pixel; or "depth", of the valid pixels within
+            ``max_match_px`` the one whose depth is nearest the point's depth in camera t+k
+            (:meth:`sct_core.depth.DepthLookup.lookup_near_depth`): beside a depth edge the nearest pixel lies on
+            the nearer surface, and a track ends there (benchmarks/track_survival.py; docs/method.md, cause 4).
 
     Returns:
         positions (K+1, M, 3) float32 in the camera frame of t, and valid (M,) bool.
     """
+    if match not in ("image", "depth"):
+        raise ValueError(f"match must be 'image' or 'depth', got {match!r}")
     K = len(flows)
     if not (len(depths) == len(T_t_tk) == K):
         raise ValueError(f"need K flows, depths and poses alike, got {len(flows)}, {len(depths)}, {len(T_t_tk)}")
@@ -191,7 +199,10 @@ def track_points(
         valid &= inside & flow_valid[pix[:, 1], pix[:, 0]]
         moved = uv + _bilinear(flow, uv)
         valid &= (moved[:, 0] >= -0.5) & (moved[:, 0] < w - 0.5) & (moved[:, 1] >= -0.5) & (moved[:, 1] < h - 0.5)
-        uv_hit, d, dist = depths[k].lookup(moved)
+        if match == "depth":
+            uv_hit, d, dist = depths[k].lookup_near_depth(moved, chi[:, 2], max_match_px)
+        else:
+            uv_hit, d, dist = depths[k].lookup(moved)
         valid &= (d > 0) & (dist <= max_match_px)
         chi = backproject_pixels(uv_hit.astype(np.float64), d.astype(np.float64), P2)
         T = T_t_tk[k]

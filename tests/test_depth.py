@@ -271,3 +271,24 @@ def test_depth_png_errors_name_the_file(tmp_path):
     junk.write_bytes(b"not a png")
     with pytest.raises(ValueError, match="junk.png"):
         read_depth_png(junk)
+
+
+def test_lookup_near_depth_picks_the_surface_at_the_expected_depth_beside_a_depth_edge() -> None:
+    """A query 1 px from a near surface (2 m) and 3 px from a far one (20 m): lookup takes the near pixel;
+    lookup_near_depth with the point's previous depth (19.5 m) takes the far one, and falls back to the nearest
+    pixel when nothing lies within the radius."""
+    depth = np.zeros((20, 20), np.float32)
+    depth[10, 11] = 2.0  # the edge of a nearer object
+    depth[10, 7] = 20.0  # the tracked surface
+    lut = DepthLookup.build(depth)
+    q = np.array([[10.0, 10.0]])  # (u, v)
+    uv, d, dist = lut.lookup(q)
+    assert uv.tolist() == [[11, 10]] and d.tolist() == [2.0]
+    uv, d, dist = lut.lookup_near_depth(q, np.array([19.5]), radius_px=4.0)
+    assert uv.tolist() == [[7, 10]] and d.tolist() == [20.0] and dist.tolist() == [3.0]
+    uv, d, dist = lut.lookup_near_depth(q, np.array([19.5]), radius_px=2.0)  # the far pixel is out of reach
+    assert uv.tolist() == [[11, 10]] and d.tolist() == [2.0]
+    far = lut.lookup_near_depth(np.array([[0.0, 0.0]]), np.array([19.5]), radius_px=2.0)
+    assert far[0].tolist() == [[7, 10]] and far[2][0] > 2.0  # nothing within 2 px: lookup's answer and distance
+    with pytest.raises(ValueError, match="expected"):
+        lut.lookup_near_depth(q, np.array([1.0, 2.0]))

@@ -194,6 +194,20 @@ def test_tracking_a_static_wall_under_ego_motion() -> None:
     empty = [DepthLookup.build(np.pad(np.ones((1, 1), np.float32) * 11, ((0, h - 1), (0, w - 1))))] * K
     _, valid2 = track_points(pts, flows, empty, Ts, P2, max_match_px=4.0)
     assert not valid2.any()
+    # A nearer surface's depth pixels interleaved with the wall's: the nearest pixel is often the near one and
+    # the step limit ends those tracks; matching by depth keeps every track on the wall.
+    cluttered = []
+    for k in range(K):
+        depth = depths[k].depth.copy()
+        depth[1::3, ::2] = 3.0  # rows of an occluder's edge, 1 px from the wall's rows
+        cluttered.append(DepthLookup.build(depth))
+    queries = np.array([[x, y, 12.0] for x in np.linspace(-3, 3, 7) for y in np.linspace(-1, 1, 5)])
+    _, by_image = track_points(queries, flows, cluttered, Ts, P2, max_match_px=4.0, max_step_m=3.0)
+    pos3, by_depth = track_points(queries, flows, cluttered, Ts, P2, max_match_px=4.0, match="depth")
+    assert by_depth.all() and by_image.mean() < 0.9
+    assert np.abs(pos3[:, :, 2] - 12.0).max() < 1e-4
+    with pytest.raises(ValueError, match="match"):
+        track_points(pts, flows, depths, Ts, P2, match="nearest")  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------------------------- pseudo-GT target box
