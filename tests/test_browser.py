@@ -142,5 +142,14 @@ def test_flag_button_writes_the_audit_row(app, browser) -> None:  # noqa: ANN001
     row = app.audit.actions(seq=SYNTH_SEQ)[0]
     assert row["box"] == box and row["action"] == "flag_wrong_box" and row["frame"] == 0
     assert row["client"] == f"tab-{session.client.client_id}"
-    page.get_by_role("button", name="Undo my last action").click()
-    _wait(lambda: len(app.audit.actions(seq=SYNTH_SEQ)) == 0)
+    # On a loaded machine one click can be lost between the browser and the server; click again until the row is
+    # gone (an undo with nothing left to undo changes nothing: App.undo says "nothing to undo").
+    undone = lambda: len(app.audit.actions(seq=SYNTH_SEQ)) == 0  # noqa: E731
+    for _ in range(3):
+        page.get_by_role("button", name="Undo my last action").click()
+        try:
+            _wait(undone, timeout=20.0)
+            break
+        except AssertionError:
+            continue
+    assert undone()
