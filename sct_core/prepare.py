@@ -33,6 +33,7 @@ import uuid
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -190,31 +191,30 @@ class PreparedSequence:
         flow = (flow_cache_name(self.flow_spec) or f"flow-{Path(self.flow_spec).name}").removeprefix("flow-")
         return self.cache / f"tracks-{flow}-K{K}" / f"{t:06d}.npz"
 
-    def compute_tracks(self, t: int, K: int, bev: BevConfig | None = None, match: str = "image") -> Tracks:
+    def compute_tracks(
+        self, t: int, K: int, bev: BevConfig | None = None, match: Literal["image", "depth"] = "image"
+    ) -> Tracks:
         """Tracks of the candidate points of frame t through frames t+1..t+K (paper: "Tracking"); ``match`` as
         :func:`sct_core.track.track_points`' (the cache holds "image" tracks)."""
         if t + K >= self.seq.num_frames:
             raise ValueError(
                 f"frame {t} of sequence {self.seq.name} has no {K} frames after it ({self.seq.num_frames} frames)"
             )
-        calib = self.seq.calib
-        idx, cam = candidate_points(
-            self.seq.velodyne(t).points, calib.T_cam_velo, calib.P2, self.image_size, bev or BevConfig()
-        )
+        idx, cam = self.frame_points(t, bev)
         flows = [self.flow(t + k) for k in range(K)]
         depths = [self.depth_lookup(t + k + 1) for k in range(K)]
         poses = [self.T_t_tk(t, k + 1) for k in range(K)]
-        positions, valid = track_points(cam, flows, depths, poses, calib.P2, match=match)  # type: ignore[arg-type]
+        positions, valid = track_points(cam, flows, depths, poses, self.seq.calib.P2, match=match)
         return Tracks(point_index=idx, positions=positions, valid=valid)
 
     def frame_points(self, t: int, bev: BevConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Every candidate point of frame t, tracked or not: (M',) scan rows and (M', 3) float32 rectified camera
-        frame (track.candidate_points, as compute_tracks crops them)."""
+        """Every candidate point of frame t, tracked or not: (M',) scan rows and (M', 3) float64 rectified camera
+        frame (track.candidate_points; compute_tracks tracks these)."""
         calib = self.seq.calib
         idx, cam = candidate_points(
             self.seq.velodyne(t).points, calib.T_cam_velo, calib.P2, self.image_size, bev or BevConfig()
         )
-        return idx, cam.astype(np.float32)
+        return idx, cam
 
     def tracks(self, t: int, K: int) -> Tracks:
         """Valid tracks of frame t (from the cache when prepared)."""
