@@ -157,3 +157,59 @@ def crop_cylinders_bruteforce(points_cam: torch.Tensor, centres_cam: torch.Tenso
     set_id = s_idx * anchors.shape[0] + a_idx
     perm = torch.argsort(set_id * (points_cam.shape[0] + 1) + p_idx)
     return Crops(set_id[perm], p_idx[perm], centres_cam.shape[0] * anchors.shape[0])
+
+
+# ------------------------------------------------------------------------------------------------ clusters
+def point_clusters(points_cam: torch.Tensor, voxel_m: float) -> torch.Tensor:
+    """Connected clusters of a frame's points: (M,) int64 label of each of ``points_cam`` (M, 3), any frame.
+
+    The points are binned into cubic voxels of side ``voxel_m`` and the occupied voxels that touch (26-connected:
+    faces, edges or corners) form one cluster (``scipy.ndimage.label``). Two points less than ``voxel_m`` apart
+    always share a cluster, and a gap of ``2 * voxel_m`` or more along some axis always separates two clusters: the
+    ground is not among the candidate points (track.candidate_points), so two cars parked bumper to bumper with a
+    0.6 m gap, or a car under a tree's crown, fall apart at 0.3 m, while a car's own scan lines, about 0.3 m apart
+    at 40 m, hold together.
+    """
+    if voxel_m <= 0:
+        raise ValueError(f"voxel_m must be positive, got {voxel_m}")
+    from scipy import ndimage  # scipy is only needed when clusters are asked for
+
+    n = points_cam.shape[0]
+    if n == 0:
+        return torch.zeros(0, dtype=torch.long, device=points_cam.device)
+    p = points_cam.detach().to("cpu", torch.float64).numpy()
+    cell = np.floor((p - p.min(axis=0)) / voxel_m).astype(np.int64)
+    shape = tuple(int(s) for s in cell.max(axis=0) + 1)
+    if np.prod(shape, dtype=np.float64) > 2e8:
+        raise ValueError(f"point_clusters: {n} points span {shape} voxels of {voxel_m} m; use a larger voxel_m")
+    occupied = np.zeros(shape, dtype=bool)
+    occupied[cell[:, 0], cell[:, 1], cell[:, 2]] = True
+    labels, _ = ndimage.label(occupied, structure=np.ones((3, 3, 3), dtype=bool))
+    return torch.from_numpy(labels[cell[:, 0], cell[:, 1], cell[:, 2]].astype(np.int64)).to(points_cam.device)
+
+
+def nearest_cluster(crops: Crops, points_cam: torch.Tensor, centres_cam: torch.Tensor, labels: torch.Tensor) -> Crops:
+    """Each set of ``crops`` cut down to the members in one cluster: that of its member nearest (camera x-z plane)
+    to the set's centre, so that a crop centred on a car drops the neighbour its cylinder also caught.
+
+    Args:
+        crops: memberships of S * A sets (:func:`crop_cylinders`).
+        points_cam: (M, 3) the cropped points, rectified camera frame.
+        centres_cam: (S, 3) the crops' centres, same frame.
+        labels: (M,) cluster of each point (:func:`point_clusters`).
+    """
+    if crops.set_id.numel() == 0:
+        return crops
+    A = crops.n_sets // max(1, centres_cam.shape[0])
+    d = points_cam[crops.point][:, [0, 2]].float() - centres_cam[crops.set_id // A][:, [0, 2]].float()
+    dist = (d**2).sum(dim=1)
+    nearest = torch.full((crops.n_sets,), float("inf"), device=dist.device).scatter_reduce(
+        0, crops.set_id, dist, reduce="amin"
+    )
+    lab = labels[crops.point]
+    # The nearest member's label (the largest among ties, so that the choice does not depend on the order).
+    own = torch.full((crops.n_sets,), -1, dtype=torch.long, device=dist.device).scatter_reduce(
+        0, crops.set_id, torch.where(dist == nearest[crops.set_id], lab, -1), reduce="amax"
+    )
+    keep = lab == own[crops.set_id]
+    return Crops(crops.set_id[keep], crops.point[keep], crops.n_sets)

@@ -207,13 +207,15 @@ class PreparedSequence:
         positions, valid = track_points(cam, flows, depths, poses, self.seq.calib.P2, match=match)
         return Tracks(point_index=idx, positions=positions, valid=valid)
 
-    def frame_points(self, t: int, bev: BevConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def frame_points(
+        self, t: int, bev: BevConfig | None = None, points: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Every candidate point of frame t, tracked or not: (M',) scan rows and (M', 3) float64 rectified camera
-        frame (track.candidate_points; compute_tracks tracks these)."""
+        frame (track.candidate_points; compute_tracks tracks these). ``points``: frame t's (N, 4) velo scan when
+        the caller has read it already (it is read here otherwise)."""
         calib = self.seq.calib
-        idx, cam = candidate_points(
-            self.seq.velodyne(t).points, calib.T_cam_velo, calib.P2, self.image_size, bev or BevConfig()
-        )
+        scan = self.seq.velodyne(t).points if points is None else points
+        idx, cam = candidate_points(scan, calib.T_cam_velo, calib.P2, self.image_size, bev or BevConfig())
         return idx, cam
 
     def tracks(self, t: int, K: int) -> Tracks:

@@ -53,7 +53,7 @@ from sct_core.boxfit import (
     lshape_yaw,
     motion_yaw,
 )
-from sct_core.crop import crop_band_y, crop_cylinders
+from sct_core.crop import Crops, crop_band_y, crop_cylinders, nearest_cluster, point_clusters
 from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
 
@@ -161,6 +161,25 @@ class PseudoGTConfig:
     front) and completed from the wrong end. The motion and consistency scores always use the tracked points.
     Trained with "all" (run AC), the tiny preset scores within a seed's spread of "tracked" in tcr BEV mAP, so
     "tracked" stays the default (docs/method.md, cause 4)."""
+    static_points: Literal["tracked", "all"] = "tracked"
+    """Which points of frame t the parts that look at frame t alone use, the object-like test and the static boxes:
+    "tracked" (``positions[0]``) or "all" (``points_t``, every candidate point, tracked or not). A parked car keeps
+    only 0.27-0.76 of its tracks (benchmarks/track_survival.py), and nothing of those two parts needs a track.
+    box_points="all" implies "all" here."""
+    cluster_m: float | None = None
+    """Voxel side (m) of the connected clusters of the points the object-like test and the static boxes use
+    (crop.point_clusters). When set, each of their crops keeps only the cluster of its member nearest its centre
+    (crop.nearest_cluster), so that a crop about a car parked in a row drops the cars before and behind it, and one
+    about a car under a tree drops the crown. None keeps every point of the cylinder, as equation 1 does. On run P's
+    pseudo-GT draws on synthetic 0001 and 0004 (every point of frame t), 0.3 m makes the object-like test pass 0.62
+    of the U- draws on parked vehicles instead of 0.22, and 0.072 of those off every GT object instead of 0.057
+    (docs/method.md, cause 2). The refit of the moving sets keeps whole crops: clusters there cut moving cars."""
+
+    @property
+    def needs_points_t(self) -> bool:
+        """Whether :func:`pseudo_gt_frame` needs ``points_t``, every candidate point of frame t."""
+        return self.box_points == "all" or self.static_points == "all"
+
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""
@@ -261,6 +280,16 @@ def context_anchors(anchors_cam: torch.Tensor, cfg: PseudoGTConfig) -> torch.Ten
     return ctx
 
 
+def crop_frame(
+    points: torch.Tensor, centres_cam: torch.Tensor, anchors: torch.Tensor, labels: torch.Tensor | None
+) -> Crops:
+    """Cylinders of equation 1 about ``centres_cam`` (S, 3) over frame t's ``points`` (M, 3) (camera frame of t),
+    each cut down to the cluster of its member nearest its centre when ``labels`` (M,) (crop.point_clusters) is
+    given (PseudoGTConfig.cluster_m)."""
+    crops = crop_cylinders(points, centres_cam, anchors)
+    return crops if labels is None else nearest_cluster(crops, points, centres_cam, labels)
+
+
 def object_like(
     points: torch.Tensor,
     set_id: torch.Tensor,
@@ -317,6 +346,7 @@ def static_boxes(
     anchor_row: torch.Tensor,
     anchors: torch.Tensor,
     cfg: PseudoGTConfig,
+    labels: torch.Tensor | None = None,
 ) -> tuple[AmodalBoxes, torch.Tensor, torch.Tensor]:
     """Boxes of R static objects from frame t alone (PseudoGTConfig.static_box).
 
@@ -326,6 +356,7 @@ def static_boxes(
         anchor_row: (R,) anchor of each object (row of ``anchors``).
         anchors: (A, 3) anchors (a_x, a_y, a_z), camera axes.
         cfg: the stage's settings.
+        labels: (M,) cluster of each point (PseudoGTConfig.cluster_m), or None: every point of each crop.
 
     Returns:
         (:class:`sct_core.boxfit.AmodalBoxes` of R rows, (R,) points in each final crop, (R,) bool: the longer
@@ -339,7 +370,7 @@ def static_boxes(
     box, n_pts = None, torch.zeros(R, dtype=torch.long, device=points.device)
     short = torch.zeros(R, dtype=torch.bool, device=points.device)
     for _ in range(1 + cfg.recentre):
-        crops = crop_cylinders(points, centre, anchors)
+        crops = crop_frame(points, centre, anchors, labels)
         own = (crops.set_id % A) == anchor_row[crops.set_id // A]
         sid, pid = crops.set_id[own] // A, crops.point[own]
         n_pts = torch.bincount(sid, minlength=R)
@@ -402,19 +433,26 @@ def pseudo_gt_frame(
         meta: extra fields for the trace (sequence, frame).
         with_trace: also return the trace.
         points_t: (M', 3) every candidate point of frame t (tracked or not), camera frame of t: what the target
-            boxes are fitted to with ``cfg.box_points == "all"`` (required then); ignored with "tracked".
+            boxes are fitted to with ``cfg.box_points == "all"``, and the object-like test and the static boxes
+            use with ``cfg.static_points == "all"`` (required then, ``cfg.needs_points_t``); ignored otherwise.
     """
     device = centres_velo.device
-    if cfg.box_points == "all":
-        if points_t is None:
-            raise ValueError('PseudoGTConfig.box_points="all" needs points_t, every candidate point of frame t')
-        frame_pts = points_t.to(device=device, dtype=torch.float32)
-    elif cfg.box_points == "tracked":
-        frame_pts = positions[0]
-    else:
-        raise ValueError(f"PseudoGTConfig.box_points must be 'tracked' or 'all', got {cfg.box_points!r}")
+    for name in ("box_points", "static_points"):
+        if getattr(cfg, name) not in ("tracked", "all"):
+            raise ValueError(f"PseudoGTConfig.{name} must be 'tracked' or 'all', got {getattr(cfg, name)!r}")
+    if cfg.cluster_m is not None and not cfg.cluster_m > 0:
+        raise ValueError(f"PseudoGTConfig.cluster_m must be a positive voxel side (m) or None, got {cfg.cluster_m}")
+    if cfg.needs_points_t and points_t is None:
+        raise ValueError(
+            f"PseudoGTConfig box_points={cfg.box_points!r}, static_points={cfg.static_points!r} needs points_t, "
+            "every candidate point of frame t"
+        )
+    all_pts = None if points_t is None or not cfg.needs_points_t else points_t.to(device=device, dtype=torch.float32)
+    frame_pts = all_pts if all_pts is not None and cfg.box_points == "all" else positions[0]
+    static_pts = all_pts if all_pts is not None else positions[0]
     if positions.shape[0] != cfg.K + 1:
         raise ValueError(f"positions hold {positions.shape[0] - 1} tracked frames, the config says K = {cfg.K}")
+    labels = point_clusters(static_pts, cfg.cluster_m) if cfg.cluster_m is not None else None
     T_cam_velo = T_cam_velo.to(device=device, dtype=torch.float32)
     T_velo_cam = torch.linalg.inv(T_cam_velo)
     sample = sample_pixels(kappa, kappa.numel() if dense else cfg.n_samples, cfg.tau, generator)
@@ -445,8 +483,8 @@ def pseudo_gt_frame(
     ignore = torch.zeros_like(pos)
     if cfg.static_ignore:
         # Frame t alone, every cropped point: a parked car's tracks are as noisy as the background's.
-        ctx = crop_cylinders(frame_pts, centres_cam, context_anchors(anchors, cfg))
-        like = object_like(frame_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
+        ctx = crop_frame(static_pts, centres_cam, context_anchors(anchors, cfg), labels)
+        like = object_like(static_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
         ignore = ~pos & like.view(P, A).any(dim=1)
     held = torch.zeros_like(pos)
     if cfg.static_ignore and cfg.static_confident is not None:
@@ -543,7 +581,7 @@ def pseudo_gt_frame(
         vol = lwh.prod(dim=1)
         # The largest anchor the crop looks like, as the paper picks the largest of several surviving anchors.
         a_h = torch.argmax(torch.where(like.view(P, A)[h], vol, -1.0), dim=1)
-        box, n_pts, short = static_boxes(frame_pts, centres_cam[h], a_h, anchors, cfg)
+        box, n_pts, short = static_boxes(static_pts, centres_cam[h], a_h, anchors, cfg, labels)
         short_face[h] = short
         ok = (box.completed_by >= 0) & (n_pts >= cfg.min_points)
         if cfg.static_short_face == "skip":

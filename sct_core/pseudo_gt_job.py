@@ -309,7 +309,7 @@ def _frame_trace(
         generator=torch.Generator().manual_seed(t),
         point_index=tracks.point_index,
         meta=meta,
-        points_t=torch.from_numpy(prepared.frame_points(t, bev_cfg)[1]) if cfg.box_points == "all" else None,
+        points_t=torch.from_numpy(prepared.frame_points(t, bev_cfg, points)[1]) if cfg.needs_points_t else None,
     )
     if dev.type == "cuda":
         torch.cuda.synchronize()

@@ -160,8 +160,8 @@ class FrameDataset(Dataset):
             "seq": s,
             "frame": t,
         }
-        if self.cfg.pgt.box_points == "all":
-            item["points_t"] = torch.from_numpy(p.frame_points(t, self.cfg.bev)[1])
+        if self.cfg.pgt.needs_points_t:
+            item["points_t"] = torch.from_numpy(p.frame_points(t, self.cfg.bev, points)[1])
         return item
 
 

@@ -160,6 +160,10 @@ class Sources:
             net = self._network(frame)
             tracks = self.prepared.tracks(frame, self.pgt_cfg.K)
             d = net["decoded"]
+            points_t = None
+            if self.pgt_cfg.needs_points_t:
+                scan = self.seq.velodyne(frame).points
+                points_t = torch.from_numpy(self.prepared.frame_points(frame, self.bev_cfg, scan)[1])
             with self._lock:
                 _, trace = pseudo_gt_frame(
                     d["centre_velo"][0].reshape(-1, 3),
@@ -169,11 +173,7 @@ class Sources:
                     self.pgt_cfg,
                     generator=torch.Generator().manual_seed(frame),
                     point_index=tracks.point_index,
-                    points_t=(
-                        torch.from_numpy(self.prepared.frame_points(frame)[1])
-                        if self.pgt_cfg.box_points == "all"
-                        else None
-                    ),
+                    points_t=points_t,
                 )
             return trace.arrays  # type: ignore[union-attr]
 

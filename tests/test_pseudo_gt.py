@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from sct_core.boxfit import consistent_members, fit_amodal, fit_boxes, lshape_yaw, motion_yaw
-from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce
+from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce, nearest_cluster, point_clusters
 from sct_core.depth import DepthLookup
 from sct_core.pseudo_gt import ANCHORS_CAM, PseudoGTConfig, Trace, boxes_fit_to_velo, pgt_scores, pseudo_gt_frame
 from sct_core.sampling import _knn_bruteforce, knn_indices, robust_confidence, sample_pixels
@@ -669,5 +669,100 @@ def test_target_boxes_fitted_to_every_point_of_frame_t_recover_a_car_whose_front
     assert tracked.centre_velo[0, 0].item() > 15.0
     torch.testing.assert_close(every.centre_velo[0, :2], torch.tensor([14.0, 0.0]), atol=0.05, rtol=0)
     assert every.dims_lwh[0, 0].item() == pytest.approx(4.2, abs=0.05)
+    with pytest.raises(ValueError, match="points_t"):
+        pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
+
+
+# -------------------------------------------------------------------------------------------------- clusters
+def test_point_clusters_split_at_gaps_and_keep_sparse_scan_lines_together() -> None:
+    """Two cars 0.7 m apart fall into two clusters at 0.3 m voxels; scan lines 0.28 m apart (a car at 40 m) stay
+    one; points the same distance apart as the voxel never split."""
+    rng = np.random.default_rng(5)
+    a = box_surface_points(np.array([0.0, 0.8, 10.0]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 2000, rng)
+    b = box_surface_points(np.array([0.0, 0.8, 14.9]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 2000, rng)
+    labels = point_clusters(torch.tensor(np.concatenate([a, b]), dtype=torch.float32), 0.3)
+    assert len(set(labels[:2000].tolist())) == 1 and len(set(labels[2000:].tolist())) == 1
+    assert labels[0] != labels[2000]
+    rows = torch.stack(torch.meshgrid(torch.arange(0, 4, 0.05), torch.arange(0, 1.4, 0.28), indexing="ij"), -1)
+    lines = torch.cat(
+        [rows.reshape(-1, 2)[:, :1], rows.reshape(-1, 2)[:, 1:], torch.full((rows[..., 0].numel(), 1), 40.0)], 1
+    )
+    assert point_clusters(lines, 0.3).unique().numel() == 1
+    assert point_clusters(torch.zeros(0, 3), 0.3).shape == (0,)
+    with pytest.raises(ValueError, match="voxel_m"):
+        point_clusters(lines, 0.0)
+
+
+def test_nearest_cluster_drops_the_neighbour_a_crop_caught() -> None:
+    """A car anchor's cylinder about the middle car of a parked row also holds the ends of the cars before and
+    behind it; cut to the nearest cluster it holds exactly the middle car's points."""
+    rng = np.random.default_rng(6)
+    cars = [
+        box_surface_points(np.array([-4.0, 0.8, z]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 1500, rng)
+        for z in (10.0, 15.0, 20.0)
+    ]
+    pts = torch.tensor(np.concatenate(cars), dtype=torch.float32)
+    centre = torch.tensor([[-4.0, 0.8, 15.0]])
+    anchor = torch.tensor([ANCHORS_CAM[2]]) + torch.tensor([1.0, 0.0, 1.0])
+    crops = crop_cylinders(pts, centre, anchor)
+    assert (crops.point < 1500).any() and (crops.point >= 3000).any()  # both neighbours caught
+    cut = nearest_cluster(crops, pts, centre, point_clusters(pts, 0.3))
+    assert cut.point.tolist() == list(range(1500, 3000)) and cut.n_sets == crops.n_sets
+
+
+def parked_row_scene(rng: np.random.Generator) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+    """Three parked cars in a row at the kerb, sides to the sensor, 0.8 m apart; the crop is about the middle one
+    at 15 m. Returns the points (M, 3) (camera frame; the middle car's are rows 1500-2999), T_cam_velo and the
+    crop centre (1, 3) in velo."""
+    cars = [
+        box_surface_points(np.array([-4.0, 0.8, z]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 1500, rng)
+        for z in (10.0, 15.0, 20.0)
+    ]
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centre_velo = torch.tensor([[-4.0, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    return np.concatenate(cars), T_cam_velo, centre_velo
+
+
+def test_clusters_let_a_car_parked_in_a_row_pass_the_object_like_test_and_get_its_box() -> None:
+    """The object-like test's wider cylinder about the middle car of a row holds 6.3 m of cars, longer than any
+    anchor, so without clusters the car is a plain negative (confidence target 0); with cluster_m it is held
+    and boxed along its side, centred on it."""
+    K = 3
+    pts, T_cam_velo, centre_velo = parked_row_scene(np.random.default_rng(8))
+    positions = torch.tensor(np.stack([pts] * (K + 1)), dtype=torch.float32)
+    kappa = torch.tensor([0.6])
+    plain = PseudoGTConfig(K=K)
+    target, _ = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, plain, dense=True)
+    assert target.positive.tolist() == [False] and target.kappa.tolist() == [0.0] and not target.ignore.any()
+    clustered = PseudoGTConfig(K=K, cluster_m=0.3)
+    target, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, clustered, dense=True)
+    assert trace.arrays["held"].tolist() == [True]
+    assert target.positive.tolist() == [True] and target.static.tolist() == [True]
+    box = trace.arrays["pgt_boxes_cam"][0]  # x, y, z, h, w, l, ry
+    assert box[2] == pytest.approx(15.0, abs=0.1) and box[5] == pytest.approx(4.2, abs=0.05)
+    assert abs(np.cos(box[6])) < 0.05  # along z, the row's direction
+    with pytest.raises(ValueError, match="cluster_m"):
+        pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K, cluster_m=0.0), dense=True)
+
+
+def test_static_points_all_boxes_a_parked_car_whose_tracks_were_mostly_lost() -> None:
+    """Only a 1.5 m stretch of the middle car's side kept its tracks. The static box of the tracked points sees a
+    face no longer than a width, which static_short_face="skip" leaves without a box; static_points="all" boxes
+    the car from every point of frame t."""
+    K = 3
+    pts, T_cam_velo, centre_velo = parked_row_scene(np.random.default_rng(9))
+    middle = pts[1500:3000]
+    kept = middle[np.abs(middle[:, 2] - 15.0) < 0.75]
+    positions = torch.tensor(np.stack([kept] * (K + 1)), dtype=torch.float32)
+    kappa = torch.tensor([0.6])
+    tracked, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    assert trace.arrays["held"].tolist() == [True] and trace.arrays["short_face"].tolist() == [True]
+    assert tracked.positive.tolist() == [False]
+    cfg = PseudoGTConfig(K=K, static_points="all", cluster_m=0.3)
+    every, trace = pseudo_gt_frame(
+        centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=torch.tensor(pts, dtype=torch.float32)
+    )
+    assert every.positive.tolist() == [True] and every.static.tolist() == [True]
+    assert trace.arrays["pgt_boxes_cam"][0, 5] == pytest.approx(4.2, abs=0.05)
     with pytest.raises(ValueError, match="points_t"):
         pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)

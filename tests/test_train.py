@@ -223,16 +223,17 @@ def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pyt
         assert got["kappa_pos"] == plain["kappa_pos"] and got["kappa_neg"] == plain["kappa_neg"]
 
 
+@pytest.mark.parametrize("setting", [{"box_points": "all"}, {"static_points": "all", "cluster_m": 0.3}])
 def test_frames_carry_every_candidate_point_when_boxes_are_fitted_to_them(
-    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, setting: dict
 ) -> None:
-    """pgt.box_points="all": each training frame carries every candidate point of frame t (tracked or not), the
-    tracked ones among them, and training runs on them; "tracked" carries none."""
+    """pgt.box_points="all" or pgt.static_points="all": each training frame carries every candidate point of
+    frame t (tracked or not), the tracked ones among them, and training runs on them; "tracked" carries none."""
     from sct_core.train import FrameDataset, collate
 
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
     base = _cfg(ExperimentConfig.tiny(), epochs=1)
-    cfg = dataclasses.replace(base, pgt=dataclasses.replace(base.pgt, box_points="all"))
+    cfg = dataclasses.replace(base, pgt=dataclasses.replace(base.pgt, **setting))
     item = FrameDataset(synth_root, cfg.seqs, cfg)[0]
     pts, tracked = item["points_t"].numpy(), item["positions"][0].numpy()
     assert pts.shape[1] == 3 and len(pts) > len(tracked) > 0
@@ -244,7 +245,7 @@ def test_frames_carry_every_candidate_point_when_boxes_are_fitted_to_them(
     assert summary["step"] >= 1
 
 
-ADDED_AFTER_THE_CHECKPOINT = {"pgt.box_points": "tracked"}
+ADDED_AFTER_THE_CHECKPOINT = {"pgt.box_points": "tracked", "pgt.static_points": "tracked", "pgt.cluster_m": None}
 """Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
 
 
