@@ -37,8 +37,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sct_core import kitti  # noqa: E402
-from sct_core.data import resolve_root  # noqa: E402
+from sct_core.crop import point_clusters  # noqa: E402
+from sct_core.data import cache_dir, resolve_root  # noqa: E402
 from sct_core.geometry import bev_iou_cam  # noqa: E402
+from sct_core.prepare import PreparedSequence  # noqa: E402
 from sct_core.pseudo_gt import PseudoGTConfig, Trace, boxes_fit_to_kitti, static_boxes  # noqa: E402
 from sct_core.pseudo_gt_job import CLASS_OF_TYPE, gt_by_frame  # noqa: E402
 
@@ -57,8 +59,10 @@ def _config(trace: Trace) -> PseudoGTConfig:
     return PseudoGTConfig(**kw)
 
 
-def frame_rows(trace: Trace, gt: kitti.Labels) -> list[dict]:
-    """One record per static box of one frame's trace: IoU and yaw error against its best GT box, short face."""
+def frame_rows(trace: Trace, gt: kitti.Labels, points_t: np.ndarray | None = None) -> list[dict]:
+    """One record per static box of one frame's trace: IoU and yaw error against its best GT box, short face.
+    ``points_t``: (M', 3) every candidate point of the frame (camera frame), which a trace made with
+    ``static_points="all"`` (or ``box_points="all"``) boxed its static objects from and does not store."""
     a = trace.arrays
     if "held" not in a or not len(a["pgt_pixel"]):
         return []
@@ -68,12 +72,16 @@ def frame_rows(trace: Trace, gt: kitti.Labels) -> list[dict]:
         return []
     cfg = _config(trace)
     r = rows[boxed]
+    if cfg.needs_points_t and points_t is None:
+        raise ValueError(f"frame {trace.meta.get('frame')}: the trace's static boxes need every point of the frame")
+    points = torch.from_numpy(points_t if points_t is not None and cfg.needs_points_t else a["positions"][0]).float()
     box, _, short = static_boxes(
-        torch.from_numpy(a["positions"][0]).float(),
+        points,
         torch.from_numpy(a["centre_cam"][r]).float(),
         torch.from_numpy(a["chosen_anchor"][r]).long(),
         torch.from_numpy(a["anchors_cam"]).float(),
         cfg,
+        point_clusters(points, cfg.cluster_m) if cfg.cluster_m is not None else None,
     )
     stored = a["pgt_boxes_cam"][boxed]
     again = boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy()
@@ -134,7 +142,8 @@ def main() -> None:
     ap.add_argument("runs", type=Path, nargs="+", help="output folders of sct-core pseudo-gt (with traces/SEQ/)")
     ap.add_argument("--root", type=Path, default=None, help="KITTI tracking root (default: the embedded data)")
     args = ap.parse_args()
-    ds = kitti.KittiTracking(resolve_root(args.root).path, "training")
+    root = resolve_root(args.root).path
+    ds = kitti.KittiTracking(root, "training")
     recs: list[dict] = []
     n_held = 0
     for run in args.runs:
@@ -145,9 +154,12 @@ def main() -> None:
             seq = ds.sequence(sd.name)
             traces = [Trace.load(p) for p in sorted(sd.glob("[0-9]*.npz"))]
             gts = gt_by_frame(seq, [int(t.meta["frame"]) for t in traces])
+            prepared = PreparedSequence(seq, cache_dir(root) / "training" / sd.name, None)
             for tr in traces:
                 n_held += int(tr.arrays["held"].sum()) if "held" in tr.arrays else 0
-                recs += frame_rows(tr, gts[int(tr.meta["frame"])].labels)
+                t = int(tr.meta["frame"])
+                points_t = prepared.frame_points(t)[1] if _config(tr).needs_points_t else None
+                recs += frame_rows(tr, gts[t].labels, points_t)
     print(json.dumps({"runs": [str(r) for r in args.runs], **summarise(recs, n_held)}))
 
 

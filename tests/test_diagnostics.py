@@ -89,6 +89,33 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
         bench.frame_rows(trace, gt)
 
 
+def test_static_boxes_benchmark_recomputes_boxes_made_from_every_point_in_clusters() -> None:
+    """A trace made with static_points="all" and cluster_m (the middle car of a parked row, boxed from every point
+    of frame t, its neighbours cut off) is recomputed from the frame's points, and needs them."""
+    from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
+
+    from .test_pseudo_gt import parked_row_scene
+
+    bench = _bench("static_boxes")
+    pts, T_cam_velo, centre_velo = parked_row_scene(np.random.default_rng(9))
+    K = 3
+    middle = pts[1500:3000]
+    kept = middle[np.abs(middle[:, 2] - 15.0) < 0.75]  # the tracked stretch: a short face alone
+    positions = torch.tensor(np.stack([kept] * (K + 1)), dtype=torch.float32)
+    cfg = PseudoGTConfig(K=K, static_points="all", cluster_m=0.3)
+    pts_t = torch.tensor(pts, dtype=torch.float32)
+    _, trace = pseudo_gt_frame(
+        centre_velo, torch.tensor([0.6]), positions, T_cam_velo, cfg, dense=True, meta={"frame": 0}, points_t=pts_t
+    )
+    gt = kitti.Labels.from_boxes_cam(0, trace.arrays["pgt_boxes_cam"].copy(), ["Car"])
+    recs = bench.frame_rows(trace, gt, pts)
+    assert len(recs) == 1 and recs[0]["iou"] == pytest.approx(1.0, abs=1e-4) and not recs[0]["short"]
+    with pytest.raises(ValueError, match="every point"):
+        bench.frame_rows(trace, gt)
+    with pytest.raises(ValueError, match="recomputed differ"):  # the tracked stretch alone does not give that box
+        bench.frame_rows(trace, gt, kept)
+
+
 class _FieldOf(torch.nn.Module):
     """A stand-in network whose output is a fixed raw image (the box field under test), whatever the scan."""
 
