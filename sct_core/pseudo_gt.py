@@ -175,11 +175,6 @@ class PseudoGTConfig:
     of the U- draws on parked vehicles instead of 0.22, and 0.072 of those off every GT object instead of 0.057
     (docs/method.md, cause 2). The refit of the moving sets keeps whole crops: clusters there cut moving cars."""
 
-    @property
-    def needs_points_t(self) -> bool:
-        """Whether :func:`pseudo_gt_frame` needs ``points_t``, every candidate point of frame t."""
-        return self.box_points == "all" or self.static_points == "all"
-
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
     from behind shows its width only; static_ignore)."""
@@ -190,6 +185,11 @@ class PseudoGTConfig:
     horizontal anchor side, so that a crop which cut a larger structure sees it go on (static_ignore)."""
     static_context_height: float = 2.0
     """... and a taller one: the anchor's height times this, so that a wall shows more height than any anchor."""
+
+    @property
+    def needs_points_t(self) -> bool:
+        """Whether :func:`pseudo_gt_frame` needs ``points_t``, every candidate point of frame t."""
+        return self.box_points == "all" or self.static_points == "all"
 
     def anchors(self, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.tensor(self.anchors_cam, dtype=torch.float32, device=device)
