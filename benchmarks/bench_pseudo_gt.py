@@ -37,15 +37,25 @@ def main() -> None:
     kappa = torch.full((centres.shape[0],), 0.01)
     T = torch.from_numpy(seq.calib.T_cam_velo).float()
     tracks = [prep.tracks(t, 3) for t in range(args.frames)]
+    # Every candidate point of frame t, read before the clock starts (the default static_points="all" uses them).
+    frame_pts = [torch.from_numpy(prep.frame_points(t)[1]) for t in range(args.frames)]
     summary = {}
     for mode, dense in (("sampled", False), ("dense", True)):
         times, pairs = [], []
         for t, tr in enumerate(tracks):
             pos = torch.from_numpy(tr.positions)
-            pseudo_gt_frame(centres, kappa, pos, T, dense=dense, with_trace=False)  # warm-up
+            pts = frame_pts[t]
+            pseudo_gt_frame(centres, kappa, pos, T, dense=dense, with_trace=False, points_t=pts)  # warm-up
             start = time.perf_counter()
             target, _ = pseudo_gt_frame(
-                centres, kappa, pos, T, dense=dense, with_trace=False, generator=torch.Generator().manual_seed(t)
+                centres,
+                kappa,
+                pos,
+                T,
+                dense=dense,
+                with_trace=False,
+                generator=torch.Generator().manual_seed(t),
+                points_t=pts,
             )
             times.append(time.perf_counter() - start)
             pairs.append(int(target.positive.numel()))

@@ -63,13 +63,14 @@ def main() -> None:
         seq = kitti.KittiTracking(root).sequence(name)
         prep = PreparedSequence(seq, cache_dir(root) / "training" / name)
         frames = range(0, seq.num_frames - BASE.K, args.step)
-        data.append((seq, gt_speeds(seq, seq.labels), {t: prep.tracks(t, BASE.K) for t in frames}))
+        points = {t: torch.from_numpy(prep.frame_points(t)[1]) for t in frames}  # every candidate point of t
+        data.append((seq, gt_speeds(seq, seq.labels), {t: prep.tracks(t, BASE.K) for t in frames}, points))
     pillars = torch.from_numpy(pillar_centres(BevConfig()).reshape(-1, 3).astype(np.float32))
 
     for variant, cfg in VARIANTS.items():
         rows = []  # (class, moving, positive, iou)
         start = {c: [0, 0, 0, 0] for c in CLASSES}  # U+ boxes, true ones, moving GT, found
-        for seq, speeds, tracks in data:
+        for seq, speeds, tracks, points_t in data:
             T = torch.from_numpy(seq.calib.T_cam_velo).float()
             T_velo_cam = torch.linalg.inv(T)
             for t, trk in tracks.items():
@@ -81,7 +82,9 @@ def main() -> None:
                 if len(gt):
                     centre_cam = torch.from_numpy(gt.loc_cam - np.c_[0 * sp, gt.dims_hwl[:, 0] / 2, 0 * sp]).float()
                     centre_velo = centre_cam @ T_velo_cam[:3, :3].T + T_velo_cam[:3, 3]
-                    _, tr = pseudo_gt_frame(centre_velo, torch.full((len(gt),), 0.5), positions, T, cfg, dense=True)
+                    _, tr = pseudo_gt_frame(
+                        centre_velo, torch.full((len(gt),), 0.5), positions, T, cfg, dense=True, points_t=points_t[t]
+                    )
                     u = tr.arrays["pgt_pixel"]
                     iou = np.zeros(len(gt))
                     if len(u):
@@ -90,7 +93,7 @@ def main() -> None:
                 if args.no_start:
                     continue
                 kappa = torch.full((pillars.shape[0],), 0.01)
-                _, tr = pseudo_gt_frame(pillars, kappa, positions, T, cfg, dense=True)
+                _, tr = pseudo_gt_frame(pillars, kappa, positions, T, cfg, dense=True, points_t=points_t[t])
                 boxes = tr.arrays["pgt_boxes_cam"]
                 iou = bev_iou_cam(boxes, gt.boxes_cam) if len(boxes) and len(gt) else np.zeros((len(boxes), len(gt)))
                 for c in CLASSES:

@@ -161,12 +161,12 @@ class PseudoGTConfig:
     front) and completed from the wrong end. The motion and consistency scores always use the tracked points.
     Trained with "all" (run AC), the tiny preset scores within a seed's spread of "tracked" in tcr BEV mAP, so
     "tracked" stays the default (docs/method.md, cause 4)."""
-    static_points: Literal["tracked", "all"] = "tracked"
+    static_points: Literal["tracked", "all"] = "all"
     """Which points of frame t the parts that look at frame t alone use, the object-like test and the static boxes:
     "tracked" (``positions[0]``) or "all" (``points_t``, every candidate point, tracked or not). A parked car keeps
     only 0.27-0.76 of its tracks (benchmarks/track_survival.py), and nothing of those two parts needs a track.
     box_points="all" implies "all" here."""
-    cluster_m: float | None = None
+    cluster_m: float | None = 0.3
     """Voxel side (m) of the connected clusters of the points the object-like test and the static boxes use
     (crop.point_clusters). When set, each of their crops keeps only the cluster of its member nearest its centre
     (crop.nearest_cluster), so that a crop about a car parked in a row drops the cars before and behind it, and one

@@ -64,14 +64,22 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
     bench = _bench("static_boxes")
     K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
     cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
+    points_t = positions[0]  # every point of the scene kept its track
     _, trace = pseudo_gt_frame(
-        centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True, meta={"frame": 0}
+        centres_velo,
+        torch.full((2,), 0.6),
+        positions,
+        T_cam_velo,
+        cfg,
+        dense=True,
+        meta={"frame": 0},
+        points_t=points_t,
     )
     boxes = trace.arrays["pgt_boxes_cam"].copy()
     gt_boxes = boxes.copy()
     gt_boxes[1, 6] += np.pi / 2
     gt = kitti.Labels.from_boxes_cam(0, gt_boxes, ["Car", "Van"])
-    recs = bench.frame_rows(trace, gt)
+    recs = bench.frame_rows(trace, gt, points_t.numpy())
     assert [r["short"] for r in recs] == [True, False]
     assert recs[0]["iou"] == pytest.approx(1.0, abs=1e-4) and recs[0]["dyaw"] < 1e-4 and recs[0]["cls"] == "Vehicle"
     assert 0.0 < recs[1]["iou"] < 0.5 and recs[1]["dyaw"] == pytest.approx(np.pi / 2, abs=1e-4)
@@ -86,7 +94,7 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
     }
     trace.arrays["pgt_boxes_cam"][0, 0] += 0.5  # a stored box the settings do not give: refused
     with pytest.raises(ValueError, match="recomputed differ"):
-        bench.frame_rows(trace, gt)
+        bench.frame_rows(trace, gt, points_t.numpy())
 
 
 def test_static_boxes_benchmark_recomputes_boxes_made_from_every_point_in_clusters() -> None:
@@ -102,7 +110,7 @@ def test_static_boxes_benchmark_recomputes_boxes_made_from_every_point_in_cluste
     middle = pts[1500:3000]
     kept = middle[np.abs(middle[:, 2] - 15.0) < 0.75]  # the tracked stretch: a short face alone
     positions = torch.tensor(np.stack([kept] * (K + 1)), dtype=torch.float32)
-    cfg = PseudoGTConfig(K=K, static_points="all", cluster_m=0.3)
+    cfg = PseudoGTConfig(K=K)  # static_points="all", cluster_m=0.3
     pts_t = torch.tensor(pts, dtype=torch.float32)
     _, trace = pseudo_gt_frame(
         centre_velo, torch.tensor([0.6]), positions, T_cam_velo, cfg, dense=True, meta={"frame": 0}, points_t=pts_t

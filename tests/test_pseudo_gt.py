@@ -34,6 +34,15 @@ def box_surface_points(centre: np.ndarray, dims_lhw: np.ndarray, ry: float, n: i
     return np.stack([x, local[:, 1], z], axis=1) + centre
 
 
+def frame_targets(
+    centres_velo: torch.Tensor, kappa: torch.Tensor, positions: torch.Tensor, T_cam_velo: torch.Tensor, cfg, **kw
+):
+    """pseudo_gt_frame on a scene whose points all kept their tracks: frame t's points (``points_t``, which the
+    object-like test and the static boxes use by default) are ``positions[0]`` unless given."""
+    kw.setdefault("points_t", positions[0])
+    return pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, cfg, **kw)
+
+
 # ------------------------------------------------------------------------------------------------------ crop
 def test_crop_grid_equals_bruteforce() -> None:
     g = torch.Generator().manual_seed(0)
@@ -362,7 +371,7 @@ def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
     cam_centres = torch.tensor([[1.0, 0.9, 12.0], [-6.0, 0.0, 14.0], [10.0, 0.0, 30.0]])
     centres_velo = cam_centres @ T_velo_cam[:3, :3].T
     kappa = torch.tensor([0.5, 0.01, 0.01])
-    target, trace = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    target, trace = frame_targets(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     assert target.positive.tolist() == [True, False, False]
     assert target.anchor.tolist()[0] == 2 and target.kappa.tolist() == [1.0, 0.0, 0.0]
     # Every face of this car is sampled, so length and width are measured (the extents at the motion's yaw);
@@ -373,7 +382,7 @@ def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
     np.testing.assert_allclose(target.dims_lwh[0].numpy(), [4.2, 1.8, 1.63], atol=0.02)
     # With amodal_min_seen = 1 every box is at least its anchor's size: the anchor's 4.58 x 1.88 m.
     grown = PseudoGTConfig(K=K, amodal_min_seen=1.0)
-    _, trace1 = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, grown, dense=True)
+    _, trace1 = frame_targets(centres_velo, kappa, positions, T_cam_velo, grown, dense=True)
     np.testing.assert_allclose(trace1.arrays["pgt_boxes_cam"][0, 3:6], [1.63, 1.88, 4.58], atol=0.02)
     assert abs(float(target.yaw_velo[0]) + np.pi / 2) < 0.03 or abs(float(target.yaw_velo[0]) - np.pi / 2) < 0.03
     assert trace.arrays["moving"][0, 2] == pytest.approx(2.4, abs=1e-3)
@@ -449,17 +458,17 @@ def test_a_crop_holding_two_cars_is_ignored_with_oversize_ignore() -> None:
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centre_velo = torch.tensor([[1.0, 0.9, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     kappa = torch.tensor([0.5])
-    keep, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    keep, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     assert keep.positive.tolist() == [True] and trace.arrays["completed_by"].tolist() == [-1]
     assert keep.dims_lwh[0, 1].item() > 1.88 * 1.25  # velo width: both cars' near sides
     cfg = PseudoGTConfig(K=K, oversize="ignore")
-    dropped, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
+    dropped, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
     assert dropped.positive.tolist() == [False] and dropped.ignore.tolist() == [True]
     assert dropped.kappa.tolist() == [0.0] and trace.arrays["pgt_pixel"].size == 0
     assert trace.arrays["oversized"].tolist() == [True] and trace.arrays["ignored"].tolist() == [True]
     # Lanes 6 m apart: the crop holds one car, which stays U+.
     apart = _two_lanes(6.0, K, np.random.default_rng(8))
-    one, trace = pseudo_gt_frame(centre_velo, kappa, apart, T_cam_velo, cfg, dense=True)
+    one, trace = frame_targets(centre_velo, kappa, apart, T_cam_velo, cfg, dense=True)
     assert one.positive.tolist() == [True] and trace.arrays["oversized"].tolist() == [False]
     np.testing.assert_allclose(one.dims_lwh[0].numpy(), [4.2, 1.8, 1.63], atol=0.03)
 
@@ -475,11 +484,11 @@ def test_a_short_stretch_of_a_moving_car_is_completed_to_the_chosen_anchor() -> 
     centre_velo = torch.tensor([[0.0, 0.7, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     kappa = torch.tensor([0.5])
     cfg = PseudoGTConfig(K=K, amodal_anchor="smallest")
-    small, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
+    small, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
     assert small.positive.tolist() == [True] and small.anchor.tolist() == [2]
     assert trace.arrays["completed_by"].tolist() == [1]
     np.testing.assert_allclose(small.dims_lwh[0, :2].numpy(), [1.5, 0.54], atol=0.02)
-    chosen, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    chosen, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     assert chosen.positive.tolist() == [True] and trace.arrays["completed_by"].tolist() == [2]
     np.testing.assert_allclose(chosen.dims_lwh[0].numpy(), [4.58, 1.88, 1.63], atol=0.02)
 
@@ -497,9 +506,9 @@ def test_recentred_crops_recover_a_car_the_first_crop_cut() -> None:
     kappa = torch.tensor([0.5])
     # Extents seen at 60% of the anchor's are kept as measured, so that the lengths show what each crop held.
     cfg0 = PseudoGTConfig(K=K, recentre=0, amodal_min_seen=0.6)
-    first, _ = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg0, dense=True)
+    first, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg0, dense=True)
     cfg3 = PseudoGTConfig(K=K, recentre=3, amodal_min_seen=0.6)
-    final, _ = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg3, dense=True)
+    final, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg3, dense=True)
     assert first.positive.tolist() == final.positive.tolist() == [True]
     assert first.dims_lwh[0, 0].item() == pytest.approx(4.2 - 1.42, abs=0.1)
     # velo x = cam z, velo y = -cam x: the car's centre is (12, 0) in velo x-y.
@@ -523,12 +532,12 @@ def test_a_parked_car_is_left_out_of_the_confidence_loss_a_wall_and_a_pole_are_n
     cam_centres = torch.tensor([[3.0, 0.8, 15.0], [-7.0, -0.5, 14.0], [-2.0, -1.5, 10.0], [6.0, 1.4, 8.0]])
     centres_velo = cam_centres @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     kappa = torch.full((4,), 0.01)
-    target, trace = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    target, trace = frame_targets(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     assert not target.positive.any()
     assert target.ignore.tolist() == [True, False, False, False]
     assert trace.arrays["ignored"].tolist() == [True, False, False, False]
     off = PseudoGTConfig(K=K, static_ignore=False)
-    target, _ = pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, off, dense=True)
+    target, _ = frame_targets(centres_velo, kappa, positions, T_cam_velo, off, dense=True)
     assert not target.ignore.any()
 
 
@@ -543,7 +552,7 @@ def test_a_parked_car_the_network_finds_keeps_a_confidence_target_of_one() -> No
     centres_velo = torch.tensor([[3.0, 0.8, 15.0], [-7.0, -0.5, 14.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
     for kappa, held in ((0.6, [True, False]), (0.1, [False, False])):
-        target, _ = pseudo_gt_frame(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
+        target, _ = frame_targets(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
         assert not target.positive.any()
         assert target.kappa.tolist() == [float(h) for h in held]
         # Held pixels are supervised (not ignored); below the threshold the parked car is left out as before.
@@ -568,7 +577,7 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     rear's box runs across the face, grown to the Car anchor away from the sensor; the side keeps its length."""
     K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
     cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
-    target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
+    target, trace = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
     assert target.positive.tolist() == [True, True] and target.anchor.tolist() == [2, 2]
     assert trace.arrays["held"].tolist() == [True, True]
     # They passed no motion test: their kappa of equation 5 is not their score.
@@ -581,12 +590,12 @@ def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> 
     assert boxes[1, 2] == pytest.approx(15.0, abs=0.05) and abs(np.cos(boxes[1, 6])) < 0.05
     assert target.static.tolist() == [True, True]
     without = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
-    target, _ = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
+    target, _ = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
     assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0] and not target.static.any()
     # static_short_face="skip" (the default): the 1.8 m face could be a rear or a cut side, so that car gets no
     # box; it stays held at 1. The 4.2 m side is longer than any width: boxed as before.
     skip = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
-    target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, skip, dense=True)
+    target, trace = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, skip, dense=True)
     assert target.positive.tolist() == [False, True] and target.static.tolist() == [False, True]
     assert target.kappa.tolist() == [1.0, 1.0] and trace.arrays["held"].tolist() == [True, True]
     assert trace.arrays["short_face"].tolist() == [True, False]
@@ -632,7 +641,7 @@ def test_static_short_face_by_line_of_sight_tells_a_rear_from_a_cut_side() -> No
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centres_velo = torch.tensor([[4.0, 0.8, 20.5], [-4.3, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="sight")
-    target, trace = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
+    target, trace = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
     assert target.positive.tolist() == [True, True] and target.static.tolist() == [True, True]
     assert trace.arrays["short_face"].tolist() == [True, True]
     boxes = trace.arrays["pgt_boxes_cam"]  # x, y, z, h, w, l, ry; length along (cos ry, -sin ry) in (x, z)
@@ -642,7 +651,7 @@ def test_static_short_face_by_line_of_sight_tells_a_rear_from_a_cut_side() -> No
     assert abs(np.sin(boxes[1, 6])) > 0.99 and boxes[1, 0] == pytest.approx(-4.0 - 1.88 / 2, abs=0.1)
     # "width" takes both as rears: the side's box turns a quarter
     width = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
-    _, trace_w = pseudo_gt_frame(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, width, dense=True)
+    _, trace_w = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, width, dense=True)
     assert abs(np.cos(trace_w.arrays["pgt_boxes_cam"][1, 6])) > 0.99
 
 
@@ -659,9 +668,9 @@ def test_target_boxes_fitted_to_every_point_of_frame_t_recover_a_car_whose_front
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centre_velo = torch.tensor([[0.0, 0.9, 14.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     kappa = torch.tensor([0.5])
-    tracked, _ = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    tracked, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     cfg = PseudoGTConfig(K=K, box_points="all")
-    every, _ = pseudo_gt_frame(
+    every, _ = frame_targets(
         centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=torch.tensor(car, dtype=torch.float32)
     )
     assert tracked.positive.tolist() == every.positive.tolist() == [True]
@@ -731,18 +740,18 @@ def test_clusters_let_a_car_parked_in_a_row_pass_the_object_like_test_and_get_it
     pts, T_cam_velo, centre_velo = parked_row_scene(np.random.default_rng(8))
     positions = torch.tensor(np.stack([pts] * (K + 1)), dtype=torch.float32)
     kappa = torch.tensor([0.6])
-    plain = PseudoGTConfig(K=K)
-    target, _ = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, plain, dense=True)
+    plain = PseudoGTConfig(K=K, cluster_m=None)
+    target, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, plain, dense=True)
     assert target.positive.tolist() == [False] and target.kappa.tolist() == [0.0] and not target.ignore.any()
-    clustered = PseudoGTConfig(K=K, cluster_m=0.3)
-    target, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, clustered, dense=True)
+    clustered = PseudoGTConfig(K=K)  # cluster_m = 0.3, the default
+    target, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, clustered, dense=True)
     assert trace.arrays["held"].tolist() == [True]
     assert target.positive.tolist() == [True] and target.static.tolist() == [True]
     box = trace.arrays["pgt_boxes_cam"][0]  # x, y, z, h, w, l, ry
     assert box[2] == pytest.approx(15.0, abs=0.1) and box[5] == pytest.approx(4.2, abs=0.05)
     assert abs(np.cos(box[6])) < 0.05  # along z, the row's direction
     with pytest.raises(ValueError, match="cluster_m"):
-        pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K, cluster_m=0.0), dense=True)
+        frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K, cluster_m=0.0), dense=True)
 
 
 def test_static_points_all_boxes_a_parked_car_whose_tracks_were_mostly_lost() -> None:
@@ -755,11 +764,12 @@ def test_static_points_all_boxes_a_parked_car_whose_tracks_were_mostly_lost() ->
     kept = middle[np.abs(middle[:, 2] - 15.0) < 0.75]
     positions = torch.tensor(np.stack([kept] * (K + 1)), dtype=torch.float32)
     kappa = torch.tensor([0.6])
-    tracked, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    old = PseudoGTConfig(K=K, static_points="tracked")
+    tracked, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, old, dense=True)
     assert trace.arrays["held"].tolist() == [True] and trace.arrays["short_face"].tolist() == [True]
     assert tracked.positive.tolist() == [False]
-    cfg = PseudoGTConfig(K=K, static_points="all", cluster_m=0.3)
-    every, trace = pseudo_gt_frame(
+    cfg = PseudoGTConfig(K=K)  # static_points="all", cluster_m=0.3: the defaults
+    every, trace = frame_targets(
         centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=torch.tensor(pts, dtype=torch.float32)
     )
     assert every.positive.tolist() == [True] and every.static.tolist() == [True]

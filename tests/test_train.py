@@ -223,12 +223,13 @@ def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pyt
         assert got["kappa_pos"] == plain["kappa_pos"] and got["kappa_neg"] == plain["kappa_neg"]
 
 
-@pytest.mark.parametrize("setting", [{"box_points": "all"}, {"static_points": "all", "cluster_m": 0.3}])
+@pytest.mark.parametrize("setting", [{}, {"box_points": "all"}])
 def test_frames_carry_every_candidate_point_when_boxes_are_fitted_to_them(
     synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, setting: dict
 ) -> None:
-    """pgt.box_points="all" or pgt.static_points="all": each training frame carries every candidate point of
-    frame t (tracked or not), the tracked ones among them, and training runs on them; "tracked" carries none."""
+    """pgt.static_points="all" (the default) or pgt.box_points="all": each training frame carries every candidate
+    point of frame t (tracked or not), the tracked ones among them, and training runs on them; with both
+    "tracked" a frame carries none."""
     from sct_core.train import FrameDataset, collate
 
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
@@ -240,12 +241,13 @@ def test_frames_carry_every_candidate_point_when_boxes_are_fitted_to_them(
     # every tracked point is one of them (same frame, same camera frame)
     nearest = np.abs(pts[None, :, :] - tracked[:50, None, :]).sum(-1).min(axis=1)
     assert float(nearest.max()) < 1e-4
-    assert "points_t" in collate([item]) and "points_t" not in FrameDataset(synth_root, base.seqs, base)[0]
+    neither = dataclasses.replace(base, pgt=dataclasses.replace(base.pgt, static_points="tracked"))
+    assert "points_t" in collate([item]) and "points_t" not in FrameDataset(synth_root, base.seqs, neither)[0]
     summary = train(synth_root, tmp_path / "run", cfg, device="cpu", progress=False, max_steps=1)
     assert summary["step"] >= 1
 
 
-ADDED_AFTER_THE_CHECKPOINT = {"pgt.box_points": "tracked", "pgt.static_points": "tracked", "pgt.cluster_m": None}
+ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {}
 """Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
 
 
