@@ -173,7 +173,7 @@ def test_flip_y_trains_on_the_mirrored_frame_seen_through_the_mirrored_output() 
     pts = rng.uniform([-15, -2, 5], [15, 1.5, 35], (3000, 3)).astype(np.float32)
     positions = torch.tensor(np.stack([pts + [0.3 * k, 0, 0] for k in range(base.pgt.K + 1)]))
     T = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    batch = {"bev": torch.rand(1, 3, 608, 608), "positions": [positions], "T_cam_velo": [T]}
+    batch = {"bev": torch.rand(1, 3, 608, 608), "positions": [positions], "T_cam_velo": [T], "points_t": [positions[0]]}
     flip = dataclasses.replace(base, train=dataclasses.replace(base.train, flip_y=1.0))
     with torch.no_grad():
         a, sa = training_loss(net, batch, flip, torch.Generator().manual_seed(3), torch.device("cpu"), base.model)
@@ -206,7 +206,7 @@ def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pyt
     pts = rng.uniform([-15, -2, 5], [15, 1.5, 35], (3000, 3)).astype(np.float32)
     positions = torch.tensor(np.stack([pts + [0.3 * k, 0, 0] for k in range(base.pgt.K + 1)]))
     T = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    batch = {"bev": torch.rand(1, 3, 608, 608), "positions": [positions], "T_cam_velo": [T]}
+    batch = {"bev": torch.rand(1, 3, 608, 608), "positions": [positions], "T_cam_velo": [T], "points_t": [positions[0]]}
 
     def parts(cfg: ExperimentConfig) -> dict:
         with torch.no_grad():
@@ -286,7 +286,12 @@ def test_loss_footprint_supervises_the_box_of_every_pixel_in_a_target_footprint(
     pts = rng.uniform([-15, -2, 5], [15, 1.5, 35], (3000, 3)).astype(np.float32)
     positions = torch.tensor(np.stack([pts + [0.3 * k, 0, 0] for k in range(base.pgt.K + 1)]))
     T = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    batch = {"bev": torch.zeros(1, 3, 608, 608), "positions": [positions], "T_cam_velo": [T]}
+    batch = {
+        "bev": torch.zeros(1, 3, 608, 608),
+        "positions": [positions],
+        "T_cam_velo": [T],
+        "points_t": [positions[0]],
+    }
 
     class Fixed(torch.nn.Module):  # the raw output itself is the parameter: its gradient shows which pixels learn
         def __init__(self) -> None:
