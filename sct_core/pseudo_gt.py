@@ -165,7 +165,9 @@ class PseudoGTConfig:
     """Which points of frame t the parts that look at frame t alone use, the object-like test and the static boxes:
     "tracked" (``positions[0]``) or "all" (``points_t``, every candidate point, tracked or not). A parked car keeps
     only 0.27-0.76 of its tracks (benchmarks/track_survival.py), and nothing of those two parts needs a track.
-    box_points="all" implies "all" here."""
+    box_points="all" implies "all" here. With cluster_m, the default since run AF (docs/method.md): the tiny preset
+    scores tcr BEV 0.33 / 0.13 at IoU 0.5 / 0.7 (seed 1: 0.37 / 0.18) against 0.29 / 0.14 (0.28 / 0.11) with
+    "tracked" and None (run P)."""
     cluster_m: float | None = 0.3
     """Voxel side (m) of the connected clusters of the points the object-like test and the static boxes use
     (crop.point_clusters). When set, each of their crops keeps only the cluster of its member nearest its centre
@@ -173,7 +175,8 @@ class PseudoGTConfig:
     about a car under a tree drops the crown. None keeps every point of the cylinder, as equation 1 does. On run P's
     pseudo-GT draws on synthetic 0001 and 0004 (every point of frame t), 0.3 m makes the object-like test pass 0.62
     of the U- draws on parked vehicles instead of 0.22, and 0.072 of those off every GT object instead of 0.057
-    (docs/method.md, cause 2). The refit of the moving sets keeps whole crops: clusters there cut moving cars."""
+    (docs/method.md, cause 2, and run AF). The refit of the moving sets keeps whole crops: clusters there cut
+    moving cars."""
 
     static_min_side: float = 0.6
     """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
