@@ -2,11 +2,13 @@
 each preset on the embedded synthetic sequence 0010 (tracks prepared beforehand, as ``train`` does).
 
     .venv/bin/python benchmarks/bench_train.py [--steps 6] [--device cpu|cuda] [--presets tiny,kitti]
+        [--pgt static_points=tracked --pgt cluster_m=None]   (PseudoGTConfig fields set for every preset)
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import json
 import tempfile
@@ -16,7 +18,22 @@ import torch
 from _common import emit, emit_machine
 
 from sct_core.data import ensure_sequences, resolve_root
+from sct_core.pseudo_gt import PseudoGTConfig
 from sct_core.train import PRESETS, train
+
+
+def pgt_overrides(items: list[str]) -> dict:
+    """``--pgt KEY=VALUE`` items as PseudoGTConfig fields (values as Python literals, else strings)."""
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in PseudoGTConfig.__dataclass_fields__:
+            raise SystemExit(f"--pgt {item!r}: expected FIELD=VALUE with a PseudoGTConfig field")
+        try:
+            out[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key] = text
+    return out
 
 
 def main() -> None:
@@ -25,7 +42,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--presets", default="tiny,kitti")
     parser.add_argument("--batch", type=int, default=0, help="batch size (0: the preset's)")
+    parser.add_argument("--pgt", action="append", default=[], help="PseudoGTConfig FIELD=VALUE (repeatable)")
     args = parser.parse_args()
+    pgt = pgt_overrides(args.pgt)
     emit_machine()
     root = ensure_sequences(resolve_root(None), ["0010"]).path
     summary = []
@@ -36,6 +55,7 @@ def main() -> None:
             cfg,
             seqs=("0010",),
             train=dataclasses.replace(cfg.train, epochs=1, batch_size=batch, frame_stride=1, log_every=1),
+            pgt=dataclasses.replace(cfg.pgt, **pgt),
         )
         with tempfile.TemporaryDirectory() as tmp:
             if args.device == "cuda":
@@ -52,6 +72,7 @@ def main() -> None:
             "seconds_per_step": round(sec, 4),
             "steps_per_s": round(1 / sec, 3),
             "frames_per_s": round(batch / sec, 3),
+            "pgt": pgt,
         }
         if args.device == "cuda":
             rec["max_memory_gb"] = round(torch.cuda.max_memory_allocated() / 2**30, 2)
