@@ -39,6 +39,7 @@ def score_boxes(
     lambda_inconsistency: float = 0.15,
     eta: float = 0.08,
     min_points: int = 5,
+    hold_share: float | None = None,
 ) -> Scores:
     """Equations 3-5 and the anchor choice, for S pixels x A anchors (set index ``s * A + a``).
 
@@ -48,6 +49,9 @@ def score_boxes(
         anchor_volume: (A,) a_x * a_y * a_z of each anchor (the tie-break among survivors).
         lambda_moving, lambda_inconsistency, eta: the paper's weights and threshold.
         min_points: smallest set that can be a candidate.
+        hold_share: None picks the largest survivor, as the paper does; a share picks the smallest survivor whose
+            set holds at least that share of the largest survivor's points (a cyclist's Cyclist crop holds all of
+            it, a car fragment's does not hold the car).
     """
     c = boxes.centre.view(-1, n_anchors, *boxes.centre.shape[1:])  # (S, A, K+1, 3)
     d = boxes.dims.view(-1, n_anchors, *boxes.dims.shape[1:])
@@ -61,6 +65,10 @@ def score_boxes(
     ranked = torch.where(survive, vol[None, :].expand_as(kappa), torch.full_like(kappa, -1.0))
     best = torch.argmax(ranked, dim=1)
     positive = survive.any(dim=1)
+    if hold_share is not None:
+        n = boxes.n_points.view(-1, n_anchors).to(kappa.dtype)
+        holds = survive & (n >= hold_share * n.gather(1, best[:, None]))
+        best = torch.argmin(torch.where(holds, vol[None, :].expand_as(kappa), torch.full_like(kappa, torch.inf)), dim=1)
     anchor = torch.where(positive, best, torch.full_like(best, -1))
     return Scores(
         moving=moving, inconsistency=inconsistency, kappa=kappa, candidate=candidate, anchor=anchor, positive=positive

@@ -776,3 +776,27 @@ def test_static_points_all_boxes_a_parked_car_whose_tracks_were_mostly_lost() ->
     assert trace.arrays["pgt_boxes_cam"][0, 5] == pytest.approx(4.2, abs=0.05)
     with pytest.raises(ValueError, match="points_t"):
         pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
+
+
+def test_anchor_hold_boxes_a_moving_cyclist_as_a_cyclist_where_the_paper_picks_the_car_anchor() -> None:
+    """A cyclist riding 0.8 m a frame: its Cyclist and Car crops hold the same points and both pass the score, so
+    the paper's rule (the largest survivor) completes it to a 4.58 m Car box. anchor_hold picks the smallest
+    survivor that holds as many points: the Cyclist anchor, and a box of the cyclist's own 1.7 m. A car keeps its Car anchor either way."""
+    rng = np.random.default_rng(12)
+    K = 3
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+
+    def chosen(dims_lhw: np.ndarray, hold: float | None) -> tuple[int, float]:
+        pts = box_surface_points(np.array([2.0, 0.8, 12.0]), dims_lhw, 0.0, 1500, rng)
+        positions = torch.tensor(np.stack([pts + [0.8 * k, 0.0, 0.0] for k in range(K + 1)]), dtype=torch.float32)
+        centre_velo = torch.tensor([[2.0, 0.8, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+        cfg = PseudoGTConfig(K=K, anchor_hold=hold)
+        target, trace = frame_targets(centre_velo, torch.tensor([0.5]), positions, T_cam_velo, cfg, dense=True)
+        assert target.positive.tolist() == [True]
+        return int(target.anchor[0]), float(trace.arrays["pgt_boxes_cam"][0, 5])
+
+    cyclist = np.array([1.7, 1.6, 0.5])
+    assert chosen(cyclist, None) == (2, pytest.approx(4.58, abs=0.02))
+    assert chosen(cyclist, 0.9) == (1, pytest.approx(1.7, abs=0.02))
+    car = np.array([4.2, 1.4, 1.8])
+    assert chosen(car, 0.9)[0] == chosen(car, None)[0] == 2
