@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy import ndimage
 
 
 @dataclass(frozen=True)
@@ -172,8 +173,6 @@ def point_clusters(points_cam: torch.Tensor, voxel_m: float) -> torch.Tensor:
     """
     if voxel_m <= 0:
         raise ValueError(f"voxel_m must be positive, got {voxel_m}")
-    from scipy import ndimage  # scipy is only needed when clusters are asked for
-
     n = points_cam.shape[0]
     if n == 0:
         return torch.zeros(0, dtype=torch.long, device=points_cam.device)
