@@ -121,7 +121,9 @@ class PseudoGTConfig:
     A Car cylinder about a cyclist holds only the cyclist, so the paper's rule completes it to a 4.58 m car box:
     on crops centred on the moving GT objects (benchmarks/pseudo_gt_quality.py) no cyclist box reaches IoU 0.5,
     against 0.59 completed to the smallest anchor holding the set, which made car fragments Cyclist boxes
-    (docs/method.md, cause 1)."""
+    (docs/method.md, cause 1), and 0.41 with 0.9. Trained with 0.9 (run AG), the tiny preset scores tcr BEV
+    0.36 / 0.18 and 0.37 / 0.22 (seed 1) against 0.33 / 0.13 and 0.37 / 0.18 with None (run AF, the shipped
+    checkpoint, which was trained with None)."""
     oversize: Literal["keep", "ignore"] = "keep"
     """A U+ set that no anchor (amodal_anchor) holds: "keep" its measured box as the target; "ignore" it: not U+
     (no box target) and out of the confidence loss; the offset prior holds it as it holds every U- pixel. At 10 m
