@@ -115,15 +115,15 @@ class PseudoGTConfig:
     or the smallest whose length and width hold them. A car whose crop holds a 1.5 m stretch of it fits the
     Cyclist anchor, and "smallest" made 0.09 of the car targets 1.75 m boxes; the network then predicted cars
     about 1 m short (docs/method.md, "Where the detector falls short", cause 1)."""
-    anchor_hold: float | None = None
+    anchor_hold: float | None = 0.9
     """The anchor of a pixel whose sets of several anchors pass the score: None, the largest, as the paper picks;
     a share, the smallest whose set holds at least that share of the largest one's points (score.score_boxes).
     A Car cylinder about a cyclist holds only the cyclist, so the paper's rule completes it to a 4.58 m car box:
     on crops centred on the moving GT objects (benchmarks/pseudo_gt_quality.py) no cyclist box reaches IoU 0.5,
     against 0.59 completed to the smallest anchor holding the set, which made car fragments Cyclist boxes
-    (docs/method.md, cause 1), and 0.41 with 0.9. Trained with 0.9 (run AG), the tiny preset scores tcr BEV
-    0.36 / 0.18 and 0.37 / 0.22 (seed 1) against 0.33 / 0.13 and 0.37 / 0.18 with None (run AF, the shipped
-    checkpoint, which was trained with None)."""
+    (docs/method.md, cause 1), and 0.41 with 0.9. Trained with 0.9 (run AG, the shipped checkpoint), the tiny
+    preset scores tcr BEV 0.36 / 0.18 and 0.37 / 0.22 (seed 1) against 0.33 / 0.13 and 0.37 / 0.18 with None
+    (run AF)."""
     oversize: Literal["keep", "ignore"] = "keep"
     """A U+ set that no anchor (amodal_anchor) holds: "keep" its measured box as the target; "ignore" it: not U+
     (no box target) and out of the confidence loss; the offset prior holds it as it holds every U- pixel. At 10 m

@@ -474,8 +474,10 @@ def test_a_crop_holding_two_cars_is_ignored_with_oversize_ignore() -> None:
 
 
 def test_a_short_stretch_of_a_moving_car_is_completed_to_the_chosen_anchor() -> None:
-    """1.5 m of a car's side moving along its length: the Car crop is chosen (the largest anchor that passes).
-    "smallest" completes it to the Cyclist anchor that holds it; "chosen" (the default) to the Car anchor."""
+    """1.5 m of a car's side moving along its length: with the paper's anchor rule (anchor_hold None) the Car crop
+    is chosen (the largest anchor that passes). "smallest" completes it to the Cyclist anchor that holds it;
+    "chosen" (the default) to the Car anchor. With anchor_hold 0.9 (the default) the Cyclist crop, which holds the
+    whole stretch, is chosen and completed: a 1.5 m box, the price of boxing cyclists as cyclists."""
     rng = np.random.default_rng(9)
     K = 3
     side = np.c_[rng.uniform(-0.6, 0.6, 400) * 1.25, rng.uniform(0.2, 1.2, 400), rng.uniform(11.97, 12.03, 400)]
@@ -483,14 +485,18 @@ def test_a_short_stretch_of_a_moving_car_is_completed_to_the_chosen_anchor() -> 
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centre_velo = torch.tensor([[0.0, 0.7, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     kappa = torch.tensor([0.5])
-    cfg = PseudoGTConfig(K=K, amodal_anchor="smallest")
+    cfg = PseudoGTConfig(K=K, amodal_anchor="smallest", anchor_hold=None)
     small, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
     assert small.positive.tolist() == [True] and small.anchor.tolist() == [2]
     assert trace.arrays["completed_by"].tolist() == [1]
     np.testing.assert_allclose(small.dims_lwh[0, :2].numpy(), [1.5, 0.54], atol=0.02)
-    chosen, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    cfg = PseudoGTConfig(K=K, anchor_hold=None)
+    chosen, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
     assert chosen.positive.tolist() == [True] and trace.arrays["completed_by"].tolist() == [2]
     np.testing.assert_allclose(chosen.dims_lwh[0].numpy(), [4.58, 1.88, 1.63], atol=0.02)
+    held, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    assert held.anchor.tolist() == [1] and trace.arrays["completed_by"].tolist() == [1]
+    np.testing.assert_allclose(held.dims_lwh[0, :2].numpy(), [1.5, 0.54], atol=0.02)
 
 
 def test_recentred_crops_recover_a_car_the_first_crop_cut() -> None:
@@ -781,7 +787,8 @@ def test_static_points_all_boxes_a_parked_car_whose_tracks_were_mostly_lost() ->
 def test_anchor_hold_boxes_a_moving_cyclist_as_a_cyclist_where_the_paper_picks_the_car_anchor() -> None:
     """A cyclist riding 0.8 m a frame: its Cyclist and Car crops hold the same points and both pass the score, so
     the paper's rule (the largest survivor) completes it to a 4.58 m Car box. anchor_hold picks the smallest
-    survivor that holds as many points: the Cyclist anchor, and a box of the cyclist's own 1.7 m. A car keeps its Car anchor either way."""
+    survivor that holds as many points: the Cyclist anchor, and a box of the cyclist's own 1.7 m. A car keeps its
+    Car anchor either way."""
     rng = np.random.default_rng(12)
     K = 3
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])

@@ -247,7 +247,7 @@ def test_frames_carry_every_candidate_point_when_boxes_are_fitted_to_them(
     assert summary["step"] >= 1
 
 
-ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {"pgt.anchor_hold": None}
+ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {}
 """Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
 
 
