@@ -119,8 +119,9 @@ def prepare(
     flow: str | None = None,
     workers: int = 1,
     split: str = "training",
+    K: int = 3,
 ) -> None:
-    """Cache the sparse depth images, optic flow and poses of a sequence for training and the viewer.
+    """Cache the sparse depth images, optic flow, poses and point tracks of a sequence for training and the viewer.
 
     Resumable: frames already prepared are skipped; an interrupted run keeps every finished frame.
 
@@ -132,16 +133,21 @@ def prepare(
             where available, else dis.
         workers: worker processes.
         split: training or testing.
+        K: frames each point is tracked forward (the pseudo-GT's K; training prepares its own).
     """
     from sct_core.prepare import prepare_sequence
+
+    if K < 1:
+        raise ValueError(f"--K must be at least 1, got {K}")
 
     name = _seq_name(seq)
     data_root = ensure_sequences(resolve_root(root), [name])
     sequence = kitti.KittiTracking(data_root.path, split).sequence(name)
-    meta = prepare_sequence(sequence, cache_dir(data_root.path) / split / name, flow, workers=workers)
+    meta = prepare_sequence(sequence, cache_dir(data_root.path) / split / name, flow, workers=workers, K=K)
     print(
         f"prepared {meta['seq']}: {meta['frames']} frames (flow {meta['flow']}), "
-        f"{meta['prepared_now']} now, {meta['prepared_before']} already; cache {meta['cache']}"
+        f"{meta['prepared_now']} now, {meta['prepared_before']} already; tracks (K = {K}) of "
+        f"{meta['tracks_now'] + meta['tracks_before']} frames, {meta['tracks_now']} now; cache {meta['cache']}"
     )
 
 

@@ -1,9 +1,9 @@
 """Prepared inputs of the tracking stage, cached per sequence (paper: Overview footnotes; Tracking).
 
 Training and the viewer need, for every frame t, the sparse depth image D^(t) from the scan, the optic flow
-Phi^(t) from image t to t+1, and the camera poses T_w_cam. ``prepare_sequence`` computes what is missing and caches
-it; :class:`PreparedSequence` reads it back (computing on the fly whatever was not prepared, so nothing depends on
-having run ``prepare`` first; it is only faster).
+Phi^(t) from image t to t+1, the camera poses T_w_cam and the point tracks made from them. ``prepare_sequence``
+computes what is missing and caches it; :class:`PreparedSequence` reads it back (computing on the fly whatever
+was not prepared, so nothing depends on having run ``prepare`` first; it is only faster).
 
 Cache layout, under ``cache_dir(root)/<split>/<seq>/`` (see :mod:`sct_core.data`):
 
@@ -11,7 +11,8 @@ Cache layout, under ``cache_dir(root)/<split>/<seq>/`` (see :mod:`sct_core.data`
     depth/NNNNNN.png             D^(t), KITTI depth PNG (metres * 256, 0 = no return)
     flow-<name>/NNNNNN.png       Phi^(t) for computed flows (DIS), KITTI flow PNG; exact synthetic flow and
                                  user flow folders are read where they are and never copied
-    tracks-<flow>-K<K>/NNNNNN.npz  point tracks of frame t (sct_core.track.Tracks), for t + K < number of frames
+    tracks-<flow>-K<K>/NNNNNN.npz  point tracks of frame t (sct_core.track.Tracks) and the rows of all its
+                                 candidate points, for frames whose K successors have scans
     meta.json                    what was prepared, with which settings
 
 Every file is written to a temporary name and renamed, so an interrupted ``prepare`` leaves only whole files
@@ -33,7 +34,7 @@ import uuid
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -41,8 +42,11 @@ from sct_core import kitti
 from sct_core.bev import BevConfig
 from sct_core.depth import DepthLookup, read_depth_png, sparse_depth, write_depth_png
 from sct_core.flow import FlowProvider, make_flow_provider, read_flow_png, write_flow_png
-from sct_core.track import Tracks, candidate_points, track_points
+from sct_core.track import Tracks, candidate_points, track_points, velo_rows_to_cam
 from sct_core.workers import sigint_ignored
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 IMAGE_SIZE = (1242, 375)  # (W, H) of KITTI's image_02
 
@@ -205,26 +209,45 @@ class PreparedSequence:
         depths = [self.depth_lookup(t + k + 1) for k in range(K)]
         poses = [self.T_t_tk(t, k + 1) for k in range(K)]
         positions, valid = track_points(cam, flows, depths, poses, self.seq.calib.P2, match=match)
-        return Tracks(point_index=idx, positions=positions, valid=valid)
+        return Tracks(point_index=idx, positions=positions, valid=valid, candidates=idx)
 
     def frame_points(
-        self, t: int, bev: BevConfig | None = None, points: np.ndarray | None = None
+        self,
+        t: int,
+        bev: BevConfig | None = None,
+        points: np.ndarray | None = None,
+        tracks: Tracks | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Every candidate point of frame t, tracked or not: (M',) scan rows and (M', 3) float64 rectified camera
         frame (track.candidate_points; compute_tracks tracks these). ``points``: frame t's (N, 4) velo scan when
-        the caller has read it already (it is read here otherwise)."""
+        the caller has read it already (it is read here otherwise). ``tracks``: frame t's, when the caller holds
+        them; their ``candidates`` spare the ground fit (18 ms a frame) where they were made with the same grid
+        (the cache is made with the default one)."""
         calib = self.seq.calib
         scan = self.seq.velodyne(t).points if points is None else points
-        idx, cam = candidate_points(scan, calib.T_cam_velo, calib.P2, self.image_size, bev or BevConfig())
-        return idx, cam
+        bev = bev or BevConfig()
+        if tracks is not None and tracks.candidates is not None and bev == BevConfig():
+            return tracks.candidates, velo_rows_to_cam(scan, tracks.candidates, calib.T_cam_velo)
+        return candidate_points(scan, calib.T_cam_velo, calib.P2, self.image_size, bev)
+
+    def pseudo_gt_inputs(
+        self, t: int, K: int, all_points: bool, bev: BevConfig | None = None, points: np.ndarray | None = None
+    ) -> tuple[Tracks, np.ndarray | None]:
+        """What the pseudo-GT of frame t reads from the cache: its valid tracks and, with ``all_points``
+        (``PseudoGTConfig.needs_points_t``), every candidate point of frame t, (M', 3) float64 rectified camera
+        frame (:meth:`frame_points`, from the tracks' candidates); None otherwise. ``points``: frame t's (N, 4)
+        velo scan when the caller has read it."""
+        tracks = self.tracks(t, K)
+        return tracks, self.frame_points(t, bev, points, tracks)[1] if all_points else None
 
     def tracks(self, t: int, K: int) -> Tracks:
-        """Valid tracks of frame t (from the cache when prepared)."""
+        """Valid tracks of frame t (from the cache when prepared, computed otherwise)."""
         path = self.tracks_path(t, K)
         if path.is_file():
             return Tracks.load(str(path))
         tr = self.compute_tracks(t, K)
-        return Tracks(tr.point_index[tr.valid], tr.positions[:, tr.valid], np.ones(int(tr.valid.sum()), bool))
+        keep = tr.valid
+        return Tracks(tr.point_index[keep], tr.positions[:, keep], np.ones(int(keep.sum()), bool), tr.candidates)
 
 
 # ------------------------------------------------------------------------------------------------ prepare
@@ -259,6 +282,36 @@ def _job(t: int) -> int:
         flow, valid = p.provider.flow(t)
         _atomic_write(fpath, lambda tmp: write_flow_png(tmp, flow, valid))
     return dropped
+
+
+def _run_jobs(prepared: PreparedSequence, job: Callable, todo: list, workers: int, bar: tqdm) -> list:
+    """``job`` of every item of ``todo``, in this process or in ``workers`` processes, the bar advanced per item.
+
+    Ctrl-C: the workers ignore it (they finish their current item, no new one starts) and KeyboardInterrupt
+    reaches the caller once they have.
+    """
+    results = []
+    if workers <= 1 or len(todo) <= 1:
+        _STATE["p"] = prepared
+        for item in todo:
+            results.append(job(item))
+            bar.update(1)
+        return results
+    seq = prepared.seq
+    with sigint_ignored():
+        pool = ProcessPoolExecutor(
+            workers, initializer=_init, initargs=(str(seq.split_dir), seq.name, str(prepared.cache), prepared.flow_spec)
+        )
+        jobs = pool.map(job, todo)  # submits every item, starting the workers, with Ctrl-C ignored
+    try:
+        for n in jobs:
+            results.append(n)
+            bar.update(1)
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C: running items finish, no new ones
+        raise
+    pool.shutdown(wait=True)
+    return results
 
 
 def _check_inputs(prepared: PreparedSequence, todo: list[int]) -> None:
@@ -298,7 +351,8 @@ def prepare_sequence(
     """Cache poses, D^(t) for every scan, (for computed flows) Phi^(t), and the point tracks of every frame with
     K frames after it (K = None: no tracks); skip whatever is already there.
 
-    Returns the summary also written to ``cache/meta.json``: frames, flow spec, counts done now and before,
+    Returns the summary also written to ``cache/meta.json``: frames, flow spec, counts done now and before (of
+    frames, and of frames' tracks: ``tracks_now``, ``tracks_before``, for frames whose K successors have scans),
     ``frames_without_scan`` (frames in 0..num_frames-1 with no velodyne file: skipped, nothing cached for them)
     and ``points_dropped_now`` (NaN / inf scan rows dropped by the reader in the frames prepared now).
 
@@ -327,6 +381,14 @@ def prepare_sequence(
     if not poses_path.is_file():
         T_w_cam = seq.T_w_cam
         _atomic_write(poses_path, lambda tmp: np.save(tmp, T_w_cam))
+    have = set(frames)
+    # Tracks of t need the depth of t+1..t+K and the flow of t..t+K-1: frames whose K successors all have scans.
+    track_frames = [] if K is None else [t for t in frames if all(t + k in have for k in range(1, K + 1))]
+
+    def tracked(t: int) -> bool:
+        return K is not None and prepared.tracks_path(t, K).is_file()
+
+    tracks_todo = [t for t in track_frames if not tracked(t)]
     dropped = 0
     try:
         with tqdm(
@@ -336,30 +398,22 @@ def prepare_sequence(
             unit="frame",
             disable=not progress,
         ) as bar:
-            if workers <= 1 or len(todo) <= 1:
-                _STATE["p"] = prepared
-                for t in todo:
-                    dropped += _job(t)
-                    bar.update(1)
-            else:
-                with sigint_ignored():
-                    pool = ProcessPoolExecutor(
-                        workers, initializer=_init, initargs=(str(seq.split_dir), seq.name, str(cache), spec)
-                    )
-                    jobs = pool.map(_job, todo)  # submits every frame, starting the workers, with Ctrl-C ignored
-                try:
-                    for n in jobs:
-                        dropped += n
-                        bar.update(1)
-                except BaseException:
-                    pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C: running frames finish, no new ones
-                    raise
-                pool.shutdown(wait=True)
+            dropped = sum(_run_jobs(prepared, _job, todo, workers, bar))
+        if tracks_todo:
+            with tqdm(
+                total=len(track_frames),
+                initial=len(track_frames) - len(tracks_todo),
+                desc=f"tracks {seq.name}",
+                unit="frame",
+                disable=not progress,
+            ) as bar:
+                _run_jobs(prepared, _tracks_job, [(t, K) for t in tracks_todo], workers, bar)
     except KeyboardInterrupt:
         kept = sum(done(t) for t in frames)
+        kept_tracks = sum(tracked(t) for t in track_frames)
         raise KeyboardInterrupt(
-            f"interrupted: {kept} of {len(frames)} frames of {seq.name} prepared in {cache}; "
-            "run the same command again to continue"
+            f"interrupted: {kept} of {len(frames)} frames of {seq.name} prepared in {cache}, the tracks of "
+            f"{kept_tracks} of {len(track_frames)}; run the same command again to continue"
         ) from None
     meta = {
         "seq": seq.name,
@@ -368,6 +422,9 @@ def prepare_sequence(
         "flow_cache": flow_cache_name(spec),
         "prepared_now": len(todo),
         "prepared_before": len(frames) - len(todo),
+        "tracks_K": K,
+        "tracks_now": len(tracks_todo),
+        "tracks_before": len(track_frames) - len(tracks_todo),
         "frames_without_scan": seq.num_frames - len(frames),
         "points_dropped_now": dropped,
         "cache": str(cache),

@@ -289,7 +289,7 @@ def _frame_trace(
 ) -> Trace:
     """Pseudo-GT trace of frame t, its draws seeded by t; ``meta["seconds"]`` times pseudo_gt_frame alone."""
     points = seq.velodyne(t).points
-    tracks = prepared.tracks(t, cfg.K)
+    tracks, points_t = prepared.pseudo_gt_inputs(t, cfg.K, cfg.needs_points_t, bev_cfg, points)
     with torch.no_grad():
         bev = torch.from_numpy(encode_bev(points, bev_cfg))[None].to(dev)
         decoded = decode(model(bev), model.cfg, bev_cfg)
@@ -309,7 +309,7 @@ def _frame_trace(
         generator=torch.Generator().manual_seed(t),
         point_index=tracks.point_index,
         meta=meta,
-        points_t=torch.from_numpy(prepared.frame_points(t, bev_cfg, points)[1]) if cfg.needs_points_t else None,
+        points_t=None if points_t is None else torch.from_numpy(points_t),
     )
     if dev.type == "cuda":
         torch.cuda.synchronize()

@@ -34,24 +34,31 @@ class Tracks:
 
     ``point_index`` (M,) int64 rows of the frame's scan; ``positions`` (K+1, M, 3) float32 tracked positions
     Q^(t~>k) in the rectified camera frame of t (k = 0: the points themselves); ``valid`` (M,) bool.
+    ``candidates`` (M',) int64 rows of every candidate point of frame t (:func:`candidate_points`), tracked or
+    not, so that the parts of the pseudo-GT that look at frame t alone get them without a second ground fit; None
+    in a file written without them.
     """
 
     point_index: np.ndarray
     positions: np.ndarray
     valid: np.ndarray
+    candidates: np.ndarray | None = None
 
     @property
     def K(self) -> int:
         return int(self.positions.shape[0]) - 1
 
     def save(self, path: str) -> None:
-        """Write as ``.npz`` (keys point_index, positions, valid); only valid tracks are kept."""
+        """Write as ``.npz`` (keys point_index, positions, valid, candidates when known); only valid tracks are
+        kept."""
         keep = self.valid
+        extra = {} if self.candidates is None else {"candidates": self.candidates.astype(np.int32)}
         np.savez(
             path,
             point_index=self.point_index[keep].astype(np.int32),
             positions=self.positions[:, keep],
             valid=np.ones(int(keep.sum()), dtype=bool),
+            **extra,
         )
 
     @staticmethod
@@ -61,6 +68,7 @@ class Tracks:
                 point_index=z["point_index"].astype(np.int64),
                 positions=z["positions"].astype(np.float32),
                 valid=z["valid"].astype(bool),
+                candidates=z["candidates"].astype(np.int64) if "candidates" in z.files else None,
             )
 
 
@@ -122,13 +130,19 @@ def candidate_points(
         if plane is not None:
             inside &= p @ plane[:3] + plane[3] > ground_m
     idx = np.nonzero(inside)[0]
-    cam = p[idx] @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
+    cam = velo_rows_to_cam(points_velo, idx, T_cam_velo)
     uvw = cam @ P2[:, :3].T + P2[:, 3]
     w, h = image_size
     with np.errstate(divide="ignore", invalid="ignore"):
         u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
     seen = (uvw[:, 2] > 0.1) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
     return idx[seen], cam[seen]
+
+
+def velo_rows_to_cam(points_velo: np.ndarray, rows: np.ndarray, T_cam_velo: np.ndarray) -> np.ndarray:
+    """(M, 3) float64 rectified camera frame of the scan rows ``rows`` of ``points_velo`` (N, >= 3) velo frame:
+    the transform candidate_points applies, for rows it chose before (Tracks.candidates)."""
+    return points_velo[rows, :3].astype(np.float64) @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
 
 
 def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:

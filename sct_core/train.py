@@ -152,7 +152,7 @@ class FrameDataset(Dataset):
         s, t = self.items[i]
         p = self.prepared[s]
         points = p.seq.velodyne(t).points
-        tracks = p.tracks(t, self.cfg.pgt.K)
+        tracks, points_t = p.pseudo_gt_inputs(t, self.cfg.pgt.K, self.cfg.pgt.needs_points_t, self.cfg.bev, points)
         item = {
             "bev": torch.from_numpy(encode_bev(points, self.cfg.bev)),
             "positions": torch.from_numpy(tracks.positions),
@@ -160,8 +160,8 @@ class FrameDataset(Dataset):
             "seq": s,
             "frame": t,
         }
-        if self.cfg.pgt.needs_points_t:
-            item["points_t"] = torch.from_numpy(p.frame_points(t, self.cfg.bev, points)[1])
+        if points_t is not None:
+            item["points_t"] = torch.from_numpy(points_t)
         return item
 
 

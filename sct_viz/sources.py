@@ -158,22 +158,19 @@ class Sources:
 
         def make() -> dict:
             net = self._network(frame)
-            tracks = self.prepared.tracks(frame, self.pgt_cfg.K)
+            cfg = self.pgt_cfg
+            tracks, points_t = self.prepared.pseudo_gt_inputs(frame, cfg.K, cfg.needs_points_t, self.bev_cfg)
             d = net["decoded"]
-            points_t = None
-            if self.pgt_cfg.needs_points_t:
-                scan = self.seq.velodyne(frame).points
-                points_t = torch.from_numpy(self.prepared.frame_points(frame, self.bev_cfg, scan)[1])
             with self._lock:
                 _, trace = pseudo_gt_frame(
                     d["centre_velo"][0].reshape(-1, 3),
                     d["kappa"][0].reshape(-1),
                     torch.from_numpy(tracks.positions),
                     torch.from_numpy(self.seq.calib.T_cam_velo).float(),
-                    self.pgt_cfg,
+                    cfg,
                     generator=torch.Generator().manual_seed(frame),
                     point_index=tracks.point_index,
-                    points_t=points_t,
+                    points_t=None if points_t is None else torch.from_numpy(points_t),
                 )
             return trace.arrays  # type: ignore[union-attr]
 

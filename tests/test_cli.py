@@ -49,6 +49,7 @@ def test_prepare_is_resumable(
     cache = cache_dir(synth_root) / "training" / SYNTH_SEQ
     assert len(list((cache / "depth").glob("*.png"))) == SYNTH_FRAMES
     assert len(list((cache / "flow-dis-ultrafast").glob("*.png"))) == SYNTH_FRAMES - 1
+    assert len(list((cache / "tracks-dis-ultrafast-K3").glob("*.npz"))) == SYNTH_FRAMES - 3
     (cache / "depth" / "000002.png").unlink()  # as if interrupted
     assert run(["prepare", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--flow", "dis:ultrafast"]) == 0
     assert "1 now" in capsys.readouterr().out

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import torch
 
+from sct_core import kitti
 from sct_core.model import CHANNELS
 from sct_core.train import ExperimentConfig, TrainConfig, load_model, train
 
-from .conftest import SYNTH_SEQ
+from .conftest import SYNTH_FRAMES, SYNTH_SEQ
 
 
 def _cfg(preset: ExperimentConfig, epochs: int) -> ExperimentConfig:
@@ -245,6 +246,42 @@ def test_frames_carry_every_candidate_point_when_boxes_are_fitted_to_them(
     assert "points_t" in collate([item]) and "points_t" not in FrameDataset(synth_root, base.seqs, neither)[0]
     summary = train(synth_root, tmp_path / "run", cfg, device="cpu", progress=False, max_steps=1)
     assert summary["step"] >= 1
+
+
+def test_prepare_caches_the_tracks_training_reads(synth_root: Path, tmp_path: Path) -> None:
+    """prepare_sequence writes the tracks of every frame with K frames after it; training frames read them, equal
+    to tracks computed on the fly, and take frame t's candidate points from their stored rows instead of a second
+    ground fit, the same points. A grid other than the cache's computes them."""
+    from sct_core.bev import BevConfig
+    from sct_core.prepare import PreparedSequence, prepare_sequence
+    from sct_core.track import candidate_points
+
+    seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
+    cache = tmp_path / "cache" / SYNTH_SEQ
+    K = 2
+    meta = prepare_sequence(seq, cache, progress=False, K=K)
+    assert meta["tracks_now"] == SYNTH_FRAMES - K and meta["tracks_before"] == 0
+    assert prepare_sequence(seq, cache, progress=False, K=K)["tracks_now"] == 0
+    prepared = PreparedSequence(seq, cache)
+    assert sorted(f.name for f in prepared.tracks_path(0, K).parent.iterdir()) == [
+        f"{t:06d}.npz" for t in range(SYNTH_FRAMES - K)
+    ]
+    for t in range(SYNTH_FRAMES - K):
+        cached, fresh = prepared.tracks(t, K), prepared.compute_tracks(t, K)
+        np.testing.assert_array_equal(cached.point_index, fresh.point_index[fresh.valid])
+        np.testing.assert_array_equal(cached.positions, fresh.positions[:, fresh.valid])
+        scan = seq.velodyne(t).points
+        rows, cam = candidate_points(scan, seq.calib.T_cam_velo, seq.calib.P2, prepared.image_size, BevConfig())
+        np.testing.assert_array_equal(cached.candidates, rows)
+        got_rows, got_cam = prepared.frame_points(t, None, scan, cached)
+        np.testing.assert_array_equal(got_rows, rows)
+        np.testing.assert_allclose(got_cam, cam, rtol=0, atol=1e-9)
+        _, points_t = prepared.pseudo_gt_inputs(t, K, True, None, scan)
+        np.testing.assert_allclose(points_t, cam, rtol=0, atol=1e-9)
+        assert prepared.pseudo_gt_inputs(t, K, False)[1] is None
+    narrow = BevConfig(x_range_m=(2.5, 20.0))
+    rows_narrow, _ = prepared.frame_points(0, narrow, None, prepared.tracks(0, K))
+    assert 0 < len(rows_narrow) < len(prepared.tracks(0, K).candidates)
 
 
 ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {}
