@@ -89,6 +89,17 @@ class TrainConfig:
     flip_y: float = 0.0
     """Probability that a frame is seen mirrored (velo y -> -y, the BEV's columns reversed) in a step
     (:func:`mirror_y_raw`); the pseudo-GT and the loss see the output mapped back, so nothing else changes."""
+    drop_points: float = 0.0
+    """Probability that a scan point is left out of a frame's BEV input in an epoch (drawn from the seed, the epoch
+    and the frame, so a resumed run draws the same): the network sees a sparser scan each time, while the
+    pseudo-GT crops and tracks every point. The tiny preset sees each frame 26 times; on its training frames it
+    finds 0.87 of the moving vehicles at BEV IoU 0.5 and on the test split 0.58 (docs/method.md)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.flip_y <= 1.0:
+            raise ValueError(f"train.flip_y must be a probability in [0, 1], got {self.flip_y}")
+        if not 0.0 <= self.drop_points < 1.0:
+            raise ValueError(f"train.drop_points must be in [0, 1) (1 would leave no point), got {self.drop_points}")
 
 
 @dataclass(frozen=True)
@@ -134,6 +145,8 @@ class FrameDataset(Dataset):
     def __init__(self, root: Path, seqs: tuple[str, ...], cfg: ExperimentConfig, split: str = "training") -> None:
         self.root = Path(root)
         self.cfg = cfg
+        self.epoch = 0
+        """The epoch under way (set by the training loop): the draws of ``train.drop_points`` depend on it."""
         self.prepared: dict[str, PreparedSequence] = {}
         self.items: list[tuple[str, int]] = []
         ds = kitti.KittiTracking(self.root, split)
@@ -153,8 +166,12 @@ class FrameDataset(Dataset):
         p = self.prepared[s]
         points = p.seq.velodyne(t).points
         tracks, points_t = p.pseudo_gt_inputs(t, self.cfg.pgt.K, self.cfg.pgt.needs_points_t, self.cfg.bev, points)
+        seen = points
+        if self.cfg.train.drop_points > 0:
+            rng = np.random.default_rng((self.cfg.train.seed, self.epoch, i))
+            seen = points[rng.random(len(points)) >= self.cfg.train.drop_points]
         item = {
-            "bev": torch.from_numpy(encode_bev(points, self.cfg.bev)),
+            "bev": torch.from_numpy(encode_bev(seen, self.cfg.bev)),
             "positions": torch.from_numpy(tracks.positions),
             "T_cam_velo": torch.from_numpy(p.seq.calib.T_cam_velo).float(),
             "seq": s,
@@ -567,6 +584,7 @@ def _train_epoch(
     """One epoch from global step ``step``; logs step lines (rank 0) and returns the epoch summary."""
     from tqdm import tqdm
 
+    dataset.epoch = epoch
     order = torch.Generator().manual_seed(cfg.train.seed * 1000003 + epoch)
     perm = torch.randperm(len(dataset), generator=order).tolist()
     # Every rank takes the same number of frames (wrapping around, as DistributedSampler does): DDP needs all

@@ -248,6 +248,31 @@ def test_frames_carry_every_candidate_point_when_boxes_are_fitted_to_them(
     assert summary["step"] >= 1
 
 
+def test_drop_points_thins_the_bev_input_per_epoch_and_nothing_else(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """train.drop_points: a frame's BEV input is made from a random part of its scan, the same draw for the same
+    seed, epoch and frame (a resumed run sees what the killed one saw) and another in the next epoch; the tracks and
+    the frame-t points of the pseudo-GT keep every point. Out-of-range values are refused."""
+    from sct_core.train import FrameDataset
+
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    base = _cfg(ExperimentConfig.tiny(), epochs=1)
+    full = FrameDataset(synth_root, base.seqs, base)[0]
+    cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, drop_points=0.5))
+    ds = FrameDataset(synth_root, cfg.seqs, cfg)
+    thin, again = ds[0], ds[0]
+    density = lambda item: float(item["bev"][2].sum())  # noqa: E731
+    assert 0.3 * density(full) < density(thin) < 0.7 * density(full)
+    assert torch.equal(thin["bev"], again["bev"])
+    ds.epoch = 1
+    assert not torch.equal(ds[0]["bev"], thin["bev"])
+    assert torch.equal(thin["positions"], full["positions"]) and torch.equal(thin["points_t"], full["points_t"])
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="drop_points"):
+            TrainConfig(drop_points=bad)
+
+
 def test_prepare_caches_the_tracks_training_reads(synth_root: Path, tmp_path: Path) -> None:
     """prepare_sequence writes the tracks of every frame with K frames after it; training frames read them, equal
     to tracks computed on the fly, and take frame t's candidate points from their stored rows instead of a second
