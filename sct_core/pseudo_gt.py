@@ -54,7 +54,7 @@ from sct_core.boxfit import (
     motion_yaw,
 )
 from sct_core.crop import Crops, crop_band_y, crop_cylinders, nearest_cluster, point_clusters
-from sct_core.sampling import robust_confidence, sample_pixels
+from sct_core.sampling import near_points, robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
 
 ANCHOR_NAMES = ("Pedestrian", "Cyclist", "Car")
@@ -192,6 +192,13 @@ class PseudoGTConfig:
     from behind shows its width only; static_ignore)."""
     static_min_height: float = 0.5
     """Smallest visible height, as a fraction of the anchor's, of an object-like crop (static_ignore)."""
+    low_draws: Literal["all", "near_points"] = "all"
+    """Where the N/2 draws below tau come from: "all", every low-confidence pixel, as the paper; "near_points",
+    the low-confidence pixels whose predicted centre has a tracked point of frame t within about the smallest
+    anchor's crop radius (:func:`sct_core.sampling.near_points`, cells of that side), the others only where those
+    run short. About 2 % of the output pixels hold a tracked point (synthetic 0001), so nearly every uniform draw
+    crops empty ground or a crop around an object seen from metres away; pedestrians, whose crops are 0.26 m wide,
+    were drawn near in 8 of 131 moving pedestrian- and cyclist-frames of 0000-0004 (docs/method.md)."""
     static_context_m: float = 0.5
     """The object-like test crops a wider cylinder than equation 1's: this much is added to both ends of each
     horizontal anchor side, so that a crop which cut a larger structure sees it go on (static_ignore)."""
@@ -467,7 +474,14 @@ def pseudo_gt_frame(
     labels = point_clusters(static_pts, cfg.cluster_m) if cfg.cluster_m is not None else None
     T_cam_velo = T_cam_velo.to(device=device, dtype=torch.float32)
     T_velo_cam = torch.linalg.inv(T_cam_velo)
-    sample = sample_pixels(kappa, kappa.numel() if dense else cfg.n_samples, cfg.tau, generator)
+    if cfg.low_draws not in ("all", "near_points"):
+        raise ValueError(f"PseudoGTConfig.low_draws must be 'all' or 'near_points', got {cfg.low_draws!r}")
+    low_pool = None
+    if cfg.low_draws == "near_points" and not dense:
+        anchors_cam = cfg.anchors(device)
+        radius = float(torch.linalg.norm(anchors_cam[:, [0, 2]], dim=1).min()) / 2  # crop_cylinders' radius
+        low_pool = near_points(centres_velo.detach(), _transform(T_velo_cam, positions[0].float()), radius)
+    sample = sample_pixels(kappa, kappa.numel() if dense else cfg.n_samples, cfg.tau, generator, low_pool)
     idx = sample.index
     robust = robust_confidence(kappa, centres_velo, idx, cfg.knn)
     centres_cam = _transform(T_cam_velo, centres_velo[idx].detach().float())

@@ -148,6 +148,48 @@ def test_sampling_draws_half_from_each_set() -> None:
     assert untrained.index.numel() == 60 and not untrained.high.any()
 
 
+def test_near_points_finds_every_point_within_a_cell_and_none_beyond_three() -> None:
+    """near_points on random centres against a brute-force distance: each centre with a point within the cell side
+    is marked, none whose nearest point is farther than 2 * sqrt(2) cell sides."""
+    from sct_core.sampling import near_points
+
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(300, 3, generator=g) * torch.tensor([30.0, 20.0, 2.0]) - torch.tensor([0.0, 10.0, 1.0])
+    centres = torch.rand(5000, 3, generator=g) * torch.tensor([32.0, 22.0, 2.0]) - torch.tensor([1.0, 11.0, 1.0])
+    cell = 0.26
+    got = near_points(centres, pts, cell)
+    nearest = torch.cdist(centres[:, :2], pts[:, :2]).min(dim=1).values
+    assert bool(got[nearest <= cell].all()) and not bool(got[nearest > 2 * 2**0.5 * cell].any())
+    assert 0 < int(got.sum()) < len(centres)
+    assert not near_points(centres, pts[:0], cell).any()
+
+
+def test_low_draws_near_points_draw_the_low_half_where_points_are() -> None:
+    """low_draws="near_points": the N/2 low-confidence draws fall on pixels near a tracked point (here a car's
+    pixels, 1 % of a 100 x 100 grid of centres), where the paper's uniform draw puts nearly none; the high half is
+    drawn as before."""
+    rng = np.random.default_rng(4)
+    K = 3
+    pts = box_surface_points(np.array([1.0, 0.8, 15.0]), np.array([4.2, 1.5, 1.8]), 0.0, 800, rng)
+    positions = torch.tensor(np.stack([pts + [0.8 * k, 0.0, 0.0] for k in range(K + 1)]), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    xs, ys = torch.meshgrid(torch.linspace(2.5, 40, 100), torch.linspace(-18, 18, 100), indexing="ij")
+    centres_velo = torch.stack([xs.ravel(), ys.ravel(), torch.full((10000,), -0.9)], dim=1)
+    kappa = torch.full((10000,), 0.01)
+    kappa[:500] = 0.5  # a high set far from the car
+    near = []
+    for draws in ("all", "near_points"):
+        cfg = PseudoGTConfig(K=K, low_draws=draws)
+        _, trace = frame_targets(centres_velo, kappa, positions, T_cam_velo, cfg)
+        high = trace.arrays["pixel_high"]
+        assert int(high.sum()) == 30 and bool((trace.arrays["pixel_index"][high] < 500).all())
+        low = trace.arrays["centre_cam"][~high]  # cam: x right, z forward; the car's centre is at (1, 15)
+        near.append(int((np.hypot(low[:, 0] - 1.0, low[:, 2] - 15.0) < 3.0).sum()))
+    assert near[0] <= 3 and near[1] == 30
+    with pytest.raises(ValueError, match="low_draws"):
+        frame_targets(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K, low_draws="some"))
+
+
 def test_robust_confidence_is_the_mean_over_the_8_nearest() -> None:
     # A 5 x 5 grid of unit spacing: the centre's 8 nearest are its 8 grid neighbours.
     yy, xx = torch.meshgrid(torch.arange(5.0), torch.arange(5.0), indexing="ij")
