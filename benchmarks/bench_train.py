@@ -1,5 +1,6 @@
 """Training throughput: steps per second of ``train`` (forward, online pseudo-GT, loss, backward, Adam step) for
-each preset on the embedded synthetic sequence 0010 (tracks prepared beforehand, as ``train`` does).
+each preset on the embedded synthetic sequence 0010 (tracks prepared beforehand, as ``train`` does). A step's time
+is its compute (``seconds`` in metrics.jsonl) and its wait for the batch (``data_seconds``: scans, BEV, tracks).
 
     .venv/bin/python benchmarks/bench_train.py [--steps 6] [--device cpu|cuda] [--presets tiny,kitti]
         [--pgt static_points=tracked --pgt cluster_m=None]   (PseudoGTConfig fields set for every preset)
@@ -62,14 +63,19 @@ def main() -> None:
                 torch.cuda.reset_peak_memory_stats()
             train(root, Path(tmp) / "run", cfg, device=args.device, progress=False, max_steps=args.steps)
             rows = [json.loads(x) for x in (Path(tmp) / "run" / "metrics.jsonl").read_text().splitlines()]
-        steps = [r["seconds"] for r in rows if r["kind"] == "step"][1:]  # the first step warms up
-        sec = sorted(steps)[len(steps) // 2] if steps else float("nan")
+        logged = [r for r in rows if r["kind"] == "step"][1:]  # the first step warms up
+        median = lambda xs: sorted(xs)[len(xs) // 2] if xs else float("nan")  # noqa: E731
+        compute = median([r["seconds"] for r in logged])
+        loading = median([r["data_seconds"] for r in logged])
+        sec = median([r["seconds"] + r["data_seconds"] for r in logged])
         rec = {
             "bench": "train",
             "case": name,
             "device": args.device,
             "batch": batch,
             "seconds_per_step": round(sec, 4),
+            "compute_seconds": round(compute, 4),
+            "loading_seconds": round(loading, 4),
             "steps_per_s": round(1 / sec, 3),
             "frames_per_s": round(batch / sec, 3),
             "pgt": pgt,

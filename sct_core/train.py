@@ -604,6 +604,7 @@ def _train_epoch(
     with tqdm(
         loader, desc=f"epoch {epoch + 1}/{cfg.train.epochs}", unit="step", disable=not progress or rank != 0
     ) as bar:
+        t_ready = time.perf_counter()  # when the step before ended: the wait for the next batch is loading
         for batch in bar:
             t0 = time.perf_counter()
             gen = torch.Generator(device="cpu").manual_seed(cfg.train.seed * 7919 + step * 31 + rank)
@@ -631,12 +632,14 @@ def _train_epoch(
                     "step": step,
                     "lr": scheduler.get_last_lr()[0],
                     "seconds": time.perf_counter() - t0,
+                    "data_seconds": t0 - t_ready,
                     **stats,
                 }
                 with metrics.open("a") as f:
                     f.write(json.dumps(rec) + "\n")
             if max_steps is not None and step >= max_steps:
                 break
+            t_ready = time.perf_counter()
     return {
         "kind": "epoch",
         "epoch": epoch,

@@ -309,7 +309,7 @@ def test_prepare_caches_the_tracks_training_reads(synth_root: Path, tmp_path: Pa
     assert 0 < len(rows_narrow) < len(prepared.tracks(0, K).candidates)
 
 
-ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {}
+ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {"train.drop_points": 0.0, "pgt.low_draws": "all"}
 """Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
 
 

@@ -20,7 +20,7 @@ from sct_core.train import _atomic_save
 from .conftest import SYNTH_SEQ
 
 LONG_FRAMES = 6  # tiny preset (frame stride 2), K = 3: frames 0 and 2 train, 2 steps per epoch at batch size 1
-TIMING_KEYS = {"seconds"}  # the only fields allowed to differ between two runs
+TIMING_KEYS = {"seconds", "data_seconds"}  # the only fields allowed to differ between two runs
 
 
 @pytest.fixture(scope="session")
