@@ -11,7 +11,10 @@ BEV IoU and the median signed errors in the GT box's own frame (cam x-z plane):
 - ``d_length`` / ``d_width``: predicted minus GT extent.
 
 Groups: ``moving`` / ``parked`` (GT faster than 0.5 m/s or not), each split into ``rear_seen`` (the vehicle heads
-away from the sensor) and ``front_seen`` (it heads towards it). Prints one JSON object.
+away from the sensor) and ``front_seen`` (it heads towards it). Per group, ``near_misses``: of the matches at BEV
+IoU 0.1-0.5, the share that would reach 0.5 with the GT's centre, with its yaw, or with its extents put in the box
+in place of its own (which part of the box keeps them below 0.5), and their median centre error. Prints one JSON
+object.
 
     .venv/bin/python benchmarks/box_errors.py --predictions preds [--seqs 0010,0011] [--min-score 0.3]
 """
@@ -66,6 +69,7 @@ def box_errors(
     cfg = cfg if cfg is not None else EvalConfig()
     ds = kitti.KittiTracking(root, "training")
     rows: dict[str, list[list[float]]] = {"moving": [], "parked": []}
+    misses: dict[str, list[list[float]]] = {"moving": [], "parked": []}
     for name in seqs:
         seq = ds.sequence(name)
         preds = load_predictions(pred_dir, name)
@@ -87,6 +91,8 @@ def box_errors(
                     continue
                 group = "moving" if moving.get(int(region.track_id[j]), False) else "parked"
                 rows[group].append([float(iou[j, k]), *signed_errors(region, j, p, k)])
+                if iou[j, k] < 0.5:
+                    misses[group].append(near_miss(region.boxes_cam[j], p.boxes_cam[k]))
 
     def summary(v: np.ndarray) -> dict:
         if not len(v):
@@ -102,7 +108,35 @@ def box_errors(
             "rear_seen": summary(v[v[:, -1] > 0]),
             "front_seen": summary(v[v[:, -1] <= 0]),
         }
+        m = np.asarray(misses[group], dtype=np.float64).reshape(-1, 4)
+        out[group]["near_misses"] = (
+            {"n": len(m)}
+            if not len(m)
+            else {
+                "n": len(m),
+                **{
+                    f"reach_0.5_with_gt_{part}": round(float((m[:, i] >= 0.5).mean()), 2)
+                    for i, part in enumerate(PARTS)
+                },
+                "centre_error_m": round(float(np.median(m[:, 3])), 2),
+            }
+        )
     return out
+
+
+PARTS = ("centre", "yaw", "extents")
+BOX_FIELDS = {"centre": [0, 1, 2], "yaw": [6], "extents": [3, 4, 5]}  # of a boxes_cam row x, y, z, h, w, l, ry
+
+
+def near_miss(gt_box: np.ndarray, box: np.ndarray) -> list[float]:
+    """BEV IoU with the GT box (cam frame, (7,) boxes_cam rows) of ``box`` with the GT's centre, yaw or extents
+    put in place of its own (PARTS), and the BEV distance of the two centres."""
+    out = []
+    for part in PARTS:
+        mended = box.astype(np.float64).copy()
+        mended[BOX_FIELDS[part]] = gt_box[BOX_FIELDS[part]]
+        out.append(float(bev_iou_cam(gt_box[None].astype(np.float64), mended[None])[0, 0]))
+    return [*out, float(np.hypot(*(box[[0, 2]] - gt_box[[0, 2]])))]
 
 
 def main() -> None:

@@ -196,6 +196,21 @@ def test_box_errors_signs_a_box_pushed_past_the_object_as_away_from_the_sensor()
         assert np.sign(cos_sight) == sign
 
 
+def test_box_errors_near_miss_names_the_part_of_the_box_that_keeps_it_below_half() -> None:
+    """benchmarks/box_errors.py near_miss: a box 2 m off along a car's length reaches IoU 0.5 only with the GT's
+    centre; one turned a quarter, only with the GT's yaw; a 2 m long one, only with the GT's extents."""
+    near_miss = _bench("box_errors").near_miss
+    gt = np.array([2.0, 1.7, 20.0, 1.5, 1.8, 4.2, -np.pi / 2])  # heading +z
+    shifted, turned, short = gt.copy(), gt.copy(), gt.copy()
+    shifted[2] += 2.0
+    turned[6] += np.pi / 2
+    short[5] = 1.6
+    for box, fixes in ((shifted, [True, False, False]), (turned, [False, True, False]), (short, [False, False, True])):
+        *ious, dist = near_miss(gt, box)
+        assert [iou >= 0.5 for iou in ious] == fixes
+        assert dist == pytest.approx(np.hypot(*(box[[0, 2]] - gt[[0, 2]])))
+
+
 def test_track_survival_counts_the_points_inside_each_vehicle_and_those_tracked(
     synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
