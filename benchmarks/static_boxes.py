@@ -158,7 +158,8 @@ def main() -> None:
             for tr in traces:
                 n_held += int(tr.arrays["held"].sum()) if "held" in tr.arrays else 0
                 t = int(tr.meta["frame"])
-                points_t = prepared.frame_points(t)[1] if _config(tr).needs_points_t else None
+                cfg = _config(tr)
+                points_t = prepared.pseudo_gt_inputs(t, cfg.K, cfg.needs_points_t)[1]  # as pseudo-gt passed them
                 recs += frame_rows(tr, gts[t].labels, points_t)
     print(json.dumps({"runs": [str(r) for r in args.runs], **summarise(recs, n_held)}))
 
