@@ -93,7 +93,8 @@ class TrainConfig:
     """Probability that a scan point is left out of a frame's BEV input in an epoch (drawn from the seed, the epoch
     and the frame, so a resumed run draws the same): the network sees a sparser scan each time, while the
     pseudo-GT crops and tracks every point. The tiny preset sees each frame 26 times; on its training frames it
-    finds 0.87 of the moving vehicles at BEV IoU 0.5 and on the test split 0.58 (docs/method.md)."""
+    finds 0.87 of the moving vehicles at BEV IoU 0.5 and on the test split 0.58. With 0.3, three seeds of it score
+    tcr BEV 0.36-0.38 at IoU 0.5 against 0.33-0.37 without (docs/method.md, run AK)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.flip_y <= 1.0:
