@@ -34,7 +34,7 @@ import uuid
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -44,9 +44,6 @@ from sct_core.depth import DepthLookup, read_depth_png, sparse_depth, write_dept
 from sct_core.flow import FlowProvider, make_flow_provider, read_flow_png, write_flow_png
 from sct_core.track import Tracks, candidate_points, track_points, velo_rows_to_cam
 from sct_core.workers import sigint_ignored
-
-if TYPE_CHECKING:
-    from tqdm import tqdm
 
 IMAGE_SIZE = (1242, 375)  # (W, H) of KITTI's image_02
 
@@ -284,33 +281,41 @@ def _job(t: int) -> int:
     return dropped
 
 
-def _run_jobs(prepared: PreparedSequence, job: Callable, todo: list, workers: int, bar: tqdm) -> list:
-    """``job`` of every item of ``todo``, in this process or in ``workers`` processes, the bar advanced per item.
+def _run_jobs(
+    prepared: PreparedSequence, job: Callable, todo: list, workers: int, desc: str, total: int, progress: bool
+) -> list:
+    """``job`` of every item of ``todo``, in this process or in ``workers`` processes, under a progress bar of
+    ``total`` items of which those not in ``todo`` were done before.
 
     Ctrl-C: the workers ignore it (they finish their current item, no new one starts) and KeyboardInterrupt
     reaches the caller once they have.
     """
+    from tqdm import tqdm
+
     results = []
-    if workers <= 1 or len(todo) <= 1:
-        _STATE["p"] = prepared
-        for item in todo:
-            results.append(job(item))
-            bar.update(1)
-        return results
-    seq = prepared.seq
-    with sigint_ignored():
-        pool = ProcessPoolExecutor(
-            workers, initializer=_init, initargs=(str(seq.split_dir), seq.name, str(prepared.cache), prepared.flow_spec)
-        )
-        jobs = pool.map(job, todo)  # submits every item, starting the workers, with Ctrl-C ignored
-    try:
-        for n in jobs:
-            results.append(n)
-            bar.update(1)
-    except BaseException:
-        pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C: running items finish, no new ones
-        raise
-    pool.shutdown(wait=True)
+    with tqdm(total=total, initial=total - len(todo), desc=desc, unit="frame", disable=not progress) as bar:
+        if workers <= 1 or len(todo) <= 1:
+            _STATE["p"] = prepared
+            for item in todo:
+                results.append(job(item))
+                bar.update(1)
+            return results
+        seq = prepared.seq
+        with sigint_ignored():
+            pool = ProcessPoolExecutor(
+                workers,
+                initializer=_init,
+                initargs=(str(seq.split_dir), seq.name, str(prepared.cache), prepared.flow_spec),
+            )
+            jobs = pool.map(job, todo)  # submits every item, starting the workers, with Ctrl-C ignored
+        try:
+            for n in jobs:
+                results.append(n)
+                bar.update(1)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)  # Ctrl-C: running items finish, no new ones
+            raise
+        pool.shutdown(wait=True)
     return results
 
 
@@ -361,8 +366,6 @@ def prepare_sequence(
     calib / oxts / poses file, fewer pose lines than frames, or a scan whose size is not a whole number of points.
     Later, a corrupt image or one of another size than the first is a KittiFormatError naming it.
     """
-    from tqdm import tqdm
-
     cache = Path(cache)
     prepared = PreparedSequence(seq, cache, flow_spec)
     spec = prepared.flow_spec
@@ -391,23 +394,10 @@ def prepare_sequence(
     tracks_todo = [t for t in track_frames if not tracked(t)]
     dropped = 0
     try:
-        with tqdm(
-            total=len(frames),
-            initial=len(frames) - len(todo),
-            desc=f"prepare {seq.name}",
-            unit="frame",
-            disable=not progress,
-        ) as bar:
-            dropped = sum(_run_jobs(prepared, _job, todo, workers, bar))
+        dropped = sum(_run_jobs(prepared, _job, todo, workers, f"prepare {seq.name}", len(frames), progress))
         if tracks_todo:
-            with tqdm(
-                total=len(track_frames),
-                initial=len(track_frames) - len(tracks_todo),
-                desc=f"tracks {seq.name}",
-                unit="frame",
-                disable=not progress,
-            ) as bar:
-                _run_jobs(prepared, _tracks_job, [(t, K) for t in tracks_todo], workers, bar)
+            jobs = [(t, K) for t in tracks_todo]
+            _run_jobs(prepared, _tracks_job, jobs, workers, f"tracks {seq.name}", len(track_frames), progress)
     except KeyboardInterrupt:
         kept = sum(done(t) for t in frames)
         kept_tracks = sum(tracked(t) for t in track_frames)

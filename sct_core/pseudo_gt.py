@@ -476,16 +476,15 @@ def pseudo_gt_frame(
     T_velo_cam = torch.linalg.inv(T_cam_velo)
     if cfg.low_draws not in ("all", "near_points"):
         raise ValueError(f"PseudoGTConfig.low_draws must be 'all' or 'near_points', got {cfg.low_draws!r}")
+    anchors = cfg.anchors(device)
     low_pool = None
     if cfg.low_draws == "near_points" and not dense:
-        anchors_cam = cfg.anchors(device)
-        radius = float(torch.linalg.norm(anchors_cam[:, [0, 2]], dim=1).min()) / 2  # crop_cylinders' radius
+        radius = float(torch.linalg.norm(anchors[:, [0, 2]], dim=1).min()) / 2  # crop_cylinders' radius
         low_pool = near_points(centres_velo.detach(), _transform(T_velo_cam, positions[0].float()), radius)
     sample = sample_pixels(kappa, kappa.numel() if dense else cfg.n_samples, cfg.tau, generator, low_pool)
     idx = sample.index
     robust = robust_confidence(kappa, centres_velo, idx, cfg.knn)
     centres_cam = _transform(T_cam_velo, centres_velo[idx].detach().float())
-    anchors = cfg.anchors(device)
     A = anchors.shape[0]
     crops = crop_cylinders(positions[0], centres_cam, anchors)
     consistent = torch.ones_like(crops.set_id, dtype=torch.bool)
