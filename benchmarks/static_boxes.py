@@ -75,7 +75,7 @@ def frame_rows(trace: Trace, gt: kitti.Labels, points_t: np.ndarray | None = Non
     if cfg.needs_points_t and points_t is None:
         raise ValueError(f"frame {trace.meta.get('frame')}: the trace's static boxes need every point of the frame")
     points = torch.from_numpy(points_t if points_t is not None and cfg.needs_points_t else a["positions"][0]).float()
-    box, _, short = static_boxes(
+    box, _, short, _, _ = static_boxes(
         points,
         torch.from_numpy(a["centre_cam"][r]).float(),
         torch.from_numpy(a["chosen_anchor"][r]).long(),

@@ -29,7 +29,15 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
                                  with PseudoGTConfig.static_short_face="skip", a box across it with "width"
     completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.amodal)
     pgt_pixel (U,) rows of P in U+, pgt_boxes_cam (U, 7) KITTI x,y,z,h,w,l,ry, pgt_boxes_velo (U, 7)
+    frame_points (M', 3) float32 the points of frame t the object-like test and the static boxes saw, camera frame
+                                 of t: ``points_t`` with PseudoGTConfig.static_points="all", else ``positions[0]``
+    static_member_row (E',), static_member_point (E',) int32   the final crop of each held pixel's static box
+                                 (:func:`static_boxes`): row of P, row of frame_points; empty when no pixel is
+                                 held or PseudoGTConfig.static_box is off
     meta: JSON string (seq, frame, mode, K, config)
+
+Older traces lack ``frame_points``, ``static_member_row`` and ``static_member_point`` (and some ``ignored``,
+``oversized``, ``held``, ``short_face``): readers take those keys as optional.
 """
 
 from __future__ import annotations
@@ -366,7 +374,7 @@ def static_boxes(
     anchors: torch.Tensor,
     cfg: PseudoGTConfig,
     labels: torch.Tensor | None = None,
-) -> tuple[AmodalBoxes, torch.Tensor, torch.Tensor]:
+) -> tuple[AmodalBoxes, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Boxes of R static objects from frame t alone (PseudoGTConfig.static_box).
 
     Args:
@@ -380,7 +388,8 @@ def static_boxes(
     Returns:
         (:class:`sct_core.boxfit.AmodalBoxes` of R rows, (R,) points in each final crop, (R,) bool: the longer
         visible side of the final crop is no longer than the anchor's width times amodal_margin, and was taken as
-        the width (PseudoGTConfig.static_short_face)).
+        the width (PseudoGTConfig.static_short_face), and the members of the final crops, the points each box
+        was fitted to, as (E,) pairs: object (row 0..R-1) and point (row of ``points``)).
     """
     A = anchors.shape[0]
     lwh = anchors_lwh(anchors)[anchor_row]  # (R, 3)
@@ -388,6 +397,7 @@ def static_boxes(
     centre = centres_cam
     box, n_pts = None, torch.zeros(R, dtype=torch.long, device=points.device)
     short = torch.zeros(R, dtype=torch.bool, device=points.device)
+    sid = pid = torch.zeros(0, dtype=torch.long, device=points.device)
     for _ in range(1 + cfg.recentre):
         crops = crop_frame(points, centre, anchors, labels)
         own = (crops.set_id % A) == anchor_row[crops.set_id // A]
@@ -422,7 +432,7 @@ def static_boxes(
         )
         centre = torch.where((n_pts >= cfg.min_points)[:, None], box.centre, centre)
     assert box is not None
-    return box, n_pts, short
+    return box, n_pts, short, sid, pid
 
 
 def pseudo_gt_frame(
@@ -603,12 +613,15 @@ def pseudo_gt_frame(
     anchor = scores.anchor.clone()
     static = torch.zeros_like(pos)
     short_face = torch.zeros_like(pos)
+    # The final static crops (trace only): pixel rows and rows of static_pts.
+    static_row = static_pid = torch.zeros(0, dtype=torch.long, device=device)
     if cfg.static_box and bool(held.any()):
         h = torch.nonzero(held, as_tuple=True)[0]
         vol = lwh.prod(dim=1)
         # The largest anchor the crop looks like, as the paper picks the largest of several surviving anchors.
         a_h = torch.argmax(torch.where(like.view(P, A)[h], vol, -1.0), dim=1)
-        box, n_pts, short = static_boxes(static_pts, centres_cam[h], a_h, anchors, cfg, labels)
+        box, n_pts, short, static_sid, static_pid = static_boxes(static_pts, centres_cam[h], a_h, anchors, cfg, labels)
+        static_row = h[static_sid]
         short_face[h] = short
         ok = (box.completed_by >= 0) & (n_pts >= cfg.min_points)
         if cfg.static_short_face == "skip":
@@ -669,6 +682,9 @@ def pseudo_gt_frame(
         "pgt_pixel": n(u),
         "pgt_boxes_cam": n(boxes_fit_to_kitti(c0[u], d0[u], r0[u])),
         "pgt_boxes_velo": n(velo[u]),
+        "frame_points": n(static_pts).astype(np.float32),
+        "static_member_row": n(static_row).astype(np.int32),
+        "static_member_point": n(static_pid).astype(np.int32),
     }
     info = {"mode": "dense" if dense else "sampled", "K": cfg.K, "config": dataclasses.asdict(cfg), **(meta or {})}
     return result, Trace(arrays, info)

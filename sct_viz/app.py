@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from sct_core import kitti
-from sct_viz.scene import FLAG_COLOUR, FrameScene, frame_scene
+from sct_viz.scene import FLAG_COLOUR, STATIC_CROP_COLOUR, FrameScene, frame_scene
 from sct_viz.sources import Sources
 
 log = logging.getLogger(__name__)
@@ -499,6 +499,19 @@ class Session:
                             precision="float32",
                         )
                     )
+        if len(d.static_points):
+            # Not under an anchor's toggle: the static box was fitted to one crop (the largest anchor the pixel's
+            # crop looked like), whichever anchors are shown. Larger than the tracked points, so that it rings the
+            # k = 0 points it shares with them and shows the points that kept no track on their own.
+            self._detail_handles.append(
+                scene.add_point_cloud(
+                    "/detail/static_crop",
+                    d.static_points.astype(np.float32),
+                    STATIC_CROP_COLOUR,
+                    point_size=0.09,
+                    precision="float32",
+                )
+            )
         rows = ["| anchor | points | moving | inconsistency | κ | |", "|---|---|---|---|---|---|"]
         for t in d.table:
             rows.append(
@@ -510,6 +523,11 @@ class Session:
             f"robust {d.kappa_robust:.3f} · **{d.status}**\n\n"
             + "\n".join(rows)
             + "\n\ntracked sets and fitted boxes coloured by k = 0..K"
+            + (
+                f"; static crop (violet): the {len(d.static_points)} points of frame t the static box is fitted to"
+                if len(d.static_points)
+                else ""
+            )
         )
 
     def _box_info(self, fs: FrameScene, st: ViewState, flags: dict) -> None:

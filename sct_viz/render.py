@@ -1,8 +1,9 @@
 """The headless renderer: PNG views of a :class:`~sct_viz.scene.FrameScene` with Open3D's offscreen renderer.
 
 It draws exactly what the scene holds (points, the box layers gt/pred/pgt/missed, sampled-pixel markers, the
-selected pixel's crops, tracked point sets and fitted boxes, the BEV grid outline) and loads nothing itself, so a
-PNG and the browser app (:mod:`sct_viz.app`) cannot disagree about where a box is or which colour it has.
+selected pixel's crops, tracked point sets and fitted boxes, its static crop when it is held, the BEV grid outline)
+and loads nothing itself, so a PNG and the browser app (:mod:`sct_viz.app`) cannot disagree about where a box is or
+which colour it has.
 
 Views (all in the velo frame: x forward, y left, z up):
 
@@ -34,6 +35,7 @@ import numpy as np
 from sct_viz.scene import (
     FN_COLOUR,
     FP_COLOUR,
+    STATIC_CROP_COLOUR,
     TP_COLOUR,
     TYPE_COLOURS,
     Boxes,
@@ -342,6 +344,9 @@ class SceneRenderer:
                     continue
                 colour = cols[k] if cols is not None and k < len(cols) else np.array((255, 255, 255), np.uint8)
                 self._add_points(f"{prefix}track_{an}_{k}", pts, np.tile(colour, (len(pts), 1)), 5.0)
+        # Larger than the tracked points: it rings the k = 0 points it shares with them (as in the app).
+        colour = np.array(STATIC_CROP_COLOUR, np.uint8)
+        self._add_points(f"{prefix}static_crop", d.static_points, np.tile(colour, (len(d.static_points), 1)), 7.0)
 
     def _legend_items(self, fs: FrameScene) -> list[tuple[str, tuple[int, int, int]]]:
         items: list[tuple[str, tuple[int, int, int]]] = []
@@ -385,8 +390,9 @@ class SceneRenderer:
 
     def render_close_up(self, fs: FrameScene, detail_row: int | None = None) -> np.ndarray:
         """(height, width, 3) uint8 RGB view centred on the selected pixel's cylinder from ~8 m: its crops per
-        anchor, tracked point sets coloured by k, fitted box sequences (the chosen anchor's drawn thicker), with
-        the frame's points dimmed and its boxes for context.
+        anchor, tracked point sets coloured by k, fitted box sequences (the chosen anchor's drawn thicker), the
+        static crop of a held pixel (frame t's points its static box is fitted to), with the frame's points dimmed
+        and its boxes for context.
 
         Args:
             fs: a scene built with ``selected_row`` (its ``detail``); without one the view is a placeholder note.
@@ -420,6 +426,8 @@ class SceneRenderer:
             items = [(f"{c.label}: crop", c.colour) for c in d.cylinders]
             if d.boxes and len(d.boxes[0]):
                 items += [(f"tracks, boxes k={k}", tuple(int(v) for v in c)) for k, c in enumerate(d.boxes[0].colours)]
+            if len(d.static_points):
+                items.append(("static crop (frame t)", STATIC_CROP_COLOUR))
             _legend(img, title, items)
         return img
 

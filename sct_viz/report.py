@@ -3,7 +3,7 @@
 Per frame the same :class:`~sct_viz.scene.FrameScene` the browser app draws, rendered by
 :mod:`sct_viz.render`: a chase view and a BEV view of points and box layers, the camera image with every box
 projected, and a close-up of the pseudo-GT trace's highest-kappa sampled pixel (its crops, tracked point sets and
-fitted boxes). Inputs beside the KITTI root:
+fitted boxes, and the static crop of a held pixel). Inputs beside the KITTI root:
 
 - predictions: ``PRED/SSSS.txt`` (KITTI results, score last; :func:`sct_core.evaluate.load_predictions`); or a
   checkpoint, from which predictions are made first (``OUT/predictions/SSSS.txt``, :mod:`sct_core.predict`);

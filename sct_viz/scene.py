@@ -2,9 +2,10 @@
 
 A :class:`FrameScene` holds, in the velo frame: coloured points; box layers (KITTI GT, predictions, pseudo-GT),
 each box with its colour, text and fields; the sampled pixels of a pseudo-GT trace as markers; for one selected
-pixel its cropped cylinders per anchor, tracked point sets Q(t~>k) and fitted box sequences; the BEV grid bounds;
-and the camera image with every box projected. The viser app (:mod:`sct_viz.app`) and the headless Open3D renderer
-draw exactly this, so the browser and a PNG report cannot disagree about where a box is or which colour it has.
+pixel its cropped cylinders per anchor, tracked point sets Q(t~>k) and fitted box sequences, and for a held
+(static) pixel the points of frame t its static box was fitted to; the BEV grid bounds; and the camera image with
+every box projected. The viser app (:mod:`sct_viz.app`) and the headless Open3D renderer draw exactly this, so the
+browser and a PNG report cannot disagree about where a box is or which colour it has.
 
 Comparison with GT follows the evaluation protocol (:mod:`sct_core.evaluate`): greedy matching by score at an IoU
 threshold (BEV or 2D) against the GT kept by the evaluation's region filter; matched boxes are true positives
@@ -48,6 +49,8 @@ FN_COLOUR = (255, 235, 0)
 PGT_COLOUR = (0, 220, 220)
 PRED_COLOUR = (80, 120, 255)
 FLAG_COLOUR = (255, 0, 160)
+# Violet: a hue neither the k ramp of the tracked sets (blue to red) nor the anchors' colours use.
+STATIC_CROP_COLOUR = (170, 110, 255)
 ANCHOR_COLOURS = [(230, 40, 200), (40, 200, 255), (255, 140, 0)]  # pedestrian, cyclist, vehicle
 # The 12 edges of a box in the corner order of docs/conventions.md, plus a cross on the front face (heading).
 BOX_EDGES = np.array(
@@ -129,6 +132,9 @@ class PixelDetail:
     oversized: bool = False  # passed as U+, but no anchor holds its set (PseudoGTConfig.oversize)
     held: bool = False  # object-like, static and found: confidence target 1 (PseudoGTConfig.static_confident)
     short_face: bool = False  # held, and its crop showed one face no longer than the anchor's width
+    # (n, 3) velo: frame t's points in the held pixel's final static crop, what its static box was fitted to
+    # (PseudoGTConfig.static_box; kept when the box was skipped); empty when not held or in older traces.
+    static_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @property
     def status(self) -> str:
@@ -298,7 +304,8 @@ def trace_markers(trace_arrays: dict, bev_centres: np.ndarray | None = None) -> 
 
 
 def pixel_detail(trace_arrays: dict, row: int, T_velo_cam: np.ndarray, output_width: int = 152) -> PixelDetail:
-    """The crops, tracked sets and fitted boxes of trace row ``row`` (one sampled pixel), in the velo frame."""
+    """The crops, tracked sets and fitted boxes of trace row ``row`` (one sampled pixel), and its static crop when
+    it is held, in the velo frame (``T_velo_cam`` (4, 4) maps the trace's camera frame of t into it)."""
     a = trace_arrays
     anchors = a["anchors_cam"]
     names = [str(n) for n in a["anchor_names"]]
@@ -351,6 +358,9 @@ def pixel_detail(trace_arrays: dict, row: int, T_velo_cam: np.ndarray, output_wi
                 "chosen": bool(a["chosen_anchor"][row] == an),
             }
         )
+    static_points = np.zeros((0, 3))
+    if all(k in a for k in ("frame_points", "static_member_row", "static_member_point")):  # older traces lack them
+        static_points = to_velo(a["frame_points"][a["static_member_point"][a["static_member_row"] == row]])
     idx = int(a["pixel_index"][row])
     return PixelDetail(
         row=row,
@@ -368,6 +378,7 @@ def pixel_detail(trace_arrays: dict, row: int, T_velo_cam: np.ndarray, output_wi
         oversized=bool(a["oversized"][row]) if "oversized" in a else False,
         held=bool(a["held"][row]) if "held" in a else False,
         short_face=bool(a["short_face"][row]) if "short_face" in a else False,
+        static_points=static_points,
     )
 
 

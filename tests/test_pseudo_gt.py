@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,16 @@ import torch
 from sct_core.boxfit import consistent_members, fit_amodal, fit_boxes, lshape_yaw, motion_yaw
 from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce, nearest_cluster, point_clusters
 from sct_core.depth import DepthLookup
-from sct_core.pseudo_gt import ANCHORS_CAM, PseudoGTConfig, Trace, boxes_fit_to_velo, pgt_scores, pseudo_gt_frame
+from sct_core.pseudo_gt import (
+    ANCHORS_CAM,
+    PseudoGTConfig,
+    Trace,
+    boxes_fit_to_kitti,
+    boxes_fit_to_velo,
+    pgt_scores,
+    pseudo_gt_frame,
+    static_boxes,
+)
 from sct_core.sampling import _knn_bruteforce, knn_indices, robust_confidence, sample_pixels
 from sct_core.score import score_boxes
 from sct_core.track import track_points
@@ -824,6 +834,60 @@ def test_static_points_all_boxes_a_parked_car_whose_tracks_were_mostly_lost() ->
     assert trace.arrays["pgt_boxes_cam"][0, 5] == pytest.approx(4.2, abs=0.05)
     with pytest.raises(ValueError, match="points_t"):
         pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
+
+
+def test_the_trace_keeps_the_points_and_the_final_crop_each_static_box_was_fitted_to(tmp_path: Path) -> None:
+    """Only a 1.5 m stretch of the middle car of a parked row kept its tracks, and the pixel's centre is 1.5 m off
+    the car's, so the first crop cuts it; a second pixel (row 0) crops nothing. The trace keeps every point of
+    frame t the static box saw (``frame_points``) and the crop of its last recentring (``static_member_*``): row 1,
+    the whole middle car, its neighbours cut off by the clusters. The box fitted to those points is the pseudo-GT
+    box."""
+    K = 3
+    pts, T_cam_velo, _ = parked_row_scene(np.random.default_rng(9))
+    centre_velo = torch.tensor([[10.0, 0.8, 30.0], [-4.0, 0.8, 16.5]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    middle = pts[1500:3000]
+    positions = torch.tensor(np.stack([middle[np.abs(middle[:, 2] - 15.0) < 0.75]] * (K + 1)), dtype=torch.float32)
+    cfg = PseudoGTConfig(K=K)  # static_points="all", cluster_m=0.3, static_box: the defaults
+    points_t = torch.tensor(pts, dtype=torch.float32)
+    kappa = torch.tensor([0.6, 0.6])
+    target, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=points_t)
+    assert trace is not None and trace.arrays["held"].tolist() == [False, True]
+    assert target.static.tolist() == [False, True]
+    trace.save(tmp_path / "000000.npz")
+    a = Trace.load(tmp_path / "000000.npz").arrays
+    assert a["frame_points"].dtype == np.float32 and a["static_member_point"].dtype == np.int32
+    np.testing.assert_array_equal(a["frame_points"], pts.astype(np.float32))
+    assert a["static_member_row"].dtype == np.int32 and a["static_member_row"].tolist() == [1] * 1500
+    assert np.sort(a["static_member_point"]).tolist() == list(range(1500, 3000))  # the middle car, all of it
+    # The call the pseudo-GT stage makes, on the stored arrays, crops exactly the stored members and gives the
+    # stored box; the first crop alone held less of the car (so the members are the last recentring's).
+    fp = torch.from_numpy(a["frame_points"])
+    held = np.nonzero(a["held"])[0]
+    args = (torch.from_numpy(a["centre_cam"][held]), torch.tensor([2]), torch.from_numpy(a["anchors_cam"]))
+    box, n_pts, _, sid, pid = static_boxes(fp, *args, cfg, point_clusters(fp, cfg.cluster_m))
+    np.testing.assert_array_equal(held[sid.numpy()], a["static_member_row"])
+    np.testing.assert_array_equal(pid.numpy(), a["static_member_point"])
+    assert n_pts.tolist() == [1500]
+    np.testing.assert_allclose(boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy(), a["pgt_boxes_cam"], atol=1e-5)
+    first = static_boxes(fp, *args, dataclasses.replace(cfg, recentre=0), point_clusters(fp, cfg.cluster_m))
+    assert 0 < first[1].item() < 1500
+    # The stored member points alone give the same box.
+    members = fp[a["static_member_point"]]
+    box, *_ = static_boxes(members, *args, cfg)
+    np.testing.assert_allclose(boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy(), a["pgt_boxes_cam"], atol=1e-4)
+    # static_points="tracked": the points of frame t are the tracked ones; the short face they show gets no box
+    # (static_short_face="skip") but the crop it would be fitted to is kept.
+    tracked = dataclasses.replace(cfg, static_points="tracked")
+    _, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, tracked, dense=True)
+    assert trace is not None and trace.arrays["short_face"].tolist() == [False, True]
+    np.testing.assert_array_equal(trace.arrays["frame_points"], positions[0].numpy())
+    assert len(trace.arrays["static_member_point"]) > 0 and set(trace.arrays["static_member_row"].tolist()) == {1}
+    # No static box, or no held pixel: no members, and the arrays keep their dtype.
+    for off in (dataclasses.replace(cfg, static_box=False), dataclasses.replace(cfg, static_confident=None)):
+        _, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, off, dense=True, points_t=points_t)
+        assert trace is not None and trace.arrays["frame_points"].shape == (len(pts), 3)
+        for key in ("static_member_row", "static_member_point"):
+            assert trace.arrays[key].shape == (0,) and trace.arrays[key].dtype == np.int32
 
 
 def test_anchor_hold_boxes_a_moving_cyclist_as_a_cyclist_where_the_paper_picks_the_car_anchor() -> None:

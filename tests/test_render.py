@@ -193,6 +193,44 @@ def test_open3d_uses_our_camera_matrices(one_box_renders: tuple[Path, dict]) -> 
         np.testing.assert_allclose(mats[view]["proj"], projection_matrix(cam, 640, 360), atol=1e-5)
 
 
+_RENDER_STATIC_CROP = """
+import sys
+import numpy as np
+from sct_viz.render import SceneRenderer, write_png
+from sct_viz.scene import Boxes, Cylinder, FrameScene, PixelDetail
+
+static = np.array([[15.0, 4.0, -1.0], [15.6, 3.0, -0.4], [14.4, 5.0, -1.3]])
+cylinder = Cylinder(np.array([15.0, 4.0, -0.9]), 2.5, -1.7, -0.1, (255, 140, 0), "Car")
+detail = PixelDetail(
+    1, (0, 0), True, 0.6, 0.6, [cylinder], [[]], [Boxes.empty()], [], True, 0, held=True, static_points=static
+)
+fs = FrameScene(0, np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), Boxes.empty(), None, detail=detail)
+with SceneRenderer(640, 360, annotate=False) as r:
+    write_png(f"{sys.argv[1]}/plain.png", r.render_close_up(fs))
+with SceneRenderer(640, 360) as r:
+    write_png(f"{sys.argv[1]}/annotated.png", r.render_close_up(fs))
+"""
+
+
+def test_the_close_up_draws_a_held_pixels_static_crop(tmp_path: Path) -> None:
+    """The static crop's points appear in its colour where the close-up camera projects them, and in the key."""
+    from sct_viz.render import close_up_camera
+    from sct_viz.scene import STATIC_CROP_COLOUR, Boxes, Cylinder, PixelDetail
+
+    _run_py(_RENDER_STATIC_CROP, str(tmp_path))
+    static = np.array([[15.0, 4.0, -1.0], [15.6, 3.0, -0.4], [14.4, 5.0, -1.3]])
+    cylinder = Cylinder(np.array([15.0, 4.0, -0.9]), 2.5, -1.7, -0.1, (255, 140, 0), "Car")
+    detail = PixelDetail(1, (0, 0), True, 0.6, 0.6, [cylinder], [[]], [Boxes.empty()], [], True, 0)
+    uv, visible = project_to_pixels(static, close_up_camera(detail), 640, 360)
+    assert visible.all()
+    plain = _read_png(tmp_path / "plain.png")
+    assert _has_colour(plain, uv, STATIC_CROP_COLOUR).all()
+    ys, xs = np.nonzero(np.all(plain == STATIC_CROP_COLOUR, axis=-1))
+    assert len(xs) and (np.hypot(xs[:, None] - uv[None, :, 0], ys[:, None] - uv[None, :, 1]).min(axis=1) < 6).all()
+    key = _read_png(tmp_path / "annotated.png")[:120, :320]
+    assert np.all(key == STATIC_CROP_COLOUR, axis=-1).sum() > 20  # the swatch of "static crop (frame t)"
+
+
 # ----------------------------------------------------------------------------------------------- report
 _RUN_RENDER = """
 import json, sys
