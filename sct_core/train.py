@@ -89,14 +89,26 @@ class TrainConfig:
     flip_y: float = 0.0
     """Probability that a frame is seen mirrored (velo y -> -y, the BEV's columns reversed) in a step
     (:func:`mirror_y_raw`); the pseudo-GT and the loss see the output mapped back, so nothing else changes."""
-    drop_points: float = 0.0
+    drop_points: float = 0.3
     """Probability that a scan point is left out of a frame's BEV input in an epoch (drawn from the seed, the epoch
     and the frame, so a resumed run draws the same): the network sees a sparser scan each time, while the
-    pseudo-GT crops and tracks every point. The tiny preset sees each frame 26 times; on its training frames it
-    finds 0.87 of the moving vehicles at BEV IoU 0.5 and on the test split 0.58. With 0.3, three seeds of it score
-    tcr BEV 0.36-0.38 at IoU 0.5 against 0.33-0.37 without (docs/method.md, run AK)."""
+    pseudo-GT crops and tracks every point. The tiny preset sees each frame 26 times; without it, on its training
+    frames it finds 0.87 of the moving vehicles at BEV IoU 0.5 and on the test split 0.58. With 0.3, three seeds of
+    it score tcr BEV 0.36-0.38 at IoU 0.5 against 0.33-0.37 with 0, and 0.5 scores 0.33 (docs/method.md, run AK).
+    0 turns it off; prediction never drops points."""
+
+    rotate_deg: float = 10.0
+    """Half-range (degrees) of a random rotation of a frame's scan about the velo z axis through the sensor, drawn
+    per epoch and frame like ``drop_points``: the network sees the scene turned, and ``T_cam_velo`` is turned back
+    with it (:func:`rotate_about_z`), so the tracks, the crops and the fits in the camera frame are untouched and
+    the targets come out in the turned frame. The network sees each frame at 26 angles instead of one: with 10
+    degrees the tiny preset finds 0.74-0.75 of the moving test vehicles at BEV IoU 0.5 instead of 0.66 (with 0),
+    and scores tcr BEV 0.39 and 0.41 at IoU 0.5 with seeds 0 and 1 against 0.37 and 0.38; 20 degrees scores 0.37
+    (docs/method.md, runs AN, AO). 0 turns it off; prediction never turns the scan."""
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.rotate_deg <= 180.0:
+            raise ValueError(f"train.rotate_deg must be a half-range in [0, 180] degrees, got {self.rotate_deg}")
         if not 0.0 <= self.flip_y <= 1.0:
             raise ValueError(f"train.flip_y must be a probability in [0, 1], got {self.flip_y}")
         if not 0.0 <= self.drop_points < 1.0:
@@ -168,19 +180,46 @@ class FrameDataset(Dataset):
         points = p.seq.velodyne(t).points
         tracks, points_t = p.pseudo_gt_inputs(t, self.cfg.pgt.K, self.cfg.pgt.needs_points_t, self.cfg.bev, points)
         seen = points
+        T_cam_velo = p.seq.calib.T_cam_velo
         if self.cfg.train.drop_points > 0:
             rng = np.random.default_rng((self.cfg.train.seed, self.epoch, i))
             seen = points[rng.random(len(points)) >= self.cfg.train.drop_points]
+        if self.cfg.train.rotate_deg > 0:
+            half = np.deg2rad(self.cfg.train.rotate_deg)
+            angle = np.random.default_rng((self.cfg.train.seed, self.epoch, i, 1)).uniform(-half, half)
+            seen, T_cam_velo = rotate_about_z(seen, T_cam_velo, float(angle))
         item = {
             "bev": torch.from_numpy(encode_bev(seen, self.cfg.bev)),
             "positions": torch.from_numpy(tracks.positions),
-            "T_cam_velo": torch.from_numpy(p.seq.calib.T_cam_velo).float(),
+            "T_cam_velo": torch.from_numpy(T_cam_velo).float(),
             "seq": s,
             "frame": t,
         }
         if points_t is not None:
             item["points_t"] = torch.from_numpy(points_t)
         return item
+
+
+def rotate_about_z(points_velo: np.ndarray, T_cam_velo: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
+    """A scan turned by ``angle`` (radians, counter-clockwise seen from above) about the velo z axis, and the
+    velo -> camera transform of the turned scan.
+
+    Args:
+        points_velo: (N, C >= 3) velo-frame points; columns past x, y, z (intensity) are kept.
+        T_cam_velo: (4, 4) velo -> rectified camera of the real scan.
+        angle: the turn.
+
+    Returns:
+        (N, C) turned points and (4, 4) ``T_cam_velo @ inv(R)``: a turned point maps to the camera coordinates its
+        real one had, so everything computed in the camera frame (tracks, crops, box fits) is unchanged, and a
+        camera box mapped with its inverse lands in the turned frame.
+    """
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.eye(4)
+    R[:2, :2] = [[c, -s], [s, c]]
+    turned = points_velo.copy()
+    turned[:, :2] = points_velo[:, :2] @ R[:2, :2].T.astype(points_velo.dtype)
+    return turned, T_cam_velo @ R.T  # R is a rotation: inv(R) = R.T
 
 
 def collate(items: list[dict]) -> dict:

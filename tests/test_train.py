@@ -257,7 +257,8 @@ def test_drop_points_thins_the_bev_input_per_epoch_and_nothing_else(
     from sct_core.train import FrameDataset
 
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
-    base = _cfg(ExperimentConfig.tiny(), epochs=1)
+    tiny = _cfg(ExperimentConfig.tiny(), epochs=1)
+    base = dataclasses.replace(tiny, train=dataclasses.replace(tiny.train, drop_points=0.0))
     full = FrameDataset(synth_root, base.seqs, base)[0]
     cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, drop_points=0.5))
     ds = FrameDataset(synth_root, cfg.seqs, cfg)
@@ -309,7 +310,49 @@ def test_prepare_caches_the_tracks_training_reads(synth_root: Path, tmp_path: Pa
     assert 0 < len(rows_narrow) < len(prepared.tracks(0, K).candidates)
 
 
-ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {"train.drop_points": 0.0, "pgt.low_draws": "all"}
+def test_rotate_about_z_turns_the_scan_and_keeps_every_camera_coordinate() -> None:
+    """A turned point maps through the returned transform to its real camera coordinates; a camera point mapped
+    back lands turned by the angle (here a quarter turn: x -> y)."""
+    from sct_core.train import rotate_about_z
+
+    rng = np.random.default_rng(0)
+    points = np.c_[rng.uniform(-20, 20, (50, 3)), rng.uniform(0, 1, 50)].astype(np.float32)
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]  # velo -> camera axes, as KITTI's
+    T[:3, 3] = [0.1, -0.2, 0.3]
+    turned, T_turned = rotate_about_z(points, T, np.pi / 2)
+    np.testing.assert_allclose(turned[:, 0], -points[:, 1], atol=1e-5)
+    np.testing.assert_allclose(turned[:, 1], points[:, 0], atol=1e-5)
+    np.testing.assert_array_equal(turned[:, 2:], points[:, 2:])
+    cam = lambda M, p: p[:, :3] @ M[:3, :3].T + M[:3, 3]  # noqa: E731
+    np.testing.assert_allclose(cam(T_turned, turned), cam(T, points), atol=1e-4)
+    with pytest.raises(ValueError, match="rotate_deg"):
+        TrainConfig(rotate_deg=-1.0)
+
+
+def test_rotated_training_frame_turns_the_bev_and_nothing_the_pseudo_gt_reads(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """train.rotate_deg: the BEV input and T_cam_velo change, the same way for the same epoch and frame; the tracks
+    and the frame-t points (camera frame) stay as they were."""
+    from sct_core.train import FrameDataset
+
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    base = _cfg(ExperimentConfig.tiny(), epochs=1)
+    plain = FrameDataset(synth_root, base.seqs, base)[0]
+    cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, rotate_deg=20.0))
+    ds = FrameDataset(synth_root, cfg.seqs, cfg)
+    turned, again = ds[0], ds[0]
+    assert not torch.equal(turned["bev"], plain["bev"]) and torch.equal(turned["bev"], again["bev"])
+    assert not torch.allclose(turned["T_cam_velo"], plain["T_cam_velo"])
+    assert torch.equal(turned["positions"], plain["positions"]) and torch.equal(turned["points_t"], plain["points_t"])
+    ds.epoch = 1
+    assert not torch.allclose(ds[0]["T_cam_velo"], turned["T_cam_velo"])
+    summary = train(synth_root, tmp_path / "run", cfg, device="cpu", progress=False, max_steps=1)
+    assert summary["step"] >= 1
+
+
+ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {}
 """Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
 
 
