@@ -97,14 +97,14 @@ class TrainConfig:
     it score tcr BEV 0.36-0.38 at IoU 0.5 against 0.33-0.37 with 0, and 0.5 scores 0.33 (docs/method.md, run AK).
     0 turns it off; prediction never drops points."""
 
-    rotate_deg: float = 10.0
+    rotate_deg: float = 0.0
     """Half-range (degrees) of a random rotation of a frame's scan about the velo z axis through the sensor, drawn
     per epoch and frame like ``drop_points``: the network sees the scene turned, and ``T_cam_velo`` is turned back
     with it (:func:`rotate_about_z`), so the tracks, the crops and the fits in the camera frame are untouched and
-    the targets come out in the turned frame. The network sees each frame at 26 angles instead of one: with 10
-    degrees the tiny preset finds 0.74-0.75 of the moving test vehicles at BEV IoU 0.5 instead of 0.66 (with 0),
-    and scores tcr BEV 0.39 and 0.41 at IoU 0.5 with seeds 0 and 1 against 0.37 and 0.38; 20 degrees scores 0.37
-    (docs/method.md, runs AN, AO). 0 turns it off; prediction never turns the scan."""
+    the targets come out in the turned frame. With 10 degrees the tiny preset finds more of the moving test
+    vehicles at BEV IoU 0.5 (0.64-0.75 over three seeds, 0.63-0.66 with 0), but its tcr BEV mAP spreads wider
+    and is no higher on average (0.32-0.41 at IoU 0.5, 0.12-0.21 at 0.7, against 0.36-0.38 and 0.19-0.21;
+    docs/method.md, runs AN, AO, AP), so it is off. Prediction never turns the scan."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.rotate_deg <= 180.0:
