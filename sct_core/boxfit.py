@@ -214,6 +214,8 @@ def fit_amodal(
     fit_margin: float = 1.25,
     min_seen: float = 0.6,
     window_y: torch.Tensor | None = None,
+    occluders: torch.Tensor | None = None,
+    may_hide: torch.Tensor | None = None,
 ) -> AmodalBoxes:
     """Box of each set at a given yaw, completed to an anchor's size where a side was not seen.
 
@@ -244,6 +246,11 @@ def fit_amodal(
         fit_margin: tolerance of the visible extents over an anchor's.
         min_seen: fraction of an anchor's length or width under which that extent counts as unseen.
         window_y: (S, 2) camera-y bounds (upper, lower; y points down) of each set's crop, or None.
+        occluders: (M', 3) points of the same scan (camera frame) that may hide a set's near face, or None. An
+            unseen length whose near face has one of them in front of it (:func:`near_face_hidden`) grows half
+            towards the sensor and half away: the near end of a car behind another is hidden, not
+            absent, and how much of it is hidden is unknown.
+        may_hide: (S,) bool, the sets whose near face the occluders are tested for (None: every set).
 
     Returns:
         :class:`AmodalBoxes`; empty sets get zero dims at the origin.
@@ -278,8 +285,14 @@ def fit_amodal(
         grow = torch.where(unseen, (want - visible).clamp(min=0), torch.zeros_like(visible))
         # Horizontal axes: grow away from the sensor, i.e. keep the face nearer to it.
         near_low = o_local < (hi + lo) / 2
-        new_hi = torch.where(near_low, hi + grow, hi)
-        new_lo = torch.where(near_low, lo, lo - grow)
+        toward = torch.zeros_like(grow)  # the part of the growth on the sensor's side
+        if occluders is not None and occluders.numel():
+            hidden = near_face_hidden(occluders, mean, c, s, hi, lo, near_low, lengths, window_y)
+            if may_hide is not None:
+                hidden = hidden & may_hide.to(dev)[:, None]
+            toward = torch.where(hidden & unseen, grow / 2, toward)
+        new_hi = torch.where(near_low, hi + grow - toward, hi + toward)
+        new_lo = torch.where(near_low, lo - toward, lo - grow + toward)
         # Height (camera y points down): the top stays, the box grows downwards ...
         new_hi[:, 1] = hi[:, 1] + grow[:, 1]
         new_lo[:, 1] = lo[:, 1]
@@ -301,6 +314,58 @@ def fit_amodal(
         visible_dims=visible.float(),
         completed_by=completed_by,
     )
+
+
+def near_face_hidden(
+    occluders: torch.Tensor,
+    mean: torch.Tensor,
+    c: torch.Tensor,
+    s: torch.Tensor,
+    hi: torch.Tensor,
+    lo: torch.Tensor,
+    near_low: torch.Tensor,
+    lengths: torch.Tensor,
+    window_y: torch.Tensor | None,
+    angle_rad: float = 0.02,
+    gap_m: float = 0.5,
+) -> torch.Tensor:
+    """(S, 3) bool: something lies in front of a set's near face along the length (box axis 0; the height and
+    the width are False), seen from the sensor at the origin of the camera frame.
+
+    The near face is the face of the points' extent on the sensor's side; its centre is taken at the middle of
+    the width. Only the length is tested: split widths moved parked cars seen past the car parked before them
+    towards the road (BEV IoU 0.59 instead of 0.82 for those seen from behind, docs/method.md). It counts as
+    hidden when an occluder lies within ``angle_rad`` of the line of sight to it in azimuth, more than ``gap_m``
+    nearer the sensor, and in the set's crop band (``window_y``) if given, else between the top and the bottom of
+    the set's points.
+
+    Args: as :func:`fit_amodal`'s internals: ``mean`` (S, 3) set means, ``c``/``s`` (S,) cosine and sine of the
+    box yaw phi, ``hi``/``lo`` (S, 3) extents about the mean in the box frame, ``near_low`` (S, 3) which side is
+    nearer the sensor, ``lengths`` (S,) points per set.
+    """
+    S = mean.shape[0]
+    out = torch.zeros((S, 3), dtype=torch.bool, device=mean.device)
+    q = occluders.to(mean.device, torch.float32)
+    q_az = torch.atan2(q[:, 0], q[:, 2])  # azimuth in the camera x-z plane
+    q_r = torch.linalg.norm(q[:, [0, 2]], dim=1)
+    if window_y is not None:
+        top, bottom = window_y[:, 0].to(mean.device, torch.float32), window_y[:, 1].to(mean.device, torch.float32)
+    else:
+        top, bottom = mean[:, 1] + lo[:, 1], mean[:, 1] + hi[:, 1]
+    for axis, other in ((0, 2),):  # (2, 0) would test the width the same way
+        face = torch.where(near_low[:, axis], lo[:, axis], hi[:, axis])
+        mid_other = (hi[:, other] + lo[:, other]) / 2
+        local = torch.zeros_like(mean)
+        local[:, axis], local[:, other] = face, mid_other
+        # Box frame -> camera: x = c * lx - s * lz, z = s * lx + c * lz (as fit_amodal's centre).
+        px = mean[:, 0] + c * local[:, 0] - s * local[:, 2]
+        pz = mean[:, 2] + s * local[:, 0] + c * local[:, 2]
+        p_az, p_r = torch.atan2(px, pz), torch.hypot(px, pz)
+        d_az = torch.remainder(q_az[None] - p_az[:, None] + torch.pi, 2 * torch.pi) - torch.pi  # (S, M')
+        in_band = (q[None, :, 1] >= top[:, None]) & (q[None, :, 1] <= bottom[:, None])
+        front = (d_az.abs() <= angle_rad) & (q_r[None] < (p_r - gap_m)[:, None]) & in_band
+        out[:, axis] = front.any(dim=1) & (lengths > 0)
+    return out
 
 
 def consistent_members(

@@ -118,6 +118,16 @@ class PseudoGTConfig:
     """A visible length or width under this fraction of the completing anchor's counts as unseen and is grown to
     the anchor's. 1 makes every box at least its anchor's size; with boxes completed to the chosen anchor it
     scored no better than 0.6 after 26 epochs (docs/method.md, "Where the detector falls short", runs H and I)."""
+    amodal_occlusion: bool = False
+    """Grow the unseen length of a moving set that comes towards the sensor half towards it where something nearer
+    hides its near end, its front (every candidate point of frame t, or the tracked ones with
+    ``static_points="tracked"``, as occluders; :func:`sct_core.boxfit.near_face_hidden`). An oncoming car behind
+    another shows its cabin and not its bonnet; grown away from the sensor from the cabin, its box lies a metre past
+    it. With the shipped model, on the test split, it lifts the median BEV IoU of the oncoming moving vehicles'
+    boxes from 0.46 to 0.57 and boxes 0.47 of the cut ones at IoU 0.5 instead of none; on the training split the
+    Vehicle precision / recall of the moving is 0.71 / 0.54 instead of 0.69 / 0.55. Tested on every set, it also
+    pulled cars driving away towards the sensor (recall 0.47). Not yet trained with (docs/method.md, "Where the
+    moving targets miss"). False (default): always away from the sensor."""
     amodal_anchor: Literal["smallest", "chosen"] = "chosen"
     """Anchor a box is completed to: the one whose crop became U+ (chosen), provided it holds the visible extents,
     or the smallest whose length and width hold them. A car whose crop holds a 1.5 m stretch of it fits the
@@ -538,6 +548,9 @@ def pseudo_gt_frame(
         # The scores above judge the sets as the paper fits them; the training target of a chosen set is fitted
         # again, at frame t only, with the yaw of its motion and completed to an anchor's size.
         phi = motion_yaw(boxes.centre[set_of, 0], boxes.centre[set_of, -1]) if cfg.target_yaw == "motion" else -r0
+        # Sets coming towards the sensor (their range falls from t to t+K): the near end is their front.
+        travel = (boxes.centre[set_of, -1] - boxes.centre[set_of, 0])[:, [0, 2]]
+        oncoming = (travel * boxes.centre[set_of, 0][:, [0, 2]]).sum(dim=1) < 0
         if cfg.box_points == "all":
             at_t = crop_cylinders(frame_pts, centres_cam, anchors)
             keep = (at_t.set_id % A) == chosen[at_t.set_id // A]
@@ -563,6 +576,8 @@ def pseudo_gt_frame(
             fit_margin=cfg.amodal_margin,
             min_seen=cfg.amodal_min_seen,
             window_y=crop_band_y(centres_cam, anchors[chosen, 1]),
+            occluders=static_pts if cfg.amodal_occlusion else None,
+            may_hide=oncoming,
         )
         c0, d0, r0 = refit.centre.clone(), refit.dims.clone(), refit.ry.clone()
         comp = refit.completed_by.clone()
@@ -596,6 +611,8 @@ def pseudo_gt_frame(
                 fit_margin=cfg.amodal_margin,
                 min_seen=cfg.amodal_min_seen,
                 window_y=crop_band_y(c0[u], anchors[chosen[u], 1]),
+                occluders=static_pts if cfg.amodal_occlusion else None,
+                may_hide=oncoming[u],
             )
             big = seq_boxes.n_points >= cfg.min_points  # a re-crop that lost the object keeps the first box
             c0[u[big]], d0[u[big]], r0[u[big]], comp[u[big]] = (

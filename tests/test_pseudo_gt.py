@@ -315,6 +315,41 @@ def test_amodal_box_of_a_car_seen_from_behind_grows_away_from_the_sensor() -> No
     assert box.centre[0, 2].item() == pytest.approx(10.05 - 4.58 / 2, abs=0.01)
 
 
+def test_amodal_length_of_a_car_whose_near_end_is_hidden_grows_both_ways() -> None:
+    """An oncoming car 20 m ahead (its length along camera z), of which only 2 m behind a hidden bonnet are seen,
+    with the car ahead of it 4-8 m nearer on the same line of sight. Grown away from the sensor the box starts at
+    the seen part; with that car as an occluder the unseen length is split, half towards the sensor. Without
+    anything in front (the car's own points as occluders) nothing changes, nor with the occluder off to the side;
+    the width is not split, and a set ``may_hide`` leaves out is not tested."""
+    rng = np.random.default_rng(5)
+
+    def block(x: float, z0: float, z1: float, n: int) -> np.ndarray:
+        return np.c_[rng.uniform(x - 0.9, x + 0.9, n), rng.uniform(0.2, 1.2, n), rng.uniform(z0, z1, n)]
+
+    car = torch.tensor(block(2.0, 19.8, 21.8, 300), dtype=torch.float32)
+    ahead = torch.tensor(block(2.0, 12.0, 16.2, 300), dtype=torch.float32)
+    aside = torch.tensor(block(-6.0, 12.0, 16.2, 300), dtype=torch.float32)
+    set_id, point = _pairs([300])
+    phi, anchor = torch.tensor([np.pi / 2]), LWH[2:3][None]  # length along z; the Car anchor
+    plain = fit_amodal(car, set_id, point, 1, phi, anchor)
+    near = float(car[:, 2].min())
+    assert plain.centre[0, 2].item() == pytest.approx(near + 4.58 / 2, abs=0.01)
+    hidden = fit_amodal(torch.cat([car, ahead]), set_id, point, 1, phi, anchor, occluders=torch.cat([car, ahead]))
+    seen = float(car[:, 2].max()) - near
+    assert hidden.dims[0, 0].item() == pytest.approx(4.58, abs=1e-4)
+    assert hidden.centre[0, 2].item() == pytest.approx(near - (4.58 - seen) / 2 + 4.58 / 2, abs=0.01)
+    assert torch.equal(hidden.dims, plain.dims) and hidden.centre[0, 0].item() == pytest.approx(
+        plain.centre[0, 0].item(), abs=1e-5
+    )
+    for occluders in (car, torch.cat([car, aside])):
+        free = fit_amodal(car, set_id, point, 1, phi, anchor, occluders=occluders)
+        assert torch.allclose(free.centre, plain.centre)
+    # A set left out of the test (may_hide: only sets coming towards the sensor) grows away as before.
+    both = torch.cat([car, ahead])
+    kept = fit_amodal(both, set_id, point, 1, phi, anchor, occluders=both, may_hide=torch.tensor([False]))
+    assert torch.allclose(kept.centre, plain.centre)
+
+
 def test_amodal_box_stands_on_the_road_when_its_crop_holds_the_bottom() -> None:
     """The side of a 1.5 m tall car standing on the road (cam y = 1.7 at its bottom, the roof at 0.2), 10 m to the
     right; the ground removal left its points from 0.25 m above the road. A crop band that sits 0.9 m too low
