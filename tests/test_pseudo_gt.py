@@ -665,6 +665,35 @@ def rear_and_side_scene() -> tuple[int, torch.Tensor, torch.Tensor, torch.Tensor
     return K, positions, T_cam_velo, centres_velo
 
 
+def test_amodal_occlusion_splits_the_length_of_an_oncoming_car_behind_another_and_of_no_car_driving_away() -> None:
+    """pgt.amodal_occlusion in the pseudo-GT of a frame: the cabin and rear (2 m) of a car coming towards the
+    sensor, a car 4-8 m nearer on the same line of sight in frame t's points. Off, its box grows away from the
+    sensor from the cabin; on, half of the unseen length grows towards it. The same points driving away (their
+    near end is a rear, seen) keep the box grown away."""
+    rng = np.random.default_rng(11)
+    K = 3
+    car = np.c_[rng.uniform(1.1, 2.9, 400), rng.uniform(0.2, 1.2, 400), rng.uniform(19.8, 21.8, 400)]
+    ahead = np.c_[rng.uniform(1.1, 2.9, 400), rng.uniform(0.2, 1.2, 400), rng.uniform(12.0, 16.2, 400)]
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centre_velo = torch.tensor([[2.0, 0.7, 20.8]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    kappa = torch.tensor([0.5])
+    near, seen = float(car[:, 2].min()), float(car[:, 2].max() - car[:, 2].min())
+    for step, towards in ((-0.8, True), (0.8, False)):
+        positions = torch.tensor(np.stack([car + [0.0, 0.0, step * k] for k in range(K + 1)]), dtype=torch.float32)
+        points_t = torch.cat([positions[0], torch.tensor(ahead, dtype=torch.float32)])
+        out = {}
+        for on in (False, True):
+            cfg = PseudoGTConfig(K=K, amodal_occlusion=on)
+            target, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=points_t)
+            assert target.positive.tolist() == [True] and target.dims_lwh[0, 0].item() == pytest.approx(4.58, abs=0.02)
+            out[on] = target.centre_velo[0, 0].item()  # velo x = camera z
+        assert out[False] == pytest.approx(near + 4.58 / 2, abs=0.05)
+        if towards:
+            assert out[True] == pytest.approx(near - (4.58 - seen) / 2 + 4.58 / 2, abs=0.05)
+        else:
+            assert out[True] == pytest.approx(out[False], abs=1e-4)
+
+
 def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> None:
     """static_box: one car shows a 1.8 m face (its rear), the other a 4.2 m side; both are static and held. The
     rear's box runs across the face, grown to the Car anchor away from the sensor; the side keeps its length."""
