@@ -126,8 +126,10 @@ class PseudoGTConfig:
     it. With the shipped model, on the test split, it lifts the median BEV IoU of the oncoming moving vehicles'
     boxes from 0.46 to 0.57 and boxes 0.47 of the cut ones at IoU 0.5 instead of none; on the training split the
     Vehicle precision / recall of the moving is 0.71 / 0.54 instead of 0.69 / 0.55. Tested on every set, it also
-    pulled cars driving away towards the sensor (recall 0.47). Not yet trained with (docs/method.md, "Where the
-    moving targets miss"). False (default): always away from the sensor."""
+    pulled cars driving away towards the sensor (recall 0.47). Trained with it, the tiny preset finds 0.75-0.79 of
+    the moving test vehicles at BEV IoU 0.5 instead of 0.66 and fewer parked ones, and scores tcr BEV 0.32-0.33 at
+    IoU 0.5 instead of 0.37-0.38 (docs/method.md, "Where the moving targets miss", run AQ). False (default): always
+    away from the sensor."""
     amodal_anchor: Literal["smallest", "chosen"] = "chosen"
     """Anchor a box is completed to: the one whose crop became U+ (chosen), provided it holds the visible extents,
     or the smallest whose length and width hold them. A car whose crop holds a 1.5 m stretch of it fits the
