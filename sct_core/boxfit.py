@@ -268,6 +268,12 @@ def fit_amodal(
     hi = _segment_extreme(local, lengths, "max")  # (S, 3) in the box frame, about the mean
     lo = _segment_extreme(local, lengths, "min")
     visible = hi - lo
+
+    def to_camera(local: torch.Tensor) -> torch.Tensor:  # (S, 3) box-frame offsets about the mean -> camera
+        return mean + torch.stack(
+            [c * local[:, 0] - s * local[:, 2], local[:, 1], s * local[:, 0] + c * local[:, 2]], dim=-1
+        )
+
     completed_by = torch.full((n_sets,), -1, dtype=torch.long, device=dev)
     if anchor_dims is not None and anchor_dims.numel():
         a = anchor_dims.to(dev, torch.float32)
@@ -287,10 +293,14 @@ def fit_amodal(
         near_low = o_local < (hi + lo) / 2
         toward = torch.zeros_like(grow)  # the part of the growth on the sensor's side
         if occluders is not None and occluders.numel():
-            hidden = near_face_hidden(occluders, mean, c, s, hi, lo, near_low, lengths, window_y)
+            # The near end of the length, at the middle of the width.
+            near_end = torch.where(near_low[:, 0], lo[:, 0], hi[:, 0])
+            face = torch.stack([near_end, torch.zeros_like(near_end), (hi[:, 2] + lo[:, 2]) / 2], dim=-1)
+            band = window_y if window_y is not None else torch.stack([lo[:, 1], hi[:, 1]], dim=-1) + mean[:, 1:2]
+            hidden = near_face_hidden(occluders, to_camera(face), band) & (lengths > 0) & unseen[:, 0]
             if may_hide is not None:
-                hidden = hidden & may_hide.to(dev)[:, None]
-            toward = torch.where(hidden & unseen, grow / 2, toward)
+                hidden = hidden & may_hide.to(dev)
+            toward[:, 0] = torch.where(hidden, grow[:, 0] / 2, 0.0)
         new_hi = torch.where(near_low, hi + grow - toward, hi + toward)
         new_lo = torch.where(near_low, lo - toward, lo - grow + toward)
         # Height (camera y points down): the top stays, the box grows downwards ...
@@ -305,10 +315,8 @@ def fit_amodal(
             new_hi[:, 1] = torch.where(on_road, bottom, new_hi[:, 1])
             new_lo[:, 1] = torch.where(on_road, top, new_lo[:, 1])
         hi, lo = new_hi, new_lo
-    mid = (hi + lo) / 2
-    centre = mean + torch.stack([c * mid[:, 0] - s * mid[:, 2], mid[:, 1], s * mid[:, 0] + c * mid[:, 2]], dim=-1)
     return AmodalBoxes(
-        centre=centre.float(),
+        centre=to_camera((hi + lo) / 2).float(),
         dims=(hi - lo).float(),
         ry=(-phi).float(),
         visible_dims=visible.float(),
@@ -318,54 +326,31 @@ def fit_amodal(
 
 def near_face_hidden(
     occluders: torch.Tensor,
-    mean: torch.Tensor,
-    c: torch.Tensor,
-    s: torch.Tensor,
-    hi: torch.Tensor,
-    lo: torch.Tensor,
-    near_low: torch.Tensor,
-    lengths: torch.Tensor,
-    window_y: torch.Tensor | None,
+    faces: torch.Tensor,
+    band_y: torch.Tensor,
     angle_rad: float = 0.02,
     gap_m: float = 0.5,
 ) -> torch.Tensor:
-    """(S, 3) bool: something lies in front of a set's near face along the length (box axis 0; the height and
-    the width are False), seen from the sensor at the origin of the camera frame.
+    """(S,) bool: something lies in front of each set's near face, seen from the sensor at the origin of the
+    camera frame.
 
-    The near face is the face of the points' extent on the sensor's side; its centre is taken at the middle of
-    the width. Only the length is tested: split widths moved parked cars seen past the car parked before them
-    towards the road (BEV IoU 0.59 instead of 0.82 for those seen from behind, docs/method.md). It counts as
-    hidden when an occluder lies within ``angle_rad`` of the line of sight to it in azimuth, more than ``gap_m``
-    nearer the sensor, and in the set's crop band (``window_y``) if given, else between the top and the bottom of
-    the set's points.
+    It counts as hidden when an occluder lies within ``angle_rad`` of the line of sight to the face in azimuth,
+    more than ``gap_m`` nearer the sensor, and between the band's camera-y bounds. :func:`fit_amodal` tests the
+    near end of the length only: split widths moved parked cars seen past the car parked before them towards the
+    road (BEV IoU 0.59 instead of 0.82 for those seen from behind, docs/method.md).
 
-    Args: as :func:`fit_amodal`'s internals: ``mean`` (S, 3) set means, ``c``/``s`` (S,) cosine and sine of the
-    box yaw phi, ``hi``/``lo`` (S, 3) extents about the mean in the box frame, ``near_low`` (S, 3) which side is
-    nearer the sensor, ``lengths`` (S,) points per set.
+    Args:
+        occluders: (M', 3) points, camera frame.
+        faces: (S, 3) centre of each set's near face, camera frame.
+        band_y: (S, 2) camera-y bounds (upper, lower; y points down) an occluder must lie between.
     """
-    S = mean.shape[0]
-    out = torch.zeros((S, 3), dtype=torch.bool, device=mean.device)
-    q = occluders.to(mean.device, torch.float32)
-    q_az = torch.atan2(q[:, 0], q[:, 2])  # azimuth in the camera x-z plane
-    q_r = torch.linalg.norm(q[:, [0, 2]], dim=1)
-    if window_y is not None:
-        top, bottom = window_y[:, 0].to(mean.device, torch.float32), window_y[:, 1].to(mean.device, torch.float32)
-    else:
-        top, bottom = mean[:, 1] + lo[:, 1], mean[:, 1] + hi[:, 1]
-    for axis, other in ((0, 2),):  # (2, 0) would test the width the same way
-        face = torch.where(near_low[:, axis], lo[:, axis], hi[:, axis])
-        mid_other = (hi[:, other] + lo[:, other]) / 2
-        local = torch.zeros_like(mean)
-        local[:, axis], local[:, other] = face, mid_other
-        # Box frame -> camera: x = c * lx - s * lz, z = s * lx + c * lz (as fit_amodal's centre).
-        px = mean[:, 0] + c * local[:, 0] - s * local[:, 2]
-        pz = mean[:, 2] + s * local[:, 0] + c * local[:, 2]
-        p_az, p_r = torch.atan2(px, pz), torch.hypot(px, pz)
-        d_az = torch.remainder(q_az[None] - p_az[:, None] + torch.pi, 2 * torch.pi) - torch.pi  # (S, M')
-        in_band = (q[None, :, 1] >= top[:, None]) & (q[None, :, 1] <= bottom[:, None])
-        front = (d_az.abs() <= angle_rad) & (q_r[None] < (p_r - gap_m)[:, None]) & in_band
-        out[:, axis] = front.any(dim=1) & (lengths > 0)
-    return out
+    q = occluders.to(faces.device, torch.float32)
+    q_az, q_r = torch.atan2(q[:, 0], q[:, 2]), torch.hypot(q[:, 0], q[:, 2])  # azimuth, range in the x-z plane
+    f_az, f_r = torch.atan2(faces[:, 0], faces[:, 2]), torch.hypot(faces[:, 0], faces[:, 2])
+    d_az = torch.remainder(q_az[None] - f_az[:, None] + torch.pi, 2 * torch.pi) - torch.pi  # (S, M')
+    band = band_y.to(faces.device, torch.float32)
+    in_band = (q[None, :, 1] >= band[:, :1]) & (q[None, :, 1] <= band[:, 1:])
+    return ((d_az.abs() <= angle_rad) & (q_r[None] < (f_r - gap_m)[:, None]) & in_band).any(dim=1)
 
 
 def consistent_members(

@@ -550,9 +550,12 @@ def pseudo_gt_frame(
         # The scores above judge the sets as the paper fits them; the training target of a chosen set is fitted
         # again, at frame t only, with the yaw of its motion and completed to an anchor's size.
         phi = motion_yaw(boxes.centre[set_of, 0], boxes.centre[set_of, -1]) if cfg.target_yaw == "motion" else -r0
-        # Sets coming towards the sensor (their range falls from t to t+K): the near end is their front.
-        travel = (boxes.centre[set_of, -1] - boxes.centre[set_of, 0])[:, [0, 2]]
-        oncoming = (travel * boxes.centre[set_of, 0][:, [0, 2]]).sum(dim=1) < 0
+        occluders = oncoming = None
+        if cfg.amodal_occlusion:
+            # Sets coming towards the sensor (their range falls from t to t+K): the near end is their front.
+            travel = (boxes.centre[set_of, -1] - boxes.centre[set_of, 0])[:, [0, 2]]
+            oncoming = (travel * boxes.centre[set_of, 0][:, [0, 2]]).sum(dim=1) < 0
+            occluders = static_pts
         if cfg.box_points == "all":
             at_t = crop_cylinders(frame_pts, centres_cam, anchors)
             keep = (at_t.set_id % A) == chosen[at_t.set_id // A]
@@ -578,7 +581,7 @@ def pseudo_gt_frame(
             fit_margin=cfg.amodal_margin,
             min_seen=cfg.amodal_min_seen,
             window_y=crop_band_y(centres_cam, anchors[chosen, 1]),
-            occluders=static_pts if cfg.amodal_occlusion else None,
+            occluders=occluders,
             may_hide=oncoming,
         )
         c0, d0, r0 = refit.centre.clone(), refit.dims.clone(), refit.ry.clone()
@@ -613,8 +616,8 @@ def pseudo_gt_frame(
                 fit_margin=cfg.amodal_margin,
                 min_seen=cfg.amodal_min_seen,
                 window_y=crop_band_y(c0[u], anchors[chosen[u], 1]),
-                occluders=static_pts if cfg.amodal_occlusion else None,
-                may_hide=oncoming[u],
+                occluders=occluders,
+                may_hide=None if oncoming is None else oncoming[u],
             )
             big = seq_boxes.n_points >= cfg.min_points  # a re-crop that lost the object keeps the first box
             c0[u[big]], d0[u[big]], r0[u[big]], comp[u[big]] = (
