@@ -336,6 +336,8 @@ def predict(
     nms_iou: float = 0.25,
     vote_radius: float = 1.0,
     support: bool = False,
+    refine: bool = True,
+    refine_iou: float = 0.1,
     device: Literal["cpu", "cuda"] = "cpu",
     split: str = "training",
 ) -> None:
@@ -352,6 +354,9 @@ def predict(
             it (0: the peak's box alone).
         support: score each box by its confidence times s / (1 + s), s the confidence of the pixels that predict its
             centre per pixel of its footprint.
+        refine: refit each box to the scan's points about it, as the static pseudo-GT boxes are fitted
+            (--no-refine: the network's boxes as they are).
+        refine_iou: a refitted box replaces the network's only if their BEV IoU is at least this.
         device: cpu or cuda.
         split: training or testing.
     """
@@ -360,7 +365,14 @@ def predict(
     name = _seq_name(seq)
     data_root = ensure_sequences(resolve_root(root), [name])
     Path(out).mkdir(parents=True, exist_ok=True)
-    cfg = DecodeConfig(score_threshold=score_threshold, nms_iou=nms_iou, vote_radius_m=vote_radius, support=support)
+    cfg = DecodeConfig(
+        score_threshold=score_threshold,
+        nms_iou=nms_iou,
+        vote_radius_m=vote_radius,
+        support=support,
+        refine=refine,
+        refine_iou=refine_iou,
+    )
     path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split)
     print(f"wrote {path}")
 

@@ -4,7 +4,9 @@ The dense box image B~ is decoded CenterNet-style: confidence peaks (3 x 3 local
 at most ``max_boxes``), their boxes, then rotated non-maximum suppression in BEV (many pixels of one object predict
 nearly the same box). Each kept box is then replaced by the confidence-weighted mean of the boxes that pixels above
 the threshold predict within ``vote_radius_m`` of its centre (box voting): every pixel on an object regresses the
-same box, and their mean is steadier than the one box at the peak. Each box gets the KITTI type of the nearest
+same box, and their mean is steadier than the one box at the peak. With ``refine`` (the default) each box is then
+fitted again to the scan points about it, the way the static pseudo-GT boxes are fitted to frame t
+(:func:`refine_boxes`). Each box gets the KITTI type of the nearest
 anchor size. ``run_predict`` writes a sequence's predictions as one KITTI results file (label_02 layout plus
 score), the input of ``sct-core evaluate``.
 """
@@ -21,6 +23,9 @@ from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.geometry import bev_iou_velo, boxes_cam_to_image, boxes_velo_to_cam
 from sct_core.model import ModelConfig, boxes_velo_from, decode
+from sct_core.prepare import IMAGE_SIZE, image_size_of
+from sct_core.pseudo_gt import PseudoGTConfig, anchors_lwh, boxes_fit_to_velo, static_boxes
+from sct_core.track import candidate_points
 
 ANCHOR_TYPES = ("Pedestrian", "Cyclist", "Car")
 
@@ -43,6 +48,18 @@ class DecodeConfig:
     within ``vote_radius_m`` of the peak's, in units of the box's footprint in output pixels. Every pixel on and
     around an object predicts its box; a box that few pixels agree on is one beside the object, which the
     confidence map, broad around each object, still rates high (docs/method.md, "Support")."""
+    refine: bool = True
+    """Refit each kept box to the candidate points of the scan about it (:func:`refine_boxes`): the network finds
+    the objects, the points place them. Not in the paper, whose test time needs the BEV image alone; the scan is
+    the one the BEV image is made of. On the synthetic test split it lifts the shipped model's tcr BEV mAP from
+    0.37 to 0.45 at IoU 0.5 and from 0.20 to 0.35 at 0.7 (docs/method.md, "Refining the boxes on the scan")."""
+    refine_iou: float = 0.1
+    """A refitted box replaces the network's only if their BEV IoU is at least this (else it fitted something
+    else about the same place)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.refine_iou <= 1.0:
+            raise ValueError(f"refine_iou must be in [0, 1], got {self.refine_iou}")
 
 
 def nms_bev(boxes_velo: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -130,6 +147,58 @@ def vote_boxes(boxes_velo: np.ndarray, voters: np.ndarray, weights: np.ndarray, 
     return out
 
 
+def refine_boxes(
+    boxes_velo: np.ndarray,
+    points_cam: np.ndarray,
+    T_cam_velo: np.ndarray,
+    min_iou: float = 0.1,
+    pgt: PseudoGTConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes refitted to the scan, as :func:`sct_core.pseudo_gt.static_boxes` fits a static object of frame t.
+
+    Each box is cropped by the cylinder of the anchor nearest its size about its centre (cut to the nearest
+    cluster of points, re-centred ``pgt.recentre`` times), its yaw taken from the crop's edges, and completed to
+    that anchor. A crop that shows one face no longer than the anchor's width (a car's rear, or a side cut short)
+    is kept as the network predicted it, as are crops with fewer than ``pgt.min_points`` points and fits whose BEV
+    IoU with the network's box is below ``min_iou``. The network regresses a box from one pillar's view of the
+    scene; the fit sees every point of the object, which places a car's faces to a few centimetres.
+
+    Args:
+        boxes_velo: (N, 7) ``x, y, z, l, w, h, yaw``, velo frame.
+        points_cam: (M, 3) candidate points of the scan (:func:`sct_core.track.candidate_points`: ground left out),
+            rectified camera frame.
+        T_cam_velo: (4, 4) velo -> rectified camera.
+        min_iou: smallest BEV IoU of a refitted box with the network's.
+        pgt: the fit's settings (anchors, cluster_m, recentre, amodal_margin, min_points); default
+            ``PseudoGTConfig()``.
+
+    Returns:
+        boxes_velo (N, 7), refitted where ``refined`` (N,) bool.
+    """
+    pgt = pgt if pgt is not None else PseudoGTConfig()
+    boxes = np.asarray(boxes_velo, dtype=np.float64).reshape(-1, 7)
+    refined = np.zeros(len(boxes), dtype=bool)
+    if len(boxes) == 0 or len(points_cam) == 0:
+        return boxes.copy(), refined
+    from sct_core.crop import point_clusters
+
+    anchors = pgt.anchors()
+    lwh = anchors_lwh(anchors)[:, [0, 2, 1]].double().numpy()  # (A, 3) as velo (l, w, h)
+    row = np.argmin(np.linalg.norm(boxes[:, None, 3:6] - lwh[None], axis=2), axis=1)
+    T = torch.as_tensor(T_cam_velo, dtype=torch.float32)
+    pts = torch.as_tensor(points_cam, dtype=torch.float32)
+    centres = torch.from_numpy(boxes[:, :3]).float() @ T[:3, :3].T + T[:3, 3]
+    labels = point_clusters(pts, pgt.cluster_m) if pgt.cluster_m is not None else None
+    box, n_pts, short, _, _ = static_boxes(pts, centres, torch.from_numpy(row), anchors, pgt, labels)
+    fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.linalg.inv(T)).double().numpy()
+    ok = ((box.completed_by >= 0) & (n_pts >= pgt.min_points) & ~short).numpy()
+    iou = np.diag(bev_iou_velo(boxes, fit))
+    refined = ok & (iou >= min_iou)
+    out = boxes.copy()
+    out[refined] = fit[refined]
+    return out, refined
+
+
 def anchor_types(dims_lwh: np.ndarray, model_cfg: ModelConfig) -> list[str]:
     """KITTI type of the anchor nearest to each box size (N, 3) (Euclidean distance of (l, w, h))."""
     anchors = np.asarray(model_cfg.anchor_dims_lwh, dtype=np.float64)
@@ -140,12 +209,26 @@ def anchor_types(dims_lwh: np.ndarray, model_cfg: ModelConfig) -> list[str]:
 
 
 def labels_from_output(
-    raw: torch.Tensor, model_cfg: ModelConfig, calib: kitti.Calib, frame: int, bev_cfg: BevConfig, cfg: DecodeConfig
+    raw: torch.Tensor,
+    model_cfg: ModelConfig,
+    calib: kitti.Calib,
+    frame: int,
+    bev_cfg: BevConfig,
+    cfg: DecodeConfig,
+    points_cam: np.ndarray | None = None,
 ) -> kitti.Labels:
-    """KITTI result rows (track id -1, score last) of one frame's network output (1, 8, h, w)."""
+    """KITTI result rows (track id -1, score last) of one frame's network output (1, 8, h, w).
+
+    ``points_cam``: (M, 3) the scan's candidate points, rectified camera frame (:func:`sct_core.track
+    .candidate_points`), which ``cfg.refine`` fits the boxes to; required then.
+    """
     boxes_velo, scores = decode_boxes(raw, model_cfg, bev_cfg, cfg)
     if len(boxes_velo) == 0:
         return kitti.Labels.empty()
+    if cfg.refine:
+        if points_cam is None:
+            raise ValueError("DecodeConfig.refine fits the boxes to the scan: pass its candidate points (points_cam)")
+        boxes_velo, _ = refine_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.refine_iou)
     boxes_cam = boxes_velo_to_cam(boxes_velo, calib.T_cam_velo)
     bbox, _ = boxes_cam_to_image(boxes_cam, calib.P2)
     return kitti.Labels.from_boxes_cam(
@@ -161,12 +244,17 @@ def predict_frame(
     bev_cfg: BevConfig,
     cfg: DecodeConfig,
     device: torch.device,
+    image_size: tuple[int, int] = IMAGE_SIZE,
 ) -> kitti.Labels:
-    """KITTI result rows of one scan (track id -1, score last)."""
+    """KITTI result rows of one scan (N, >= 3 velo points; track id -1, score last). ``image_size`` (W, H) bounds
+    the candidate points that ``cfg.refine`` fits the boxes to."""
     with torch.no_grad():
         bev = torch.from_numpy(encode_bev(points_velo, bev_cfg))[None].to(device)
         raw = model(bev)
-    return labels_from_output(raw, model.cfg, calib, frame, bev_cfg, cfg)
+    points_cam = None
+    if cfg.refine:
+        points_cam = candidate_points(points_velo, calib.T_cam_velo, calib.P2, image_size, bev_cfg)[1]
+    return labels_from_output(raw, model.cfg, calib, frame, bev_cfg, cfg, points_cam)
 
 
 def run_predict(
@@ -196,11 +284,12 @@ def run_predict(
     bev_cfg = BevConfig()
     path = Path(out) / f"{seq_name}.txt"
     frames = seq.frames("velodyne")
+    image_size = image_size_of(seq) if cfg.refine else IMAGE_SIZE
     rows: list[kitti.Labels] = []
     try:
         with tqdm(frames, desc=f"predict {seq_name}", unit="frame", disable=not progress) as bar:
             for t in bar:
-                rows.append(predict_frame(model, seq.velodyne(t).points, seq.calib, t, bev_cfg, cfg, dev))
+                rows.append(predict_frame(model, seq.velodyne(t).points, seq.calib, t, bev_cfg, cfg, dev, image_size))
     except KeyboardInterrupt:
         before = "the earlier one is unchanged" if path.is_file() else "nothing was written"
         raise KeyboardInterrupt(

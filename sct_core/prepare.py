@@ -75,7 +75,7 @@ def _atomic_write(path: Path, writer: Callable[[Path], None]) -> None:
         raise
 
 
-def _image_size(seq: kitti.TrackingSequence) -> tuple[int, int]:
+def image_size_of(seq: kitti.TrackingSequence) -> tuple[int, int]:
     """(W, H) of the sequence's images (KITTI's 1242 x 375 when there are none to look at)."""
     frames = seq.frames("image_02")
     if not frames:
@@ -104,7 +104,7 @@ class PreparedSequence:
     @property
     def image_size(self) -> tuple[int, int]:
         if self._image_size is None:
-            self._image_size = _image_size(self.seq)
+            self._image_size = image_size_of(self.seq)
         return self._image_size
 
     def depth_path(self, t: int) -> Path:

@@ -127,7 +127,9 @@ class Sources:
             from sct_core.predict import DecodeConfig, labels_from_output
 
             raw = self._network(frame)["raw"]
-            return labels_from_output(raw, self.model.cfg, self.seq.calib, frame, self.bev_cfg, DecodeConfig())
+            points_cam = self.prepared.frame_points(frame, self.bev_cfg, self.seq.velodyne(frame).points)[1]
+            cfg = DecodeConfig()
+            return labels_from_output(raw, self.model.cfg, self.seq.calib, frame, self.bev_cfg, cfg, points_cam)
 
         return self._cache.get(("pred", frame), make)  # type: ignore[return-value]
 

@@ -180,3 +180,79 @@ def test_support_ranks_the_box_many_pixels_predict_over_a_lone_peak() -> None:
     k = 1 / (1 + np.exp(-3.0))
     s_lone = k / max(boxes[1, 3] * boxes[1, 4] / (bev.pixel_size_x_m * bev.pixel_size_y_m * 16), 1.0)
     assert scores[1] == pytest.approx(k * s_lone / (1 + s_lone), rel=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------------- refine
+T_CAM_VELO = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+"""velo x forward, y left, z up -> camera x right, y down, z forward (KITTI's axes, no offset)."""
+
+
+def _faces_seen(centre_cam: np.ndarray, length: float, width: float, height: float, faces: str) -> np.ndarray:
+    """Points (camera frame) on the faces of a box whose length runs along camera z, ahead of the sensor: "s" the
+    side facing the sensor, "r" the rear (the near end); a grid of about 0.1 m, the way a scan samples a car."""
+    near_x = centre_cam[0] - np.sign(centre_cam[0]) * width / 2
+    z0 = centre_cam[2] - length / 2
+    ys = np.linspace(centre_cam[1] - height / 2, centre_cam[1] + height / 2, 16)
+    xs = np.linspace(centre_cam[0] - width / 2, centre_cam[0] + width / 2, 19)
+    pts = []
+    if "s" in faces:
+        pts += [(near_x, y, z) for z in np.linspace(z0, z0 + length, 43) for y in ys]
+    if "r" in faces:
+        pts += [(x, y, z0) for x in xs for y in ys]
+    return np.array(pts)
+
+
+def test_refine_fits_a_parked_car_that_the_network_placed_beside_it() -> None:
+    """A car (4.2 x 1.8 x 1.5 m, its length along velo x) shows the sensor its side and rear. The network's box is
+    0.6 m short of it along its length, 0.3 m to the road side, too narrow and turned 6 degrees; the refitted box
+    is the car's, to a few centimetres. A box with no points about it stays as it was."""
+    from sct_core.geometry import bev_iou_velo
+    from sct_core.predict import refine_boxes
+
+    car_cam = np.array([-3.5, 0.9, 15.0])  # velo (15, 3.5, -0.9): on the sensor's left
+    pts = _faces_seen(car_cam, 4.2, 1.8, 1.5, "sr")
+    gt = np.array([[15.0, 3.5, -0.9, 4.2, 1.8, 1.5, 0.0]])
+    net = np.array([[14.4, 3.2, -0.9, 4.0, 1.5, 1.5, 0.1], [30.0, -5.0, -0.9, 4.5, 1.9, 1.6, 0.0]])
+    assert bev_iou_velo(net[:1], gt)[0, 0] < 0.6
+    boxes, refined = refine_boxes(net, pts, T_CAM_VELO)
+    assert refined.tolist() == [True, False]
+    assert bev_iou_velo(boxes[:1], gt)[0, 0] > 0.95
+    np.testing.assert_allclose(boxes[0, :2], gt[0, :2], atol=0.05)
+    np.testing.assert_allclose(boxes[1], net[1])
+    # A fit the network's box barely overlaps is taken for another object: with min_iou above the overlap the box
+    # stays the network's.
+    overlap = bev_iou_velo(net[:1], boxes[:1])[0, 0]
+    kept, refined = refine_boxes(net, pts, T_CAM_VELO, min_iou=overlap + 0.01)
+    assert refined.tolist() == [False, False] and np.array_equal(kept, net)
+
+
+def test_refine_keeps_the_network_box_of_a_car_that_shows_one_short_face() -> None:
+    """The rear alone (1.8 m) could be a car's rear or a side cut short: the fit cannot tell its length from it,
+    so the network's box stays; the same car with its side in view is refitted."""
+    from sct_core.predict import refine_boxes
+
+    net = np.array([[14.4, 3.2, -0.9, 4.0, 1.5, 1.5, 0.1]])
+    rear = _faces_seen(np.array([-3.5, 0.9, 15.0]), 4.2, 1.8, 1.5, "r")
+    boxes, refined = refine_boxes(net, rear, T_CAM_VELO)
+    assert refined.tolist() == [False] and np.array_equal(boxes, net)
+    _, refined = refine_boxes(net, _faces_seen(np.array([-3.5, 0.9, 15.0]), 4.2, 1.8, 1.5, "sr"), T_CAM_VELO)
+    assert refined.tolist() == [True]
+    assert refine_boxes(net[:0], rear, T_CAM_VELO)[0].shape == (0, 7)
+
+
+def test_refine_needs_the_scan_and_checks_its_gate() -> None:
+    from sct_core import kitti
+    from sct_core.predict import labels_from_output
+
+    cfg = ModelConfig.tiny()
+    raw = torch.zeros(1, 8, 152, 152)
+    raw[0, CHANNELS["kappa"]] = -6.0
+    raw[0, CHANNELS["kappa"], 40, 70] = 3.0
+    P = np.hstack([np.eye(3), np.zeros((3, 1))])
+    calib = kitti.Calib(P={f"P{i}": P for i in range(4)}, R_rect=np.eye(4), Tr_velo_cam=T_CAM_VELO)
+    with pytest.raises(ValueError, match="points_cam"):
+        labels_from_output(raw, cfg, calib, 0, BevConfig(), DecodeConfig(score_threshold=0.5))
+    plain = labels_from_output(raw, cfg, calib, 0, BevConfig(), DecodeConfig(score_threshold=0.5, refine=False))
+    assert len(plain) == 1
+    with pytest.raises(ValueError, match="refine_iou"):
+        DecodeConfig(refine_iou=1.5)
