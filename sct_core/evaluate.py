@@ -90,8 +90,6 @@ _IOU_EPS = 1e-9
 # Entries of one padded (frames, predictions, GT) array per chunk of frames (8 MB as float64; the matching holds
 # one such array per threshold).
 _CHUNK_ENTRIES = 1 << 20
-# Pairs per call of the exact rotated-rectangle intersection (each pair holds ~24 candidate vertices).
-_PAIRS_PER_CALL = 1 << 15
 
 
 @dataclass(frozen=True)
@@ -307,17 +305,6 @@ def filter_predictions(
 # ----------------------------------------------------------------------------------------------------
 
 
-def _bev_iou_pairs(rects_a: np.ndarray, rects_b: np.ndarray) -> np.ndarray:
-    """BEV IoU of K aligned pairs of rectangles: (K, 5) x (K, 5) -> (K,), exactly ``geometry.bev_iou``."""
-    inter = np.zeros(len(rects_a))
-    # One call for the candidate pairs of many frames: a per-frame N x M call costs ~1 ms of fixed overhead each.
-    for start in range(0, len(rects_a), _PAIRS_PER_CALL):
-        a, b = rects_a[start : start + _PAIRS_PER_CALL], rects_b[start : start + _PAIRS_PER_CALL]
-        inter[start : start + len(a)] = geometry.bev_intersection_area_pairs(a, b)
-    union = np.abs(rects_a[:, 2] * rects_a[:, 3]) + np.abs(rects_b[:, 2] * rects_b[:, 3]) - inter
-    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-
-
 def _aabb(rects: np.ndarray) -> np.ndarray:
     """(..., 5) rectangles -> (..., 4) axis-aligned bounds (x0, y0, x1, y1)."""
     c, s = np.abs(np.cos(rects[..., 4])), np.abs(np.sin(rects[..., 4]))
@@ -345,7 +332,8 @@ def _iou_bev_padded(rp: np.ndarray, rg: np.ndarray, vp: np.ndarray, vg: np.ndarr
     cand = vp[:, :, None] & vg[:, None, :] & (bound > 0) & (bound >= (t_min - 2 * _IOU_EPS) * union)
     f, i, j = np.nonzero(cand)
     iou = np.zeros(cand.shape)
-    iou[f, i, j] = _bev_iou_pairs(rp[f, i], rg[f, j])
+    # One call for the candidate pairs of many frames: a per-frame N x M call costs ~1 ms of fixed overhead each.
+    iou[f, i, j] = geometry.bev_iou_pairs(rp[f, i], rg[f, j])
     return iou
 
 

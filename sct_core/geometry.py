@@ -519,6 +519,18 @@ def bev_iou(rects_a: np.ndarray, rects_b: np.ndarray) -> np.ndarray:
     return _safe_ratio(inter, area_a[:, None] + area_b[None, :] - inter)
 
 
+def bev_iou_pairs(rects_a: np.ndarray, rects_b: np.ndarray, pairs_per_call: int = 1 << 15) -> np.ndarray:
+    """IoU of K aligned pairs of rotated rectangles, ``rects_a[k]`` with ``rects_b[k]``: (K, 5) x (K, 5) -> (K,),
+    exactly the diagonal of :func:`bev_iou` without the K x K others; ``pairs_per_call`` bounds the memory of one
+    call of the intersection kernel (each pair holds ~24 candidate vertices)."""
+    inter = np.zeros(len(rects_a))
+    for start in range(0, len(rects_a), pairs_per_call):
+        a, b = rects_a[start : start + pairs_per_call], rects_b[start : start + pairs_per_call]
+        inter[start : start + len(a)] = bev_intersection_area_pairs(a, b)
+    union = np.abs(rects_a[:, 2] * rects_a[:, 3]) + np.abs(rects_b[:, 2] * rects_b[:, 3]) - inter
+    return _safe_ratio(inter, union)
+
+
 def bev_iou_velo(boxes_velo_a: np.ndarray, boxes_velo_b: np.ndarray) -> np.ndarray:
     """BEV IoU in the velo x-y plane: (N, 7) x (M, 7) velo boxes -> (N, M)."""
     return bev_iou(boxes_velo_to_bev(boxes_velo_a), boxes_velo_to_bev(boxes_velo_b))

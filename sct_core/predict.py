@@ -21,7 +21,8 @@ import torch
 
 from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
-from sct_core.geometry import bev_iou_velo, boxes_cam_to_image, boxes_velo_to_cam
+from sct_core.crop import point_clusters
+from sct_core.geometry import bev_iou_pairs, bev_iou_velo, boxes_cam_to_image, boxes_velo_to_bev, boxes_velo_to_cam
 from sct_core.model import ModelConfig, boxes_velo_from, decode
 from sct_core.prepare import IMAGE_SIZE, image_size_of
 from sct_core.pseudo_gt import PseudoGTConfig, anchors_lwh, boxes_fit_to_velo, static_boxes
@@ -180,8 +181,6 @@ def refine_boxes(
     refined = np.zeros(len(boxes), dtype=bool)
     if len(boxes) == 0 or len(points_cam) == 0:
         return boxes.copy(), refined
-    from sct_core.crop import point_clusters
-
     anchors = pgt.anchors()
     lwh = anchors_lwh(anchors)[:, [0, 2, 1]].double().numpy()  # (A, 3) as velo (l, w, h)
     row = np.argmin(np.linalg.norm(boxes[:, None, 3:6] - lwh[None], axis=2), axis=1)
@@ -192,7 +191,7 @@ def refine_boxes(
     box, n_pts, short, _, _ = static_boxes(pts, centres, torch.from_numpy(row), anchors, pgt, labels)
     fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.linalg.inv(T)).double().numpy()
     ok = ((box.completed_by >= 0) & (n_pts >= pgt.min_points) & ~short).numpy()
-    iou = np.diag(bev_iou_velo(boxes, fit))
+    iou = bev_iou_pairs(boxes_velo_to_bev(boxes), boxes_velo_to_bev(fit))
     refined = ok & (iou >= min_iou)
     out = boxes.copy()
     out[refined] = fit[refined]
@@ -284,7 +283,7 @@ def run_predict(
     bev_cfg = BevConfig()
     path = Path(out) / f"{seq_name}.txt"
     frames = seq.frames("velodyne")
-    image_size = image_size_of(seq) if cfg.refine else IMAGE_SIZE
+    image_size = image_size_of(seq)
     rows: list[kitti.Labels] = []
     try:
         with tqdm(frames, desc=f"predict {seq_name}", unit="frame", disable=not progress) as bar:

@@ -381,7 +381,7 @@ def test_bev_iou_pairs_equal_geometry() -> None:
     a = np.c_[rng.uniform(-3, 3, (200, 2)), rng.uniform(0.3, 5, (200, 2)), rng.uniform(-np.pi, np.pi, 200)]
     b = np.c_[rng.uniform(-3, 3, (200, 2)), rng.uniform(0.3, 5, (200, 2)), rng.uniform(-np.pi, np.pi, 200)]
     expected = np.diag(geometry.bev_iou(a, b))
-    np.testing.assert_allclose(evaluate._bev_iou_pairs(a, b), expected, atol=1e-12)
+    np.testing.assert_allclose(geometry.bev_iou_pairs(a, b), expected, atol=1e-12)
 
 
 def test_each_sequence_uses_its_own_p2() -> None:
