@@ -31,6 +31,16 @@ RootArg = Annotated[
     ),
 ]
 
+SetArg = Annotated[
+    tuple[str, ...],
+    tyro.conf.arg(
+        name="set",
+        metavar="KEY=VALUE",
+        help="settings of the run's config (config.json) to change, dotted and JSON-valued, e.g. --set pgt.K=5 "
+        "train.lr=5e-4 'pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]'",
+    ),
+]
+
 
 def _seq_name(seq: str) -> str:
     try:
@@ -171,11 +181,13 @@ def pseudo_gt(
     flow: str | None = None,
     device: str = "cpu",
     split: str = "training",
+    overrides: SetArg = (),
 ) -> None:
     """Generate pseudo-GT boxes for frames of a sequence: KITTI results files, per-frame traces and summary.json.
 
     Without a checkpoint the box centres come from an untrained model (offset 0 from the pillar centres), as at the
-    start of training. With GT present, summary.json holds the pseudo-GT precision and the recall of moving objects.
+    start of training. The settings are the checkpoint's run's (the paper's without one); --set pgt.FIELD=VALUE
+    changes them. With GT present, summary.json holds the pseudo-GT precision and the recall of moving objects.
     Resumable: traces already in --out made with the same settings are reused (the draws of frame t are seeded by t).
 
     Args:
@@ -204,6 +216,7 @@ def pseudo_gt(
         flow=flow,
         device=device,
         split=split,
+        overrides=overrides,
     )
     line = (
         f"pseudo-gt {name} ({summary['mode']}): {summary['n_frames']} frames, "
@@ -271,7 +284,7 @@ def evaluate(
 def train(
     out: Path,
     root: RootArg = None,
-    preset: Literal["kitti", "tiny"] = "kitti",
+    preset: Literal["kitti", "tiny"] | None = None,
     epochs: int | None = None,
     resume: bool = False,
     device: Literal["auto", "cpu", "cuda"] = "auto",
@@ -279,18 +292,19 @@ def train(
     batch_size: int | None = None,
     workers: int | None = None,
     flow: str | None = None,
+    overrides: SetArg = (),
 ) -> None:
     """Train the detector without labels: pseudo-GT generated online every step from the current model.
 
     The kitti preset is the paper's (ResNet-18 + FPN, Adam 1e-3, cosine annealing, 300 epochs on 0000-0009); tiny
     trains a narrow network on a CPU (26 epochs, about an hour on 2 cores). Checkpoints are written every epoch;
-    --resume continues a killed run exactly. Under torchrun the same command trains on several GPUs
-    (DistributedDataParallel).
+    --resume continues a killed run exactly, with the run's own settings (any option given with it must agree with
+    them). Under torchrun the same command trains on several GPUs (DistributedDataParallel).
 
     Args:
         out: run folder (config.json, metrics.jsonl, curves.png, checkpoint.pt, model.pt).
         root: KITTI tracking root.
-        preset: kitti (the paper's settings) or tiny (CPU).
+        preset: kitti (the paper's settings; the default) or tiny (CPU); with --resume, the run's own.
         epochs: override the preset's number of epochs.
         resume: continue the run in --out from its last checkpoint.
         device: auto (CUDA when available), cpu or cuda.
@@ -303,10 +317,10 @@ def train(
     import dataclasses
 
     from sct_core.synth.generate import parse_seqs
-    from sct_core.train import PRESETS
+    from sct_core.train import PRESETS, run_settings
     from sct_core.train import train as run_train
 
-    cfg = PRESETS[preset]()
+    cfg = run_settings(Path(out) / "checkpoint.pt") if resume and preset is None else PRESETS[preset or "kitti"]()
     names = tuple(parse_seqs(seqs)) if seqs else cfg.seqs
     t = cfg.train
     t = dataclasses.replace(
@@ -317,7 +331,7 @@ def train(
     )
     if t.epochs < 1 or t.batch_size < 1:
         raise ValueError("--epochs and --batch-size must be at least 1")
-    cfg = dataclasses.replace(cfg, seqs=names, train=t, flow=flow or cfg.flow)
+    cfg = dataclasses.replace(cfg, seqs=names, train=t, flow=flow or cfg.flow).with_overrides(overrides)
     data_root = ensure_sequences(resolve_root(root), list(names))
     summary = run_train(data_root.path, out, cfg, resume=resume, device=device)
     if summary:

@@ -215,11 +215,13 @@ def labels_from_output(
     bev_cfg: BevConfig,
     cfg: DecodeConfig,
     points_cam: np.ndarray | None = None,
+    pgt: PseudoGTConfig | None = None,
 ) -> kitti.Labels:
     """KITTI result rows (track id -1, score last) of one frame's network output (1, 8, h, w).
 
     ``points_cam``: (M, 3) the scan's candidate points, rectified camera frame (:func:`sct_core.track
-    .candidate_points`), which ``cfg.refine`` fits the boxes to; required then.
+    .candidate_points`), which ``cfg.refine`` fits the boxes to; required then. ``pgt``: the settings (anchors)
+    of that fit, the model's training run's (:func:`sct_core.train.checkpoint_settings`); default the paper's.
     """
     boxes_velo, scores = decode_boxes(raw, model_cfg, bev_cfg, cfg)
     if len(boxes_velo) == 0:
@@ -227,7 +229,7 @@ def labels_from_output(
     if cfg.refine:
         if points_cam is None:
             raise ValueError("DecodeConfig.refine fits the boxes to the scan: pass its candidate points (points_cam)")
-        boxes_velo, _ = refine_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.refine_iou)
+        boxes_velo, _ = refine_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.refine_iou, pgt)
     boxes_cam = boxes_velo_to_cam(boxes_velo, calib.T_cam_velo)
     bbox, _ = boxes_cam_to_image(boxes_cam, calib.P2)
     return kitti.Labels.from_boxes_cam(
@@ -244,16 +246,18 @@ def predict_frame(
     cfg: DecodeConfig,
     device: torch.device,
     image_size: tuple[int, int] = IMAGE_SIZE,
+    pgt: PseudoGTConfig | None = None,
 ) -> kitti.Labels:
     """KITTI result rows of one scan (N, >= 3 velo points; track id -1, score last). ``image_size`` (W, H) bounds
-    the candidate points that ``cfg.refine`` fits the boxes to."""
+    the candidate points that ``cfg.refine`` fits the boxes to, with the settings ``pgt`` (see
+    :func:`labels_from_output`). ``bev_cfg`` must be the grid the model was trained on."""
     with torch.no_grad():
         bev = torch.from_numpy(encode_bev(points_velo, bev_cfg))[None].to(device)
         raw = model(bev)
     points_cam = None
     if cfg.refine:
         points_cam = candidate_points(points_velo, calib.T_cam_velo, calib.P2, image_size, bev_cfg)[1]
-    return labels_from_output(raw, model.cfg, calib, frame, bev_cfg, cfg, points_cam)
+    return labels_from_output(raw, model.cfg, calib, frame, bev_cfg, cfg, points_cam, pgt)
 
 
 def run_predict(
@@ -269,18 +273,20 @@ def run_predict(
     """Predict every frame of a sequence; writes ``out/SSSS.txt`` and returns its path.
 
     The sequence is the unit of work: SSSS.txt is written whole (temporary file, rename) after the last frame, so
-    an existing file is never left half-rewritten. Ctrl-C raises KeyboardInterrupt with a one-line message saying
-    nothing of this sequence was written.
+    an existing file is never left half-rewritten. The BEV grid and the refit's settings are those the checkpoint
+    was trained with (:func:`sct_core.train.checkpoint_settings`). Ctrl-C raises KeyboardInterrupt with a one-line
+    message saying nothing of this sequence was written.
     """
     from tqdm import tqdm
 
-    from sct_core.train import load_model
+    from sct_core.train import checkpoint_settings, load_model
 
     cfg = cfg or DecodeConfig()
     dev = torch.device(device)
-    model, _ = load_model(checkpoint, dev)
+    model, state = load_model(checkpoint, dev)
+    run = checkpoint_settings(state, str(checkpoint))
     seq = kitti.KittiTracking(root, split).sequence(seq_name)
-    bev_cfg = BevConfig()
+    bev_cfg = run.bev
     path = Path(out) / f"{seq_name}.txt"
     frames = seq.frames("velodyne")
     image_size = image_size_of(seq)
@@ -288,7 +294,8 @@ def run_predict(
     try:
         with tqdm(frames, desc=f"predict {seq_name}", unit="frame", disable=not progress) as bar:
             for t in bar:
-                rows.append(predict_frame(model, seq.velodyne(t).points, seq.calib, t, bev_cfg, cfg, dev, image_size))
+                points = seq.velodyne(t).points
+                rows.append(predict_frame(model, points, seq.calib, t, bev_cfg, cfg, dev, image_size, run.pgt))
     except KeyboardInterrupt:
         before = "the earlier one is unchanged" if path.is_file() else "nothing was written"
         raise KeyboardInterrupt(

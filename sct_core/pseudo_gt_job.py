@@ -10,7 +10,8 @@ Outputs under ``--out``:
     SSSS.txt                    pseudo-GT boxes of U+ in label_02 results layout (type from the chosen anchor,
                                 track id -1, score = kappa of the chosen anchor, 0 for a static box)
     traces/SSSS/NNNNNN.npz      the trace of every frame (sct_core.pseudo_gt module docstring)
-    summary.json                mode, frames, seconds_per_frame, |U+|/|U-|/oversized/held, anchors chosen, and with GT:
+    summary.json                mode, frames, seconds_per_frame, |U+|/|U-|/oversized/held, anchors chosen, the
+                                pseudo-GT settings (config), and with GT:
                                 precision of U+ boxes (BEV IoU >= 0.5 with a GT box) and recall of GT objects moving
                                 faster than 0.5 m/s, per class and overall; the precision of the static boxes
                                 alone (PseudoGTConfig.static_box) where there are any
@@ -30,9 +31,10 @@ import json
 import os
 import statistics
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -44,6 +46,9 @@ from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence
 from sct_core.pseudo_gt import PseudoGTConfig, Trace, pgt_scores, pseudo_gt_frame
 from sct_core.workers import sigint_deferred
+
+if TYPE_CHECKING:
+    from sct_core.train import ExperimentConfig
 
 CLASS_OF_TYPE = {
     "Car": "Vehicle",
@@ -57,15 +62,19 @@ CLASS_OF_TYPE = {
 MOVING_MPS = 0.5
 
 
-def load_model(checkpoint: Path | None, device: torch.device) -> tuple[SCTNet, str]:
-    """The model whose B~ drives sampling: a trained checkpoint, or an untrained tiny model (seeded)."""
-    if checkpoint is None:
-        torch.manual_seed(0)
-        return SCTNet(ModelConfig.tiny()).to(device).eval(), "untrained"
+def load_model(checkpoint: Path | None, device: torch.device) -> tuple[SCTNet, str, ExperimentConfig]:
+    """The model whose B~ drives sampling, what it is, and the settings of its run: a trained checkpoint with the
+    settings it was trained with (:func:`sct_core.train.checkpoint_settings`: its BEV grid, its pseudo-GT), or an
+    untrained tiny model (seeded) with the defaults."""
+    from sct_core.train import ExperimentConfig, checkpoint_settings
     from sct_core.train import load_model as load_checkpoint
 
-    model, _ = load_checkpoint(Path(checkpoint), device)
-    return model, str(checkpoint)
+    if checkpoint is None:
+        torch.manual_seed(0)
+        cfg = ModelConfig.tiny()
+        return SCTNet(cfg).to(device).eval(), "untrained", ExperimentConfig(model=cfg)
+    model, state = load_checkpoint(Path(checkpoint), device)
+    return model, str(checkpoint), checkpoint_settings(state, str(checkpoint))
 
 
 def gt_speeds(seq: kitti.TrackingSequence, labels: kitti.Labels) -> np.ndarray:
@@ -159,11 +168,24 @@ def run_pseudo_gt(
     device: str = "cpu",
     progress: bool = True,
     split: str = "training",
+    overrides: Sequence[str] = (),
 ) -> dict:
-    """Run the pseudo-GT stage over frames [a, b) of a sequence and write its outputs (module docstring)."""
+    """Run the pseudo-GT stage over frames [a, b) of a sequence and write its outputs (module docstring).
+
+    ``cfg`` None: the pseudo-GT settings the checkpoint was trained with (the paper's without one), with
+    ``overrides`` (``pgt.FIELD=VALUE`` items, as ``sct-core train --set`` takes them) applied; the BEV grid is
+    always the checkpoint's.
+    """
     from tqdm import tqdm
 
-    cfg = cfg or PseudoGTConfig()
+    dev = torch.device(device)
+    model, model_origin, run = load_model(checkpoint, dev)
+    if overrides and cfg is not None:
+        raise ValueError("run_pseudo_gt: give either cfg or overrides, not both")
+    stray = [item for item in overrides if not item.startswith("pgt.")]
+    if stray:
+        raise ValueError(f"--set {' '.join(stray)}: the pseudo-GT takes pgt.* settings only")
+    cfg = cfg or run.with_overrides(overrides).pgt
     seq = kitti.KittiTracking(root, split).sequence(seq_name)
     prepared = PreparedSequence(seq, cache, flow)
     last = seq.num_frames - cfg.K  # frames with K successors
@@ -174,9 +196,7 @@ def run_pseudo_gt(
             f"--frames {a}:{b} holds no frame with {cfg.K} frames after it in sequence {seq_name} "
             f"({seq.num_frames} frames)"
         )
-    dev = torch.device(device)
-    model, model_origin = load_model(checkpoint, dev)
-    bev_cfg = BevConfig()
+    bev_cfg = run.bev
     calib = seq.calib
     T_cam_velo = torch.tensor(calib.T_cam_velo, dtype=torch.float32, device=dev)
     out = Path(out)
@@ -261,6 +281,7 @@ def run_pseudo_gt(
         "n_oversized": n_over,
         "n_held": n_held,
         "anchors_chosen": dict(zip(cfg.anchor_names, anchors_chosen.tolist(), strict=True)),
+        "config": settings["config"],  # the pseudo-GT settings (the checkpoint's run's unless given)
     }
     if seq.has_labels:
         gt = gt_by_frame(seq, range(a, b))

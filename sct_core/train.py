@@ -38,9 +38,11 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
@@ -129,6 +131,20 @@ class ExperimentConfig:
     bev: BevConfig = field(default_factory=BevConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
+    def __post_init__(self) -> None:
+        # The two sections describe one set of anchors: the pseudo-GT crops and completes with pgt.anchors_cam
+        # (a_x, a_y, a_z) = (width, height, length), the model takes its reference size and box types from
+        # model.anchor_dims_lwh; a run that changed one alone would train with a half-changed prior.
+        want = tuple((round(a_z, 6), round(a_x, 6), round(a_y, 6)) for a_x, a_y, a_z in self.pgt.anchors_cam)
+        have = tuple(tuple(round(v, 6) for v in a) for a in self.model.anchor_dims_lwh)
+        if want != have:
+            lwh = json.dumps([list(a) for a in want]).replace(" ", "")
+            raise ValueError(
+                f"pgt.anchors_cam {json.dumps([list(a) for a in self.pgt.anchors_cam])} and model.anchor_dims_lwh "
+                f"{json.dumps([list(a) for a in have])} must be the same anchors, (l, w, h) = (a_z, a_x, a_y): "
+                f"set model.anchor_dims_lwh={lwh}"
+            )
+
     @staticmethod
     def kitti() -> ExperimentConfig:
         """The paper's settings: ResNet-18 width, 300 epochs."""
@@ -145,7 +161,65 @@ class ExperimentConfig:
         )
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        """The config as JSON types (lists for tuples), as config.json and a checkpoint's ``experiment`` hold it."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @staticmethod
+    def from_json(d: dict, source: str = "experiment config") -> ExperimentConfig:
+        """The config from its :meth:`to_json` form; fields it lacks take their defaults, and every section is
+        checked as its constructor checks it. ``source`` names the file or argument in the error."""
+        try:
+            return msgspec.convert(d, ExperimentConfig)
+        except msgspec.ValidationError as exc:
+            raise ValueError(f"{source}: {exc}") from None
+
+    def with_overrides(self, items: Sequence[str]) -> ExperimentConfig:
+        """This config with ``KEY=VALUE`` items applied (``sct-core train --set``).
+
+        KEY is a dotted path (``pgt.K``, ``train.lr``, ``flow``); VALUE is read as JSON (numbers, true / false,
+        null, lists: ``pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]``), else as a plain
+        string (``pgt.yaw_pca=3d``). Unknown keys, whole sections and values of the wrong type are errors that
+        name the item.
+        """
+        d = self.to_json()
+        for item in items:
+            key, sep, text = item.partition("=")
+            path = key.strip().split(".")
+            if not sep or not all(path):
+                raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. pgt.K=5")
+            node = d
+            for depth, name in enumerate(path):
+                where = ".".join(path[:depth]) or "the experiment config"
+                if not isinstance(node, dict) or name not in node:
+                    known = ", ".join(sorted(node)) if isinstance(node, dict) else "none (not a section)"
+                    raise ValueError(f"--set {item!r}: {where} has no setting {name!r} (it has: {known})")
+                if depth < len(path) - 1:
+                    node = node[name]
+            if isinstance(node[path[-1]], dict):
+                raise ValueError(
+                    f"--set {item!r}: {key} is a section; set one of its fields ({', '.join(node[path[-1]])})"
+                )
+            try:
+                node[path[-1]] = json.loads(text)
+            except json.JSONDecodeError:
+                node[path[-1]] = text
+        return ExperimentConfig.from_json(d, source=f"--set {' '.join(items)}")
+
+    def differences(self, other: ExperimentConfig) -> list[str]:
+        """``key: mine vs other`` for every leaf setting that differs (dotted keys)."""
+
+        def leaves(d: dict, prefix: str = "") -> dict[str, object]:
+            out: dict[str, object] = {}
+            for k, v in d.items():
+                out.update(leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+            return out
+
+        a, b = leaves(self.to_json()), leaves(other.to_json())
+        return [
+            f"{k}: {json.dumps(a.get(k))} vs {json.dumps(b.get(k))}"
+            for k in sorted(a.keys() | b.keys())
+            if a.get(k) != b.get(k)
+        ]
 
 
 PRESETS = {"kitti": ExperimentConfig.kitti, "tiny": ExperimentConfig.tiny}
@@ -510,6 +584,13 @@ def train(
     if world > 1:
         torch.distributed.barrier()
 
+    state = None
+    if resume:
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        check_resume_settings(cfg, state, ckpt_path)
+
     torch.manual_seed(cfg.train.seed)
     model = SCTNet(cfg.model).to(dev)
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
@@ -520,10 +601,7 @@ def train(
         optimiser, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total_steps) / total_steps))
     )
     start_epoch, step = 0, 0
-    if resume:
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+    if state is not None:
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         scheduler.load_state_dict(state["scheduler"])
@@ -689,6 +767,47 @@ def _train_epoch(
         "seconds": time.perf_counter() - t_epoch,
         "lr": scheduler.get_last_lr()[0],
     }
+
+
+RESUME_FREE_SETTINGS = frozenset({"train.num_workers"})
+"""Settings a resumed run may change: they do not change a single number it computes."""
+
+
+def check_resume_settings(cfg: ExperimentConfig, state: dict, path: Path) -> None:
+    """Raise ValueError naming every setting in which ``cfg`` differs from the run in checkpoint ``path``
+    (its ``experiment`` entry), bar :data:`RESUME_FREE_SETTINGS`: a resumed run repeats the run it continues."""
+    if "experiment" not in state:
+        return
+    saved = ExperimentConfig.from_json(state["experiment"], source=str(path))
+    diffs = [d for d in saved.differences(cfg) if d.split(":")[0] not in RESUME_FREE_SETTINGS]
+    if diffs:
+        raise ValueError(
+            f"--resume: {path} was trained with other settings (the run's vs this command's): {'; '.join(diffs)}. "
+            "Resume with the run's settings (`sct-core train --out RUN --resume` alone takes them from the run), or "
+            "start a new run in another --out"
+        )
+
+
+def run_settings(path: Path) -> ExperimentConfig:
+    """The settings of the run whose checkpoint is ``path`` (its ``experiment`` entry), for ``--resume``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint at {path}")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if "experiment" not in state:
+        raise ValueError(f"{path}: holds no experiment config to resume with; pass --preset and the run's options")
+    return ExperimentConfig.from_json(state["experiment"], source=str(path))
+
+
+def checkpoint_settings(state: dict, source: str = "checkpoint") -> ExperimentConfig:
+    """The settings a loaded checkpoint (:func:`load_model`'s state) was trained with: its ``experiment`` entry,
+    or for a bare model file the defaults about its model config. Prediction and the viewer take the BEV grid and
+    the pseudo-GT settings (the box refit's anchors) from here, so that a model trained with other settings is
+    read as it was trained."""
+    model_cfg = model_config_from(state["model_config"])
+    if "experiment" not in state:
+        return ExperimentConfig(model=model_cfg)
+    return dataclasses.replace(ExperimentConfig.from_json(state["experiment"], source=source), model=model_cfg)
 
 
 def _repair_model_file(path: Path, model: torch.nn.Module, cfg: ExperimentConfig, epoch: int) -> None:

@@ -126,8 +126,6 @@ def _traces(
     progress: bool,
 ) -> tuple[dict[int, Path], list[str], float]:
     """Trace file per frame (where one exists or could be made), notes, and the seconds spent generating."""
-    from sct_core.pseudo_gt import PseudoGTConfig
-
     notes: list[str] = []
     if traces is not None:
         folder = Path(traces) / seq.name
@@ -138,10 +136,12 @@ def _traces(
             notes.append(f"no trace in {folder} for frame(s) {_ranges([t for t in frames if t not in found])}")
         return found, notes, 0.0
 
-    from sct_core.data import cache_dir
-    from sct_core.pseudo_gt_job import run_pseudo_gt
+    import torch
 
-    K = PseudoGTConfig().K
+    from sct_core.data import cache_dir
+    from sct_core.pseudo_gt_job import load_model, run_pseudo_gt
+
+    K = load_model(checkpoint, torch.device("cpu"))[2].pgt.K  # the run's K: run_pseudo_gt tracks with it
     last = seq.num_frames - K  # frames with K successors
     can = [t for t in frames if t < last]
     if len(can) < len(frames):

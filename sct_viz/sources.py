@@ -86,9 +86,10 @@ class Sources:
         self.seq = CachedSequence(seq)  # type: ignore[assignment]
         self.prepared = prepared
         self._prefetcher = ThreadPoolExecutor(1, thread_name_prefix="sct-prefetch")
-        self.bev_cfg = BevConfig()
-        self.pgt_cfg = PseudoGTConfig()
-        self.model, self.model_origin = load_model(checkpoint, torch.device("cpu"))
+        # The grid the model reads and the pseudo-GT it is audited against are those of its training run.
+        self.model, self.model_origin, run = load_model(checkpoint, torch.device("cpu"))
+        self.bev_cfg: BevConfig = run.bev
+        self.pgt_cfg: PseudoGTConfig = run.pgt
         self.notes: list[str] = []
         self.predictions: kitti.Labels | None = None
         if predictions_dir is not None:
@@ -129,7 +130,8 @@ class Sources:
             raw = self._network(frame)["raw"]
             points_cam = self.prepared.frame_points(frame, self.bev_cfg, self.seq.velodyne(frame).points)[1]
             cfg = DecodeConfig()
-            return labels_from_output(raw, self.model.cfg, self.seq.calib, frame, self.bev_cfg, cfg, points_cam)
+            calib = self.seq.calib
+            return labels_from_output(raw, self.model.cfg, calib, frame, self.bev_cfg, cfg, points_cam, self.pgt_cfg)
 
         return self._cache.get(("pred", frame), make)  # type: ignore[return-value]
 

@@ -1,0 +1,218 @@
+"""Run settings: `--set` overrides, a resumed run's settings, and a checkpoint read with the settings it was
+trained with (BEV grid, pseudo-GT anchors) by predict, the pseudo-GT job and the viewer."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sct_core import kitti
+from sct_core.bev import BevConfig
+from sct_core.model import ModelConfig, SCTNet
+from sct_core.predict import DecodeConfig, run_predict
+from sct_core.train import ExperimentConfig, checkpoint_settings, load_model, save_model, train
+
+from .conftest import SYNTH_SEQ
+
+ASSET = Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt"
+
+
+def test_overrides_set_typed_values_at_dotted_keys() -> None:
+    base = ExperimentConfig.tiny()
+    cfg = base.with_overrides(
+        [
+            "pgt.K=5",
+            "train.lr=5e-4",
+            "train.grad_clip=2",  # an int where a float is due
+            "pgt.yaw_pca=3d",  # not JSON: a plain string
+            "pgt.max_track_residual_m=null",
+            "flow=dis",
+            "pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]",
+            "model.anchor_dims_lwh=[[0.84,0.66,1.76],[1.75,0.54,1.9],[4.58,1.88,1.63]]",
+        ]
+    )
+    assert cfg.pgt.K == 5 and cfg.train.lr == 5e-4 and cfg.pgt.yaw_pca == "3d" and cfg.flow == "dis"
+    assert cfg.train.grad_clip == 2.0 and isinstance(cfg.train.grad_clip, float)
+    assert cfg.pgt.max_track_residual_m is None
+    assert cfg.pgt.anchors_cam == ((0.66, 1.76, 0.84), (0.54, 1.9, 1.75), (1.88, 1.63, 4.58))
+    assert cfg.model.anchor_dims_lwh == ((0.84, 0.66, 1.76), (1.75, 0.54, 1.9), (4.58, 1.88, 1.63))
+    assert cfg.model.width == base.model.width and cfg.bev == base.bev  # nothing else moved
+    assert sorted(d.split(":")[0] for d in cfg.differences(base)) == [
+        "flow",
+        "model.anchor_dims_lwh",
+        "pgt.K",
+        "pgt.anchors_cam",
+        "pgt.max_track_residual_m",
+        "pgt.yaw_pca",
+        "train.grad_clip",
+        "train.lr",
+    ]
+    assert base.with_overrides([]) == base
+
+
+@pytest.mark.parametrize(
+    ("item", "says"),
+    [
+        ("pgt.K", "expected KEY=VALUE"),
+        ("=3", "expected KEY=VALUE"),
+        ("pgtt.K=3", "has no setting 'pgtt'"),
+        ("pgt.KK=3", "pgt has no setting 'KK' (it has: K,"),
+        ("pgt.K.x=3", "pgt.K has no setting 'x'"),
+        ("pgt=3", "pgt is a section"),
+        ("pgt.K=three", "at `$.pgt.K`"),
+        ("pgt.yaw_pca=sideways", "at `$.pgt.yaw_pca`"),
+        ("bev.size=[608,608,3]", "at `$.bev.size`"),
+        ("train.rotate_deg=500", "train.rotate_deg must be a half-range"),
+        # One set of anchors in two sections: changing one alone is refused, with the other's value to set.
+        (
+            "pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]",
+            "set model.anchor_dims_lwh=[[0.84,0.66,1.76],[1.75,0.54,1.9],[4.58,1.88,1.63]]",
+        ),
+    ],
+)
+def test_a_bad_override_names_itself(item: str, says: str) -> None:
+    with pytest.raises(ValueError, match="--set") as err:
+        ExperimentConfig.tiny().with_overrides([item])
+    assert says in str(err.value) and item.split("=")[0] in str(err.value)
+
+
+def test_configs_round_trip_through_json_and_missing_fields_take_defaults() -> None:
+    for cfg in (ExperimentConfig.tiny(), ExperimentConfig.kitti()):
+        again = ExperimentConfig.from_json(json.loads(json.dumps(cfg.to_json())))
+        assert again == cfg and isinstance(again.pgt.anchors_cam[0], tuple)
+    d = ExperimentConfig.tiny().to_json()
+    del d["train"]["rotate_deg"], d["loss"]
+    assert ExperimentConfig.from_json(d) == ExperimentConfig.tiny()
+    d["pgt"]["tau"] = "high"
+    with pytest.raises(ValueError, match=r"run/config.json: .*\$\.pgt\.tau"):
+        ExperimentConfig.from_json(d, source="run/config.json")
+
+
+def test_the_shipped_checkpoint_reads_as_the_tiny_preset() -> None:
+    _, state = load_model(ASSET)
+    assert checkpoint_settings(state, str(ASSET)) == ExperimentConfig.tiny()
+
+
+def _small_run(tiny: ExperimentConfig) -> ExperimentConfig:
+    return dataclasses.replace(
+        tiny,
+        seqs=(SYNTH_SEQ,),
+        train=dataclasses.replace(tiny.train, epochs=1, batch_size=1, frame_stride=1, log_every=1),
+    )
+
+
+def test_resume_refuses_other_settings_and_touches_nothing(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sct_core.cli import run
+
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    cfg = _small_run(ExperimentConfig.tiny())
+    out = tmp_path / "run"
+    train(synth_root, out, cfg, device="cpu", progress=False, max_steps=1)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    with pytest.raises(ValueError, match=r"--resume: .*pgt\.K: 3 vs 5") as err:
+        train(synth_root, out, cfg.with_overrides(["pgt.K=5"]), device="cpu", progress=False, resume=True)
+    assert "train.num_workers" not in str(err.value)
+    # The command line: the preset alone differs from the run's (kitti's is the default without --resume).
+    argv = ["train", "--out", str(out), "--root", str(synth_root), "--device", "cpu", "--resume"]
+    assert run([*argv, "--preset", "kitti", "--seqs", SYNTH_SEQ]) == 2
+    assert "model.width: 16 vs 64" in capsys.readouterr().err.replace("\n", " ")
+    assert run([*argv, "--set", "pgt.K=5"]) == 2
+    assert "pgt.K: 3 vs 5" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    # --resume alone takes the run's settings (its one epoch is done: nothing left to train), and so does a
+    # change that no number depends on.
+    assert run(argv) == 0
+    assert run([*argv, "--workers", "1"]) == 0
+    assert (out / "checkpoint.pt").read_bytes() == before["checkpoint.pt"]
+
+
+def test_train_command_applies_set(synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from sct_core.cli import run
+
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "run"
+    argv = ["train", "--out", str(out), "--root", str(synth_root), "--device", "cpu", "--preset", "tiny"]
+    argv += ["--seqs", SYNTH_SEQ, "--epochs", "1", "--batch-size", "4"]
+    assert run([*argv, "--set", "train.frame_stride=2", "pgt.n_samples=20"]) == 0
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["train"]["frame_stride"] == 2 and saved["pgt"]["n_samples"] == 20
+    _, state = load_model(out / "model.pt")
+    assert checkpoint_settings(state).pgt.n_samples == 20
+    assert run([*argv[:-6], "--out", str(tmp_path / "other"), "--set", "pgt.n_sample=20"]) == 2
+
+
+def test_predict_reads_the_scan_on_the_grid_the_model_was_trained_on(synth_root: Path, tmp_path: Path) -> None:
+    """A model trained on a grid 20 m deep (the paper's: 37.5 m) boxes nothing beyond it."""
+    near = dataclasses.replace(ExperimentConfig.tiny(), bev=BevConfig(x_range_m=(2.5, 22.5), size=(320, 608)))
+    model, _ = load_model(ASSET)
+    decode = DecodeConfig(score_threshold=0.0, refine=False)
+    depth = {}
+    for name, experiment in (("bare", None), ("near", near)):
+        ckpt = tmp_path / f"{name}.pt"
+        save_model(ckpt, model, model.cfg, None if experiment is None else {"experiment": experiment.to_json()})
+        path = run_predict(ckpt, synth_root, SYNTH_SEQ, tmp_path / name, decode, progress=False)
+        depth[name] = float(np.max(kitti.read_labels(path).loc_cam[:, 2]))
+    assert depth["bare"] > 30.0  # the paper's grid, for a model file without its run's settings
+    assert depth["near"] < 22.5 + ModelConfig().max_offset_m
+
+
+def test_predict_refits_with_the_anchors_the_model_was_trained_with(synth_root: Path, tmp_path: Path) -> None:
+    """The refit completes a box to its anchor: a run with a 5.5 m vehicle anchor gets 5.5 m cars."""
+    trained, _ = load_model(ASSET)
+    long_car = ExperimentConfig.tiny().with_overrides(
+        [
+            "pgt.anchors_cam=[[0.45,1.7,0.27],[0.54,1.9,1.75],[1.88,1.63,5.5]]",
+            "model.anchor_dims_lwh=[[0.27,0.45,1.7],[1.75,0.54,1.9],[5.5,1.88,1.63]]",
+        ]
+    )
+    lengths = {}
+    for name, experiment in (("paper", ExperimentConfig.tiny()), ("long", long_car)):
+        model = SCTNet(experiment.model)
+        model.load_state_dict(trained.state_dict())
+        ckpt = tmp_path / f"{name}.pt"
+        save_model(ckpt, model, model.cfg, {"experiment": experiment.to_json()})
+        labels = kitti.read_labels(run_predict(ckpt, synth_root, SYNTH_SEQ, tmp_path / name, progress=False))
+        lengths[name] = labels.dims_hwl[labels.type == "Car", 2]
+    assert len(lengths["paper"]) and len(lengths["long"])
+    assert np.isclose(lengths["long"], 5.5, atol=0.01).any() and not np.isclose(lengths["paper"], 5.5, atol=0.01).any()
+
+
+def test_the_viewer_and_the_pseudo_gt_job_take_the_run_settings(synth_root: Path, tmp_path: Path) -> None:
+    from sct_core.data import cache_dir
+    from sct_core.prepare import PreparedSequence
+    from sct_core.pseudo_gt_job import run_pseudo_gt
+    from sct_viz.sources import Sources
+
+    model, _ = load_model(ASSET)
+    run = ExperimentConfig.tiny().with_overrides(["pgt.K=2", "pgt.n_samples=7"])
+    ckpt = tmp_path / "k2.pt"
+    save_model(ckpt, model, model.cfg, {"experiment": run.to_json()})
+    seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
+    cache = cache_dir(synth_root) / "training" / SYNTH_SEQ
+    src = Sources(seq, PreparedSequence(seq, cache), checkpoint=ckpt)
+    assert src.pgt_cfg == run.pgt and src.bev_cfg == run.bev
+    assert src.last_trace_frame == seq.num_frames - 2 - 1
+    summary = run_pseudo_gt(synth_root, SYNTH_SEQ, tmp_path / "pg", cache, None, ckpt, progress=False)
+    assert summary["K"] == 2 and summary["config"]["n_samples"] == 7
+    assert summary["n_frames"] == seq.num_frames - 2
+
+
+def test_the_pseudo_gt_command_takes_pgt_settings(
+    synth_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sct_core.cli import run
+
+    argv = ["pseudo-gt", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--out", str(tmp_path / "pg")]
+    assert run([*argv, "--checkpoint", str(ASSET), "--set", "pgt.n_samples=5", "pgt.K=2"]) == 0
+    summary = json.loads((tmp_path / "pg" / "summary.json").read_text())
+    assert summary["config"]["n_samples"] == 5 and summary["K"] == 2 and summary["model"] == str(ASSET)
+    capsys.readouterr()
+    assert run([*argv, "--set", "train.lr=1"]) == 2
+    assert "pgt.* settings only" in capsys.readouterr().err
