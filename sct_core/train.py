@@ -132,6 +132,11 @@ class ExperimentConfig:
     loss: LossWeights = field(default_factory=LossWeights)
 
     def __post_init__(self) -> None:
+        if self.bev.stride != self.model.stride or any(n % 32 for n in self.bev.size):
+            raise ValueError(
+                f"bev.size {list(self.bev.size)} must be multiples of 32 (the ResNet's stride) and bev.stride "
+                f"{self.bev.stride} must equal model.stride {self.model.stride}"
+            )
         # The two sections describe one set of anchors: the pseudo-GT crops and completes with pgt.anchors_cam
         # (a_x, a_y, a_z) = (width, height, length), the model takes its reference size and box types from
         # model.anchor_dims_lwh; a run that changed one alone would train with a half-changed prior.

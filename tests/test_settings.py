@@ -66,6 +66,7 @@ def test_overrides_set_typed_values_at_dotted_keys() -> None:
         ("pgt.K=three", "at `$.pgt.K`"),
         ("pgt.yaw_pca=sideways", "at `$.pgt.yaw_pca`"),
         ("bev.size=[608,608,3]", "at `$.bev.size`"),
+        ("bev.size=[600,600]", "multiples of 32"),
         ("train.rotate_deg=500", "train.rotate_deg must be a half-range"),
         # One set of anchors in two sections: changing one alone is refused, with the other's value to set.
         (
