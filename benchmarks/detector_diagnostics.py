@@ -9,9 +9,11 @@ For predictions written by ``sct-core predict`` on sequences with GT, prints one
 - ``moving_only``: the tcr BEV mAP against the moving GT objects alone, with the predictions that overlap a static
   GT object (BEV IoU >= 0.1) left out: how well the detector does on what its pseudo-GT can teach it;
 - ``all``: the tcr BEV mAP against every GT object, as ``sct-core evaluate`` gives it;
-- ``ceiling``: the same mAP of a perfect detector of a subset of the GT objects (their own boxes as predictions,
-  score 1): ``moving`` every moving object, ``vehicles`` every vehicle, ``no_pedestrians`` every object but the
-  pedestrians. What a detector that only ever finds that subset can score at most.
+- ``ceiling``: the same mAP of a perfect detector of a subset of the GT objects in the evaluation region (their
+  own boxes as predictions, score 1): ``moving`` every moving object, ``vehicles`` every vehicle,
+  ``no_pedestrians`` every object but the pedestrians. What a detector that only ever finds that subset, and boxes
+  nothing outside the region, can score at most (``benchmarks/split_composition.py`` also gives it for boxes
+  found wherever the image sees them, which the protocol counts as false alarms outside the region).
 
     .venv/bin/python benchmarks/detector_diagnostics.py --predictions preds --seqs 0010,0011 [--root DIR]
 """
@@ -30,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sct_core import kitti  # noqa: E402
 from sct_core.data import resolve_root  # noqa: E402
-from sct_core.evaluate import EvalConfig, evaluate_frames, filter_gt, load_predictions  # noqa: E402
+from sct_core.evaluate import EvalConfig, evaluate_frames, filter_gt, in_region, load_predictions  # noqa: E402
 from sct_core.geometry import bev_iou_cam  # noqa: E402
 from sct_core.pseudo_gt_job import CLASS_OF_TYPE, gt_by_frame  # noqa: E402
 
@@ -61,12 +63,13 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
             gt_all_frames[(name, t)] = gt
             gt_moving_frames[(name, t)] = gt.select(np.nonzero(moving | ~mobile)[0])
             cls = np.array([CLASS_OF_TYPE.get(str(x), "") for x in gt.type])
+            region = in_region(gt, cfg)
             for what, keep in (
                 ("moving", mobile & moving),
                 ("vehicles", cls == "Vehicle"),
                 ("no_pedestrians", mobile & (cls != "Pedestrian")),
             ):
-                sub = gt.select(np.nonzero(keep)[0])
+                sub = gt.select(np.nonzero(keep & region)[0])
                 oracle[what][(name, t)] = dataclasses.replace(sub, score=np.ones(len(sub)))
             pred_all[(name, t)] = p
             static = gt.select(np.nonzero(mobile & ~moving)[0])

@@ -256,6 +256,7 @@ def evaluate(
     format: Literal["kitti", "ab3dmot"] = "kitti",
     protocol: Literal["tcr", "pooled"] = "tcr",
     split: str = "training",
+    pred_region: bool = False,
 ) -> None:
     """Class-agnostic object discovery mAP (BEV and 2D, IoU 0.1-0.7) and per-class accuracy against KITTI GT.
 
@@ -270,13 +271,16 @@ def evaluate(
         format: prediction file layout.
         protocol: tcr (per-frame AP averaged over frames, as TCR's public evaluation) or pooled.
         split: training or testing.
+        pred_region: also drop the predictions whose centre lies outside the ground-truth region (-16 <= X <= 16,
+            2 <= Z <= 34 m); TCR's code keeps every one whose centre is in the image.
     """
-    from sct_core.evaluate import markdown_table, run_evaluate
+    from sct_core.evaluate import EvalConfig, markdown_table, run_evaluate
     from sct_core.synth.generate import parse_seqs
 
     names = parse_seqs(seqs)
     data_root = ensure_sequences(resolve_root(root), names)
-    metrics = run_evaluate(data_root.path, names, predictions, format, protocol, out, split=split)
+    cfg = EvalConfig(pred_region=pred_region)
+    metrics = run_evaluate(data_root.path, names, predictions, format, protocol, out, cfg, split)
     print(markdown_table(metrics, protocol))
     print(f"wrote {out}")
 

@@ -58,6 +58,7 @@ __all__ = [
     "average_precision",
     "match_greedy",
     "filter_gt",
+    "in_region",
     "filter_predictions",
     "evaluate_frames",
     "load_predictions",
@@ -112,6 +113,11 @@ class EvalConfig:
     """Predictions whose BEV length or width is not above this are dropped (TCR drops degenerate boxes)."""
     pr_points: int = 200
     """Most points kept per precision-recall curve in the metrics (evenly subsampled, last point kept)."""
+    pred_region: bool = False
+    """Also drop the predictions whose 3D centre lies outside the ground-truth region. TCR's code keeps every
+    prediction whose centre is in the image ("since we only have annotations within the frustum"); its own
+    detector never boxes anything outside the region, the paper's grid (to 40 m, +-18 m) does, and a correct box
+    there counts as a false alarm unless this is on. Off by default: the figures stay those of TCR's code."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "thresholds", tuple(float(t) for t in self.thresholds))
@@ -247,12 +253,17 @@ def _centres_cam(labels: Labels) -> np.ndarray:
     return labels.loc_cam - np.c_[np.zeros(len(labels)), 0.5 * labels.dims_hwl[:, 0], np.zeros(len(labels))]
 
 
-def _gt_mask(labels: Labels, cfg: EvalConfig) -> np.ndarray:
+def in_region(labels: Labels, cfg: EvalConfig = EvalConfig()) -> np.ndarray:
+    """(N,) bool: the 3D box centre (cam frame) lies inside the ground-truth region of ``cfg`` (inclusive)."""
     c = _centres_cam(labels)
-    keep = np.isin(labels.type, cfg.gt_types) & np.isfinite(labels.boxes_cam).all(axis=1)
+    keep = np.ones(len(labels), dtype=bool)
     for axis, (lo, hi) in enumerate((cfg.x_range_m, cfg.y_range_m, cfg.z_range_m)):
         keep &= (c[:, axis] >= lo) & (c[:, axis] <= hi)
     return keep
+
+
+def _gt_mask(labels: Labels, cfg: EvalConfig) -> np.ndarray:
+    return np.isin(labels.type, cfg.gt_types) & np.isfinite(labels.boxes_cam).all(axis=1) & in_region(labels, cfg)
 
 
 def _pred_mask(labels: Labels, P2: np.ndarray, image_size: tuple[int, int], cfg: EvalConfig) -> np.ndarray:
@@ -266,6 +277,8 @@ def _pred_mask(labels: Labels, P2: np.ndarray, image_size: tuple[int, int], cfg:
         u, v = hom[:, 0] / hom[:, 2], hom[:, 1] / hom[:, 2]
     w, h = image_size
     keep &= (c[:, 2] > 0) & (hom[:, 2] > 0) & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
+    if cfg.pred_region:
+        keep &= in_region(labels, cfg)
     return keep
 
 
@@ -286,7 +299,8 @@ def filter_predictions(
     labels: Labels, P2: np.ndarray, cfg: EvalConfig = EvalConfig(), image_size: tuple[int, int] | None = None
 ) -> Labels:
     """The predictions that count: finite box and score, BEV size above ``cfg.min_size_m``, not DontCare, and
-    a 3D centre with ``Z > 0`` that projects inside the image (``-0.5 < u < W - 0.5``, ``-0.5 < v < H - 0.5``).
+    a 3D centre with ``Z > 0`` that projects inside the image (``-0.5 < u < W - 0.5``, ``-0.5 < v < H - 0.5``);
+    with ``cfg.pred_region``, a centre inside the ground-truth region too.
 
     Args:
         labels: predicted boxes (cam frame) with scores.

@@ -174,6 +174,17 @@ def test_prediction_filter_drops_boxes_behind_or_outside_the_image() -> None:
     assert len(filter_predictions(preds, P2, image_size=(600, 375))) == 0
 
 
+def test_pred_region_drops_boxes_the_region_cannot_score() -> None:
+    # A car 38 m ahead is in the image but beyond the region (Z <= 34 m): a false alarm by TCR's rule.
+    far = box(z=38.0)
+    assert len(filter_predictions(table([far], scores=[0.9]), P2)) == 1
+    assert len(filter_predictions(table([far], scores=[0.9]), P2, EvalConfig(pred_region=True))) == 0
+    gt, preds = [table([box()])], [table([far, box()], scores=[0.9, 0.5])]
+    assert all_equal(run(gt, preds), "tcr", "bev", 0.5)
+    m = run(gt, preds, EvalConfig(pred_region=True))
+    assert all_equal(m, "tcr", "bev", 1.0) and m["n_predictions"] == 1 and m["settings"]["pred_region"] is True
+
+
 def test_per_class_accuracy_known_values() -> None:
     ped_l = 0.8
     gt = table(
