@@ -225,6 +225,17 @@ class PseudoGTConfig:
     static_context_height: float = 2.0
     """... and a taller one: the anchor's height times this, so that a wall shows more height than any anchor."""
 
+    def __post_init__(self) -> None:
+        if not self.anchors_cam or any(len(a) != 3 or min(a) <= 0 for a in self.anchors_cam):
+            raise ValueError(f"pgt.anchors_cam must be positive (a_x, a_y, a_z) triples, got {self.anchors_cam}")
+        if len(self.anchor_names) != len(self.anchors_cam):
+            raise ValueError(
+                f"pgt.anchor_names {list(self.anchor_names)} must name each of the {len(self.anchors_cam)} "
+                "pgt.anchors_cam"
+            )
+        if self.K < 1 or self.n_samples < 1:
+            raise ValueError(f"pgt.K and pgt.n_samples must be at least 1, got {self.K} and {self.n_samples}")
+
     @property
     def needs_points_t(self) -> bool:
         """Whether :func:`pseudo_gt_frame` needs ``points_t``, every candidate point of frame t."""

@@ -60,7 +60,7 @@ from sct_core.loss import (
 )
 from sct_core.model import CHANNELS, ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence, prepare_sequence
-from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
+from sct_core.pseudo_gt import ANCHOR_NAMES, PseudoGTConfig, pseudo_gt_frame
 from sct_core.workers import sigint_deferred
 
 TRAIN_SEQS = tuple(f"{i:04d}" for i in range(10))
@@ -481,17 +481,23 @@ def model_config_from(d: dict) -> ModelConfig:
     return ModelConfig(**d)
 
 
-def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[SCTNet, dict]:
-    """A model saved by :func:`save_model` or a training checkpoint; loaded with ``weights_only=True``."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+def _read_checkpoint(path: Path) -> dict:
+    """A checkpoint's entries, loaded with ``weights_only=True``; a corrupt or foreign file is a ValueError."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a corrupt or foreign file: say which
         raise ValueError(f"{path}: not a loadable sct checkpoint ({exc.__class__.__name__}: {exc})") from None
     if not isinstance(state, dict) or "model" not in state or "model_config" not in state:
         raise ValueError(f"{path}: not an sct checkpoint (needs 'model' and 'model_config' entries)")
+    return state
+
+
+def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[SCTNet, dict]:
+    """A model saved by :func:`save_model` or a training checkpoint; loaded with ``weights_only=True``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    state = _read_checkpoint(path)
     model = SCTNet(model_config_from(state["model_config"]))
     model.load_state_dict(state["model"])
     return model.to(device).eval(), state
@@ -593,7 +599,7 @@ def train(
     if resume:
         if not ckpt_path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        state = _read_checkpoint(ckpt_path)
         check_resume_settings(cfg, state, ckpt_path)
 
     torch.manual_seed(cfg.train.seed)
@@ -798,7 +804,7 @@ def run_settings(path: Path) -> ExperimentConfig:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"--resume: no checkpoint at {path}")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = _read_checkpoint(path)
     if "experiment" not in state:
         raise ValueError(f"{path}: holds no experiment config to resume with; pass --preset and the run's options")
     return ExperimentConfig.from_json(state["experiment"], source=str(path))
@@ -810,8 +816,11 @@ def checkpoint_settings(state: dict, source: str = "checkpoint") -> ExperimentCo
     the pseudo-GT settings (the box refit's anchors) from here, so that a model trained with other settings is
     read as it was trained."""
     model_cfg = model_config_from(state["model_config"])
-    if "experiment" not in state:
-        return ExperimentConfig(model=model_cfg)
+    if "experiment" not in state:  # the pseudo-GT's anchors are the model's, on camera axes (w, h, l)
+        anchors = tuple((w, h, l) for l, w, h in model_cfg.anchor_dims_lwh)
+        names = ANCHOR_NAMES if len(anchors) == len(ANCHOR_NAMES) else tuple(f"Anchor{i}" for i in range(len(anchors)))
+        pgt = PseudoGTConfig(anchors_cam=anchors, anchor_names=names)
+        return ExperimentConfig(model=model_cfg, pgt=pgt)
     return dataclasses.replace(ExperimentConfig.from_json(state["experiment"], source=source), model=model_cfg)
 
 

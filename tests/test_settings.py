@@ -68,6 +68,8 @@ def test_overrides_set_typed_values_at_dotted_keys() -> None:
         ("bev.size=[608,608,3]", "at `$.bev.size`"),
         ("bev.size=[600,600]", "multiples of 32"),
         ("train.rotate_deg=500", "train.rotate_deg must be a half-range"),
+        ('pgt.anchor_names=["Car"]', "must name each of the 3"),
+        ("pgt.K=0", "at least 1"),
         # One set of anchors in two sections: changing one alone is refused, with the other's value to set.
         (
             "pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]",
@@ -96,6 +98,21 @@ def test_configs_round_trip_through_json_and_missing_fields_take_defaults() -> N
 def test_the_shipped_checkpoint_reads_as_the_tiny_preset() -> None:
     _, state = load_model(ASSET)
     assert checkpoint_settings(state, str(ASSET)) == ExperimentConfig.tiny()
+
+
+def test_a_bare_model_file_reads_with_its_own_anchors(tmp_path: Path) -> None:
+    cfg = dataclasses.replace(ModelConfig.tiny(), anchor_dims_lwh=((0.84, 0.66, 1.76), (4.58, 1.88, 1.63)))
+    save_model(tmp_path / "bare.pt", SCTNet(cfg), cfg)  # no experiment entry
+    _, state = load_model(tmp_path / "bare.pt")
+    run = checkpoint_settings(state)
+    assert run.model == cfg and run.pgt.anchors_cam == ((0.66, 1.76, 0.84), (1.88, 1.63, 4.58))
+    assert run.pgt.anchor_names == ("Anchor0", "Anchor1")
+    assert run.bev == BevConfig()
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    from sct_core.train import run_settings
+
+    with pytest.raises(ValueError, match="junk.pt: not a loadable sct checkpoint"):
+        run_settings(tmp_path / "junk.pt")
 
 
 def _small_run(tiny: ExperimentConfig) -> ExperimentConfig:
