@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sct_core import kitti
 from sct_core.bev import BevConfig
@@ -234,3 +236,26 @@ def test_the_pseudo_gt_command_takes_pgt_settings(
     capsys.readouterr()
     assert run([*argv, "--set", "train.lr=1"]) == 2
     assert "pgt.* settings only" in capsys.readouterr().err
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.text(max_size=40),
+            st.builds(
+                lambda k, v: f"{k}={v}",
+                st.sampled_from(["pgt.K", "train.lr", "bev.size", "pgt.anchors_cam", "model.width", "flow", "pgt"]),
+                st.one_of(st.text(max_size=20), st.sampled_from(["[]", "[[1,2]]", "null", "-1", "1e400", "{}"])),
+            ),
+        ),
+        max_size=3,
+    )
+)
+def test_any_set_items_give_a_config_or_a_clear_error(items: list[str]) -> None:
+    try:
+        cfg = ExperimentConfig.tiny().with_overrides(items)
+    except ValueError as exc:
+        assert str(exc).startswith("--set"), exc
+    else:
+        assert isinstance(cfg, ExperimentConfig)
