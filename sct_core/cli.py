@@ -41,6 +41,16 @@ SetArg = Annotated[
     ),
 ]
 
+PgtSetArg = Annotated[
+    tuple[str, ...],
+    tyro.conf.arg(
+        name="set",
+        metavar="pgt.FIELD=VALUE",
+        help="pseudo-GT settings to change from the checkpoint's run's (the paper's without one), JSON-valued, "
+        "e.g. --set pgt.n_samples=120 pgt.K=5",
+    ),
+]
+
 
 def _seq_name(seq: str) -> str:
     try:
@@ -181,7 +191,7 @@ def pseudo_gt(
     flow: str | None = None,
     device: str = "cpu",
     split: str = "training",
-    overrides: SetArg = (),
+    overrides: PgtSetArg = (),
 ) -> None:
     """Generate pseudo-GT boxes for frames of a sequence: KITTI results files, per-frame traces and summary.json.
 
