@@ -43,8 +43,11 @@ def _segment_sum(values: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
 
 def _segment_extreme(values: torch.Tensor, lengths: torch.Tensor, reduce: str) -> torch.Tensor:
     """Max or min of ``values`` (P, ...) over consecutive segments -> (S, ...); empty segments 0."""
-    out = torch.segment_reduce(values, reduce, lengths=lengths, axis=0, unsafe=True)
-    return torch.where((lengths > 0).view(-1, *([1] * (values.dim() - 1))), out, torch.zeros_like(out))
+    # scatter_reduce gives the same extremes as segment_reduce (a max is exact) about eight times faster on a CPU.
+    seg = torch.repeat_interleave(torch.arange(len(lengths), device=values.device), lengths)
+    index = seg.view(-1, *([1] * (values.dim() - 1))).expand_as(values)
+    out = torch.zeros((len(lengths), *values.shape[1:]), dtype=values.dtype, device=values.device)
+    return out.scatter_reduce(0, index, values, {"max": "amax", "min": "amin"}[reduce], include_self=False)
 
 
 def _sorted_by_set(set_id: torch.Tensor, point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

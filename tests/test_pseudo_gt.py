@@ -977,3 +977,16 @@ def test_anchor_hold_boxes_a_moving_cyclist_as_a_cyclist_where_the_paper_picks_t
     assert chosen(cyclist, 0.9) == (1, pytest.approx(1.7, abs=0.02))
     car = np.array([4.2, 1.4, 1.8])
     assert chosen(car, 0.9)[0] == chosen(car, None)[0] == 2
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_segment_extremes_equal_a_loop_over_segments_and_zero_the_empty_ones(seed: int) -> None:
+    from sct_core.boxfit import _segment_extreme
+
+    g = torch.Generator().manual_seed(seed)
+    lengths = torch.randint(0, 4, (9,), generator=g)
+    values = torch.randn(int(lengths.sum()), 5, generator=g)
+    for reduce, fn in (("max", torch.amax), ("min", torch.amin)):
+        out = _segment_extreme(values, lengths, reduce)
+        want = torch.stack([fn(v, 0) if len(v) else torch.zeros(5) for v in torch.split(values, lengths.tolist())])
+        assert torch.equal(out, want), reduce
