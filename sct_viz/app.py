@@ -328,6 +328,7 @@ class Session:
             st.score_min,
             st.colour_by,
             st.selected_row,
+            src.bev_cfg,
         )  # type: ignore[arg-type]
         fs.notes = src.notes + fs.notes
         flags = self.app.audit.flags_for(src.seq.name, st.frame) if self.app.audit else {}

@@ -419,6 +419,11 @@ def run_render(
     pred_labels, pred_dir = _predictions(root, sequence, out, predictions, checkpoint, progress)
     trace_paths, trace_notes, pgt_seconds = _traces(root, sequence, frame_list, out, traces, checkpoint, progress)
     notes += trace_notes
+    import torch
+
+    from sct_core.pseudo_gt_job import load_model
+
+    bev_cfg = load_model(checkpoint, torch.device("cpu"))[2].bev  # the grid the model reads, outlined in the views
 
     audit = None
     if audit_db is not None:
@@ -439,6 +444,7 @@ def run_render(
                 trace_arrays=arrays,
                 iou_threshold=iou_threshold,
                 selected_row=best_pixel(arrays) if arrays is not None and len(arrays["pixel_index"]) else None,
+                bev_cfg=bev_cfg,
             )
             frame_notes = list(fs.notes)
             if arrays is None:

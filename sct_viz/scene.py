@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 
 from sct_core import kitti
+from sct_core.bev import BevConfig
 from sct_core.evaluate import EvalConfig, filter_gt, match_greedy
 from sct_core.geometry import (
     bev_iou_cam,
@@ -433,11 +434,10 @@ def draw_projected(image: np.ndarray, boxes: Boxes, P2: np.ndarray, thickness: i
     return image
 
 
-def bev_outline(z: float = -1.73) -> np.ndarray:
-    """(4, 2, 3) segments of the BEV grid's footprint (2.5-40 m x +-18 m) at height ``z`` (velo frame)."""
-    from sct_core.bev import BevConfig
-
-    cfg = BevConfig()
+def bev_outline(z: float = -1.73, cfg: BevConfig | None = None) -> np.ndarray:
+    """(4, 2, 3) segments of the BEV grid's footprint (the paper's: 2.5-40 m x +-18 m) at height ``z`` (velo
+    frame)."""
+    cfg = cfg if cfg is not None else BevConfig()
     (x0, x1), (y0, y1) = cfg.x_range_m, cfg.y_range_m
     c = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
     return np.stack([c, np.roll(c, -1, axis=0)], axis=1)
@@ -454,6 +454,7 @@ def frame_scene(
     score_min: float = 0.0,
     colour_by: Literal["height", "intensity", "tracked"] = "height",
     selected_row: int | None = None,
+    bev_cfg: BevConfig | None = None,
 ) -> FrameScene:
     """Load one frame (only that frame) and describe it; missing modalities become notes, not errors.
 
@@ -466,6 +467,7 @@ def frame_scene(
         score_min: predictions below this score are hidden.
         colour_by: point colours by height, intensity, or tracked (candidate points of the trace highlighted).
         selected_row: trace row of the selected sampled pixel (its crops, tracks and fitted boxes are drawn).
+        bev_cfg: the grid whose outline is drawn (the model's run's); default the paper's.
     """
     notes: list[str] = []
     scan = seq.velodyne(frame)
@@ -547,6 +549,6 @@ def frame_scene(
         marker_colours=marker_colours,
         marker_rows=marker_rows,
         detail=detail,
-        grid=bev_outline(),
+        grid=bev_outline(cfg=bev_cfg),
         counts=counts,
     )

@@ -221,6 +221,14 @@ def test_the_viewer_and_the_pseudo_gt_job_take_the_run_settings(synth_root: Path
     assert src.last_trace_frame == seq.num_frames - 2 - 1
     summary = run_pseudo_gt(synth_root, SYNTH_SEQ, tmp_path / "pg", cache, None, ckpt, progress=False)
     assert summary["K"] == 2 and summary["config"]["n_samples"] == 7
+    # The views outline the grid the model reads.
+    from sct_viz.scene import frame_scene
+
+    near = dataclasses.replace(run, bev=BevConfig(x_range_m=(2.5, 22.5), size=(320, 608)))
+    save_model(ckpt, model, model.cfg, {"experiment": near.to_json()})
+    src = Sources(seq, PreparedSequence(seq, cache), checkpoint=ckpt)
+    assert float(frame_scene(seq, 0, bev_cfg=src.bev_cfg).grid[..., 0].max()) == 22.5
+    assert float(frame_scene(seq, 0).grid[..., 0].max()) == 40.0
     assert summary["n_frames"] == seq.num_frames - 2
 
 
