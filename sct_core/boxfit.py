@@ -175,13 +175,16 @@ def lshape_yaw(
     lengths = torch.bincount(set_id, minlength=n_sets)
     if not bool((lengths > 0).any()):
         return torch.zeros(n_sets, device=dev)
-    near = []
+    # Distance of each point to its nearest rectangle edge, min over the four edges; computed in place (the same
+    # arithmetic as out of place, without a (P, T) allocation per step).
+    d: torch.Tensor | None = None
     for c in (c1, c2):
-        hi = torch.repeat_interleave(_segment_extreme(c, lengths, "max"), lengths, dim=0)
-        lo = torch.repeat_interleave(_segment_extreme(c, lengths, "min"), lengths, dim=0)
-        near.append(torch.minimum(hi - c, c - lo))
-    d = torch.minimum(near[0], near[1]).clamp(min=0.01)
-    score = _segment_sum(1.0 / d, lengths)  # (S, T)
+        hi = _segment_extreme(c, lengths, "max")[set_id]  # (P, T) the set's extent, per pair
+        lo = _segment_extreme(c, lengths, "min")[set_id]
+        near = torch.minimum(hi.sub_(c), torch.sub(c, lo, out=lo), out=hi)
+        d = near if d is None else torch.minimum(d, near, out=d)
+    assert d is not None
+    score = _segment_sum(d.clamp_(min=0.01).reciprocal_(), lengths)  # (S, T)
     return theta[score.argmax(dim=1)] * (lengths > 0)
 
 
