@@ -59,12 +59,13 @@ def composition(labels_dir: Path, calib_dir: Path, seqs: list[str], cfg: EvalCon
         for t in range(int(labels.frame.max()) + 1 if len(labels) else 0):
             frame = labels.at_frame(t)
             gt[(s, t)] = frame
-            region = [CLASS_OF_TYPE.get(str(x), "") for x in filter_gt(frame, cfg).type]
+            kept = filter_gt(frame, cfg)
+            region = [CLASS_OF_TYPE.get(str(x), "") for x in kept.type]
             empty += not region
             for c in CLASSES:
                 counts[c] += region.count(c)
                 frames_with[c] += c in region
-            for where, rows in (("", filter_gt(frame, cfg)), ("_seen", frame)):
+            for where, rows in (("", kept), ("_seen", frame)):
                 cls = np.array([CLASS_OF_TYPE.get(str(x), "") for x in rows.type])
                 for name, keep in SUBSETS.items():
                     sub = rows.select(np.nonzero(np.isin(cls, keep))[0])

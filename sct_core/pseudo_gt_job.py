@@ -178,13 +178,13 @@ def run_pseudo_gt(
     """
     from tqdm import tqdm
 
-    dev = torch.device(device)
-    model, model_origin, run = load_model(checkpoint, dev)
     if overrides and cfg is not None:
         raise ValueError("run_pseudo_gt: give either cfg or overrides, not both")
     stray = [item for item in overrides if not item.startswith("pgt.")]
     if stray:
         raise ValueError(f"--set {' '.join(stray)}: the pseudo-GT takes pgt.* settings only")
+    dev = torch.device(device)
+    model, model_origin, run = load_model(checkpoint, dev)
     cfg = cfg or run.with_overrides(overrides).pgt
     seq = kitti.KittiTracking(root, split).sequence(seq_name)
     prepared = PreparedSequence(seq, cache, flow)

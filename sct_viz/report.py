@@ -124,8 +124,10 @@ def _traces(
     traces: Path | None,
     checkpoint: Path | None,
     progress: bool,
+    K: int,
 ) -> tuple[dict[int, Path], list[str], float]:
-    """Trace file per frame (where one exists or could be made), notes, and the seconds spent generating."""
+    """Trace file per frame (where one exists or could be made), notes, and the seconds spent generating. ``K``:
+    the frames the checkpoint's run tracks forward (run_pseudo_gt tracks with it)."""
     notes: list[str] = []
     if traces is not None:
         folder = Path(traces) / seq.name
@@ -136,12 +138,9 @@ def _traces(
             notes.append(f"no trace in {folder} for frame(s) {_ranges([t for t in frames if t not in found])}")
         return found, notes, 0.0
 
-    import torch
-
     from sct_core.data import cache_dir
-    from sct_core.pseudo_gt_job import load_model, run_pseudo_gt
+    from sct_core.pseudo_gt_job import run_pseudo_gt
 
-    K = load_model(checkpoint, torch.device("cpu"))[2].pgt.K  # the run's K: run_pseudo_gt tracks with it
     last = seq.num_frames - K  # frames with K successors
     can = [t for t in frames if t < last]
     if len(can) < len(frames):
@@ -417,13 +416,16 @@ def run_render(
     (out / "frames").mkdir(exist_ok=True)
 
     pred_labels, pred_dir = _predictions(root, sequence, out, predictions, checkpoint, progress)
-    trace_paths, trace_notes, pgt_seconds = _traces(root, sequence, frame_list, out, traces, checkpoint, progress)
-    notes += trace_notes
     import torch
 
     from sct_core.pseudo_gt_job import load_model
 
-    bev_cfg = load_model(checkpoint, torch.device("cpu"))[2].bev  # the grid the model reads, outlined in the views
+    run = load_model(checkpoint, torch.device("cpu"))[2]  # the model's run: its grid (outlined) and its K
+    bev_cfg = run.bev
+    trace_paths, trace_notes, pgt_seconds = _traces(
+        root, sequence, frame_list, out, traces, checkpoint, progress, run.pgt.K
+    )
+    notes += trace_notes
 
     audit = None
     if audit_db is not None:
