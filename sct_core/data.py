@@ -4,8 +4,10 @@ Resolution order for the KITTI tracking root (every command that reads data uses
 
 1. ``--root R`` on the command line;
 2. the environment variable ``SCT_KITTI_ROOT``;
-3. the embedded default: ``<data dir>/kitti_synth``, a synthetic KITTI tracking folder written by
-   :mod:`sct_core.synth` on first use, only the sequences a command needs.
+3. the embedded default: ``<data dir>/kitti_synth_v<N>``, a synthetic KITTI tracking folder written by
+   :mod:`sct_core.synth` on first use, only the sequences a command needs. ``N`` is the generator's format version
+   (:data:`sct_core.synth.FORMAT_VERSION`), so a new generator writes a new folder and never meets the prepared
+   caches of an old one.
 
 The data dir is ``$SCT_DATA``, else ``$XDG_CACHE_HOME/sct``, else ``~/.cache/sct``. Prepared caches (depth, flow,
 poses) go under ``<data dir>/prepared`` unless ``SCT_CACHE`` says otherwise.
@@ -20,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sct_core import kitti
+from sct_core.synth import FORMAT_VERSION
 
 
 def data_dir() -> Path:
@@ -31,7 +34,7 @@ def data_dir() -> Path:
 
 
 def default_synthetic_root() -> Path:
-    return data_dir() / "kitti_synth"
+    return data_dir() / f"kitti_synth_v{FORMAT_VERSION}"
 
 
 def cache_dir(root: Path) -> Path:

@@ -13,6 +13,7 @@ import pytest
 from sct_core.cli import run
 from sct_core.data import cache_dir, resolve_root
 from sct_core.prepare import _atomic_write
+from sct_core.synth import FORMAT_VERSION
 
 from .conftest import SYNTH_FRAMES, SYNTH_SEQ
 
@@ -101,7 +102,7 @@ def test_root_resolution_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setenv("SCT_DATA", str(tmp_path / "data"))
     monkeypatch.delenv("SCT_KITTI_ROOT", raising=False)
     default = resolve_root(None)
-    assert default.origin == "default" and default.path == tmp_path / "data" / "kitti_synth"
+    assert default.origin == "default" and default.path == tmp_path / "data" / f"kitti_synth_v{FORMAT_VERSION}"
     env_root = tmp_path / "kitti"
     env_root.mkdir()
     monkeypatch.setenv("SCT_KITTI_ROOT", str(env_root))

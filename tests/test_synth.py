@@ -13,8 +13,9 @@ from sct_core import kitti
 from sct_core.depth import read_depth_png
 from sct_core.flow import read_flow_png
 from sct_core.geometry import boxes_cam_to_velo, points_in_boxes_velo
+from sct_core.synth import FORMAT_VERSION
 from sct_core.synth.generate import KITTI_TRACKING_FRAMES, SynthConfig, generate, is_complete, parse_seqs
-from sct_core.synth.render import CameraLayout, LidarLayout, Rig, lidar_beams_deg, render_frame
+from sct_core.synth.render import IMAGE_W, CameraLayout, LidarLayout, Rig, lidar_beams_deg, render_frame
 from sct_core.synth.scene import make_scene
 
 from .conftest import SYNTH_FRAMES, SYNTH_SEQ
@@ -179,6 +180,46 @@ def test_complete_sequences_are_skipped_and_incomplete_ones_redone(tmp_path: Pat
     assert generate(tmp_path, ["0001"], cfg, progress=False) == []
     (tmp_path / "training" / "synth" / "0001.json").unlink()  # as if interrupted before the end
     assert generate(tmp_path, ["0001"], cfg, progress=False) == ["0001"]
+
+
+def test_a_sequence_of_another_format_is_refused_and_kept(tmp_path: Path) -> None:
+    cfg = SynthConfig(frames=2, workers=1)
+    generate(tmp_path, ["0001"], cfg, progress=False)
+    summary = tmp_path / "training" / "synth" / "0001.json"
+    meta = json.loads(summary.read_text())
+    assert meta["format_version"] == FORMAT_VERSION
+    summary.write_text(json.dumps({**meta, "format_version": FORMAT_VERSION - 1}))
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    for call in (lambda: is_complete(tmp_path, "0001"), lambda: generate(tmp_path, ["0001"], cfg, progress=False)):
+        with pytest.raises(ValueError, match=f"0001.json: written by synthetic-data format {FORMAT_VERSION - 1}"):
+            call()
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    summary.write_text("{")
+    with pytest.raises(ValueError, match="0001.json: unreadable sequence summary"):
+        is_complete(tmp_path, "0001")
+
+
+def test_the_streets_carry_kittis_class_mix() -> None:
+    """Agent-frames whose centre lies in the TCR region and projects into the image, from the scenes' geometry.
+
+    Real KITTI 0000-0009 has 0.92 / 0.05 / 0.04 vehicles / pedestrians / cyclists there
+    (benchmarks/split_composition.py); format 1 of the generator had 0.66 / 0.31 / 0.03 in its labels.
+    """
+    cfg, rig = SynthConfig(), Rig.kitti()
+    counts = {"Vehicle": 0, "Pedestrian": 0, "Cyclist": 0}
+    for i in range(12):
+        seq = f"{i:04d}"
+        scene = make_scene(seq, i, cfg.n_frames(seq), cfg.seed)
+        T_cam_w = np.linalg.inv(rig.T_w_cam(scene.ego_ground))
+        for agent in scene.agents:
+            centre = np.stack([scene.agent_pose_world(agent, f)[:, 3] for f in range(scene.n_frames)])
+            c = np.einsum("tij,tj->ti", T_cam_w, centre)[:, :3]  # bottom centre, cam frame
+            u = (c @ rig.P2[:, :3].T + rig.P2[:, 3])[:, 0] / np.maximum(c[:, 2], 1e-6)
+            seen = (np.abs(c[:, 0]) <= 16) & (c[:, 2] >= 2) & (c[:, 2] <= 34) & (u >= 0) & (u < IMAGE_W)
+            kind = "Vehicle" if agent.type in ("Car", "Van", "Truck") else agent.type
+            counts[kind] += int(seen.sum())
+    share = {k: v / sum(counts.values()) for k, v in counts.items()}
+    assert share["Vehicle"] >= 0.75 and 0.02 <= share["Pedestrian"] <= 0.15 and 0.02 <= share["Cyclist"] <= 0.10
 
 
 def test_sequence_lengths_follow_kitti() -> None:

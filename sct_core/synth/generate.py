@@ -37,6 +37,7 @@ from sct_core import kitti
 from sct_core.depth import write_depth_png
 from sct_core.flow import write_flow_png
 from sct_core.geometry import box_corners_cam, boxes_cam_to_image
+from sct_core.synth import FORMAT_VERSION
 from sct_core.synth.raycast import PrimitiveArrays, cast
 from sct_core.synth.render import (
     IMAGE_H,
@@ -52,8 +53,6 @@ from sct_core.synth.render import (
 )
 from sct_core.synth.scene import Scene, make_scene
 from sct_core.workers import sigint_ignored
-
-FORMAT_VERSION = 1
 
 #: Frame counts of the KITTI tracking training sequences 0000-0011 (0010 and 0011 are the paper's test split).
 KITTI_TRACKING_FRAMES = {
@@ -126,8 +125,27 @@ def parse_seqs(spec: str) -> list[str]:
 
 
 def is_complete(root: Path, seq: str) -> bool:
-    """Whether ``seq`` under ``root`` was generated to the end."""
-    return (Path(root) / "training" / "synth" / f"{seq}.json").is_file()
+    """Whether ``seq`` under ``root`` was generated to the end, by this version of the generator.
+
+    Raises:
+        ValueError: the sequence was written by another generator version. It is not rewritten in place: the
+            prepared caches of ``root`` (depth, flow, tracks, keyed by its path) would no longer match it.
+    """
+    summary = Path(root) / "training" / "synth" / f"{seq}.json"
+    if not summary.is_file():
+        return False
+    try:
+        version = json.loads(summary.read_text()).get("format_version")
+    except (OSError, ValueError, AttributeError) as err:
+        raise ValueError(
+            f"{summary}: unreadable sequence summary ({err}); delete the folder to generate it again"
+        ) from None
+    if version != FORMAT_VERSION:
+        raise ValueError(
+            f"{summary}: written by synthetic-data format {version}, this version writes format {FORMAT_VERSION}; "
+            f"generate into a new folder (the embedded default already uses one per format)"
+        )
+    return True
 
 
 def kitti_calib() -> kitti.Calib:

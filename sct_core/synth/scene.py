@@ -754,8 +754,10 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
         new_agent("Cyclist", _path_poses(road, s_path, np.full(n_frames, lat), direction))
 
     # Pedestrians on the pavements: alone or in groups walking side by side, some standing, some stop-and-go.
+    # They are rare, as on KITTI's streets: in the real labels of 0000-0009, 0.05 of the GT objects in the
+    # evaluation region are pedestrians, in 0.10 of the frames (benchmarks/split_composition.py).
     for side in (1.0, -1.0):
-        for _ in range(int(rng.integers(2, 6))):
+        for _ in range(int(rng.integers(0, 2))):
             direction = int(rng.choice([1, -1]))
             group = int(rng.choice([1, 1, 2, 2, 3]))
             standing = rng.uniform() < 0.2
@@ -782,7 +784,7 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
     if stops and stops[0][0] > 0:
         stop_frame = stops[0][0]
         s_cross = float(ego_s[min(stop_frame, n_frames - 1)]) + rng.uniform(6.0, 10.0)
-        for _ in range(int(rng.integers(1, 4))):
+        for _ in range(int(rng.integers(1, 3))):
             direction = int(rng.choice([1, -1]))
             t0 = stop_frame + int(rng.integers(0, 10))
             speed = rng.uniform(1.1, 1.6)
