@@ -43,9 +43,10 @@ def test_perfect_moving_predictions_score_the_moving_ceiling(synth_root: Path, t
     kitti.write_labels(preds / f"{SYNTH_SEQ}.txt", dataclasses.replace(moving, score=np.ones(len(moving))))
     out = _bench("detector_diagnostics").diagnose(synth_root, [SYNTH_SEQ], preds)
     assert out["found_moving_at"]["0.7"] == 1.0 and out["found_static_at"]["0.1"] == 0.0
-    # Exact boxes score the same at every IoU; a moving pedestrian beside a static one (BEV IoU >= 0.1) has its
-    # prediction left out of moving_only with the static one's, so that is not quite 1 here.
-    assert len(set(out["moving_only"].values())) == 1 and out["moving_only"]["0.7"] >= 0.9
+    # Exact boxes score the same at every IoU. Not quite 1: the boxes of moving objects beyond the region that the
+    # image sees are false alarms by the protocol (here a car past 34 m: 0.87 in every frame), and a moving object
+    # beside a static one (BEV IoU >= 0.1) would have its box left out of moving_only with the static one's.
+    assert len(set(out["moving_only"].values())) == 1 and out["moving_only"]["0.7"] >= 0.8
     assert out["all"]["0.5"] == out["ceiling"]["moving"] < 1.0
     # Perfect boxes of more of the GT never score less: the vehicles are a subset of all but the pedestrians.
     assert 0.0 < out["ceiling"]["vehicles"] <= out["ceiling"]["no_pedestrians"] < 1.0

@@ -12,11 +12,11 @@ import pytest
 from sct_core import kitti
 from sct_core.depth import read_depth_png
 from sct_core.flow import read_flow_png
-from sct_core.geometry import boxes_cam_to_velo, points_in_boxes_velo
+from sct_core.geometry import bev_intersection_area_pairs, boxes_cam_to_velo, points_in_boxes_velo
 from sct_core.synth import FORMAT_VERSION
 from sct_core.synth.generate import KITTI_TRACKING_FRAMES, SynthConfig, generate, is_complete, parse_seqs
 from sct_core.synth.render import IMAGE_W, CameraLayout, LidarLayout, Rig, lidar_beams_deg, render_frame
-from sct_core.synth.scene import make_scene
+from sct_core.synth.scene import EGO_FRONT_M, EGO_HALF_WIDTH_M, EGO_REAR_M, make_scene
 
 from .conftest import SYNTH_FRAMES, SYNTH_SEQ
 
@@ -220,6 +220,27 @@ def test_the_streets_carry_kittis_class_mix() -> None:
             counts[kind] += int(seen.sum())
     share = {k: v / sum(counts.values()) for k, v in counts.items()}
     assert share["Vehicle"] >= 0.75 and 0.02 <= share["Pedestrian"] <= 0.15 and 0.02 <= share["Cyclist"] <= 0.10
+
+
+def test_no_road_user_drives_into_the_ego_car() -> None:
+    """Every agent's footprint, in every frame of 0000-0011, keeps off the ego car's body (KITTI's 4.8 x 1.8 m
+    Passat about its IMU). A car placed on the ego (a lead convoy starting close) would sit around the sensors:
+    format 2 before this check had one on the sensor for 27 of 0011's 37 frames, with 21 k scan points within 3 m."""
+    cfg = SynthConfig()
+    body = np.array([(EGO_FRONT_M - EGO_REAR_M) / 2, 0.0, EGO_FRONT_M + EGO_REAR_M, 2 * EGO_HALF_WIDTH_M])
+    for i in range(12):
+        seq = f"{i:04d}"
+        scene = make_scene(seq, i, cfg.n_frames(seq), cfg.seed)
+        T = scene.ego_ground
+        yaw = np.arctan2(T[:, 1, 0], T[:, 0, 0])
+        centre = T[:, :2, 3] + body[0] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+        ego = np.concatenate([centre, np.tile(body[2:], (len(T), 1)), yaw[:, None]], axis=1)  # (T, 5)
+        for agent in scene.agents:
+            rects = np.concatenate([agent.poses[:, :2], np.tile(agent.dims[:2], (len(T), 1)), agent.poses[:, 2:]], 1)
+            overlap = bev_intersection_area_pairs(rects, ego)
+            assert overlap.max() < 1e-6, (
+                f"{seq}: {agent.type} {agent.id} overlaps the ego in {np.sum(overlap > 0)} frames"
+            )
 
 
 def test_sequence_lengths_follow_kitti() -> None:

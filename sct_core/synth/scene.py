@@ -30,6 +30,13 @@ DT_S = 0.1  # KITTI records at 10 Hz
 LANE_M = 3.3
 PARKING_M = 2.2
 KERB_M = 0.12
+# The ego car's body about its IMU (the origin of ``Scene.ego_ground``): KITTI's Passat estate, 4.8 x 1.8 m, with
+# the LiDAR about mid-roof and 0.81 m ahead of the IMU. No other road user may come within EGO_CLEARANCE_M of it:
+# one placed on the ego would sit around the sensors and hide most of the scan.
+EGO_FRONT_M = 3.2
+EGO_REAR_M = 1.6
+EGO_HALF_WIDTH_M = 0.9
+EGO_CLEARANCE_M = 1.0
 
 
 # --------------------------------------------------------------------------------------------------- materials
@@ -698,7 +705,17 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
                 new_agent(kind, poses, parked=True, dims=dims)
             s_cur += dims[0] + rng.uniform(0.6, 2.5)
 
+    def clear_of_ego(s_path: np.ndarray, lat: np.ndarray, dims: np.ndarray) -> bool:
+        """Whether a road user at arc length ``s_path`` (T,) and lateral ``lat`` (T,) with ``dims`` (l, w, h)
+        keeps clear of the ego car's body in every frame."""
+        ds = s_path - ego_s
+        along = np.where(ds >= 0, ds - EGO_FRONT_M, -ds - EGO_REAR_M) - dims[0] / 2
+        across = np.abs(lat - ego_lat) - dims[1] / 2 - EGO_HALF_WIDTH_M
+        return bool(np.all((along > EGO_CLEARANCE_M) | (across > 0.1)))
+
     # Traffic in the ego's direction: a lead convoy pulling away, a follower dropping back, and a second lane.
+    # A convoy member that would drive into the ego (a lead convoy starting close, its last cars behind) is left
+    # out; the gap it leaves stays.
     def convoy(lateral: float, s_start: float, direction: int, v: np.ndarray, count: int, kinds: list[str]) -> None:
         s_front = s_start
         for m in range(count):
@@ -707,7 +724,8 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
             s_mid = s_front - direction * dims[0] / 2
             s_path = s_mid + direction * np.concatenate([[0.0], np.cumsum(v[:-1]) * DT_S])
             lat = np.full(n_frames, lateral + rng.normal(0, 0.12))
-            new_agent(kind, _path_poses(road, s_path, lat, direction), dims=dims)
+            if clear_of_ego(s_path, lat, dims):
+                new_agent(kind, _path_poses(road, s_path, lat, direction), dims=dims)
             s_front = s_mid - direction * (dims[0] / 2 + rng.uniform(1.2, 4.0))
 
     delta = rng.uniform(0.4, 2.5)
@@ -747,11 +765,12 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
     # Cyclists along the lane edges.
     for _ in range(int(rng.integers(1, 4))):
         direction = int(rng.choice([1, -1]))
-        lat = direction * -(road.lanes_half_m - 0.5)
+        lat = direction * -(road.lanes_half_m - 0.3)  # room for the ego to pass it on a one-lane road
         v = speed_profile(rng, n_frames, rng.uniform(3.0, 6.0), [])
         s0 = float(rng.uniform(-10, 60 + ego_s[-1])) if direction > 0 else float(rng.uniform(20, 90 + ego_s[-1]))
         s_path = s0 + direction * np.concatenate([[0.0], np.cumsum(v[:-1]) * DT_S])
-        new_agent("Cyclist", _path_poses(road, s_path, np.full(n_frames, lat), direction))
+        if clear_of_ego(s_path, np.full(n_frames, lat), np.asarray(AGENT_SIZES["Cyclist"][0])):  # the ego passes it
+            new_agent("Cyclist", _path_poses(road, s_path, np.full(n_frames, lat), direction))
 
     # Pedestrians on the pavements: alone or in groups walking side by side, some standing, some stop-and-go.
     # They are rare, as on KITTI's streets: in the real labels of 0000-0009, 0.05 of the GT objects in the
@@ -790,9 +809,12 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
             speed = rng.uniform(1.1, 1.6)
             lat = -direction * (rh + 0.8) + direction * speed * DT_S * np.clip(frames - t0, 0, None)
             lat = np.clip(lat, -(rh + 1.5), rh + 1.5)
-            xy, hd = road.at(np.full(n_frames, s_cross + rng.normal(0, 1.0)), lat)
+            s_ped = np.full(n_frames, s_cross + rng.normal(0, 1.0))
+            xy, hd = road.at(s_ped, lat)
             yaw = hd + direction * np.pi / 2
-            new_agent("Pedestrian", np.concatenate([xy, yaw[:, None]], axis=1))
+            # One still on the ego's lane when the ego drives on is left out (the ego does not wait for it).
+            if clear_of_ego(s_ped, lat, np.asarray(AGENT_SIZES["Pedestrian"][0])):
+                new_agent("Pedestrian", np.concatenate([xy, yaw[:, None]], axis=1))
 
     sun = np.array([np.cos(rng.uniform(0, 2 * np.pi)), np.sin(rng.uniform(0, 2 * np.pi)), rng.uniform(0.6, 1.4)])
     sun /= np.linalg.norm(sun)
