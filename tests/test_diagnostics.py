@@ -12,6 +12,7 @@ import torch
 
 from sct_core import kitti
 from sct_core.bev import BevConfig, pillar_centres
+from sct_core.evaluate import in_region
 from sct_core.geometry import boxes_cam_to_velo, points_in_boxes_velo, se3_inverse
 from sct_core.model import ModelConfig
 from sct_core.pseudo_gt_job import gt_by_frame
@@ -30,11 +31,11 @@ def _bench(name: str):
 
 
 def test_perfect_moving_predictions_score_the_moving_ceiling(synth_root: Path, tmp_path: Path) -> None:
-    """The moving GT objects' own boxes as predictions: every moving vehicle is found at every IoU, no parked one
-    is, and the mAP against all GT equals the ``moving`` ceiling."""
+    """The boxes of the moving GT objects in the evaluation region as predictions: every moving vehicle is found at
+    every IoU, no parked one is, and the mAP against all GT equals the ``moving`` ceiling."""
     seq = kitti.KittiTracking(synth_root, "training").sequence(SYNTH_SEQ)
     frames = gt_by_frame(seq, range(seq.num_frames))
-    rows = [g.select(g.mobile & g.moving).labels for g in frames.values()]
+    rows = [g.select(g.mobile & g.moving & in_region(g.labels)).labels for g in frames.values()]
     moving = kitti.Labels.concat(rows)
     if not len(moving):
         pytest.skip("the short synthetic sequence has no moving object")
@@ -43,10 +44,10 @@ def test_perfect_moving_predictions_score_the_moving_ceiling(synth_root: Path, t
     kitti.write_labels(preds / f"{SYNTH_SEQ}.txt", dataclasses.replace(moving, score=np.ones(len(moving))))
     out = _bench("detector_diagnostics").diagnose(synth_root, [SYNTH_SEQ], preds)
     assert out["found_moving_at"]["0.7"] == 1.0 and out["found_static_at"]["0.1"] == 0.0
-    # Exact boxes score the same at every IoU. Not quite 1: the boxes of moving objects beyond the region that the
-    # image sees are false alarms by the protocol (here a car past 34 m: 0.87 in every frame), and a moving object
-    # beside a static one (BEV IoU >= 0.1) would have its box left out of moving_only with the static one's.
-    assert len(set(out["moving_only"].values())) == 1 and out["moving_only"]["0.7"] >= 0.8
+    # Exact boxes score the same at every IoU; a moving pedestrian beside a static one (BEV IoU >= 0.1) has its
+    # prediction left out of moving_only with the static one's, so that can be a little below 1. (A box of a moving
+    # object beyond the region would be a false alarm by the protocol: here a car past 34 m, left out above.)
+    assert len(set(out["moving_only"].values())) == 1 and out["moving_only"]["0.7"] >= 0.9
     assert out["all"]["0.5"] == out["ceiling"]["moving"] < 1.0
     # Perfect boxes of more of the GT never score less: the vehicles are a subset of all but the pedestrians.
     assert 0.0 < out["ceiling"]["vehicles"] <= out["ceiling"]["no_pedestrians"] < 1.0
