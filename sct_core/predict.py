@@ -53,7 +53,7 @@ class DecodeConfig:
     """Refit each kept box to the candidate points of the scan about it (:func:`refine_boxes`): the network finds
     the objects, the points place them. Not in the paper, whose test time needs the BEV image alone; the scan is
     the one the BEV image is made of. On the synthetic test split it lifts the shipped model's tcr BEV mAP from
-    0.37 to 0.45 at IoU 0.5 and from 0.20 to 0.35 at 0.7 (docs/method.md, "Refining the boxes on the scan")."""
+    0.43 to 0.52 at IoU 0.5 and from 0.22 to 0.33 at 0.7 (docs/method.md, "Refining the boxes on the scan")."""
     refine_iou: float = 0.1
     """A refitted box replaces the network's only if their BEV IoU is at least this (else it fitted something
     else about the same place)."""

@@ -123,7 +123,7 @@ class PseudoGTConfig:
     hides its near end, its front (every candidate point of frame t, or the tracked ones with
     ``static_points="tracked"``, as occluders; :func:`sct_core.boxfit.near_face_hidden`). An oncoming car behind
     another shows its cabin and not its bonnet; grown away from the sensor from the cabin, its box lies a metre past
-    it. With the shipped model, on the test split, it lifts the median BEV IoU of the oncoming moving vehicles'
+    it. With run AM's model, on format 1's test split, it lifts the median BEV IoU of the oncoming moving vehicles'
     boxes from 0.46 to 0.57 and boxes 0.47 of the cut ones at IoU 0.5 instead of none; on the training split the
     Vehicle precision / recall of the moving is 0.71 / 0.54 instead of 0.69 / 0.55. Tested on every set, it also
     pulled cars driving away towards the sensor (recall 0.47). Trained with it, the tiny preset finds 0.75-0.79 of
@@ -141,7 +141,7 @@ class PseudoGTConfig:
     A Car cylinder about a cyclist holds only the cyclist, so the paper's rule completes it to a 4.58 m car box:
     on crops centred on the moving GT objects (benchmarks/pseudo_gt_quality.py) no cyclist box reaches IoU 0.5,
     against 0.59 completed to the smallest anchor holding the set, which made car fragments Cyclist boxes
-    (docs/method.md, cause 1), and 0.41 with 0.9. Trained with 0.9 (run AG, the shipped checkpoint), the tiny
+    (docs/method.md, cause 1), and 0.41 with 0.9. Trained with 0.9 (run AG, as every run since), the tiny
     preset scores tcr BEV 0.36 / 0.18 and 0.37 / 0.22 (seed 1) against 0.33 / 0.13 and 0.37 / 0.18 with None
     (run AF)."""
     oversize: Literal["keep", "ignore"] = "keep"

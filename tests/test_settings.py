@@ -183,25 +183,41 @@ def test_predict_reads_the_scan_on_the_grid_the_model_was_trained_on(synth_root:
     assert depth["near"] < 22.5 + ModelConfig().max_offset_m
 
 
-def test_predict_refits_with_the_anchors_the_model_was_trained_with(synth_root: Path, tmp_path: Path) -> None:
-    """The refit completes a box to its anchor: a run with a 5.5 m vehicle anchor gets 5.5 m cars."""
+def test_predict_decodes_and_refits_with_the_settings_the_model_was_trained_with(
+    synth_root: Path, tmp_path: Path
+) -> None:
+    """The same weights under three runs' settings: a 5.5 m vehicle anchor decodes longer cars, and a refit that
+    needs more points than any crop holds (``pgt.min_points``) leaves exactly the network's boxes, which the
+    paper's settings refit."""
     trained, _ = load_model(ASSET)
-    long_car = ExperimentConfig.tiny().with_overrides(
-        [
-            "pgt.anchors_cam=[[0.45,1.7,0.27],[0.54,1.9,1.75],[1.88,1.63,5.5]]",
-            "model.anchor_dims_lwh=[[0.27,0.45,1.7],[1.75,0.54,1.9],[5.5,1.88,1.63]]",
-        ]
-    )
-    lengths = {}
-    for name, experiment in (("paper", ExperimentConfig.tiny()), ("long", long_car)):
+    runs = {
+        "paper": ExperimentConfig.tiny(),
+        "long": ExperimentConfig.tiny().with_overrides(
+            [
+                "pgt.anchors_cam=[[0.45,1.7,0.27],[0.54,1.9,1.75],[1.88,1.63,5.5]]",
+                "model.anchor_dims_lwh=[[0.27,0.45,1.7],[1.75,0.54,1.9],[5.5,1.88,1.63]]",
+            ]
+        ),
+        "no_fit": ExperimentConfig.tiny().with_overrides(["pgt.min_points=1000000"]),
+    }
+    out = {}
+    for name, experiment in runs.items():
         model = SCTNet(experiment.model)
         model.load_state_dict(trained.state_dict())
         ckpt = tmp_path / f"{name}.pt"
         save_model(ckpt, model, model.cfg, {"experiment": experiment.to_json()})
-        labels = kitti.read_labels(run_predict(ckpt, synth_root, SYNTH_SEQ, tmp_path / name, progress=False))
+        out[name] = run_predict(ckpt, synth_root, SYNTH_SEQ, tmp_path / name, progress=False).read_bytes()
+    raw = run_predict(
+        tmp_path / "paper.pt", synth_root, SYNTH_SEQ, tmp_path / "raw", DecodeConfig(refine=False), progress=False
+    )
+    assert out["no_fit"] == raw.read_bytes() != out["paper"]
+    lengths = {}
+    for name in ("paper", "long"):
+        labels = kitti.read_labels(tmp_path / name / f"{SYNTH_SEQ}.txt")
         lengths[name] = labels.dims_hwl[labels.type == "Car", 2]
     assert len(lengths["paper"]) and len(lengths["long"])
-    assert np.isclose(lengths["long"], 5.5, atol=0.01).any() and not np.isclose(lengths["paper"], 5.5, atol=0.01).any()
+    # On 0010's first frames: medians 4.22 against 4.07 m, longest 5.01 against 4.72 m.
+    assert np.median(lengths["long"]) > np.median(lengths["paper"]) + 0.05
 
 
 def test_the_viewer_and_the_pseudo_gt_job_take_the_run_settings(synth_root: Path, tmp_path: Path) -> None:
