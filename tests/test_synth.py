@@ -225,7 +225,7 @@ def test_the_streets_carry_kittis_class_mix() -> None:
 def test_no_road_user_drives_into_the_ego_car() -> None:
     """Every agent's footprint, in every frame of 0000-0011, keeps off the ego car's body (KITTI's 4.8 x 1.8 m
     Passat about its IMU). A car placed on the ego (a lead convoy starting close) would sit around the sensors:
-    format 2 before this check had one on the sensor for 27 of 0011's 37 frames, with 21 k scan points within 3 m."""
+    format 2 before this check had one on the ego in 30 of 0011's 37 frames, with 21 k scan points within 3 m."""
     cfg = SynthConfig()
     body = np.array([(EGO_FRONT_M - EGO_REAR_M) / 2, 0.0, EGO_FRONT_M + EGO_REAR_M, 2 * EGO_HALF_WIDTH_M])
     for i in range(12):
