@@ -117,7 +117,8 @@ def synth(
     Args:
         out: output root (training/ is created inside).
         seqs: sequences, e.g. 0000-0011 or 0010,0011.
-        frames: frames per sequence; default: KITTI's own lengths scaled by 0.1 (at least 20).
+        frames: frames per sequence; default: KITTI's own lengths scaled by 0.3 for 0000-0009 and by 0.1 for the
+            others (at least 20).
         seed: random seed; the same seed gives the same files.
         workers: worker processes; 0 = all CPU cores.
         force: regenerate sequences that are already complete.
@@ -311,9 +312,10 @@ def train(
     """Train the detector without labels: pseudo-GT generated online every step from the current model.
 
     The kitti preset is the paper's (ResNet-18 + FPN, Adam 1e-3, cosine annealing, 300 epochs on 0000-0009); tiny
-    trains a narrow network on a CPU (26 epochs, about an hour on 2 cores). Checkpoints are written every epoch;
-    --resume continues a killed run exactly, with the run's own settings (any option given with it must agree with
-    them). Under torchrun the same command trains on several GPUs (DistributedDataParallel).
+    trains a narrow network on a CPU (26 epochs of every sixth frame, a new sixth each epoch; 25-40 minutes).
+    Checkpoints are written every epoch; --resume continues a killed run exactly, with the run's own settings (any
+    option given with it must agree with them). Under torchrun the same command trains on several GPUs
+    (DistributedDataParallel).
 
     Args:
         out: run folder (config.json, metrics.jsonl, curves.png, checkpoint.pt, model.pt).

@@ -78,6 +78,10 @@ class TrainConfig:
     """Frames per step (per process under torchrun)."""
     frame_stride: int = 1
     """Use every n-th frame of each sequence (1: all)."""
+    stride_rotate: bool = False
+    """Start the stride one frame later in each epoch: epoch e takes the frames t = e (mod ``frame_stride``) of each
+    sequence, ``floor((frames - K) / frame_stride)`` of them, so every epoch has as many steps and each run of
+    ``frame_stride`` epochs sees every frame once. False: frames 0, n, 2n, ... in every epoch."""
     seed: int = 0
     """Seed of model initialisation, data order and pseudo-GT draws."""
     amp: bool = True
@@ -157,11 +161,12 @@ class ExperimentConfig:
 
     @staticmethod
     def tiny() -> ExperimentConfig:
-        """A narrow network (0.76 M parameters) and a short schedule for a CPU: 26 epochs of every second frame of
-        0000-0009, about an hour on 2 cores; the checkpoint shipped in ``assets/`` is this preset's."""
+        """A narrow network (0.76 M parameters) and a short schedule for a CPU: 26 epochs of every sixth frame of
+        0000-0009, a new sixth in each epoch (2392 steps of 2 frames on the embedded data; 25-40 minutes on one or
+        two threads); the checkpoint shipped in ``assets/`` is this preset's."""
         return ExperimentConfig(
             name="tiny",
-            train=TrainConfig(epochs=26, batch_size=2, frame_stride=2, log_every=5),
+            train=TrainConfig(epochs=26, batch_size=2, frame_stride=6, stride_rotate=True, log_every=5),
             model=ModelConfig.tiny(),
         )
 
@@ -231,24 +236,55 @@ PRESETS = {"kitti": ExperimentConfig.kitti, "tiny": ExperimentConfig.tiny}
 
 
 # -------------------------------------------------------------------------------------------------------- data
+def epoch_frames(n_usable: dict[str, int], stride: int, rotate: bool, epoch: int) -> list[tuple[str, int]]:
+    """The (seq, t) training frames of one epoch.
+
+    Args:
+        n_usable: sequence -> number of frames with K frames after them (frames 0 .. n - 1 are usable).
+        stride: ``train.frame_stride``.
+        rotate: ``train.stride_rotate``: epoch e takes t = e mod stride, e mod stride + stride, ... (floor(n /
+            stride) frames of each sequence, the same number in every epoch); else t = 0, stride, 2 stride, ...
+        epoch: the epoch (0-based).
+    """
+    if rotate:
+        off = epoch % stride
+        return [(s, off + k * stride) for s, n in n_usable.items() for k in range(n // stride)]
+    return [(s, t) for s, n in n_usable.items() for t in range(0, n, stride)]
+
+
 class FrameDataset(Dataset):
     """(seq, t) training frames with K frames after them: BEV image, cached tracks, calibration."""
 
     def __init__(self, root: Path, seqs: tuple[str, ...], cfg: ExperimentConfig, split: str = "training") -> None:
         self.root = Path(root)
         self.cfg = cfg
-        self.epoch = 0
-        """The epoch under way (set by the training loop): the draws of ``train.drop_points`` depend on it."""
         self.prepared: dict[str, PreparedSequence] = {}
+        self._last: dict[str, int] = {}
+        """Sequence -> number of frames with K frames after them."""
         self.items: list[tuple[str, int]] = []
+        """(seq, t) of the epoch under way, set with :attr:`epoch`."""
         ds = kitti.KittiTracking(self.root, split)
         for s in seqs:
             seq = ds.sequence(s)
             self.prepared[s] = PreparedSequence(seq, cache_dir(self.root) / split / s, cfg.flow)
-            last = seq.num_frames - cfg.pgt.K
-            self.items += [(s, t) for t in range(0, last, cfg.train.frame_stride)]
+            self._last[s] = seq.num_frames - cfg.pgt.K
+        self.epoch = 0
         if not self.items:
-            raise ValueError(f"no training frames with {cfg.pgt.K} frames after them in sequences {list(seqs)}")
+            raise ValueError(
+                f"no training frames with {cfg.pgt.K} frames after them in sequences {list(seqs)}"
+                + (f" at train.frame_stride={cfg.train.frame_stride}" if cfg.train.stride_rotate else "")
+            )
+
+    @property
+    def epoch(self) -> int:
+        """The epoch under way (set by the training loop): the draws of ``train.drop_points`` depend on it, and
+        with ``train.stride_rotate`` the frames too."""
+        return self._epoch
+
+    @epoch.setter
+    def epoch(self, value: int) -> None:
+        self._epoch = value
+        self.items = epoch_frames(self._last, self.cfg.train.frame_stride, self.cfg.train.stride_rotate, value)
 
     def __len__(self) -> int:
         return len(self.items)

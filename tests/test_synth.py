@@ -203,7 +203,8 @@ def test_the_streets_carry_kittis_class_mix() -> None:
     """Agent-frames whose centre lies in the TCR region and projects into the image, from the scenes' geometry.
 
     Real KITTI 0000-0009 has 0.92 / 0.05 / 0.04 vehicles / pedestrians / cyclists there
-    (benchmarks/split_composition.py); format 1 of the generator had 0.66 / 0.31 / 0.03 in its labels.
+    (benchmarks/split_composition.py); format 1 of the generator had 0.66 / 0.31 / 0.03 in its labels. Format 3's
+    three times longer training sequences with format 2's 1-3 cyclists per sequence had 0.018 cyclists here.
     """
     cfg, rig = SynthConfig(), Rig.kitti()
     counts = {"Vehicle": 0, "Pedestrian": 0, "Cyclist": 0}
@@ -244,8 +245,12 @@ def test_no_road_user_drives_into_the_ego_car() -> None:
 
 
 def test_sequence_lengths_follow_kitti() -> None:
+    """0.3 of KITTI's lengths for the training split, 0.1 for the test split (format 3)."""
     cfg = SynthConfig()
-    assert cfg.n_frames("0009") == round(KITTI_TRACKING_FRAMES["0009"] * 0.1)
+    assert cfg.n_frames("0009") == round(KITTI_TRACKING_FRAMES["0009"] * 0.3) == 241
+    assert cfg.n_frames("0010") == round(KITTI_TRACKING_FRAMES["0010"] * 0.1) == 29
+    assert sum(cfg.n_frames(f"{i:04d}") for i in range(10)) == 1155
+    assert cfg.n_frames("0011") + cfg.n_frames("0010") == 66
     assert cfg.n_frames("0000") >= cfg.min_frames
     assert cfg.n_frames("0007") > cfg.n_frames("0003")
 

@@ -80,9 +80,16 @@ class SynthConfig:
     seed: int = 0
     """Master seed: the same seed, sequence and frame count give byte-identical files."""
     frames: int | None = None
-    """Frames per sequence; None scales KITTI's own lengths by ``length_scale`` (at least ``min_frames``)."""
-    length_scale: float = 0.1
-    """Fraction of KITTI's sequence lengths used when ``frames`` is None (keeps disk and time moderate)."""
+    """Frames per sequence; None scales KITTI's own lengths by ``length_scale`` or ``eval_length_scale`` (at least
+    ``min_frames``)."""
+    length_scale: float = 0.3
+    """Fraction of KITTI's lengths for the training split 0000-0009 when ``frames`` is None: 1155 frames, from
+    which the tiny preset takes every sixth, a new sixth in each epoch (``train.stride_rotate``). At 0.1 (format 2)
+    the same number of steps saw every second frame of a third of the scenes: three seeds scored tcr BEV 0.26-0.33
+    at IoU 0.7, four runs at 0.3 0.37-0.39 (docs/method.md, format 3)."""
+    eval_length_scale: float = 0.1
+    """Fraction of KITTI's lengths for every other sequence (the test split 0010-0011: 66 frames), which keeps
+    ``sct-viz serve --seq 0010`` on a fresh machine to a minute of generation."""
     min_frames: int = 20
     """Shortest sequence made when scaling KITTI's lengths."""
     workers: int = 0
@@ -98,7 +105,8 @@ class SynthConfig:
                 )
             return int(self.frames)
         base = KITTI_TRACKING_FRAMES.get(seq, 300)
-        return max(self.min_frames, int(round(base * self.length_scale)))
+        scale = self.length_scale if seq in TRAIN_SEQS else self.eval_length_scale
+        return max(self.min_frames, int(round(base * scale)))
 
 
 def parse_seqs(spec: str) -> list[str]:

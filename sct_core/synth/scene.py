@@ -37,6 +37,8 @@ EGO_FRONT_M = 3.2
 EGO_REAR_M = 1.6
 EGO_HALF_WIDTH_M = 0.9
 EGO_CLEARANCE_M = 1.0
+CYCLIST_SPAN_FRAMES = 80
+"""Frames (8 s) per draw of the cyclists' count (:func:`make_scene`)."""
 
 
 # --------------------------------------------------------------------------------------------------- materials
@@ -762,8 +764,10 @@ def make_scene(seq: str, seq_index: int, n_frames: int, seed: int) -> Scene:
             kinds = ["Car"] if rng.uniform() < 0.7 else ["Car", "Van"]
             convoy(lat, s_start, -1, v, int(rng.integers(1, 3)), kinds)
 
-    # Cyclists along the lane edges.
-    for _ in range(int(rng.integers(1, 4))):
+    # Cyclists along the lane edges: 1-3 per 8 s of driving, so that a long sequence sees as many as a short one
+    # (a sequence of fewer than 120 frames, like 0010 and 0011, draws once).
+    spans = max(1, int(n_frames / CYCLIST_SPAN_FRAMES + 0.5))
+    for _ in range(sum(int(rng.integers(1, 4)) for _ in range(spans))):
         direction = int(rng.choice([1, -1]))
         lat = direction * -(road.lanes_half_m - 0.3)  # room for the ego to pass it on a one-lane road
         v = speed_profile(rng, n_frames, rng.uniform(3.0, 6.0), [])
