@@ -80,8 +80,9 @@ class TrainConfig:
     """Use every n-th frame of each sequence (1: all)."""
     stride_rotate: bool = False
     """Start the stride one frame later in each epoch: epoch e takes the frames t = e (mod ``frame_stride``) of each
-    sequence, ``floor((frames - K) / frame_stride)`` of them, so every epoch has as many steps and each run of
-    ``frame_stride`` epochs sees every frame once. False: frames 0, n, 2n, ... in every epoch."""
+    sequence, ``floor((frames - K) / frame_stride)`` of them (one for a sequence shorter than the stride), so every
+    epoch has as many steps and each run of ``frame_stride`` epochs sees every frame once. False: frames 0, n, 2n,
+    ... in every epoch."""
     seed: int = 0
     """Seed of model initialisation, data order and pseudo-GT draws."""
     amp: bool = True
@@ -243,12 +244,13 @@ def epoch_frames(n_usable: dict[str, int], stride: int, rotate: bool, epoch: int
         n_usable: sequence -> number of frames with K frames after them (frames 0 .. n - 1 are usable).
         stride: ``train.frame_stride``.
         rotate: ``train.stride_rotate``: epoch e takes t = e mod stride, e mod stride + stride, ... (floor(n /
-            stride) frames of each sequence, the same number in every epoch); else t = 0, stride, 2 stride, ...
+            stride) frames of each sequence, the same number in every epoch; a sequence shorter than the stride
+            gives one frame, t = (e mod stride) mod n); else t = 0, stride, 2 stride, ...
         epoch: the epoch (0-based).
     """
     if rotate:
         off = epoch % stride
-        return [(s, off + k * stride) for s, n in n_usable.items() for k in range(n // stride)]
+        return [(s, (off + k * stride) % n) for s, n in n_usable.items() if n > 0 for k in range(max(1, n // stride))]
     return [(s, t) for s, n in n_usable.items() for t in range(0, n, stride)]
 
 

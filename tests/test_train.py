@@ -277,7 +277,8 @@ def test_drop_points_thins_the_bev_input_per_epoch_and_nothing_else(
 def test_stride_rotate_uses_every_frame_once_per_stride_of_epochs() -> None:
     """train.stride_rotate: each run of frame_stride epochs covers every usable frame of every sequence exactly once
     (bar the last n mod stride of each), with the same number of frames in every epoch (the cosine schedule counts
-    steps from the first); without it, every epoch takes frames 0, n, 2n, ..."""
+    steps from the first); a sequence shorter than the stride gives one frame an epoch, in turn; without it, every
+    epoch takes frames 0, n, 2n, ..."""
     from sct_core.train import epoch_frames
 
     usable = {"0000": 43, "0001": 131, "0002": 6}
@@ -287,6 +288,8 @@ def test_stride_rotate_uses_every_frame_once_per_stride_of_epochs() -> None:
     assert sorted(first) == sorted(second) and len(set(first)) == len(first)
     assert set(first) == {(s, t) for s, n in usable.items() for t in range(n // 6 * 6)}
     assert epoch_frames(usable, 6, True, 1)[:2] == [("0000", 1), ("0000", 7)]
+    short = [epoch_frames({"0010": 4, "0011": 0}, 6, True, e) for e in range(6)]
+    assert [f for (f,) in short] == [("0010", t) for t in (0, 1, 2, 3, 0, 1)]
     fixed = [epoch_frames(usable, 6, False, e) for e in range(3)]
     assert fixed[0] == fixed[1] == fixed[2] and fixed[0][:3] == [("0000", 0), ("0000", 6), ("0000", 12)]
     assert len(fixed[0]) == 8 + 22 + 1

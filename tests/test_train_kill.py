@@ -19,7 +19,8 @@ from sct_core.train import _atomic_save
 
 from .conftest import SYNTH_SEQ
 
-LONG_FRAMES = 6  # tiny preset (frame stride 2), K = 3: frames 0 and 2 train, 2 steps per epoch at batch size 1
+LONG_FRAMES = 15  # tiny preset (every 6th frame, a new sixth each epoch), K = 3: 12 usable frames, 2 of them in each
+# epoch (0 and 6, then 1 and 7): 2 steps per epoch at batch size 1
 TIMING_KEYS = {"seconds", "data_seconds"}  # the only fields allowed to differ between two runs
 
 
