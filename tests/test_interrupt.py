@@ -26,6 +26,7 @@ from sct_core.synth.generate import is_complete
 
 from .conftest import SYNTH_FRAMES, SYNTH_SEQ
 from .test_train_kill import (  # noqa: F401  (long_root: a fixture)
+    LONG_FRAMES,
     assert_sources_unchanged,
     child_env,
     long_root,
@@ -189,7 +190,7 @@ def test_pseudo_gt_ctrl_c_keeps_traces_and_the_rerun_reuses_them(
         return [sys.executable, "-m", "sct_core", *args]
 
     cut, whole = tmp_path / "cut", tmp_path / "whole"
-    n = 3  # frames with K = 3 frames after them in the 6-frame sequence
+    n = LONG_FRAMES - 3  # frames with K = 3 frames after them
     reference = subprocess.Popen(cmd(whole), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log = tmp_path / "pgt.log"
     proc = start(cmd(cut), env, log)
@@ -198,7 +199,7 @@ def test_pseudo_gt_ctrl_c_keeps_traces_and_the_rerun_reuses_them(
     msg, _ = ctrl_c(proc, log, "sct-core")
     assert f"pseudo-gt {SYNTH_SEQ}" in log.read_text()  # the progress bar
     m = re.fullmatch(
-        rf"sct-core: interrupted: traces of (\d) of {n} frames kept in {re.escape(str(traces))}; {SYNTH_SEQ}.txt and "
+        rf"sct-core: interrupted: traces of (\d+) of {n} frames kept in {re.escape(str(traces))}; {SYNTH_SEQ}.txt and "
         r"summary.json are written at the end: run the same command again to continue from the kept traces",
         msg,
     )
