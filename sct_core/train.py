@@ -261,7 +261,7 @@ class FrameDataset(Dataset):
         self.root = Path(root)
         self.cfg = cfg
         self.prepared: dict[str, PreparedSequence] = {}
-        self._last: dict[str, int] = {}
+        self._n_usable: dict[str, int] = {}
         """Sequence -> number of frames with K frames after them."""
         self.items: list[tuple[str, int]] = []
         """(seq, t) of the epoch under way, set with :attr:`epoch`."""
@@ -269,13 +269,10 @@ class FrameDataset(Dataset):
         for s in seqs:
             seq = ds.sequence(s)
             self.prepared[s] = PreparedSequence(seq, cache_dir(self.root) / split / s, cfg.flow)
-            self._last[s] = seq.num_frames - cfg.pgt.K
+            self._n_usable[s] = seq.num_frames - cfg.pgt.K
         self.epoch = 0
         if not self.items:
-            raise ValueError(
-                f"no training frames with {cfg.pgt.K} frames after them in sequences {list(seqs)}"
-                + (f" at train.frame_stride={cfg.train.frame_stride}" if cfg.train.stride_rotate else "")
-            )
+            raise ValueError(f"no training frames with {cfg.pgt.K} frames after them in sequences {list(seqs)}")
 
     @property
     def epoch(self) -> int:
@@ -286,7 +283,7 @@ class FrameDataset(Dataset):
     @epoch.setter
     def epoch(self, value: int) -> None:
         self._epoch = value
-        self.items = epoch_frames(self._last, self.cfg.train.frame_stride, self.cfg.train.stride_rotate, value)
+        self.items = epoch_frames(self._n_usable, self.cfg.train.frame_stride, self.cfg.train.stride_rotate, value)
 
     def __len__(self) -> int:
         return len(self.items)
