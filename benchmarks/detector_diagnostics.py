@@ -8,6 +8,10 @@ For predictions written by ``sct-core predict`` on sequences with GT, prints one
   Vehicle at IoU 0.1 / 0.3 / 0.5 / 0.7 (is an object missed, or found with a poor box?);
 - ``moving_only``: the tcr BEV mAP against the moving GT objects alone, with the predictions that overlap a static
   GT object (BEV IoU >= 0.1) left out: how well the detector does on what its pseudo-GT can teach it;
+- ``vehicles_by_range`` / ``vehicles_by_occlusion``: for the Vehicle GT in the region, moving and parked, the
+  share found at BEV IoU >= 0.5 and the count (``n``) per bin of distance from the camera (``RANGE_BINS_M``,
+  metres in the x-z plane) and per KITTI occlusion level (0 fully visible, 1 partly, 2 largely occluded): which
+  vehicles the detector misses;
 - ``all``: the tcr BEV mAP against every GT object, as ``sct-core evaluate`` gives it;
 - ``ceiling``: the same mAP of a perfect detector of a subset of the GT objects in the evaluation region (their
   own boxes as predictions, score 1): ``moving`` every moving object, ``vehicles`` every vehicle,
@@ -37,6 +41,21 @@ from sct_core.geometry import bev_iou_cam  # noqa: E402
 from sct_core.pseudo_gt_job import CLASS_OF_TYPE, gt_by_frame  # noqa: E402
 
 CLASSES = ("Vehicle", "Pedestrian", "Cyclist")
+RANGE_BINS_M = (0.0, 10.0, 20.0, 30.0, np.inf)
+"""Edges of the distance bins of ``vehicles_by_range`` (the region reaches about 34 m)."""
+OCCLUSION_LEVELS = (0, 1, 2)
+
+
+def _bin_name(lo: float, hi: float) -> str:
+    return f"{lo:.0f}+" if np.isinf(hi) else f"{lo:.0f}-{hi:.0f}"
+
+
+def _shares(counts: dict) -> dict:
+    """``{mode: {bin: [found, n]}}`` as ``{mode: {bin: {"found": share or None, "n": n}}}``."""
+    return {
+        mode: {k: {"found": round(f / n, 3) if n else None, "n": n} for k, (f, n) in bins.items()}
+        for mode, bins in counts.items()
+    }
 
 
 def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None = None) -> dict:
@@ -46,6 +65,9 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
     found = {m: {c: [0, 0] for c in CLASSES} for m in ("moving", "static")}  # [found, total]
     levels = (0.1, 0.3, 0.5, 0.7)
     vehicle_at = {m: np.zeros(len(levels), dtype=np.int64) for m in ("moving", "static")}
+    range_names = [_bin_name(lo, hi) for lo, hi in zip(RANGE_BINS_M[:-1], RANGE_BINS_M[1:], strict=True)]
+    by_range = {m: {k: [0, 0] for k in range_names} for m in ("moving", "static")}  # [found, total]
+    by_occlusion = {m: {str(k): [0, 0] for k in OCCLUSION_LEVELS} for m in ("moving", "static")}
     gt_all_frames: dict = {}
     gt_moving_frames: dict = {}
     pred_all: dict = {}
@@ -88,6 +110,8 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
             hit = best >= 0.5
             # The region filter keeps a subset of the rows: whether each moves is found by its track.
             is_moving = {int(tid): bool(m) for tid, m in zip(gt.track_id, moving, strict=True)}
+            dist = np.hypot(region.loc_cam[:, 0], region.loc_cam[:, 2])
+            range_bin = np.digitize(dist, RANGE_BINS_M[1:-1])
             for j in range(len(region)):
                 mode = "moving" if is_moving.get(int(region.track_id[j]), False) else "static"
                 c = CLASS_OF_TYPE[str(region.type[j])]
@@ -95,6 +119,13 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
                 found[mode][c][1] += 1
                 if c == "Vehicle":
                     vehicle_at[mode] += best[j] >= np.array(levels)
+                    for cell in (
+                        by_range[mode][range_names[range_bin[j]]],
+                        by_occlusion[mode].get(str(region.occluded[j])),
+                    ):
+                        if cell is not None:  # occlusion 3 (unknown) and -1 are left out of the breakdown
+                            cell[0] += int(hit[j])
+                            cell[1] += 1
     all_m = evaluate_frames(gt_all_frames, pred_all, P2s, cfg)
     mov_m = evaluate_frames(gt_moving_frames, pred_moving, P2s, cfg)
     share = lambda f, n: round(f / n, 3) if n else None  # noqa: E731
@@ -111,6 +142,8 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
         },
         "n_moving": {c: found["moving"][c][1] for c in CLASSES},
         "n_static": {c: found["static"][c][1] for c in CLASSES},
+        "vehicles_by_range": _shares(by_range),
+        "vehicles_by_occlusion": _shares(by_occlusion),
         "all": {k: round(v, 3) for k, v in all_m["tcr"]["bev"].items()},
         "moving_only": {k: round(v, 3) for k, v in mov_m["tcr"]["bev"].items()},
         "ceiling": {

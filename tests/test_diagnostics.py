@@ -44,6 +44,14 @@ def test_perfect_moving_predictions_score_the_moving_ceiling(synth_root: Path, t
     kitti.write_labels(preds / f"{SYNTH_SEQ}.txt", dataclasses.replace(moving, score=np.ones(len(moving))))
     out = _bench("detector_diagnostics").diagnose(synth_root, [SYNTH_SEQ], preds)
     assert out["found_moving_at"]["0.7"] == 1.0 and out["found_static_at"]["0.1"] == 0.0
+    # The breakdowns split the same vehicles: every moving one found in each bin that holds any, no parked one.
+    for by in ("vehicles_by_range", "vehicles_by_occlusion"):
+        bins = out[by]
+        assert sum(b["n"] for b in bins["moving"].values()) <= out["n_moving"]["Vehicle"]
+        assert {b["found"] for b in bins["moving"].values() if b["n"]} == {1.0}
+        assert {b["found"] for b in bins["static"].values() if b["n"]} <= {0.0}
+        assert all(b["found"] is None for b in bins["moving"].values() if not b["n"])
+    assert sum(b["n"] for b in out["vehicles_by_range"]["moving"].values()) == out["n_moving"]["Vehicle"] > 0
     # Exact boxes score the same at every IoU; a moving pedestrian beside a static one (BEV IoU >= 0.1) has its
     # prediction left out of moving_only with the static one's, so that can be a little below 1. (A box of a moving
     # object beyond the region would be a false alarm by the protocol: here a car past 34 m, left out above.)
