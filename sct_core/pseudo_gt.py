@@ -158,6 +158,13 @@ class PseudoGTConfig:
     (:func:`object_like`): a parked car is not moving, so it is U-, yet it is the mobile object the detector must
     find; pushed to 0 it teaches the network to tell parked from moving cars by where they stand. False: every
     U- pixel's confidence is pulled to 0, as the paper."""
+    ignore_parts: bool = False
+    """Also leave out of the confidence loss the U- pixels whose context crop holds a part of something no larger
+    than an anchor (:func:`object_like` with ``partial``: ``min_points`` points, no side past the anchor's times
+    ``amodal_margin``, but lower or shorter than static_min_height and static_min_side ask). A car parked behind
+    another shows the scan its roof alone, and a car far away a few of its rows, so static_ignore trains them as
+    negatives, and the network learns to miss every vehicle it sees in part. Such pixels are never held: a
+    fragment gets no box."""
     static_confident: float | None = 0.3
     """Of the object-like static U- pixels (static_ignore), those whose robust confidence is above this get a
     confidence target of 1 instead of being left out ("held"): what the network already finds and has an anchor's
@@ -347,6 +354,7 @@ def object_like(
     n_sets: int,
     lwh: torch.Tensor,
     cfg: PseudoGTConfig,
+    partial: bool = False,
 ) -> torch.Tensor:
     """Which cropped sets look, at frame t alone, like an object of their anchor's size: (S,) bool.
 
@@ -365,6 +373,7 @@ def object_like(
         n_sets: S = P * A.
         lwh: (A, 3) anchors (length, height, width) (:func:`anchors_lwh`).
         cfg: the stage's settings.
+        partial: leave out the smallest side and height: a part of such an object (PseudoGTConfig.ignore_parts).
     """
     A = lwh.shape[0]
     fit = fit_boxes(points[None], set_id, point, n_sets, points.new_zeros(n_sets, 3), cfg.yaw_pca, "extent")
@@ -373,12 +382,10 @@ def object_like(
     dims = torch.stack([d[:, [0, 2]].amax(1), d[:, 1], d[:, [0, 2]].amin(1)], dim=-1)
     a = lwh.to(points.device, torch.float32).repeat(n_sets // A, 1)
     m = cfg.amodal_margin
-    return (
-        (fit.n_points >= cfg.min_points)
-        & (dims <= a * m).all(dim=1)
-        & (dims[:, 0] >= cfg.static_min_side * a[:, 2])
-        & (dims[:, 1] >= cfg.static_min_height * a[:, 1])
-    )
+    fits = (fit.n_points >= cfg.min_points) & (dims <= a * m).all(dim=1)
+    if partial:
+        return fits
+    return fits & (dims[:, 0] >= cfg.static_min_side * a[:, 2]) & (dims[:, 1] >= cfg.static_min_height * a[:, 1])
 
 
 def pgt_scores(arrays: dict) -> np.ndarray:
@@ -550,6 +557,9 @@ def pseudo_gt_frame(
     if cfg.static_ignore and cfg.static_confident is not None:
         held = ignore & (robust.detach() > cfg.static_confident)
         ignore = ignore & ~held
+    if cfg.static_ignore and cfg.ignore_parts:
+        part = object_like(static_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg, partial=True)
+        ignore = ignore | (~pos & ~held & part.view(P, A).any(dim=1))
     chosen = scores.anchor.clamp(min=0)
     set_of = torch.arange(P, device=device) * A + chosen
     c0 = boxes.centre[set_of, 0]

@@ -634,6 +634,27 @@ def test_a_parked_car_is_left_out_of_the_confidence_loss_a_wall_and_a_pole_are_n
     assert not target.ignore.any()
 
 
+def test_ignore_parts_leaves_out_the_roof_of_a_car_hidden_behind_another_not_a_wall() -> None:
+    """pgt.ignore_parts: a car whose lower 1.2 m another hides shows 0.4 m of roof (a quarter of the Car anchor's
+    height, below static_min_height): a negative by default, left out with ignore_parts, never held; a wall as
+    long as a row of cars stays a negative."""
+    rng = np.random.default_rng(3)
+    K = 3
+    # Camera frame, y down: the roof's band is 0.2-0.6 m above the ground at y = 1.6 (the car's top at y = 0).
+    roof = np.c_[rng.uniform(2.1, 3.9, 300), rng.uniform(0.0, 0.4, 300), rng.uniform(18.0, 22.2, 300)]
+    wall = box_surface_points(np.array([-7.0, -0.5, 14.0]), np.array([8.0, 4.0, 0.3]), np.pi / 2, 800, rng)
+    scene = np.concatenate([roof, wall])
+    positions = torch.tensor(np.stack([scene] * (K + 1)), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centres_velo = torch.tensor([[3.0, 0.2, 20.1], [-7.0, -0.5, 14.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    for parts, ignored in ((False, [False, False]), (True, [True, False])):
+        cfg = PseudoGTConfig(K=K, ignore_parts=parts)
+        for kappa in (0.01, 0.6):  # held needs the whole shape: a confident fragment is not pulled up either
+            target, _ = frame_targets(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
+            assert not target.positive.any()
+            assert target.ignore.tolist() == ignored and target.kappa.tolist() == [0.0, 0.0]
+
+
 def test_a_parked_car_the_network_finds_keeps_a_confidence_target_of_one() -> None:
     """static_confident: an object-like static U- pixel above the threshold is pulled up, not left out."""
     rng = np.random.default_rng(7)
