@@ -163,8 +163,12 @@ class PseudoGTConfig:
     than an anchor (:func:`object_like` with ``partial``: ``min_points`` points, no side past the anchor's times
     ``amodal_margin``, but lower or shorter than static_min_height and static_min_side ask). A car parked behind
     another shows the scan its roof alone, and a car far away a few of its rows, so static_ignore trains them as
-    negatives, and the network learns to miss every vehicle it sees in part. Such pixels are never held: a
-    fragment gets no box."""
+    negatives, and the network learns to miss every vehicle it sees in part. Such pixels get no box; they are
+    held at a confidence of 1 only with hold_parts."""
+    hold_parts: bool = False
+    """With ignore_parts, hold the pixels it leaves out whose robust confidence is above static_confident at a
+    confidence target of 1, as static_confident holds whole objects, with no box target: what the network
+    already finds in part stays found."""
     static_confident: float | None = 0.3
     """Of the object-like static U- pixels (static_ignore), those whose robust confidence is above this get a
     confidence target of 1 instead of being left out ("held"): what the network already finds and has an anchor's
@@ -554,12 +558,18 @@ def pseudo_gt_frame(
         like = object_like(static_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
         ignore = ~pos & like.view(P, A).any(dim=1)
     held = torch.zeros_like(pos)
+    held_parts = torch.zeros_like(pos)
     if cfg.static_ignore and cfg.static_confident is not None:
         held = ignore & (robust.detach() > cfg.static_confident)
         ignore = ignore & ~held
     if cfg.static_ignore and cfg.ignore_parts:
         part = object_like(static_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg, partial=True)
-        ignore = ignore | (~pos & ~held & part.view(P, A).any(dim=1))
+        parts = ~pos & ~held & ~ignore & part.view(P, A).any(dim=1)
+        if cfg.hold_parts and cfg.static_confident is not None:
+            # Held for their confidence alone: ``held`` (the static boxes) stays the whole objects.
+            held_parts = parts & (robust.detach() > cfg.static_confident)
+            parts = parts & ~held_parts
+        ignore = ignore | parts
     chosen = scores.anchor.clamp(min=0)
     set_of = torch.arange(P, device=device) * A + chosen
     c0 = boxes.centre[set_of, 0]
@@ -685,7 +695,7 @@ def pseudo_gt_frame(
         centre_velo=velo[:, :3],
         dims_lwh=velo[:, 3:6],
         yaw_velo=velo[:, 6],
-        kappa=(pos | held).float(),
+        kappa=(pos | held | held_parts).float(),
         kappa_robust_pred=robust,
         anchor=anchor,
         static=static,
@@ -720,7 +730,7 @@ def pseudo_gt_frame(
         "positive": n(pos),
         "ignored": n(ignore),
         "oversized": n(oversized),
-        "held": n(held),
+        "held": n(held | held_parts),
         "short_face": n(short_face),
         "pgt_pixel": n(u),
         "pgt_boxes_cam": n(boxes_fit_to_kitti(c0[u], d0[u], r0[u])),

@@ -634,10 +634,10 @@ def test_a_parked_car_is_left_out_of_the_confidence_loss_a_wall_and_a_pole_are_n
     assert not target.ignore.any()
 
 
-def test_ignore_parts_leaves_out_the_roof_of_a_car_hidden_behind_another_not_a_wall() -> None:
+def test_ignore_parts_leaves_out_the_roof_of_a_car_hidden_behind_another_and_hold_parts_holds_it() -> None:
     """pgt.ignore_parts: a car whose lower 1.2 m another hides shows 0.4 m of roof (a quarter of the Car anchor's
     height, below static_min_height): a negative by default, left out with ignore_parts, never held; a wall as
-    long as a row of cars stays a negative."""
+    long as a row of cars stays a negative. With hold_parts a confident roof is held at 1, with no box."""
     rng = np.random.default_rng(3)
     K = 3
     # Camera frame, y down: the roof's band is 0.2-0.6 m above the ground at y = 1.6 (the car's top at y = 0).
@@ -653,6 +653,14 @@ def test_ignore_parts_leaves_out_the_roof_of_a_car_hidden_behind_another_not_a_w
             target, _ = frame_targets(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
             assert not target.positive.any()
             assert target.ignore.tolist() == ignored and target.kappa.tolist() == [0.0, 0.0]
+    # hold_parts: the roof the network already finds (robust confidence above static_confident) is pulled up, with
+    # no box; below it the roof stays left out. The wall stays a negative either way.
+    cfg = PseudoGTConfig(K=K, ignore_parts=True, hold_parts=True)
+    for kappa, held in ((0.6, True), (0.01, False)):
+        target, trace = frame_targets(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
+        assert not target.positive.any() and not target.static.any()
+        assert target.kappa.tolist() == [float(held), 0.0] and target.ignore.tolist() == [not held, False]
+        assert trace.arrays["held"].tolist() == [held, False]
 
 
 def test_a_parked_car_the_network_finds_keeps_a_confidence_target_of_one() -> None:
