@@ -365,7 +365,7 @@ def predict(
     score_threshold: float = 0.1,
     nms_iou: float = 0.25,
     vote_radius: float = 1.0,
-    support: bool = False,
+    support: bool = True,
     refine: bool = True,
     refine_iou: float = 0.1,
     device: Literal["cpu", "cuda"] = "cpu",
@@ -383,7 +383,7 @@ def predict(
         vote_radius: metres; each kept box becomes the confidence-weighted mean of the boxes predicted this close to
             it (0: the peak's box alone).
         support: score each box by its confidence times s / (1 + s), s the confidence of the pixels that predict its
-            centre per pixel of its footprint.
+            centre per pixel of its footprint (--no-support: the peak's confidence).
         refine: refit each box to the scan's points about it, as the static pseudo-GT boxes are fitted
             (--no-refine: the network's boxes as they are).
         refine_iou: a refitted box replaces the network's only if their BEV IoU is at least this.

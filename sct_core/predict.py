@@ -43,12 +43,16 @@ class DecodeConfig:
     """BEV IoU above which the lower-scored of two boxes is dropped."""
     vote_radius_m: float = 1.0
     """Box voting: pixels whose predicted centre is this close (BEV) to a kept box's vote for it; 0 turns it off."""
-    support: bool = False
+    support: bool = True
     """Score each peak, before NMS, by its confidence times ``s / (1 + s)``, with ``s`` its support
     (:func:`box_support`): the confidence-weighted count of pixels above the threshold whose predicted centre lies
-    within ``vote_radius_m`` of the peak's, in units of the box's footprint in output pixels. Every pixel on and
+    within ``support_radius_m`` of the peak's, in units of the box's footprint in output pixels. Every pixel on and
     around an object predicts its box; a box that few pixels agree on is one beside the object, which the
-    confidence map, broad around each object, still rates high (docs/method.md, "Support")."""
+    confidence map, broad around each object, still rates high. On the synthetic test split it lifts the tcr BEV
+    mAP at IoU 0.5 of each of seven tiny-preset models by 0.01-0.04 (docs/method.md, "Support")."""
+    support_radius_m: float = 1.0
+    """Metres: the pixels whose predicted centre lies this close (BEV) to a peak's support it (``support``); apart
+    from ``vote_radius_m`` so that turning voting off leaves the scores as they were."""
     refine: bool = True
     """Refit each kept box to the candidate points of the scan about it (:func:`refine_boxes`): the network finds
     the objects, the points place them. Not in the paper, whose test time needs the BEV image alone; the scan is
@@ -61,6 +65,8 @@ class DecodeConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.refine_iou <= 1.0:
             raise ValueError(f"refine_iou must be in [0, 1], got {self.refine_iou}")
+        if not self.support_radius_m > 0.0:
+            raise ValueError(f"support_radius_m must be positive (metres), got {self.support_radius_m}")
 
 
 def nms_bev(boxes_velo: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -102,7 +108,7 @@ def decode_boxes(
     weights = kappa[confident].detach().cpu().numpy().astype(np.float64)
     if cfg.support and len(b):
         pixel_area = bev_cfg.pixel_size_x_m * bev_cfg.pixel_size_y_m * bev_cfg.stride**2  # one output pixel
-        support = box_support(b, voters, weights, cfg.vote_radius_m, pixel_area)
+        support = box_support(b, voters, weights, cfg.support_radius_m, pixel_area)
         s = s * support / (1.0 + support)
     keep = nms_bev(b, s, cfg.nms_iou)
     b, s = b[keep], s[keep]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -30,7 +31,8 @@ def test_decode_picks_confidence_peaks() -> None:
     raw[0, CHANNELS["kappa"], 40, 70] = 3.0
     raw[0, CHANNELS["kappa"], 41, 70] = 2.0  # a neighbour, not a peak
     raw[0, CHANNELS["kappa"], 100, 20] = 1.0
-    boxes, scores = decode_boxes(raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=0.0))
+    plain = DecodeConfig(score_threshold=0.5, vote_radius_m=0.0, support=False)  # the peaks' own confidences
+    boxes, scores = decode_boxes(raw, cfg, BevConfig(), plain)
     assert len(boxes) == 2 and scores[0] == pytest.approx(1 / (1 + np.exp(-3.0)), rel=1e-5)
     assert scores[1] == pytest.approx(1 / (1 + np.exp(-1.0)), rel=1e-5)
     bev = BevConfig()
@@ -39,7 +41,7 @@ def test_decode_picks_confidence_peaks() -> None:
     x40, x41 = bev.x_range_m[1] - (40 + 0.5) * dx, bev.x_range_m[1] - (41 + 0.5) * dx
     assert boxes[0, 0] == pytest.approx(x40, abs=1e-4)
     # With box voting the neighbour (above the threshold, one pillar away) pulls the first box by its weight.
-    voted, _ = decode_boxes(raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=1.0))
+    voted, _ = decode_boxes(raw, cfg, BevConfig(), dataclasses.replace(plain, vote_radius_m=1.0))
     k3, k2 = 1 / (1 + np.exp(-3.0)), 1 / (1 + np.exp(-2.0))
     assert voted[0, 0] == pytest.approx((k3 * x40 + k2 * x41) / (k3 + k2), abs=1e-4)
     np.testing.assert_allclose(voted[1], boxes[1], atol=1e-5)  # no other pixel near the second peak
@@ -168,8 +170,13 @@ def test_support_ranks_the_box_many_pixels_predict_over_a_lone_peak() -> None:
     r, c = torch.meshgrid(torch.arange(36, 45), torch.arange(66, 75), indexing="ij")
     raw[0, CHANNELS["kappa"], r, c] = 3.0 - 0.2 * ((r - 40).abs() + (c - 70).abs()).float()  # one peak, (40, 70)
     raw[0, CHANNELS["kappa"], 100, 20] = 3.0  # alone
-    plain, s_plain = decode_boxes(raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=0.0))
+    plain, s_plain = decode_boxes(
+        raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=0.0, support=False)
+    )
     assert len(plain) == 2 and s_plain[0] == pytest.approx(s_plain[1])
+    # Support is the default, and counts its own 1 m whether the boxes are voted or not.
+    assert DecodeConfig().support
+    _, s_unvoted = decode_boxes(raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=0.0))
     boxes, scores = decode_boxes(
         raw, cfg, BevConfig(), DecodeConfig(score_threshold=0.5, vote_radius_m=1.0, support=True)
     )
@@ -180,6 +187,9 @@ def test_support_ranks_the_box_many_pixels_predict_over_a_lone_peak() -> None:
     k = 1 / (1 + np.exp(-3.0))
     s_lone = k / max(boxes[1, 3] * boxes[1, 4] / (bev.pixel_size_x_m * bev.pixel_size_y_m * 16), 1.0)
     assert scores[1] == pytest.approx(k * s_lone / (1 + s_lone), rel=1e-5)
+    np.testing.assert_allclose(s_unvoted, scores, rtol=1e-5)
+    with pytest.raises(ValueError, match="support_radius_m"):
+        DecodeConfig(support_radius_m=0.0)
 
 
 # ----------------------------------------------------------------------------------------------------- refine
