@@ -373,7 +373,12 @@ def test_rotated_training_frame_turns_the_bev_and_nothing_the_pseudo_gt_reads(
     assert summary["step"] >= 1
 
 
-ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {"train.rotate_deg": 0.0, "pgt.amodal_occlusion": False}
+ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {
+    "train.rotate_deg": 0.0,
+    "pgt.amodal_occlusion": False,
+    "pgt.ignore_parts": False,
+    "pgt.hold_parts": False,
+}
 """Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
 
 
