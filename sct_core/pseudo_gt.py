@@ -159,8 +159,8 @@ class PseudoGTConfig:
     find; pushed to 0 it teaches the network to tell parked from moving cars by where they stand. False: every
     U- pixel's confidence is pulled to 0, as the paper."""
     ignore_parts: bool = False
-    """Also leave out of the confidence loss the U- pixels whose context crop holds a part of something no larger
-    than an anchor (:func:`object_like` with ``partial``: ``min_points`` points, no side past the anchor's times
+    """With static_ignore, also leave out of the confidence loss the U- pixels whose context crop holds a part of
+    something no larger than an anchor (:func:`object_like` with ``partial``: ``min_points`` points, no side past the anchor's times
     ``amodal_margin``, but lower or shorter than static_min_height and static_min_side ask). A car parked behind
     another shows the scan its roof alone, and a car far away a few of its rows, so static_ignore trains them as
     negatives, and the network learns to miss every vehicle it sees in part. Such pixels get no box; they are
