@@ -160,14 +160,14 @@ class PseudoGTConfig:
     U- pixel's confidence is pulled to 0, as the paper."""
     ignore_parts: bool = False
     """With static_ignore, also leave out of the confidence loss the U- pixels whose context crop holds a part of
-    something no larger than an anchor (:func:`object_like` with ``partial``: ``min_points`` points, no side past the anchor's times
-    ``amodal_margin``, but lower or shorter than static_min_height and static_min_side ask). A car parked behind
-    another shows the scan its roof alone, and a car far away a few of its rows, so static_ignore trains them as
-    negatives, and the network learns to miss every vehicle it sees in part. Such pixels get no box; they are
-    held at a confidence of 1 only with hold_parts. Trained with it (runs BG, BG1, BG2), the tiny preset finds more
-    of the parked test vehicles (0.61-0.64 at IoU 0.5 against 0.56-0.58) and scores as the default does (tcr BEV
-    mAP 0.51 / 0.38 over three seeds): clutter of a car's size is no longer pulled down either (docs/method.md,
-    "Which vehicles are missed")."""
+    something no larger than an anchor (:func:`object_like` with ``partial``: ``min_points`` points, no side past the
+    anchor's times ``amodal_margin``, but lower or shorter than static_min_height and static_min_side ask). A car parked
+    behind another shows the scan its roof alone, and a car far away a few of its rows, so static_ignore trains them as
+    negatives, and the network learns to miss every vehicle it sees in part. Such pixels get no box; they are held at a
+    confidence of 1 only with hold_parts. Trained with it (runs BG, BG1, BG2), the tiny preset finds more of the parked
+    test vehicles (0.61-0.64 at IoU 0.5 against 0.56-0.58) and scores as the default does (tcr BEV mAP 0.51 / 0.38 over
+    three seeds): clutter of a car's size is no longer pulled down either (docs/method.md, "Which vehicles are
+    missed")."""
     hold_parts: bool = False
     """With ignore_parts, hold the pixels it leaves out whose robust confidence is above static_confident at a
     confidence target of 1, as static_confident holds whole objects, with no box target: what the network
