@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
@@ -125,8 +126,9 @@ def box_support(
     ``pixel_area_m2``, at least 1) (DecodeConfig.support). A voter may support several boxes."""
     if len(voters) == 0:
         return np.zeros(len(boxes_velo))
-    d = np.linalg.norm(voters[None, :, :2] - boxes_velo[:, None, :2], axis=2)  # (N, V)
-    mass = (weights[None, :] * (d <= radius_m)).sum(axis=1)
+    # A KD-tree of the voters: thousands of confident pixels against 100 peaks, a dense (N, V) matrix cost 20 ms.
+    near = cKDTree(voters[:, :2]).query_ball_point(boxes_velo[:, :2], radius_m)
+    mass = np.array([weights[i].sum() for i in near], dtype=np.float64).reshape(len(boxes_velo))
     footprint = np.maximum(boxes_velo[:, 3] * boxes_velo[:, 4] / pixel_area_m2, 1.0)
     return mass / footprint
 
