@@ -160,7 +160,7 @@ class PseudoGTConfig:
     U- pixel's confidence is pulled to 0, as the paper."""
     ignore_parts: bool = False
     """With static_ignore, also leave out of the confidence loss the U- pixels whose context crop holds a part of
-    something no larger than an anchor (:func:`object_like` with ``partial``: ``min_points`` points, no side past the
+    something no larger than an anchor (the ``part`` of :func:`object_like`: ``min_points`` points, no side past the
     anchor's times ``amodal_margin``, but lower or shorter than static_min_height and static_min_side ask). A car parked
     behind another shows the scan its roof alone, and a car far away a few of its rows, so static_ignore trains them as
     negatives, and the network learns to miss every vehicle it sees in part. Such pixels get no box; they are held at a
@@ -362,9 +362,9 @@ def object_like(
     n_sets: int,
     lwh: torch.Tensor,
     cfg: PseudoGTConfig,
-    partial: bool = False,
-) -> torch.Tensor:
-    """Which cropped sets look, at frame t alone, like an object of their anchor's size: (S,) bool.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which cropped sets look, at frame t alone, like an object of their anchor's size, and which like a part of
+    one: (S,) bool each, from one fit.
 
     The sets are context crops (:func:`context_anchors`: wider and taller than the anchor). The box fitted to a
     set's points at frame t (principal axis in the ground plane) must hold at least ``cfg.min_points`` points;
@@ -381,7 +381,10 @@ def object_like(
         n_sets: S = P * A.
         lwh: (A, 3) anchors (length, height, width) (:func:`anchors_lwh`).
         cfg: the stage's settings.
-        partial: leave out the smallest side and height: a part of such an object (PseudoGTConfig.ignore_parts).
+
+    Returns:
+        ``(whole, part)``: ``part`` leaves out the smallest side and height (PseudoGTConfig.ignore_parts); ``whole``
+        is ``part`` with them.
     """
     A = lwh.shape[0]
     fit = fit_boxes(points[None], set_id, point, n_sets, points.new_zeros(n_sets, 3), cfg.yaw_pca, "extent")
@@ -390,10 +393,9 @@ def object_like(
     dims = torch.stack([d[:, [0, 2]].amax(1), d[:, 1], d[:, [0, 2]].amin(1)], dim=-1)
     a = lwh.to(points.device, torch.float32).repeat(n_sets // A, 1)
     m = cfg.amodal_margin
-    fits = (fit.n_points >= cfg.min_points) & (dims <= a * m).all(dim=1)
-    if partial:
-        return fits
-    return fits & (dims[:, 0] >= cfg.static_min_side * a[:, 2]) & (dims[:, 1] >= cfg.static_min_height * a[:, 1])
+    part = (fit.n_points >= cfg.min_points) & (dims <= a * m).all(dim=1)
+    whole = part & (dims[:, 0] >= cfg.static_min_side * a[:, 2]) & (dims[:, 1] >= cfg.static_min_height * a[:, 1])
+    return whole, part
 
 
 def pgt_scores(arrays: dict) -> np.ndarray:
@@ -559,7 +561,7 @@ def pseudo_gt_frame(
     if cfg.static_ignore:
         # Frame t alone, every cropped point: a parked car's tracks are as noisy as the background's.
         ctx = crop_frame(static_pts, centres_cam, context_anchors(anchors, cfg), labels)
-        like = object_like(static_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
+        like, part = object_like(static_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
         ignore = ~pos & like.view(P, A).any(dim=1)
     held = torch.zeros_like(pos)
     held_parts = torch.zeros_like(pos)
@@ -567,7 +569,6 @@ def pseudo_gt_frame(
         held = ignore & (robust.detach() > cfg.static_confident)
         ignore = ignore & ~held
     if cfg.static_ignore and cfg.ignore_parts:
-        part = object_like(static_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg, partial=True)
         parts = ~pos & ~held & ~ignore & part.view(P, A).any(dim=1)
         if cfg.hold_parts and cfg.static_confident is not None:
             # Held for their confidence alone: ``held`` (the static boxes) stays the whole objects.
