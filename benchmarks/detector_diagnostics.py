@@ -50,12 +50,13 @@ def _bin_name(lo: float, hi: float) -> str:
     return f"{lo:.0f}+" if np.isinf(hi) else f"{lo:.0f}-{hi:.0f}"
 
 
+def _share(found: int, n: int) -> float | None:
+    return round(found / n, 3) if n else None
+
+
 def _shares(counts: dict) -> dict:
     """``{mode: {bin: [found, n]}}`` as ``{mode: {bin: {"found": share or None, "n": n}}}``."""
-    return {
-        mode: {k: {"found": round(f / n, 3) if n else None, "n": n} for k, (f, n) in bins.items()}
-        for mode, bins in counts.items()
-    }
+    return {mode: {k: {"found": _share(f, n), "n": n} for k, (f, n) in bins.items()} for mode, bins in counts.items()}
 
 
 def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None = None) -> dict:
@@ -128,7 +129,7 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
                             cell[1] += 1
     all_m = evaluate_frames(gt_all_frames, pred_all, P2s, cfg)
     mov_m = evaluate_frames(gt_moving_frames, pred_moving, P2s, cfg)
-    share = lambda f, n: round(f / n, 3) if n else None  # noqa: E731
+    share = _share
     return {
         "seqs": seqs,
         "predictions": str(pred_dir),
