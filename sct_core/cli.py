@@ -31,25 +31,35 @@ RootArg = Annotated[
     ),
 ]
 
+# `--set` takes several items and may be given more than once (`--set a=1 b=2 --set c=3`): each occurrence is one
+# group, and the groups are joined in order (_set_items). A plain tuple would keep the last occurrence alone and drop
+# the earlier ones without a word.
 SetArg = Annotated[
-    tuple[str, ...],
+    tuple[tuple[str, ...], ...],
     tyro.conf.arg(
         name="set",
         metavar="KEY=VALUE",
         help="settings of the run's config (config.json) to change, dotted and JSON-valued, e.g. --set pgt.K=5 "
-        "train.lr=5e-4 'pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]'",
+        "train.lr=5e-4 'pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]'; may be repeated",
     ),
+    tyro.conf.UseAppendAction,
 ]
 
 PgtSetArg = Annotated[
-    tuple[str, ...],
+    tuple[tuple[str, ...], ...],
     tyro.conf.arg(
         name="set",
         metavar="pgt.FIELD=VALUE",
         help="pseudo-GT settings to change from the checkpoint's run's (the paper's without one), JSON-valued, "
-        "e.g. --set pgt.n_samples=120 pgt.K=5",
+        "e.g. --set pgt.n_samples=120 pgt.K=5; may be repeated",
     ),
+    tyro.conf.UseAppendAction,
 ]
+
+
+def _set_items(groups: tuple[tuple[str, ...], ...]) -> tuple[str, ...]:
+    """The ``KEY=VALUE`` items of every ``--set`` occurrence, in the order given (a later one wins on a key)."""
+    return tuple(item for group in groups for item in group)
 
 
 def _seq_name(seq: str) -> str:
@@ -227,7 +237,7 @@ def pseudo_gt(
         flow=flow,
         device=device,
         split=split,
-        overrides=overrides,
+        overrides=_set_items(overrides),
     )
     line = (
         f"pseudo-gt {name} ({summary['mode']}): {summary['n_frames']} frames, "
@@ -347,7 +357,7 @@ def train(
     )
     if t.epochs < 1 or t.batch_size < 1:
         raise ValueError("--epochs and --batch-size must be at least 1")
-    cfg = dataclasses.replace(cfg, seqs=names, train=t, flow=flow or cfg.flow).with_overrides(overrides)
+    cfg = dataclasses.replace(cfg, seqs=names, train=t, flow=flow or cfg.flow).with_overrides(_set_items(overrides))
     data_root = ensure_sequences(resolve_root(root), list(names))
     summary = run_train(data_root.path, out, cfg, resume=resume, device=device)
     if summary:

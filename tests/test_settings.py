@@ -145,6 +145,10 @@ def test_resume_refuses_other_settings_and_touches_nothing(
     assert "model.width: 16 vs 64" in capsys.readouterr().err.replace("\n", " ")
     assert run([*argv, "--set", "pgt.K=5"]) == 2
     assert "pgt.K: 3 vs 5" in capsys.readouterr().err
+    # --set given twice: both groups count (a later occurrence must not drop an earlier one).
+    assert run([*argv, "--set", "pgt.K=5", "--set", "pgt.n_samples=7"]) == 2
+    err = capsys.readouterr().err.replace("\n", " ")
+    assert "pgt.K: 3 vs 5" in err and "pgt.n_samples:" in err and "vs 7" in err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     # --resume alone takes the run's settings (its one epoch is done: nothing left to train), and so does a
     # change that no number depends on.
@@ -160,7 +164,7 @@ def test_train_command_applies_set(synth_root: Path, tmp_path: Path, monkeypatch
     out = tmp_path / "run"
     argv = ["train", "--out", str(out), "--root", str(synth_root), "--device", "cpu", "--preset", "tiny"]
     argv += ["--seqs", SYNTH_SEQ, "--epochs", "1", "--batch-size", "4"]
-    assert run([*argv, "--set", "train.frame_stride=2", "pgt.n_samples=20"]) == 0
+    assert run([*argv, "--set", "train.frame_stride=2", "pgt.n_samples=5", "--set", "pgt.n_samples=20"]) == 0
     saved = json.loads((out / "config.json").read_text())
     assert saved["train"]["frame_stride"] == 2 and saved["pgt"]["n_samples"] == 20
     _, state = load_model(out / "model.pt")
