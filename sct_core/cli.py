@@ -40,7 +40,7 @@ SetArg = Annotated[
         name="set",
         metavar="KEY=VALUE",
         help="settings of the run's config (config.json) to change, dotted and JSON-valued, e.g. --set pgt.K=5 "
-        "train.lr=5e-4 'pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]'; may be repeated",
+        "train.lr=5e-4 'pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]'",
     ),
     tyro.conf.UseAppendAction,
 ]
