@@ -2,8 +2,9 @@
 
 For the shipped checkpoint (or ``--checkpoint``) on frames of a synthetic test sequence: the time of
 :func:`sct_core.predict.predict_frame` per frame with ``DecodeConfig.refine`` off and on (the refit finds the
-scan's candidate points, a RANSAC ground fit among them, clusters them and fits each kept box), and the number of
-boxes per frame.
+scan's candidate points, a RANSAC ground fit among them, clusters them and fits each kept box), each with one
+pass of the network and with the test-time flip (``DecodeConfig.flip``, the default: the image and its mirror in
+one batch), and the number of boxes per frame.
 
     .venv/bin/python benchmarks/bench_predict.py [--seq 0010] [--frames 10]
 """
@@ -43,8 +44,8 @@ def main() -> None:
     chosen = [frames[i] for i in np.linspace(0, len(frames) - 1, args.frames).astype(int)]
     scans = {t: seq.velodyne(t).points for t in chosen}
     summary = {}
-    for refine in (False, True):
-        cfg = DecodeConfig(refine=refine)
+    for flip, refine in ((False, False), (False, True), (True, False), (True, True)):
+        cfg = DecodeConfig(refine=refine, flip=flip)
         medians, boxes = [], []
         for t in chosen:
             stats = timeit(
@@ -54,7 +55,7 @@ def main() -> None:
             )
             medians.append(stats["median_ms"])
             boxes.append(len(predict_frame(model, scans[t], seq.calib, t, bev, cfg, torch.device("cpu"), size)))
-        case = "refine" if refine else "network_only"
+        case = ("refine" if refine else "network_only") + ("_flip" if flip else "")
         summary[case] = round(float(np.median(medians)), 1)
         emit(
             {
@@ -67,7 +68,11 @@ def main() -> None:
                 "boxes_per_frame": round(float(np.mean(boxes)), 1),
             }
         )
-    print(f"predict per frame, 1 thread: {summary['network_only']} ms network only, {summary['refine']} ms refined")
+    print(
+        f"predict per frame, 1 thread: {summary['network_only_flip']} ms network and decoding, "
+        f"{summary['refine_flip']} ms refined (one pass of the network: {summary['network_only']} / "
+        f"{summary['refine']} ms)"
+    )
 
 
 if __name__ == "__main__":

@@ -378,6 +378,7 @@ def predict(
     support: bool = True,
     refine: bool = True,
     refine_iou: float = 0.1,
+    flip: bool = True,
     device: Literal["cpu", "cuda"] = "cpu",
     split: str = "training",
 ) -> None:
@@ -397,6 +398,8 @@ def predict(
         refine: refit each box to the scan's points about it, as the static pseudo-GT boxes are fitted
             (--no-refine: the network's boxes as they are).
         refine_iou: a refitted box replaces the network's only if their BEV IoU is at least this.
+        flip: decode the mean of the network's outputs for the BEV image and for its mirror in y (--no-flip: one
+            pass, the image alone).
         device: cpu or cuda.
         split: training or testing.
     """
@@ -412,6 +415,7 @@ def predict(
         support=support,
         refine=refine,
         refine_iou=refine_iou,
+        flip=flip,
     )
     path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split)
     print(f"wrote {path}")

@@ -58,6 +58,8 @@ __all__ = [
     "SCTNet",
     "boxes_velo_from",
     "decode",
+    "mean_with_mirror",
+    "mirror_y_raw",
     "pillar_centres_tensor",
 ]
 
@@ -363,3 +365,37 @@ def boxes_velo_from(decoded: dict[str, Tensor]) -> Tensor:
     yaw = decoded["yaw"]
     yaw = yaw - 2 * math.pi * torch.floor((yaw + math.pi) / (2 * math.pi))  # [-pi, pi)
     return torch.cat([decoded["centre_velo"], decoded["dims_lwh"], yaw.unsqueeze(-1)], dim=-1)
+
+
+def mirror_y_raw(raw: Tensor) -> Tensor:
+    """The raw output for a scene mirrored in the velo x-z plane (y -> -y), rewritten for the scene itself.
+
+    The grid's y range is symmetric (BevConfig: -18..18 m), so mirroring the scene reverses the columns of the BEV
+    image and of the (B, 8, h, w) output exactly (pillar centre y of column w-1-c is minus that of column c). The
+    y offset and the yaw change sign; lengths, widths, heights and confidences do not. Applied to the network's
+    output for a mirrored BEV image, it gives boxes in the frame of the real scan.
+    """
+    sign = torch.ones(raw.shape[1], dtype=raw.dtype, device=raw.device)
+    sign[CHANNELS["offset"].start + 1] = -1.0
+    sign[CHANNELS["yaw"]] = -1.0
+    return raw.flip(-1) * sign.view(1, -1, 1, 1)
+
+
+def mean_with_mirror(raw: Tensor, raw_mirrored: Tensor) -> Tensor:
+    """(B, 8, h, w) the mean of two raw outputs of one scene: its own and its mirror's mapped back
+    (:func:`mirror_y_raw`), channel by channel as each is read.
+
+    Offsets and log-dims are averaged as they are; the confidence as a probability (the logit of the mean
+    sigmoid); the yaw as an axis, since a box turned by pi is the same box: the mean of the doubled angles, halved,
+    on the branch nearest ``raw``'s own yaw (raw yaw is not wrapped).
+    """
+    out = 0.5 * (raw + raw_mirrored)
+    k, y = CHANNELS["kappa"], CHANNELS["yaw"]
+    p = 0.5 * (torch.sigmoid(raw[:, k]) + torch.sigmoid(raw_mirrored[:, k]))
+    eps = torch.finfo(raw.dtype).eps
+    out[:, k] = torch.logit(p, eps=eps)
+    ya, yb = raw[:, y], raw_mirrored[:, y]
+    axis = 0.5 * torch.atan2(torch.sin(2 * ya) + torch.sin(2 * yb), torch.cos(2 * ya) + torch.cos(2 * yb))
+    d = axis - ya
+    out[:, y] = ya + d - math.pi * torch.round(d / math.pi)
+    return out

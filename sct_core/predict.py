@@ -6,7 +6,8 @@ nearly the same box). Each kept box is then replaced by the confidence-weighted 
 the threshold predict within ``vote_radius_m`` of its centre (box voting): every pixel on an object regresses the
 same box, and their mean is steadier than the one box at the peak. With ``refine`` (the default) each box is then
 fitted again to the scan points about it, the way the static pseudo-GT boxes are fitted to frame t
-(:func:`refine_boxes`). Each box gets the KITTI type of the nearest
+(:func:`refine_boxes`). With ``flip`` (the default) the output decoded is the mean of the network's outputs for
+the BEV image and for its mirror in y (:func:`network_output`). Each box gets the KITTI type of the nearest
 anchor size. ``run_predict`` writes a sequence's predictions as one KITTI results file (label_02 layout plus
 score), the input of ``sct-core evaluate``.
 """
@@ -24,7 +25,7 @@ from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.crop import point_clusters
 from sct_core.geometry import bev_iou_pairs, bev_iou_velo, boxes_cam_to_image, boxes_velo_to_bev, boxes_velo_to_cam
-from sct_core.model import ModelConfig, boxes_velo_from, decode
+from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_with_mirror, mirror_y_raw
 from sct_core.prepare import IMAGE_SIZE, image_size_of
 from sct_core.pseudo_gt import PseudoGTConfig, anchors_lwh, boxes_fit_to_velo, static_boxes
 from sct_core.track import candidate_points
@@ -62,12 +63,41 @@ class DecodeConfig:
     refine_iou: float = 0.1
     """A refitted box replaces the network's only if their BEV IoU is at least this (else it fitted something
     else about the same place)."""
+    flip: bool = True
+    """Test-time flip: run the network on the BEV image and on its mirror (velo y -> -y, the columns reversed) and
+    decode the mean of the two outputs (:func:`network_output`). Not in the paper; a road scene mirrored is still
+    a road scene, and two looks at each object steady its box. Costs a second forward pass. On the synthetic test
+    split it lifts the tcr BEV mAP of tiny-preset models at IoU 0.5 and 0.7 (docs/method.md, "Test-time flip").
+    Needs a grid symmetric in y."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.refine_iou <= 1.0:
             raise ValueError(f"refine_iou must be in [0, 1], got {self.refine_iou}")
         if not self.support_radius_m > 0.0:
             raise ValueError(f"support_radius_m must be positive (metres), got {self.support_radius_m}")
+
+
+def network_output(
+    model: torch.nn.Module, bev: torch.Tensor, bev_cfg: BevConfig, flip: bool, raw: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The (B, 8, h, w) raw output for (B, C, H, W) BEV images; with ``flip`` (:attr:`DecodeConfig.flip`) the mean
+    of the outputs for each image and for its mirror in y (:func:`sct_core.model.mean_with_mirror`), both images in
+    one batch. ``bev_cfg`` is the images' grid, which the mirror needs symmetric in y. ``raw``: the output for
+    ``bev`` itself where it is already at hand (the viewer keeps it), so that only the mirror is run."""
+    if not flip:
+        return model(bev) if raw is None else raw
+    lo, hi = bev_cfg.y_range_m
+    if lo != -hi:
+        raise ValueError(
+            f"the test-time flip needs a grid symmetric in y, this model's is bev.y_range_m={list(bev_cfg.y_range_m)}"
+            " (predict with --no-flip)"
+        )
+    if raw is None:
+        both = model(torch.cat([bev, bev.flip(-1)]))
+        raw, mirrored = both[: bev.shape[0]], both[bev.shape[0] :]
+    else:
+        mirrored = model(bev.flip(-1))
+    return mean_with_mirror(raw, mirror_y_raw(mirrored))
 
 
 def nms_bev(boxes_velo: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -261,7 +291,7 @@ def predict_frame(
     :func:`labels_from_output`). ``bev_cfg`` must be the grid the model was trained on."""
     with torch.no_grad():
         bev = torch.from_numpy(encode_bev(points_velo, bev_cfg))[None].to(device)
-        raw = model(bev)
+        raw = network_output(model, bev, bev_cfg, cfg.flip)
     points_cam = None
     if cfg.refine:
         points_cam = candidate_points(points_velo, calib.T_cam_velo, calib.P2, image_size, bev_cfg)[1]

@@ -58,7 +58,7 @@ from sct_core.loss import (
     iou_kappa_target,
     sct_loss,
 )
-from sct_core.model import CHANNELS, ModelConfig, SCTNet, decode
+from sct_core.model import ModelConfig, SCTNet, decode, mirror_y_raw
 from sct_core.prepare import PreparedSequence, prepare_sequence
 from sct_core.pseudo_gt import ANCHOR_NAMES, PseudoGTConfig, pseudo_gt_frame
 from sct_core.workers import sigint_deferred
@@ -348,20 +348,6 @@ def collate(items: list[dict]) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------------- steps
-def mirror_y_raw(raw: torch.Tensor) -> torch.Tensor:
-    """The raw output for a scene mirrored in the velo x-z plane (y -> -y), rewritten for the scene itself.
-
-    The grid's y range is symmetric (BevConfig: -18..18 m), so mirroring the scene reverses the columns of the BEV
-    image and of the (B, 8, h, w) output exactly (pillar centre y of column w-1-c is minus that of column c). The
-    y offset and the yaw change sign; lengths, widths, heights and confidences do not. Applied to the network's
-    output for a mirrored BEV image, it gives boxes in the frame of the real scan.
-    """
-    sign = torch.ones(raw.shape[1], dtype=raw.dtype, device=raw.device)
-    sign[CHANNELS["offset"].start + 1] = -1.0
-    sign[CHANNELS["yaw"]] = -1.0
-    return raw.flip(-1) * sign.view(1, -1, 1, 1)
-
-
 def training_loss(
     model: torch.nn.Module,
     batch: dict,

@@ -266,3 +266,106 @@ def test_refine_needs_the_scan_and_checks_its_gate() -> None:
     assert len(plain) == 1
     with pytest.raises(ValueError, match="refine_iou"):
         DecodeConfig(refine_iou=1.5)
+
+
+def test_mean_with_mirror_averages_each_channel_as_it_is_read() -> None:
+    from sct_core.model import mean_with_mirror
+
+    a = torch.zeros(1, 8, 2, 3)
+    b = torch.zeros(1, 8, 2, 3)
+    a[0, CHANNELS["offset"]], b[0, CHANNELS["offset"]] = 0.2, -0.6
+    a[0, CHANNELS["dims"]], b[0, CHANNELS["dims"]] = np.log(4.0), np.log(1.0)
+    a[0, CHANNELS["kappa"]], b[0, CHANNELS["kappa"]] = 4.0, -4.0
+    a[0, CHANNELS["yaw"]] = torch.tensor([[0.1, 0.1, 3.0], [7.0, -1.5, 0.0]])
+    b[0, CHANNELS["yaw"]] = torch.tensor([[0.3, 0.1 + np.pi, -3.0], [7.2 - 2 * np.pi, 1.5, 0.0]])
+    m = mean_with_mirror(a, b)
+    assert torch.allclose(m[0, CHANNELS["offset"]], torch.tensor(-0.2))
+    assert torch.allclose(m[0, CHANNELS["dims"]].exp(), torch.tensor(2.0))  # the geometric mean of 4 and 1
+    assert torch.allclose(torch.sigmoid(m[0, CHANNELS["kappa"]]), torch.tensor(0.5), atol=1e-6)
+    # The yaw as an axis, on the branch of a's own: a box turned by pi is the same box, and 3.0 and -3.0 are
+    # 0.28 rad apart across pi, not 6 rad; +-1.5 are 0.14 rad apart across +-pi/2 (the mean is 1.5 + 0.07 - pi
+    # or, on a's branch, -1.5 - 0.07).
+    want = torch.tensor([[0.2, 0.1, 3.0 + (2 * np.pi - 6.0) / 2], [7.1, -1.5 - (np.pi - 3.0) / 2, 0.0]])
+    assert torch.allclose(m[0, CHANNELS["yaw"].start], want, atol=1e-5)
+    assert torch.allclose(mean_with_mirror(a, a), a, atol=1e-5)
+
+
+def test_the_flip_decodes_the_mean_of_both_looks_and_mirrors_exactly(synth_root: Path) -> None:
+    """``network_output`` with the flip is the mean of the outputs for the image and for its mirror, whether it runs
+    both or is handed the first; the boxes the shipped model gives a mirrored scan are the mirrored boxes of the
+    scan (one pass alone would not mirror exactly: the network is not)."""
+    from sct_core import kitti
+    from sct_core.bev import encode_bev
+    from sct_core.model import mean_with_mirror, mirror_y_raw
+    from sct_core.predict import network_output
+    from sct_core.train import load_model
+
+    net, _ = load_model(Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt")
+    bev_cfg = BevConfig()
+    scan = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ).velodyne(0).points
+    bev = torch.from_numpy(encode_bev(scan, bev_cfg))[None]
+    with torch.no_grad():
+        one, mirror = net(bev), net(bev.flip(-1))
+        out = network_output(net, bev, bev_cfg, flip=True)
+        handed = network_output(net, bev, bev_cfg, flip=True, raw=one)
+        of_mirror = network_output(net, bev.flip(-1), bev_cfg, flip=True)
+        assert torch.equal(network_output(net, bev, bev_cfg, flip=False), one)
+    assert torch.allclose(out, mean_with_mirror(one, mirror_y_raw(mirror)), atol=1e-5)
+    assert torch.allclose(handed, out, atol=1e-5)
+    assert not torch.allclose(out, one, atol=1e-3)  # the mirror is a second look, not the same one
+    cfg = DecodeConfig(score_threshold=0.05, refine=False)
+
+    def mirror_gap(raw: torch.Tensor, raw_of_mirror: torch.Tensor, c: DecodeConfig) -> float:
+        """Largest difference between the boxes decoded for the mirrored scan and the scan's boxes mirrored."""
+        boxes, scores = decode_boxes(raw, net.cfg, bev_cfg, c)
+        boxes_m, scores_m = decode_boxes(raw_of_mirror, net.cfg, bev_cfg, c)
+        assert len(boxes) > 5
+        if len(boxes_m) != len(boxes):
+            return np.inf
+        expect = boxes.copy()
+        expect[:, 1] *= -1.0
+        expect[:, 6] *= -1.0
+        # Boxes of (nearly) equal score may come in either order: pair each with the mirrored box nearest it.
+        pair = np.linalg.norm(expect[:, None, :2] - boxes_m[None, :, :2], axis=-1).argmin(axis=1)
+        if sorted(pair.tolist()) != list(range(len(boxes))):
+            return np.inf
+        diff = boxes_m[pair] - expect
+        diff[:, 6] = np.remainder(diff[:, 6] + np.pi / 2, np.pi) - np.pi / 2  # an axis: the same box turned by pi
+        return max(float(np.abs(diff).max()), float(np.abs(scores_m[pair] - scores).max()))
+
+    for c in (dataclasses.replace(cfg, support=False, vote_radius_m=0.0), cfg):
+        assert mirror_gap(out, of_mirror, c) < 1e-3
+    assert mirror_gap(one, mirror, cfg) > 1e-2
+
+
+def test_the_flip_needs_a_grid_symmetric_in_y() -> None:
+    from sct_core.model import SCTNet
+    from sct_core.predict import network_output
+
+    net = SCTNet(ModelConfig.tiny()).eval()
+    lopsided = BevConfig(y_range_m=(-20.0, 16.0))
+    bev = torch.rand(1, 3, 608, 608)
+    with pytest.raises(ValueError, match=r"symmetric in y.*-20.0, 16.0.*--no-flip"):
+        network_output(net, bev, lopsided, flip=True)
+    assert network_output(net, bev, lopsided, flip=False).shape == (1, 8, 152, 152)
+
+
+def test_the_viewer_shows_the_boxes_sct_core_predict_writes(synth_root: Path, tmp_path: Path) -> None:
+    """The viewer runs a checkpoint on each frame it shows (no predictions folder): its boxes are those of
+    ``sct-core predict`` with the default decoding (the test-time flip, support, refit), to the file's rounding."""
+    from sct_core import kitti
+    from sct_core.data import cache_dir
+    from sct_core.predict import run_predict
+    from sct_core.prepare import PreparedSequence
+    from sct_viz.sources import Sources
+
+    asset = Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt"
+    written = kitti.read_labels(run_predict(asset, synth_root, SYNTH_SEQ, tmp_path, progress=False))
+    seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
+    src = Sources(seq, PreparedSequence(seq, cache_dir(synth_root) / "training" / SYNTH_SEQ), checkpoint=asset)
+    assert src.predict_online
+    for t in seq.frames("velodyne")[:2]:
+        shown, want = src.frame_predictions(t), written.at_frame(t)
+        assert shown is not None and len(shown) == len(want) > 0
+        np.testing.assert_allclose(shown.boxes_cam, want.boxes_cam, atol=2e-6)
+        np.testing.assert_allclose(shown.score, want.score, atol=2e-6)

@@ -140,8 +140,7 @@ def test_torchrun_trains_data_parallel_on_cpu(synth_root: Path, tmp_path: Path) 
 
 
 def test_a_mirrored_output_decodes_to_the_mirrored_boxes() -> None:
-    from sct_core.model import ModelConfig, boxes_velo_from, decode
-    from sct_core.train import mirror_y_raw
+    from sct_core.model import ModelConfig, boxes_velo_from, decode, mirror_y_raw
 
     raw = torch.randn(2, 8, 152, 152, generator=torch.Generator().manual_seed(0))
     boxes = boxes_velo_from(decode(raw, ModelConfig.tiny()))  # (2, 152, 152, 7)
@@ -159,8 +158,8 @@ def test_a_mirrored_output_decodes_to_the_mirrored_boxes() -> None:
 def test_flip_y_trains_on_the_mirrored_frame_seen_through_the_mirrored_output() -> None:
     """With flip_y = 1 the loss of a network is the loss, without flipping, of the network that mirrors its input
     and mirrors its output back; the flip draw comes first from the step's generator."""
-    from sct_core.model import SCTNet
-    from sct_core.train import mirror_y_raw, training_loss
+    from sct_core.model import SCTNet, mirror_y_raw
+    from sct_core.train import training_loss
 
     base = ExperimentConfig.tiny()
     torch.manual_seed(0)
