@@ -379,6 +379,7 @@ def predict(
     refine: bool = True,
     refine_iou: float = 0.1,
     flip: bool = True,
+    turns: tuple[float, ...] = (),
     device: Literal["cpu", "cuda"] = "cpu",
     split: str = "training",
 ) -> None:
@@ -400,6 +401,9 @@ def predict(
         refine_iou: a refitted box replaces the network's only if their BEV IoU is at least this.
         flip: decode the mean of the network's outputs for the BEV image and for its mirror in y (--no-flip: one
             pass, the image alone).
+        turns: degrees, e.g. --turns 5 -5: also look at the scan turned about the sensor by each angle (each with
+            its mirror under the flip) and decode the mean of every look; each turn costs the passes of one more
+            image.
         device: cpu or cuda.
         split: training or testing.
     """
@@ -416,6 +420,7 @@ def predict(
         refine=refine,
         refine_iou=refine_iou,
         flip=flip,
+        turns_deg=tuple(turns),
     )
     path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split)
     print(f"wrote {path}")

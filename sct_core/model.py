@@ -49,7 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sct_core.bev import DEFAULT_BEV_CONFIG, BevConfig, pillar_centres
+from sct_core.bev import DEFAULT_BEV_CONFIG, BevConfig, pillar_centres, velo_to_bev_pixel
 
 __all__ = [
     "CHANNELS",
@@ -58,9 +58,10 @@ __all__ = [
     "SCTNet",
     "boxes_velo_from",
     "decode",
-    "mean_with_mirror",
+    "mean_of_looks",
     "mirror_y_raw",
     "pillar_centres_tensor",
+    "unturn_raw",
 ]
 
 CHANNELS: dict[str, slice] = {
@@ -381,21 +382,62 @@ def mirror_y_raw(raw: Tensor) -> Tensor:
     return raw.flip(-1) * sign.view(1, -1, 1, 1)
 
 
-def mean_with_mirror(raw: Tensor, raw_mirrored: Tensor) -> Tensor:
-    """(B, 8, h, w) the mean of two raw outputs of one scene: its own and its mirror's mapped back
-    (:func:`mirror_y_raw`), channel by channel as each is read.
+def unturn_raw(raw: Tensor, deg: float, cfg: ModelConfig, bev_cfg: BevConfig) -> tuple[Tensor, Tensor]:
+    """The raw output for a scan turned by ``deg`` about the velo z axis through the sensor, read back on the grid of
+    the scan itself: each output pixel takes the output (bilinear) at where its pillar centre lies once turned, with
+    the offset (velo x, y) and the yaw turned back.
+
+    Args:
+        raw: (B, 8, h, w) the network's output for the turned scan's BEV image.
+        deg: the turn, degrees (counter-clockwise seen from above).
+
+    Returns:
+        (B, 8, h, w) raw output in the frame of the scan, and (h, w) bool: the pixels whose turned centre lies on the
+        grid (the others are read from its border and hold nothing).
+    """
+    th = math.radians(deg)
+    c, s = math.cos(th), math.sin(th)
+    centres = _pillar_centres_cached(bev_cfg)  # (h, w, 3) velo
+    turned = centres[..., :2] @ np.array([[c, s], [-s, c]])  # (h, w, 2): R(th) applied to each centre
+    rows, cols = velo_to_bev_pixel(turned.reshape(-1, 2), bev_cfg, stride=bev_cfg.stride)
+    h, w = bev_cfg.output_size
+    rows, cols = rows.reshape(h, w), cols.reshape(h, w)
+    valid = torch.from_numpy((rows >= 0) & (rows <= h - 1) & (cols >= 0) & (cols <= w - 1)).to(raw.device)
+    grid = np.stack([cols / (w - 1) * 2 - 1, rows / (h - 1) * 2 - 1], axis=-1)  # grid_sample's (x, y) in [-1, 1]
+    grid_t = torch.as_tensor(grid, dtype=raw.dtype, device=raw.device)[None].expand(raw.shape[0], -1, -1, -1)
+    out = F.grid_sample(raw, grid_t, mode="bilinear", padding_mode="border", align_corners=True)
+    # The offset is m tanh(raw / m) per axis: turn the metres back, then return to raw (a turned vector can have a
+    # component a little past m, which tanh cannot reach).
+    m = cfg.max_offset_m
+    off = CHANNELS["offset"]
+    d = m * torch.tanh(out[:, off] / m)
+    dx, dy = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    back = torch.stack([dx, dy], dim=1).clamp(-m * (1 - 1e-6), m * (1 - 1e-6))
+    out[:, off.start : off.start + 2] = m * torch.atanh(back / m)
+    out[:, CHANNELS["yaw"]] = out[:, CHANNELS["yaw"]] - th
+    return out, valid
+
+
+def mean_of_looks(raws: Tensor, weights: Tensor) -> Tensor:
+    """(1, 8, h, w) the weighted mean of L raw outputs of one scan, each already in the scan's frame
+    (:func:`mirror_y_raw`, :func:`unturn_raw`), channel by channel as each is read.
 
     Offsets and log-dims are averaged as they are; the confidence as a probability (the logit of the mean
     sigmoid); the yaw as an axis, since a box turned by pi is the same box: the mean of the doubled angles, halved,
-    on the branch nearest ``raw``'s own yaw (raw yaw is not wrapped).
+    on the branch nearest the first look's own yaw (raw yaw is not wrapped).
+
+    Args:
+        raws: (L, 8, h, w).
+        weights: (L, h, w) >= 0, each pixel's summing to more than 0 (the first look's: 1 everywhere).
     """
-    out = 0.5 * (raw + raw_mirrored)
-    k, y = CHANNELS["kappa"], CHANNELS["yaw"]
-    p = 0.5 * (torch.sigmoid(raw[:, k]) + torch.sigmoid(raw_mirrored[:, k]))
-    eps = torch.finfo(raw.dtype).eps
-    out[:, k] = torch.logit(p, eps=eps)
-    ya, yb = raw[:, y], raw_mirrored[:, y]
-    axis = 0.5 * torch.atan2(torch.sin(2 * ya) + torch.sin(2 * yb), torch.cos(2 * ya) + torch.cos(2 * yb))
-    d = axis - ya
-    out[:, y] = ya + d - math.pi * torch.round(d / math.pi)
-    return out
+    wt = weights[:, None].to(raws.dtype)  # (L, 1, h, w)
+    total = wt.sum(0)  # (1, h, w)
+    out = (raws * wt).sum(0) / total  # (8, h, w)
+    k, y = CHANNELS["kappa"].start, CHANNELS["yaw"].start
+    p = (torch.sigmoid(raws[:, k]) * wt[:, 0]).sum(0) / total[0]
+    out[k] = torch.logit(p, eps=torch.finfo(raws.dtype).eps)
+    yaws = raws[:, y]
+    axis = 0.5 * torch.atan2((torch.sin(2 * yaws) * wt[:, 0]).sum(0), (torch.cos(2 * yaws) * wt[:, 0]).sum(0))
+    d = axis - yaws[0]
+    out[y] = yaws[0] + d - math.pi * torch.round(d / math.pi)
+    return out[None]

@@ -7,13 +7,15 @@ the threshold predict within ``vote_radius_m`` of its centre (box voting): every
 same box, and their mean is steadier than the one box at the peak. With ``refine`` (the default) each box is then
 fitted again to the scan points about it, the way the static pseudo-GT boxes are fitted to frame t
 (:func:`refine_boxes`). With ``flip`` (the default) the output decoded is the mean of the network's outputs for
-the BEV image and for its mirror in y (:func:`network_output`). Each box gets the KITTI type of the nearest
+the BEV image and for its mirror in y, and with ``turns_deg`` for the scan turned about the sensor too
+(:func:`network_output`). Each box gets the KITTI type of the nearest
 anchor size. ``run_predict`` writes a sequence's predictions as one KITTI results file (label_02 layout plus
 score), the input of ``sct-core evaluate``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,7 +27,7 @@ from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.crop import point_clusters
 from sct_core.geometry import bev_iou_pairs, bev_iou_velo, boxes_cam_to_image, boxes_velo_to_bev, boxes_velo_to_cam
-from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_with_mirror, mirror_y_raw
+from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_of_looks, mirror_y_raw, unturn_raw
 from sct_core.prepare import IMAGE_SIZE, image_size_of
 from sct_core.pseudo_gt import PseudoGTConfig, anchors_lwh, boxes_fit_to_velo, static_boxes
 from sct_core.track import candidate_points
@@ -69,8 +71,17 @@ class DecodeConfig:
     a road scene, and two looks at each object steady its box. Costs a second forward pass. On the synthetic test
     split it lifts the tcr BEV mAP of tiny-preset models at IoU 0.5 and 0.7 (docs/method.md, "Test-time flip").
     Needs a grid symmetric in y."""
+    turns_deg: tuple[float, ...] = ()
+    """More looks: the scan turned about the velo z axis through the sensor by each of these angles (degrees), its
+    BEV image made again and the network's output read back on the scan's grid (:func:`sct_core.model.unturn_raw`),
+    each with its mirror under ``flip``; the output decoded is the mean of every look. ``(5, -5)`` costs three
+    times the passes of the flip alone and lifts six tiny-preset models by about 0.02 at IoU 0.5 and 0.7 more
+    (docs/method.md, "Test-time flip"). Not in the paper."""
 
     def __post_init__(self) -> None:
+        for a in self.turns_deg:
+            if not (math.isfinite(a) and 0.0 < abs(a) <= 45.0):
+                raise ValueError(f"turns_deg: each turn must be a non-zero angle within +-45 degrees, got {a}")
         if not 0.0 <= self.refine_iou <= 1.0:
             raise ValueError(f"refine_iou must be in [0, 1], got {self.refine_iou}")
         if not self.support_radius_m > 0.0:
@@ -78,26 +89,55 @@ class DecodeConfig:
 
 
 def network_output(
-    model: torch.nn.Module, bev: torch.Tensor, bev_cfg: BevConfig, flip: bool, raw: torch.Tensor | None = None
+    model: torch.nn.Module,
+    points_velo: np.ndarray,
+    bev_cfg: BevConfig,
+    cfg: DecodeConfig,
+    bev: torch.Tensor | None = None,
+    raw: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """The (B, 8, h, w) raw output for (B, C, H, W) BEV images; with ``flip`` (:attr:`DecodeConfig.flip`) the mean
-    of the outputs for each image and for its mirror in y (:func:`sct_core.model.mean_with_mirror`), both images in
-    one batch. ``bev_cfg`` is the images' grid, which the mirror needs symmetric in y. ``raw``: the output for
-    ``bev`` itself where it is already at hand (the viewer keeps it), so that only the mirror is run."""
-    if not flip:
+    """The (1, 8, h, w) raw output :func:`decode_boxes` reads for one scan (N, >= 3 velo points) on grid
+    ``bev_cfg``: the network's output for its BEV image, or with :attr:`DecodeConfig.flip` and
+    :attr:`DecodeConfig.turns_deg` the mean of every look (:func:`sct_core.model.mean_of_looks`), all images in one
+    batch. ``bev`` (1, C, H, W) and ``raw``: the scan's own image and output where they are at hand (the viewer keeps
+    them), so that only the other looks are run."""
+    device = next(model.parameters()).device
+    if bev is None:
+        bev = torch.from_numpy(encode_bev(points_velo, bev_cfg))[None].to(device)
+    if not cfg.flip and not cfg.turns_deg:
         return model(bev) if raw is None else raw
     lo, hi = bev_cfg.y_range_m
-    if lo != -hi:
+    if cfg.flip and lo != -hi:
         raise ValueError(
             f"the test-time flip needs a grid symmetric in y, this model's is bev.y_range_m={list(bev_cfg.y_range_m)}"
             " (predict with --no-flip)"
         )
-    if raw is None:
-        both = model(torch.cat([bev, bev.flip(-1)]))
-        raw, mirrored = both[: bev.shape[0]], both[bev.shape[0] :]
-    else:
-        mirrored = model(bev.flip(-1))
-    return mean_with_mirror(raw, mirror_y_raw(mirrored))
+    images = [bev]  # the scan's own image, then one per turn
+    for deg in cfg.turns_deg:
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        turned = np.array(points_velo, np.float32, copy=True)
+        turned[:, 0] = c * points_velo[:, 0] - s * points_velo[:, 1]
+        turned[:, 1] = s * points_velo[:, 0] + c * points_velo[:, 1]
+        images.append(torch.from_numpy(encode_bev(turned, bev_cfg))[None].to(device))
+    batch: list[torch.Tensor] = []
+    kinds: list[tuple[int, bool]] = []  # (image, mirrored) of each batch entry
+    for i, image in enumerate(images):
+        if i > 0 or raw is None:
+            batch.append(image)
+            kinds.append((i, False))
+        if cfg.flip:
+            batch.append(image.flip(-1))
+            kinds.append((i, True))
+    everywhere = torch.ones(bev_cfg.output_size, dtype=torch.bool, device=device)
+    looks, weights = ([raw], [everywhere]) if raw is not None else ([], [])
+    for (i, mirrored), out in zip(kinds, model(torch.cat(batch)).split(1), strict=True):
+        out = mirror_y_raw(out) if mirrored else out
+        valid = everywhere
+        if i > 0:
+            out, valid = unturn_raw(out, cfg.turns_deg[i - 1], model.cfg, bev_cfg)
+        looks.append(out)
+        weights.append(valid)
+    return mean_of_looks(torch.cat(looks), torch.stack(weights))
 
 
 def nms_bev(boxes_velo: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -290,8 +330,7 @@ def predict_frame(
     the candidate points that ``cfg.refine`` fits the boxes to, with the settings ``pgt`` (see
     :func:`labels_from_output`). ``bev_cfg`` must be the grid the model was trained on."""
     with torch.no_grad():
-        bev = torch.from_numpy(encode_bev(points_velo, bev_cfg))[None].to(device)
-        raw = network_output(model, bev, bev_cfg, cfg.flip)
+        raw = network_output(model, points_velo, bev_cfg, cfg)
     points_cam = None
     if cfg.refine:
         points_cam = candidate_points(points_velo, calib.T_cam_velo, calib.P2, image_size, bev_cfg)[1]

@@ -129,10 +129,12 @@ class Sources:
 
             cfg = DecodeConfig()
             net = self._network(frame)
+            points = self.seq.velodyne(frame).points
             # The boxes are `sct-core predict`'s (with its test-time flip); the network layers show the one pass.
             with self._lock, torch.no_grad():
-                raw = network_output(self.model, torch.from_numpy(net["bev"])[None], self.bev_cfg, cfg.flip, net["raw"])
-            points_cam = self.prepared.frame_points(frame, self.bev_cfg, self.seq.velodyne(frame).points)[1]
+                bev = torch.from_numpy(net["bev"])[None]
+                raw = network_output(self.model, points, self.bev_cfg, cfg, bev=bev, raw=net["raw"])
+            points_cam = self.prepared.frame_points(frame, self.bev_cfg, points)[1]
             calib = self.seq.calib
             return labels_from_output(raw, self.model.cfg, calib, frame, self.bev_cfg, cfg, points_cam, self.pgt_cfg)
 

@@ -268,8 +268,8 @@ def test_refine_needs_the_scan_and_checks_its_gate() -> None:
         DecodeConfig(refine_iou=1.5)
 
 
-def test_mean_with_mirror_averages_each_channel_as_it_is_read() -> None:
-    from sct_core.model import mean_with_mirror
+def test_mean_of_looks_averages_each_channel_as_it_is_read() -> None:
+    from sct_core.model import mean_of_looks
 
     a = torch.zeros(1, 8, 2, 3)
     b = torch.zeros(1, 8, 2, 3)
@@ -278,7 +278,9 @@ def test_mean_with_mirror_averages_each_channel_as_it_is_read() -> None:
     a[0, CHANNELS["kappa"]], b[0, CHANNELS["kappa"]] = 4.0, -4.0
     a[0, CHANNELS["yaw"]] = torch.tensor([[0.1, 0.1, 3.0], [7.0, -1.5, 0.0]])
     b[0, CHANNELS["yaw"]] = torch.tensor([[0.3, 0.1 + np.pi, -3.0], [7.2 - 2 * np.pi, 1.5, 0.0]])
-    m = mean_with_mirror(a, b)
+    both = torch.ones(2, 2, 3)
+    m = mean_of_looks(torch.cat([a, b]), both)
+    assert m.shape == (1, 8, 2, 3)
     assert torch.allclose(m[0, CHANNELS["offset"]], torch.tensor(-0.2))
     assert torch.allclose(m[0, CHANNELS["dims"]].exp(), torch.tensor(2.0))  # the geometric mean of 4 and 1
     assert torch.allclose(torch.sigmoid(m[0, CHANNELS["kappa"]]), torch.tensor(0.5), atol=1e-6)
@@ -287,30 +289,68 @@ def test_mean_with_mirror_averages_each_channel_as_it_is_read() -> None:
     # or, on a's branch, -1.5 - 0.07).
     want = torch.tensor([[0.2, 0.1, 3.0 + (2 * np.pi - 6.0) / 2], [7.1, -1.5 - (np.pi - 3.0) / 2, 0.0]])
     assert torch.allclose(m[0, CHANNELS["yaw"].start], want, atol=1e-5)
-    assert torch.allclose(mean_with_mirror(a, a), a, atol=1e-5)
+    assert torch.allclose(mean_of_looks(torch.cat([a, a]), both), a, atol=1e-5)
+    # A look weighted 0 at a pixel is left out there.
+    only_a = both.clone()
+    only_a[1, 0, 0] = 0.0
+    m = mean_of_looks(torch.cat([a, b]), only_a)
+    assert torch.allclose(m[0, :, 0, 0], a[0, :, 0, 0], atol=1e-5)
+    assert torch.allclose(m[0, CHANNELS["offset"], 1, 1], torch.tensor(-0.2))
 
 
-def test_the_flip_decodes_the_mean_of_both_looks_and_mirrors_exactly(synth_root: Path) -> None:
+def test_unturn_raw_reads_a_turned_scene_back_in_the_scan_frame() -> None:
+    """A box image of one car at P (yaw 0.3) as the network would give it for the scan turned by 10 degrees (the
+    car at R P, yaw 0.3 + 10 deg, every pixel near it pointing there) reads back as the car at P, yaw 0.3."""
+    from sct_core.bev import pillar_centres
+    from sct_core.model import boxes_velo_from, decode, unturn_raw
+
+    cfg, bev_cfg = ModelConfig.tiny(), BevConfig()
+    th = np.radians(10.0)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    car = np.array([20.0, 4.0])
+    centres = pillar_centres(bev_cfg)[..., :2]  # (h, w, 2) velo
+    delta = rot @ car - centres  # each pixel of the turned image points to the turned car
+    m = cfg.max_offset_m
+    raw = torch.zeros(1, 8, *bev_cfg.output_size)
+    near = np.linalg.norm(delta, axis=-1) < 2.5
+    raw[0, 0:2] = torch.from_numpy(m * np.arctanh(np.clip(delta / m, -0.999, 0.999))).permute(2, 0, 1)
+    raw[0, CHANNELS["yaw"]] = 0.3 + th
+    back, valid = unturn_raw(raw, 10.0, cfg, bev_cfg)
+    boxes = boxes_velo_from(decode(back, cfg, bev_cfg))[0].numpy()  # (h, w, 7)
+    # The pixels about P in the scan's frame (those whose turned centre is near the turned car).
+    about = np.linalg.norm(centres - car, axis=-1) < 2.0
+    assert about.sum() > 20 and valid.numpy()[about].all() and near.any()
+    np.testing.assert_allclose(boxes[about][:, :2], np.broadcast_to(car, (about.sum(), 2)), atol=0.05)
+    np.testing.assert_allclose(boxes[about][:, 6], 0.3, atol=1e-5)
+    # Far ahead at the grid's sides the turned centres leave the grid: those pixels hold nothing.
+    assert not valid.numpy().all() and valid.numpy().mean() > 0.8
+
+
+def test_the_looks_decode_their_mean_and_the_flip_mirrors_exactly(synth_root: Path) -> None:
     """``network_output`` with the flip is the mean of the outputs for the image and for its mirror, whether it runs
     both or is handed the first; the boxes the shipped model gives a mirrored scan are the mirrored boxes of the
-    scan (one pass alone would not mirror exactly: the network is not)."""
+    scan (one pass alone would not mirror exactly: the network is not). The turned looks keep every confident box
+    where the flip alone puts it."""
     from sct_core import kitti
     from sct_core.bev import encode_bev
-    from sct_core.model import mean_with_mirror, mirror_y_raw
+    from sct_core.model import decode, mean_of_looks, mirror_y_raw, unturn_raw
     from sct_core.predict import network_output
     from sct_core.train import load_model
 
     net, _ = load_model(Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt")
     bev_cfg = BevConfig()
     scan = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ).velodyne(0).points
+    mirrored_scan = scan * np.array([1.0, -1.0, 1.0, 1.0], np.float32)
     bev = torch.from_numpy(encode_bev(scan, bev_cfg))[None]
+    flip, single = DecodeConfig(), DecodeConfig(flip=False)
     with torch.no_grad():
         one, mirror = net(bev), net(bev.flip(-1))
-        out = network_output(net, bev, bev_cfg, flip=True)
-        handed = network_output(net, bev, bev_cfg, flip=True, raw=one)
-        of_mirror = network_output(net, bev.flip(-1), bev_cfg, flip=True)
-        assert torch.equal(network_output(net, bev, bev_cfg, flip=False), one)
-    assert torch.allclose(out, mean_with_mirror(one, mirror_y_raw(mirror)), atol=1e-5)
+        out = network_output(net, scan, bev_cfg, flip)
+        handed = network_output(net, scan, bev_cfg, flip, bev=bev, raw=one)
+        of_mirror = network_output(net, mirrored_scan, bev_cfg, flip)
+        assert torch.equal(network_output(net, scan, bev_cfg, single), one)
+        turned = network_output(net, scan, bev_cfg, dataclasses.replace(flip, turns_deg=(5.0, -5.0)))
+    assert torch.allclose(out, mean_of_looks(torch.cat([one, mirror_y_raw(mirror)]), torch.ones(2, 152, 152)))
     assert torch.allclose(handed, out, atol=1e-5)
     assert not torch.allclose(out, one, atol=1e-3)  # the mirror is a second look, not the same one
     cfg = DecodeConfig(score_threshold=0.05, refine=False)
@@ -336,18 +376,40 @@ def test_the_flip_decodes_the_mean_of_both_looks_and_mirrors_exactly(synth_root:
     for c in (dataclasses.replace(cfg, support=False, vote_radius_m=0.0), cfg):
         assert mirror_gap(out, of_mirror, c) < 1e-3
     assert mirror_gap(one, mirror, cfg) > 1e-2
+    # Turned by 5 degrees, a car 20 m away moves 1.7 m. The shipped model, shown the turned scan, predicts the same
+    # centres once its output is read back, where both looks are confident (a turn read back the wrong way would
+    # not); and the mean of the looks is what the turned looks decode to.
+    c, s = np.cos(np.radians(5.0)), np.sin(np.radians(5.0))
+    turned_scan = scan.copy()
+    turned_scan[:, 0], turned_scan[:, 1] = c * scan[:, 0] - s * scan[:, 1], s * scan[:, 0] + c * scan[:, 1]
+    with torch.no_grad():
+        of_turned = net(torch.from_numpy(encode_bev(turned_scan, bev_cfg))[None])
+    gaps = {}
+    for deg in (5.0, -5.0):
+        back, valid = unturn_raw(of_turned, deg, net.cfg, bev_cfg)
+        a, b = decode(one, net.cfg, bev_cfg), decode(back, net.cfg, bev_cfg)
+        sure = (a["kappa"][0] > 0.5) & (b["kappa"][0] > 0.5) & valid
+        gaps[deg] = float((a["centre_velo"][0][sure] - b["centre_velo"][0][sure])[:, :2].norm(dim=-1).median())
+        if deg > 0:
+            assert sure.sum() > 30
+    assert gaps[5.0] < 0.5 < 1.5 < gaps[-5.0], gaps  # on 0010 frame 0: 0.33 m against 2.34 m
+    assert not torch.allclose(turned, out, atol=1e-3)
 
 
-def test_the_flip_needs_a_grid_symmetric_in_y() -> None:
+def test_the_looks_check_their_settings() -> None:
     from sct_core.model import SCTNet
     from sct_core.predict import network_output
 
     net = SCTNet(ModelConfig.tiny()).eval()
     lopsided = BevConfig(y_range_m=(-20.0, 16.0))
-    bev = torch.rand(1, 3, 608, 608)
+    scan = np.random.default_rng(0).uniform([0, -15, -2, 0], [40, 15, 1, 1], (2000, 4)).astype(np.float32)
     with pytest.raises(ValueError, match=r"symmetric in y.*-20.0, 16.0.*--no-flip"):
-        network_output(net, bev, lopsided, flip=True)
-    assert network_output(net, bev, lopsided, flip=False).shape == (1, 8, 152, 152)
+        network_output(net, scan, lopsided, DecodeConfig())
+    with torch.no_grad():
+        assert network_output(net, scan, lopsided, DecodeConfig(flip=False)).shape == (1, 8, 152, 152)
+    for bad in (0.0, 50.0, float("nan")):
+        with pytest.raises(ValueError, match="turns_deg"):
+            DecodeConfig(turns_deg=(5.0, bad))
 
 
 def test_the_viewer_shows_the_boxes_sct_core_predict_writes(synth_root: Path, tmp_path: Path) -> None:
