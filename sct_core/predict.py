@@ -69,14 +69,14 @@ class DecodeConfig:
     """Test-time flip: run the network on the BEV image and on its mirror (velo y -> -y, the columns reversed) and
     decode the mean of the two outputs (:func:`network_output`). Not in the paper; a road scene mirrored is still
     a road scene, and two looks at each object steady its box. Costs a second forward pass. On the synthetic test
-    split it lifts the tcr BEV mAP of tiny-preset models at IoU 0.5 and 0.7 (docs/method.md, "Test-time flip").
-    Needs a grid symmetric in y."""
+    split it lifts the tcr BEV mAP of six tiny-preset models from a mean of 0.53 to 0.55 at IoU 0.5 and from 0.38 to
+    0.43 at 0.7 (docs/method.md, "Two looks are better than one"). Needs a grid symmetric in y."""
     turns_deg: tuple[float, ...] = ()
     """More looks: the scan turned about the velo z axis through the sensor by each of these angles (degrees), its
     BEV image made again and the network's output read back on the scan's grid (:func:`sct_core.model.unturn_raw`),
     each with its mirror under ``flip``; the output decoded is the mean of every look. ``(5, -5)`` costs three
-    times the passes of the flip alone and lifts six tiny-preset models by about 0.02 at IoU 0.5 and 0.7 more
-    (docs/method.md, "Test-time flip"). Not in the paper."""
+    times the passes of the flip alone and lifts four tiny-preset models by 0.01-0.02 at IoU 0.5 and 0.02-0.04 at
+    0.7 over the flip (docs/method.md, "Two looks are better than one"). Not in the paper."""
 
     def __post_init__(self) -> None:
         for a in self.turns_deg:
@@ -330,7 +330,8 @@ def predict_frame(
     the candidate points that ``cfg.refine`` fits the boxes to, with the settings ``pgt`` (see
     :func:`labels_from_output`). ``bev_cfg`` must be the grid the model was trained on."""
     with torch.no_grad():
-        raw = network_output(model, points_velo, bev_cfg, cfg)
+        bev = torch.from_numpy(encode_bev(points_velo, bev_cfg))[None].to(device)
+        raw = network_output(model, points_velo, bev_cfg, cfg, bev=bev)
     points_cam = None
     if cfg.refine:
         points_cam = candidate_points(points_velo, calib.T_cam_velo, calib.P2, image_size, bev_cfg)[1]
