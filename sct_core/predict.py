@@ -81,7 +81,7 @@ class DecodeConfig:
     def __post_init__(self) -> None:
         for a in self.turns_deg:
             if not (math.isfinite(a) and 0.0 < abs(a) <= 45.0):
-                raise ValueError(f"turns_deg: each turn must be a non-zero angle within +-45 degrees, got {a}")
+                raise ValueError(f"turns_deg (--turns): each turn must be non-zero and within +-45 degrees, not {a}")
         if not 0.0 <= self.refine_iou <= 1.0:
             raise ValueError(f"refine_iou must be in [0, 1], got {self.refine_iou}")
         if not self.support_radius_m > 0.0:

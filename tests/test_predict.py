@@ -86,6 +86,16 @@ def test_predict_then_evaluate(
     )
     text = (out / f"{SYNTH_SEQ}.txt").read_text().splitlines()
     assert text and all(len(line.split()) == 18 and line.split()[1] == "-1" for line in text)
+    # --no-flip and --turns reach the decoding: each changes the boxes; a turn out of range names the setting.
+    argv = ["predict", "--checkpoint", str(ckpt), "--root", str(synth_root), "--seq", SYNTH_SEQ]
+    argv += ["--score-threshold", "0.0", "--out"]
+    files = {}
+    for name, extra in (("one", ["--no-flip"]), ("turned", ["--turns", "5", "-5"])):
+        assert run([*argv, str(tmp_path / name), *extra]) == 0
+        files[name] = (tmp_path / name / f"{SYNTH_SEQ}.txt").read_text().splitlines()
+    assert len({tuple(text), tuple(files["one"]), tuple(files["turned"])}) == 3
+    assert run([*argv, str(tmp_path / "bad"), "--turns", "90"]) == 2
+    assert "--turns): each turn must be non-zero" in capsys.readouterr().err
     metrics = tmp_path / "m.json"
     assert (
         run(
