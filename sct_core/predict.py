@@ -75,8 +75,9 @@ class DecodeConfig:
     """More looks: the scan turned about the velo z axis through the sensor by each of these angles (degrees), its
     BEV image made again and the network's output read back on the scan's grid (:func:`sct_core.model.unturn_raw`),
     each with its mirror under ``flip``; the output decoded is the mean of every look. ``(5, -5)`` costs three
-    times the passes of the flip alone and lifts four tiny-preset models by 0.01-0.02 at IoU 0.5 and 0.02-0.04 at
-    0.7 over the flip (docs/method.md, "Two looks are better than one"). Not in the paper."""
+    times the passes of the flip alone; over the flip, it lifts the mean of six tiny-preset models from 0.546 to 0.565
+    at IoU 0.5 and from 0.431 to 0.451 at 0.7 (docs/method.md, "Two looks are better than one"). Not in the
+    paper."""
 
     def __post_init__(self) -> None:
         for a in self.turns_deg:
