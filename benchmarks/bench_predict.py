@@ -4,7 +4,8 @@ For the shipped checkpoint (or ``--checkpoint``) on frames of a synthetic test s
 :func:`sct_core.predict.predict_frame` per frame with ``DecodeConfig.refine`` off and on (the refit finds the
 scan's candidate points, a RANSAC ground fit among them, clusters them and fits each kept box), each with one
 pass of the network and with the test-time flip (``DecodeConfig.flip``, the default: the image and its mirror in
-one batch), and the number of boxes per frame.
+one batch), refined with the turned looks too (``DecodeConfig.turns_deg = (5, -5)``), and the number of boxes
+per frame.
 
     .venv/bin/python benchmarks/bench_predict.py [--seq 0010] [--frames 10]
 """
@@ -44,8 +45,14 @@ def main() -> None:
     chosen = [frames[i] for i in np.linspace(0, len(frames) - 1, args.frames).astype(int)]
     scans = {t: seq.velodyne(t).points for t in chosen}
     summary = {}
-    for flip, refine in ((False, False), (False, True), (True, False), (True, True)):
-        cfg = DecodeConfig(refine=refine, flip=flip)
+    for flip, refine, turns in (
+        (False, False, ()),
+        (False, True, ()),
+        (True, False, ()),
+        (True, True, ()),
+        (True, True, (5.0, -5.0)),
+    ):
+        cfg = DecodeConfig(refine=refine, flip=flip, turns_deg=turns)
         medians, boxes = [], []
         for t in chosen:
             stats = timeit(
@@ -55,7 +62,7 @@ def main() -> None:
             )
             medians.append(stats["median_ms"])
             boxes.append(len(predict_frame(model, scans[t], seq.calib, t, bev, cfg, torch.device("cpu"), size)))
-        case = ("refine" if refine else "network_only") + ("_flip" if flip else "")
+        case = ("refine" if refine else "network_only") + ("_flip" if flip else "") + ("_turns" if turns else "")
         summary[case] = round(float(np.median(medians)), 1)
         emit(
             {
@@ -71,7 +78,7 @@ def main() -> None:
     print(
         f"predict per frame, 1 thread: {summary['network_only_flip']} ms network and decoding, "
         f"{summary['refine_flip']} ms refined (one pass of the network: {summary['network_only']} / "
-        f"{summary['refine']} ms)"
+        f"{summary['refine']} ms; with --turns 5 -5: {summary['refine_flip_turns']} ms refined)"
     )
 
 
