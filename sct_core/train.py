@@ -95,7 +95,9 @@ class TrainConfig:
     """Gradient norm clip (0: off)."""
     flip_y: float = 0.0
     """Probability that a frame is seen mirrored (velo y -> -y, the BEV's columns reversed) in a step
-    (:func:`mirror_y_raw`); the pseudo-GT and the loss see the output mapped back, so nothing else changes."""
+    (:func:`mirror_y_raw`); the pseudo-GT and the loss see the output mapped back, so nothing else changes. With
+    0.5 the tiny preset's one pass scores what the test-time flip (``DecodeConfig.flip``) gives a model trained
+    without it, and the two together add nothing (docs/method.md, runs BJ, BJ1), so it is off."""
     drop_points: float = 0.3
     """Probability that a scan point is left out of a frame's BEV input in an epoch (drawn from the seed, the epoch
     and the frame, so a resumed run draws the same): the network sees a sparser scan each time, while the
