@@ -129,17 +129,16 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
                             cell[1] += 1
     all_m = evaluate_frames(gt_all_frames, pred_all, P2s, cfg)
     mov_m = evaluate_frames(gt_moving_frames, pred_moving, P2s, cfg)
-    share = _share
     return {
         "seqs": seqs,
         "predictions": str(pred_dir),
-        "found_moving": {c: share(*found["moving"][c]) for c in CLASSES},
-        "found_static": {c: share(*found["static"][c]) for c in CLASSES},
+        "found_moving": {c: _share(*found["moving"][c]) for c in CLASSES},
+        "found_static": {c: _share(*found["static"][c]) for c in CLASSES},
         "found_moving_at": {
-            str(t): share(n, found["moving"]["Vehicle"][1]) for t, n in zip(levels, vehicle_at["moving"], strict=True)
+            str(t): _share(n, found["moving"]["Vehicle"][1]) for t, n in zip(levels, vehicle_at["moving"], strict=True)
         },
         "found_static_at": {
-            str(t): share(n, found["static"]["Vehicle"][1]) for t, n in zip(levels, vehicle_at["static"], strict=True)
+            str(t): _share(n, found["static"]["Vehicle"][1]) for t, n in zip(levels, vehicle_at["static"], strict=True)
         },
         "n_moving": {c: found["moving"][c][1] for c in CLASSES},
         "n_static": {c: found["static"][c][1] for c in CLASSES},

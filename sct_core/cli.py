@@ -420,7 +420,7 @@ def predict(
         refine=refine,
         refine_iou=refine_iou,
         flip=flip,
-        turns_deg=tuple(turns),
+        turns_deg=turns,
     )
     path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split)
     print(f"wrote {path}")

@@ -50,6 +50,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sct_core.bev import DEFAULT_BEV_CONFIG, BevConfig, pillar_centres, velo_to_bev_pixel
+from sct_core.geometry import rot_z
 
 __all__ = [
     "CHANNELS",
@@ -398,7 +399,7 @@ def unturn_raw(raw: Tensor, deg: float, cfg: ModelConfig, bev_cfg: BevConfig) ->
     th = math.radians(deg)
     c, s = math.cos(th), math.sin(th)
     centres = _pillar_centres_cached(bev_cfg)  # (h, w, 3) velo
-    turned = centres[..., :2] @ np.array([[c, s], [-s, c]])  # (h, w, 2): R(th) applied to each centre
+    turned = centres[..., :2] @ rot_z(th)[:2, :2].T  # (h, w, 2): each centre turned
     rows, cols = velo_to_bev_pixel(turned.reshape(-1, 2), bev_cfg, stride=bev_cfg.stride)
     h, w = bev_cfg.output_size
     rows, cols = rows.reshape(h, w), cols.reshape(h, w)

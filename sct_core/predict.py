@@ -26,7 +26,14 @@ from scipy.spatial import cKDTree
 from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.crop import point_clusters
-from sct_core.geometry import bev_iou_pairs, bev_iou_velo, boxes_cam_to_image, boxes_velo_to_bev, boxes_velo_to_cam
+from sct_core.geometry import (
+    bev_iou_pairs,
+    bev_iou_velo,
+    boxes_cam_to_image,
+    boxes_velo_to_bev,
+    boxes_velo_to_cam,
+    rot_z,
+)
 from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_of_looks, mirror_y_raw, unturn_raw
 from sct_core.prepare import IMAGE_SIZE, image_size_of
 from sct_core.pseudo_gt import PseudoGTConfig, anchors_lwh, boxes_fit_to_velo, static_boxes
@@ -115,10 +122,8 @@ def network_output(
         )
     images = [bev]  # the scan's own image, then one per turn
     for deg in cfg.turns_deg:
-        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
         turned = np.array(points_velo, np.float32, copy=True)
-        turned[:, 0] = c * points_velo[:, 0] - s * points_velo[:, 1]
-        turned[:, 1] = s * points_velo[:, 0] + c * points_velo[:, 1]
+        turned[:, :2] = points_velo[:, :2] @ rot_z(math.radians(deg))[:2, :2].T.astype(np.float32)
         images.append(torch.from_numpy(encode_bev(turned, bev_cfg))[None].to(device))
     batch: list[torch.Tensor] = []
     kinds: list[tuple[int, bool]] = []  # (image, mirrored) of each batch entry
