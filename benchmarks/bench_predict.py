@@ -4,8 +4,8 @@ For the shipped checkpoint (or ``--checkpoint``) on frames of a synthetic test s
 :func:`sct_core.predict.predict_frame` per frame with ``DecodeConfig.refine`` off and on (the refit finds the
 scan's candidate points, a RANSAC ground fit among them, clusters them and fits each kept box), each with one
 pass of the network and with the test-time flip (``DecodeConfig.flip``, the default: the image and its mirror in
-one batch), refined with the turned looks too (``DecodeConfig.turns_deg = (5, -5)``), and the number of boxes
-per frame.
+one batch), refined with the turned looks too (``DecodeConfig.turns_deg = (5, -5)``), refined without the long
+boxes (``DecodeConfig.long_boxes`` off: no box grows past its anchor), and the number of boxes per frame.
 
     .venv/bin/python benchmarks/bench_predict.py [--seq 0010] [--frames 10]
 """
@@ -45,14 +45,15 @@ def main() -> None:
     chosen = [frames[i] for i in np.linspace(0, len(frames) - 1, args.frames).astype(int)]
     scans = {t: seq.velodyne(t).points for t in chosen}
     summary = {}
-    for flip, refine, turns in (
-        (False, False, ()),
-        (False, True, ()),
-        (True, False, ()),
-        (True, True, ()),
-        (True, True, (5.0, -5.0)),
+    for flip, refine, turns, long in (
+        (False, False, (), True),
+        (False, True, (), True),
+        (True, False, (), True),
+        (True, True, (), True),
+        (True, True, (), False),
+        (True, True, (5.0, -5.0), True),
     ):
-        cfg = DecodeConfig(refine=refine, flip=flip, turns_deg=turns)
+        cfg = DecodeConfig(refine=refine, flip=flip, turns_deg=turns, long_boxes=long)
         medians, boxes = [], []
         for t in chosen:
             stats = timeit(
@@ -63,6 +64,7 @@ def main() -> None:
             medians.append(stats["median_ms"])
             boxes.append(len(predict_frame(model, scans[t], seq.calib, t, bev, cfg, torch.device("cpu"), size)))
         case = ("refine" if refine else "network_only") + ("_flip" if flip else "") + ("_turns" if turns else "")
+        case += "" if long or not refine else "_no_long_boxes"
         summary[case] = round(float(np.median(medians)), 1)
         emit(
             {
@@ -77,8 +79,9 @@ def main() -> None:
         )
     print(
         f"predict per frame, 1 thread: {summary['network_only_flip']} ms network and decoding, "
-        f"{summary['refine_flip']} ms refined (one pass of the network: {summary['network_only']} / "
-        f"{summary['refine']} ms; with --turns 5 -5: {summary['refine_flip_turns']} ms refined)"
+        f"{summary['refine_flip']} ms refined ({summary['refine_flip_no_long_boxes']} ms with --no-long-boxes; one "
+        f"pass of the network: {summary['network_only']} / {summary['refine']} ms; with --turns 5 -5: "
+        f"{summary['refine_flip_turns']} ms refined)"
     )
 
 

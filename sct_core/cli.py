@@ -378,6 +378,7 @@ def predict(
     support: bool = True,
     refine: bool = True,
     refine_iou: float = 0.1,
+    long_boxes: bool = True,
     flip: bool = True,
     turns: tuple[float, ...] = (),
     device: Literal["cpu", "cuda"] = "cpu",
@@ -399,6 +400,9 @@ def predict(
         refine: refit each box to the scan's points about it, as the static pseudo-GT boxes are fitted
             (--no-refine: the network's boxes as they are).
         refine_iou: a refitted box replaces the network's only if their BEV IoU is at least this.
+        long_boxes: with --refine, a box whose cluster of points runs on past it is refitted to the whole cluster
+            where that is a vehicle longer than every anchor (a truck, a bus), and the boxes on it dropped
+            (--no-long-boxes: every box keeps to its anchor's size).
         flip: decode the mean of the network's outputs for the BEV image and for its mirror in y (--no-flip: one
             pass, the image alone).
         turns: degrees, e.g. --turns 5 -5: also look at the scan turned about the sensor by each angle (each with
@@ -419,6 +423,7 @@ def predict(
         support=support,
         refine=refine,
         refine_iou=refine_iou,
+        long_boxes=long_boxes,
         flip=flip,
         turns_deg=turns,
     )

@@ -25,13 +25,16 @@ from scipy.spatial import cKDTree
 
 from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
+from sct_core.boxfit import fit_amodal, lshape_yaw
 from sct_core.crop import point_clusters
 from sct_core.geometry import (
+    bev_intersection_area,
     bev_iou_pairs,
     bev_iou_velo,
     boxes_cam_to_image,
     boxes_velo_to_bev,
     boxes_velo_to_cam,
+    points_in_boxes_velo,
     rot_z,
 )
 from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_of_looks, mirror_y_raw, unturn_raw
@@ -86,12 +89,20 @@ class DecodeConfig:
     at IoU 0.5 and from 0.431 to 0.451 at 0.7 (docs/method.md, "Two looks are better than one"). Not in the
     paper."""
 
+    long_boxes: bool = True
+    """With ``refine``: a box whose cluster of points runs on past it is refitted to the whole cluster where that
+    is a vehicle longer than the largest anchor (:func:`extend_boxes`); the boxes on the same object are dropped."""
+    long_lw_m: tuple[float, float] = (13.0, 3.2)
+    """The largest (length, width) in metres of an extended box (``long_boxes``)."""
+
     def __post_init__(self) -> None:
         for a in self.turns_deg:
             if not (math.isfinite(a) and 0.0 < abs(a) <= 45.0):
                 raise ValueError(f"turns_deg (--turns): each turn must be non-zero and within +-45 degrees, not {a}")
         if not 0.0 <= self.refine_iou <= 1.0:
             raise ValueError(f"refine_iou must be in [0, 1], got {self.refine_iou}")
+        if not (len(self.long_lw_m) == 2 and all(math.isfinite(v) and v > 0.0 for v in self.long_lw_m)):
+            raise ValueError(f"long_lw_m must be a positive (length, width) in metres, got {self.long_lw_m}")
         if not self.support_radius_m > 0.0:
             raise ValueError(f"support_radius_m must be positive (metres), got {self.support_radius_m}")
 
@@ -238,6 +249,7 @@ def refine_boxes(
     T_cam_velo: np.ndarray,
     min_iou: float = 0.1,
     pgt: PseudoGTConfig | None = None,
+    labels: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Boxes refitted to the scan, as :func:`sct_core.pseudo_gt.static_boxes` fits a static object of frame t.
 
@@ -256,6 +268,8 @@ def refine_boxes(
         min_iou: smallest BEV IoU of a refitted box with the network's.
         pgt: the fit's settings (anchors, cluster_m, recentre, amodal_margin, min_points); default
             ``PseudoGTConfig()``.
+        labels: (M,) cluster of each point (:func:`sct_core.crop.point_clusters` with ``pgt.cluster_m``) where
+            the caller has them; computed here otherwise.
 
     Returns:
         boxes_velo (N, 7), refitted where ``refined`` (N,) bool.
@@ -271,8 +285,13 @@ def refine_boxes(
     T = torch.as_tensor(T_cam_velo, dtype=torch.float32)
     pts = torch.as_tensor(points_cam, dtype=torch.float32)
     centres = torch.from_numpy(boxes[:, :3]).float() @ T[:3, :3].T + T[:3, 3]
-    labels = point_clusters(pts, pgt.cluster_m) if pgt.cluster_m is not None else None
-    box, n_pts, short, _, _ = static_boxes(pts, centres, torch.from_numpy(row), anchors, pgt, labels)
+    if pgt.cluster_m is None:
+        clusters = None
+    elif labels is not None:
+        clusters = torch.as_tensor(labels, dtype=torch.long)
+    else:
+        clusters = point_clusters(pts, pgt.cluster_m)
+    box, n_pts, short, _, _ = static_boxes(pts, centres, torch.from_numpy(row), anchors, pgt, clusters)
     fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.linalg.inv(T)).double().numpy()
     ok = ((box.completed_by >= 0) & (n_pts >= pgt.min_points) & ~short).numpy()
     iou = bev_iou_pairs(boxes_velo_to_bev(boxes), boxes_velo_to_bev(fit))
@@ -280,6 +299,102 @@ def refine_boxes(
     out = boxes.copy()
     out[refined] = fit[refined]
     return out, refined
+
+
+def extend_boxes(
+    boxes_velo: np.ndarray,
+    points_cam: np.ndarray,
+    T_cam_velo: np.ndarray,
+    max_lw_m: tuple[float, float],
+    pgt: PseudoGTConfig | None = None,
+    labels: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes of objects longer than every anchor: a box whose cluster of points runs on past it is refitted to
+    the whole cluster, if that is longer than the largest anchor (times ``pgt.amodal_margin``) and no longer or
+    wider than ``max_lw_m``; the boxes that lie mostly inside such a box are dropped.
+
+    The cylinder of the largest anchor (the paper's car) holds 5 m of a 10 m truck or a bus, which the network
+    then boxes as a car at one end, or as two. The connected cluster (:func:`sct_core.crop.point_clusters`,
+    ``pgt.cluster_m``) is the whole vehicle: the ground is not among the candidate points, and 0.6 m of empty
+    space separates two objects.
+
+    Args:
+        boxes_velo: (N, 7) ``x, y, z, l, w, h, yaw``, velo frame, highest score first.
+        points_cam: (M, 3) candidate points of the scan (ground left out), rectified camera frame.
+        T_cam_velo: (4, 4) velo -> rectified camera.
+        max_lw_m: (length, width) in metres that a refitted box may not exceed.
+        pgt: the settings of the fit (anchors, cluster_m, amodal_margin, amodal_min_seen, min_points).
+        labels: (M,) cluster of each point (as :func:`refine_boxes`), or None: computed here.
+
+    Returns:
+        boxes_velo (N, 7) with the extended boxes replaced, ``extended`` (N,) bool and ``keep`` (N,) bool: False
+        for a box with at least half its footprint inside an extended box of a higher score.
+    """
+    pgt = pgt if pgt is not None else PseudoGTConfig()
+    boxes = np.asarray(boxes_velo, dtype=np.float64).reshape(-1, 7).copy()
+    n = len(boxes)
+    extended, keep = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
+    if n == 0 or len(points_cam) < pgt.min_points or pgt.cluster_m is None:
+        return boxes, extended, keep
+    T = np.asarray(T_cam_velo, dtype=np.float64)
+    pts = np.asarray(points_cam, dtype=np.float64)
+    if labels is None:
+        labels = point_clusters(torch.from_numpy(pts), pgt.cluster_m).numpy()
+    labels = np.asarray(labels, dtype=np.int64)
+    velo = (pts - T[:3, 3]) @ np.linalg.inv(T[:3, :3]).T
+    inside = points_in_boxes_velo(velo, boxes)  # (N, M)
+    total = np.bincount(labels)
+    # Each cluster's axis-aligned extent in the camera x-z plane: one that cannot fit in max_lw_m is no vehicle
+    # (a facade, a hedge), and fitting it would cost the most.
+    lo = np.full((total.size, 2), np.inf)
+    hi = np.full((total.size, 2), -np.inf)
+    np.minimum.at(lo, labels, pts[:, [0, 2]])
+    np.maximum.at(hi, labels, pts[:, [0, 2]])
+    too_large = np.linalg.norm(hi - lo, axis=1) > math.hypot(*max_lw_m)
+    own = np.full(n, -1)
+    for i in np.flatnonzero(inside.sum(axis=1) >= pgt.min_points):
+        lab, count = np.unique(labels[inside[i]], return_counts=True)
+        k = int(np.argmax(count))
+        # The cluster runs on past the box: a quarter of it or more lies outside.
+        if not too_large[lab[k]] and total[lab[k]] - count[k] >= max(pgt.min_points, 0.25 * total[lab[k]]):
+            own[i] = lab[k]
+    rows = np.flatnonzero(own >= 0)
+    if rows.size == 0:
+        return boxes, extended, keep
+    # Each cluster is fitted once, however many boxes lie on it.
+    clusters, of_row = np.unique(own[rows], return_inverse=True)
+    members = [np.flatnonzero(labels == c) for c in clusters]
+    C = clusters.size
+    sid = torch.from_numpy(np.repeat(np.arange(C), [len(m) for m in members]))
+    pid = torch.from_numpy(np.concatenate(members))
+    tp = torch.from_numpy(pts).float()
+    phi = lshape_yaw(tp, sid, pid, C)
+    seen = fit_amodal(tp, sid, pid, C, phi, None).visible_dims
+    first = seen[:, 0] >= seen[:, 2]  # the longer side runs along phi
+    phi = torch.where(first, phi, phi + torch.pi / 2)
+    length = torch.maximum(seen[:, 0], seen[:, 2])
+    width = torch.minimum(seen[:, 0], seen[:, 2])
+    a = anchors_lwh(pgt.anchors())[-1]  # the largest anchor: (length, height, width)
+    ok = (length > a[0] * pgt.amodal_margin) & (length <= max_lw_m[0]) & (width <= max_lw_m[1])
+    want = torch.stack([length, a[1].expand_as(length), torch.maximum(width, a[2])], dim=-1)
+    box = fit_amodal(tp, sid, pid, C, phi, want[:, None, :] * 1.001, min_seen=pgt.amodal_min_seen)
+    fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.from_numpy(np.linalg.inv(T)).float()).double()
+    fit, ok = fit.numpy()[of_row], ok.numpy()[of_row]  # (len(rows), ...) per box
+    # The box it replaces must lie on the refitted one (its centre inside it), or the cluster is another's.
+    ok &= points_in_boxes_velo(boxes[rows, :3], fit).diagonal()
+    boxes[rows[ok]] = fit[ok]
+    extended[rows[ok]] = True
+    rects = boxes_velo_to_bev(boxes)
+    area = rects[:, 2] * rects[:, 3]
+    for i in np.flatnonzero(extended):
+        if not keep[i]:
+            continue
+        later = np.arange(i + 1, n)
+        later = later[keep[later]]
+        if later.size:
+            cover = bev_intersection_area(rects[later], rects[i : i + 1])[:, 0] / np.maximum(area[later], 1e-9)
+            keep[later[cover >= 0.5]] = False
+    return boxes, extended & keep, keep
 
 
 def anchor_types(dims_lwh: np.ndarray, model_cfg: ModelConfig) -> list[str]:
@@ -313,7 +428,14 @@ def labels_from_output(
     if cfg.refine:
         if points_cam is None:
             raise ValueError("DecodeConfig.refine fits the boxes to the scan: pass its candidate points (points_cam)")
-        boxes_velo, _ = refine_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.refine_iou, pgt)
+        pgt = pgt if pgt is not None else PseudoGTConfig()
+        labels = None
+        if pgt.cluster_m is not None:  # computed once for the refit and the extension
+            labels = point_clusters(torch.from_numpy(np.asarray(points_cam)), pgt.cluster_m).numpy()
+        boxes_velo, _ = refine_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.refine_iou, pgt, labels)
+        if cfg.long_boxes:
+            boxes_velo, _, keep = extend_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.long_lw_m, pgt, labels)
+            boxes_velo, scores = boxes_velo[keep], scores[keep]
     boxes_cam = boxes_velo_to_cam(boxes_velo, calib.T_cam_velo)
     bbox, _ = boxes_cam_to_image(boxes_cam, calib.P2)
     return kitti.Labels.from_boxes_cam(

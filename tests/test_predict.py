@@ -260,6 +260,60 @@ def test_refine_keeps_the_network_box_of_a_car_that_shows_one_short_face() -> No
     assert refine_boxes(net[:0], rear, T_CAM_VELO)[0].shape == (0, 7)
 
 
+def test_long_boxes_take_a_truck_whole_and_leave_a_car_as_it_is() -> None:
+    """A 10 m truck (2.5 m wide) showing its side and rear, boxed by the network as two cars along it, and a car
+    parked 1 m ahead of it: the truck's first box becomes the truck and its second is dropped; the car, whose
+    points all lie in its box, keeps its box. A limit below the truck's length, or a wall longer than any vehicle,
+    leaves every box as it was."""
+    from sct_core.geometry import bev_iou_velo
+    from sct_core.predict import extend_boxes
+
+    truck_cam = np.array([-4.0, 0.2, 18.0])  # velo (18, 4, -0.2), its length along velo x
+    car_cam = np.array([-4.0, 0.9, 26.1])  # 1 m past the truck's front (23 m)
+    pts = np.vstack([_faces_seen(truck_cam, 10.0, 2.5, 3.2, "sr"), _faces_seen(car_cam, 4.2, 1.8, 1.5, "s")])
+    truck = np.array([[18.0, 4.0, -0.2, 10.0, 2.5, 3.2, 0.0]])
+    net = np.array(
+        [
+            [15.3, 3.5, -0.9, 4.6, 1.9, 1.6, 0.0],  # the truck's rear half
+            [26.1, 3.8, -0.9, 4.2, 1.8, 1.5, 0.0],  # the car
+            [20.3, 3.5, -0.9, 4.6, 1.9, 1.6, 0.0],  # the truck's front half
+        ]
+    )
+    assert bev_iou_velo(net[[0, 2]], truck).max() < 0.4
+    boxes, extended, keep = extend_boxes(net, pts, T_CAM_VELO, (13.0, 3.2))
+    assert extended.tolist() == [True, False, False] and keep.tolist() == [True, True, False]
+    assert bev_iou_velo(boxes[:1], truck)[0, 0] > 0.9
+    np.testing.assert_allclose(boxes[1], net[1])
+    for limit in ((8.0, 3.2), (13.0, 2.0)):
+        boxes, extended, keep = extend_boxes(net, pts, T_CAM_VELO, limit)
+        assert not extended.any() and keep.all() and np.array_equal(boxes, net)
+    wall = _faces_seen(np.array([-4.0, 0.2, 18.0]), 20.0, 0.2, 3.0, "s")
+    boxes, extended, keep = extend_boxes(net[:1], wall, T_CAM_VELO, (13.0, 3.2))
+    assert not extended.any() and np.array_equal(boxes, net[:1])
+    assert extend_boxes(net[:0], pts, T_CAM_VELO, (13.0, 3.2))[0].shape == (0, 7)
+    with pytest.raises(ValueError, match="long_lw_m"):
+        DecodeConfig(long_lw_m=(13.0, 0.0))
+
+
+def test_predict_cli_passes_no_long_boxes(tmp_path: Path, synth_root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--no-long-boxes`` reaches DecodeConfig (the untrained model of test_predict_then_evaluate boxes no
+    cluster longer than an anchor, so the files alone cannot show it)."""
+    import sct_core.predict
+    from sct_core.cli import run
+
+    seen: list[DecodeConfig] = []
+
+    def capture(checkpoint, root, seq, out, cfg, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        seen.append(cfg)
+        return Path(out) / f"{seq}.txt"
+
+    monkeypatch.setattr(sct_core.predict, "run_predict", capture)
+    argv = ["predict", "--checkpoint", str(tmp_path / "m.pt"), "--root", str(synth_root), "--seq", SYNTH_SEQ]
+    assert run([*argv, "--out", str(tmp_path)]) == 0
+    assert run([*argv, "--out", str(tmp_path), "--no-long-boxes"]) == 0
+    assert [c.long_boxes for c in seen] == [True, False]
+
+
 def test_refine_needs_the_scan_and_checks_its_gate() -> None:
     from sct_core import kitti
     from sct_core.predict import labels_from_output
