@@ -106,6 +106,17 @@ class TrainConfig:
     it score tcr BEV 0.36-0.38 at IoU 0.5 against 0.33-0.37 with 0, and 0.5 scores 0.33 (docs/method.md, run AK).
     0 turns it off; prediction never drops points."""
 
+    shadows: int = 0
+    """Shadows of occluders cut into a frame's BEV input per epoch (drawn like ``drop_points``,
+    :func:`cast_shadows`): each drops the scan points beyond a random range (``shadow_range_m``) within a random
+    azimuth interval (``shadow_deg`` wide) ahead of the sensor, as a car or a pole nearer the sensor hides what lies
+    behind it. The pseudo-GT crops and tracks every point, so the network learns the whole box of an object it sees
+    only in part. 0 turns it off; prediction never drops points."""
+    shadow_deg: tuple[float, float] = (2.0, 12.0)
+    """Range of the width (degrees of azimuth) of a shadow (``shadows``)."""
+    shadow_range_m: tuple[float, float] = (5.0, 30.0)
+    """Range of the distance from the sensor (metres, velo x-y plane) at which a shadow begins (``shadows``)."""
+
     rotate_deg: float = 0.0
     """Half-range (degrees) of a random rotation of a frame's scan about the velo z axis through the sensor, drawn
     per epoch and frame like ``drop_points``: the network sees the scene turned, and ``T_cam_velo`` is turned back
@@ -122,6 +133,12 @@ class TrainConfig:
             raise ValueError(f"train.flip_y must be a probability in [0, 1], got {self.flip_y}")
         if not 0.0 <= self.drop_points < 1.0:
             raise ValueError(f"train.drop_points must be in [0, 1) (1 would leave no point), got {self.drop_points}")
+        if self.shadows < 0:
+            raise ValueError(f"train.shadows must be a count >= 0, got {self.shadows}")
+        for name, bound in (("shadow_deg", 90.0), ("shadow_range_m", math.inf)):
+            lo, hi = getattr(self, name)
+            if not 0.0 < lo <= hi <= bound:
+                raise ValueError(f"train.{name} must be (low, high) with 0 < low <= high <= {bound}, got {(lo, hi)}")
 
 
 @dataclass(frozen=True)
@@ -300,6 +317,10 @@ class FrameDataset(Dataset):
         if self.cfg.train.drop_points > 0:
             rng = np.random.default_rng((self.cfg.train.seed, self.epoch, i))
             seen = points[rng.random(len(points)) >= self.cfg.train.drop_points]
+        if self.cfg.train.shadows > 0:
+            rng = np.random.default_rng((self.cfg.train.seed, self.epoch, i, 2))
+            tc = self.cfg.train
+            seen = cast_shadows(seen, rng, tc.shadows, tc.shadow_deg, tc.shadow_range_m)
         if self.cfg.train.rotate_deg > 0:
             half = np.deg2rad(self.cfg.train.rotate_deg)
             angle = np.random.default_rng((self.cfg.train.seed, self.epoch, i, 1)).uniform(-half, half)
@@ -314,6 +335,46 @@ class FrameDataset(Dataset):
         if points_t is not None:
             item["points_t"] = torch.from_numpy(points_t)
         return item
+
+
+SHADOW_AZIMUTH_DEG = 45.0
+"""Shadows (TrainConfig.shadows) are centred within this azimuth either side of velo x: the camera's field of
+view, where the pseudo-GT is."""
+
+
+def cast_shadows(
+    points_velo: np.ndarray,
+    rng: np.random.Generator,
+    count: int,
+    width_deg: tuple[float, float],
+    range_m: tuple[float, float],
+) -> np.ndarray:
+    """The scan without ``count`` random shadows (TrainConfig.shadows).
+
+    Each shadow is an azimuth interval about the velo z axis through the sensor, centred uniformly within
+    +-:data:`SHADOW_AZIMUTH_DEG` of velo x, ``width_deg`` wide (uniform), beginning at a distance drawn uniformly
+    from ``range_m``: the points in it farther than that (velo x-y plane) are dropped.
+
+    Args:
+        points_velo: (N, C >= 3) velo-frame points.
+        rng: the draws.
+        count: shadows.
+        width_deg: (low, high) width in degrees.
+        range_m: (low, high) distance in metres at which a shadow begins.
+
+    Returns:
+        (N', C) the points left, in their order.
+    """
+    if count <= 0 or len(points_velo) == 0:
+        return points_velo
+    centre = np.deg2rad(rng.uniform(-SHADOW_AZIMUTH_DEG, SHADOW_AZIMUTH_DEG, count))
+    half = np.deg2rad(rng.uniform(*width_deg, count)) / 2
+    start = rng.uniform(*range_m, count)
+    azimuth = np.arctan2(points_velo[:, 1], points_velo[:, 0])
+    distance = np.hypot(points_velo[:, 0], points_velo[:, 1])
+    off = np.abs((azimuth[:, None] - centre[None] + np.pi) % (2 * np.pi) - np.pi)  # (N, count)
+    hidden = ((off <= half[None]) & (distance[:, None] > start[None])).any(axis=1)
+    return points_velo[~hidden]
 
 
 def rotate_about_z(points_velo: np.ndarray, T_cam_velo: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:

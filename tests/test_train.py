@@ -273,6 +273,41 @@ def test_drop_points_thins_the_bev_input_per_epoch_and_nothing_else(
             TrainConfig(drop_points=bad)
 
 
+def test_shadows_drop_the_points_behind_an_occluder_in_the_bev_input_only(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """train.shadows: each shadow drops the points of one azimuth interval beyond one distance, and nothing else;
+    the dataset draws them per seed, epoch and frame into the BEV input alone. Bad ranges are refused."""
+    from sct_core.train import FrameDataset, cast_shadows
+
+    # Points every degree of azimuth and every metre of distance, ahead of the sensor.
+    az, r = np.meshgrid(np.deg2rad(np.arange(-60.0, 61.0)), np.arange(1.0, 41.0), indexing="ij")
+    pts = np.stack([r * np.cos(az), r * np.sin(az), np.zeros_like(r), np.ones_like(r)], axis=-1).reshape(-1, 4)
+    kept = cast_shadows(pts, np.random.default_rng(3), 1, (10.0, 10.0), (20.0, 20.0))
+    draw = np.random.default_rng(3)
+    centre = draw.uniform(-45.0, 45.0)
+    a_deg = np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))
+    hidden = (np.abs(a_deg - centre) <= 5.0) & (np.hypot(pts[:, 0], pts[:, 1]) > 20.0)
+    assert 0 < hidden.sum() and np.array_equal(kept, pts[~hidden])
+    assert cast_shadows(pts, np.random.default_rng(0), 0, (2.0, 12.0), (5.0, 30.0)) is pts
+
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    tiny = _cfg(ExperimentConfig.tiny(), epochs=1)
+    base = dataclasses.replace(tiny, train=dataclasses.replace(tiny.train, drop_points=0.0))
+    full = FrameDataset(synth_root, base.seqs, base)[0]
+    cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, shadows=6, shadow_range_m=(2.0, 10.0)))
+    ds = FrameDataset(synth_root, cfg.seqs, cfg)
+    cut, again = ds[0], ds[0]
+    density = lambda item: float(item["bev"][2].sum())  # noqa: E731
+    assert density(cut) < density(full) and torch.equal(cut["bev"], again["bev"])
+    ds.epoch = 1
+    assert not torch.equal(ds[0]["bev"], cut["bev"])
+    assert torch.equal(cut["positions"], full["positions"]) and torch.equal(cut["points_t"], full["points_t"])
+    for bad in ({"shadows": -1}, {"shadow_deg": (5.0, 2.0)}, {"shadow_range_m": (0.0, 10.0)}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            TrainConfig(**bad)
+
+
 def test_stride_rotate_uses_every_frame_once_per_stride_of_epochs() -> None:
     """train.stride_rotate: each run of frame_stride epochs covers every usable frame of every sequence exactly once
     (bar the last n mod stride of each), with the same number of frames in every epoch (the cosine schedule counts
