@@ -328,12 +328,27 @@ async def _act(c: Client, seq: str) -> None:
         c.issued[-1]["id"] = int(m.group(1))
 
 
-async def _client_loop(c: Client, frames: list[int], seq: str, deadline: float, actions: tuple[int, ...]) -> None:
-    while time.perf_counter() < deadline:
+AT_LEAST_S = 120.0
+"""Most seconds a client goes on past its run's end to reach its ``at_least`` steps and actions."""
+
+
+async def _client_loop(
+    c: Client, frames: list[int], seq: str, deadline: float, actions: tuple[int, ...], at_least: int = 0
+) -> None:
+    """Steps and audit actions until ``deadline``, and past it until the client has taken ``at_least`` steps and
+    issued as many actions (at most :data:`AT_LEAST_S` more seconds): on a slow machine the run still goes through
+    the audit path."""
+    cap = deadline + (AT_LEAST_S if at_least else 0.0)
+
+    def more() -> bool:
+        now = time.perf_counter()
+        return now < deadline or (now < cap and (c.steps < at_least or len(c.issued) < at_least))
+
+    while more():
         try:
             await _step(c, frames)
             for _ in range(c.rng.choice(actions)):
-                if time.perf_counter() >= deadline:
+                if not more():
                     break
                 await _act(c, seq)
         except Exception as exc:  # a playwright timeout: an error of this run, but the other clients go on
@@ -382,9 +397,11 @@ async def drive(
     actions: tuple[int, ...] = ACTIONS_PER_STEP,
     pace: str = "page",
     viewport: tuple[int, int] = VIEWPORT,
+    at_least: int = 0,
 ) -> list[Client]:
     """Open ``clients`` browser contexts on the running ``app``, run them for ``seconds``, close them. After each
-    step a client takes a number of audit actions drawn from ``actions``; ``pace``: see :class:`Client`."""
+    step a client takes a number of audit actions drawn from ``actions``; ``pace``: see :class:`Client`;
+    ``at_least``: see :func:`_client_loop`."""
     from playwright.async_api import async_playwright
 
     frames = [f for f in app.sources.frames if last_frame is None or f <= last_frame]
@@ -400,7 +417,8 @@ async def drive(
             for c in cs:
                 c.pace = pace
             deadline = time.perf_counter() + seconds
-            await asyncio.gather(*(_client_loop(c, frames, app.sources.seq.name, deadline, actions) for c in cs))
+            name = app.sources.seq.name
+            await asyncio.gather(*(_client_loop(c, frames, name, deadline, actions, at_least) for c in cs))
             for ctx in contexts:
                 await ctx.close()
         finally:
@@ -476,6 +494,7 @@ def run_load(
     seed: int = 0,
     actions: tuple[int, ...] = ACTIONS_PER_STEP,
     pace: str = "page",
+    at_least: int = 0,
 ) -> dict:
     """Start the app on ``seq`` with the audit database ``db``, drive it with ``clients`` browsers for ``seconds``,
     stop it and check the database. Returns the summary (``ok`` is False when anything was lost or errored)."""
@@ -486,7 +505,7 @@ def run_load(
         thread = threading.Thread(target=app.run, args=(stop,), name="sct-update-loop", daemon=True)
         thread.start()
         try:
-            cs = asyncio.run(drive(app, clients, seconds, last_frame, seed, actions, pace))
+            cs = asyncio.run(drive(app, clients, seconds, last_frame, seed, actions, pace, at_least=at_least))
             switch = [s for c in cs for s in c.session.switch_s]
         finally:
             stop.set()

@@ -412,6 +412,9 @@ ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {
     "pgt.amodal_occlusion": False,
     "pgt.ignore_parts": False,
     "pgt.hold_parts": False,
+    "train.shadows": 0,
+    "train.shadow_deg": [2.0, 12.0],
+    "train.shadow_range_m": [5.0, 30.0],
 }
 """Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
 

@@ -53,7 +53,8 @@ def test_two_clients_for_ten_seconds_lose_nothing(
 ) -> None:
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
     seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
-    summary = bench.run_load(seq, tmp_path / "audit.db", clients=2, seconds=10.0, seed=1, actions=(1, 2))
+    # At least one step and one action per client, however slow the machine: the test is of the audit path.
+    summary = bench.run_load(seq, tmp_path / "audit.db", clients=2, seconds=10.0, seed=1, actions=(1, 2), at_least=1)
     print(json.dumps(summary))  # shown with -s or on failure: the numbers of this run
     assert not any(summary["n_errors"].values()), summary["errors"]
     assert summary["steps"] > 0 and summary["actions_issued"] > 0, summary
