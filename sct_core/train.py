@@ -137,9 +137,9 @@ class TrainConfig:
         if self.shadows < 0:
             raise ValueError(f"train.shadows must be a count >= 0, got {self.shadows}")
         for name, bound in (("shadow_deg", 90.0), ("shadow_range_m", math.inf)):
-            lo, hi = getattr(self, name)
-            if not 0.0 < lo <= hi <= bound:
-                raise ValueError(f"train.{name} must be (low, high) with 0 < low <= high <= {bound}, got {(lo, hi)}")
+            value = tuple(getattr(self, name))
+            if not (len(value) == 2 and 0.0 < value[0] <= value[1] <= bound):
+                raise ValueError(f"train.{name} must be (low, high) with 0 < low <= high <= {bound}, got {value}")
 
 
 @dataclass(frozen=True)

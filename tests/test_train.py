@@ -303,7 +303,7 @@ def test_shadows_drop_the_points_behind_an_occluder_in_the_bev_input_only(
     ds.epoch = 1
     assert not torch.equal(ds[0]["bev"], cut["bev"])
     assert torch.equal(cut["positions"], full["positions"]) and torch.equal(cut["points_t"], full["points_t"])
-    for bad in ({"shadows": -1}, {"shadow_deg": (5.0, 2.0)}, {"shadow_range_m": (0.0, 10.0)}):
+    for bad in ({"shadows": -1}, {"shadow_deg": (5.0, 2.0)}, {"shadow_deg": (5.0,)}, {"shadow_range_m": (0.0, 10.0)}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             TrainConfig(**bad)
 
