@@ -36,6 +36,7 @@ from sct_core.geometry import (
     boxes_velo_to_cam,
     points_in_boxes_velo,
     rot_z,
+    transform_points,
 )
 from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_of_looks, mirror_y_raw, unturn_raw
 from sct_core.prepare import IMAGE_SIZE, image_size_of
@@ -336,13 +337,12 @@ def extend_boxes(
     extended, keep = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
     if n == 0 or len(points_cam) < pgt.min_points or pgt.cluster_m is None:
         return boxes, extended, keep
-    T = np.asarray(T_cam_velo, dtype=np.float64)
+    T_velo_cam = np.linalg.inv(np.asarray(T_cam_velo, dtype=np.float64))
     pts = np.asarray(points_cam, dtype=np.float64)
     if labels is None:
-        labels = point_clusters(torch.from_numpy(pts), pgt.cluster_m).numpy()
+        labels = point_clusters(torch.as_tensor(pts, dtype=torch.float32), pgt.cluster_m).numpy()
     labels = np.asarray(labels, dtype=np.int64)
-    velo = (pts - T[:3, 3]) @ np.linalg.inv(T[:3, :3]).T
-    inside = points_in_boxes_velo(velo, boxes)  # (N, M)
+    inside = points_in_boxes_velo(transform_points(T_velo_cam, pts), boxes)  # (N, M)
     total = np.bincount(labels)
     # Each cluster's axis-aligned extent in the camera x-z plane: one that cannot fit in max_lw_m is no vehicle
     # (a facade, a hedge), and fitting it would cost the most.
@@ -378,7 +378,7 @@ def extend_boxes(
     ok = (length > a[0] * pgt.amodal_margin) & (length <= max_lw_m[0]) & (width <= max_lw_m[1])
     want = torch.stack([length, a[1].expand_as(length), torch.maximum(width, a[2])], dim=-1)
     box = fit_amodal(tp, sid, pid, C, phi, want[:, None, :] * 1.001, min_seen=pgt.amodal_min_seen)
-    fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.from_numpy(np.linalg.inv(T)).float()).double()
+    fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.from_numpy(T_velo_cam).float()).double()
     fit, ok = fit.numpy()[of_row], ok.numpy()[of_row]  # (len(rows), ...) per box
     # The box it replaces must lie on the refitted one (its centre inside it), or the cluster is another's.
     ok &= points_in_boxes_velo(boxes[rows, :3], fit).diagonal()
@@ -430,8 +430,8 @@ def labels_from_output(
             raise ValueError("DecodeConfig.refine fits the boxes to the scan: pass its candidate points (points_cam)")
         pgt = pgt if pgt is not None else PseudoGTConfig()
         labels = None
-        if pgt.cluster_m is not None:  # computed once for the refit and the extension
-            labels = point_clusters(torch.from_numpy(np.asarray(points_cam)), pgt.cluster_m).numpy()
+        if pgt.cluster_m is not None:  # computed once for the refit and the extension, as the refit computed them
+            labels = point_clusters(torch.as_tensor(points_cam, dtype=torch.float32), pgt.cluster_m).numpy()
         boxes_velo, _ = refine_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.refine_iou, pgt, labels)
         if cfg.long_boxes:
             boxes_velo, _, keep = extend_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.long_lw_m, pgt, labels)
