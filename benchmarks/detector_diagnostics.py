@@ -10,8 +10,9 @@ For predictions written by ``sct-core predict`` on sequences with GT, prints one
   GT object (BEV IoU >= 0.1) left out: how well the detector does on what its pseudo-GT can teach it;
 - ``vehicles_by_range`` / ``vehicles_by_occlusion``: for the Vehicle GT in the region, moving and parked, the
   share found at BEV IoU >= 0.5 and the count (``n``) per bin of distance from the camera (``RANGE_BINS_M``,
-  metres in the x-z plane) and per KITTI occlusion level (0 fully visible, 1 partly, 2 largely occluded): which
-  vehicles the detector misses;
+  metres in the x-z plane), per KITTI occlusion level (0 fully visible, 1 partly, 2 largely occluded) and per bin
+  of the scan points inside the GT box (``POINT_BINS``, the road under it left out): which vehicles the detector
+  misses, and whether the scan shows enough of them to box;
 - ``all``: the tcr BEV mAP against every GT object, as ``sct-core evaluate`` gives it;
 - ``ceiling``: the same mAP of a perfect detector of a subset of the GT objects in the evaluation region (their
   own boxes as predictions, score 1): ``moving`` every moving object, ``vehicles`` every vehicle,
@@ -37,13 +38,34 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sct_core import kitti  # noqa: E402
 from sct_core.data import resolve_root  # noqa: E402
 from sct_core.evaluate import EvalConfig, evaluate_frames, filter_gt, in_region, load_predictions  # noqa: E402
-from sct_core.geometry import bev_iou_cam  # noqa: E402
+from sct_core.geometry import bev_iou_cam, boxes_cam_to_velo, points_in_boxes_velo, se3_inverse  # noqa: E402
 from sct_core.pseudo_gt_job import CLASS_OF_TYPE, gt_by_frame  # noqa: E402
 
 CLASSES = ("Vehicle", "Pedestrian", "Cyclist")
 RANGE_BINS_M = (0.0, 10.0, 20.0, 30.0, np.inf)
 """Edges of the distance bins of ``vehicles_by_range`` (the region reaches about 34 m)."""
 OCCLUSION_LEVELS = (0, 1, 2)
+POINT_BINS = (0.0, 10.0, 30.0, 100.0, np.inf)
+"""Edges of the bins of ``vehicles_by_points``: scan points inside a vehicle's GT box."""
+GROUND_CLEARANCE_M = 0.1
+"""Points this close above a GT box's bottom face are the road under the vehicle, not the vehicle."""
+
+
+def points_in_gt(points_velo: np.ndarray, boxes_cam: np.ndarray, T_cam_velo: np.ndarray) -> np.ndarray:
+    """How many scan points each GT box holds, the road under it left out.
+
+    Args:
+        points_velo: (P, >=3) scan points in the velo frame.
+        boxes_cam: (N, 7) label_02 boxes (cam frame: bottom centre x y z, h w l, ry).
+        T_cam_velo: (4, 4) velo to cam.
+
+    Returns:
+        (N,) int, the points inside each box above its lowest ``GROUND_CLEARANCE_M``.
+    """
+    boxes_velo = boxes_cam_to_velo(boxes_cam, se3_inverse(T_cam_velo))
+    boxes_velo[:, 2] += 0.5 * GROUND_CLEARANCE_M  # the box's bottom face raised, its top kept
+    boxes_velo[:, 5] = np.maximum(boxes_velo[:, 5] - GROUND_CLEARANCE_M, 0.0)
+    return points_in_boxes_velo(points_velo, boxes_velo).sum(axis=1)
 
 
 def _bin_name(lo: float, hi: float) -> str:
@@ -69,6 +91,8 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
     range_names = [_bin_name(lo, hi) for lo, hi in zip(RANGE_BINS_M[:-1], RANGE_BINS_M[1:], strict=True)]
     by_range = {m: {k: [0, 0] for k in range_names} for m in ("moving", "static")}  # [found, total]
     by_occlusion = {m: {str(k): [0, 0] for k in OCCLUSION_LEVELS} for m in ("moving", "static")}
+    point_names = [_bin_name(lo, hi) for lo, hi in zip(POINT_BINS[:-1], POINT_BINS[1:], strict=True)]
+    by_points = {m: {k: [0, 0] for k in point_names} for m in ("moving", "static")}  # [found, total]
     gt_all_frames: dict = {}
     gt_moving_frames: dict = {}
     pred_all: dict = {}
@@ -113,6 +137,8 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
             is_moving = {int(tid): bool(m) for tid, m in zip(gt.track_id, moving, strict=True)}
             dist = np.hypot(region.loc_cam[:, 0], region.loc_cam[:, 2])
             range_bin = np.digitize(dist, RANGE_BINS_M[1:-1])
+            n_points = points_in_gt(seq.velodyne(t).points, region.boxes_cam, seq.calib.T_cam_velo)
+            points_bin = np.digitize(n_points, POINT_BINS[1:-1])
             for j in range(len(region)):
                 mode = "moving" if is_moving.get(int(region.track_id[j]), False) else "static"
                 c = CLASS_OF_TYPE[str(region.type[j])]
@@ -123,6 +149,7 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
                     for cell in (
                         by_range[mode][range_names[range_bin[j]]],
                         by_occlusion[mode].get(str(region.occluded[j])),
+                        by_points[mode][point_names[points_bin[j]]],
                     ):
                         if cell is not None:  # occlusion 3 (unknown) and -1 are left out of the breakdown
                             cell[0] += int(hit[j])
@@ -144,6 +171,7 @@ def diagnose(root: Path, seqs: list[str], pred_dir: Path, cfg: EvalConfig | None
         "n_static": {c: found["static"][c][1] for c in CLASSES},
         "vehicles_by_range": _shares(by_range),
         "vehicles_by_occlusion": _shares(by_occlusion),
+        "vehicles_by_points": _shares(by_points),
         "all": {k: round(v, 3) for k, v in all_m["tcr"]["bev"].items()},
         "moving_only": {k: round(v, 3) for k, v in mov_m["tcr"]["bev"].items()},
         "ceiling": {

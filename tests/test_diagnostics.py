@@ -45,13 +45,14 @@ def test_perfect_moving_predictions_score_the_moving_ceiling(synth_root: Path, t
     out = _bench("detector_diagnostics").diagnose(synth_root, [SYNTH_SEQ], preds)
     assert out["found_moving_at"]["0.7"] == 1.0 and out["found_static_at"]["0.1"] == 0.0
     # The breakdowns split the same vehicles: every moving one found in each bin that holds any, no parked one.
-    for by in ("vehicles_by_range", "vehicles_by_occlusion"):
+    for by in ("vehicles_by_range", "vehicles_by_occlusion", "vehicles_by_points"):
         bins = out[by]
         assert sum(b["n"] for b in bins["moving"].values()) <= out["n_moving"]["Vehicle"]
         assert {b["found"] for b in bins["moving"].values() if b["n"]} == {1.0}
         assert {b["found"] for b in bins["static"].values() if b["n"]} <= {0.0}
         assert all(b["found"] is None for b in bins["moving"].values() if not b["n"])
-    assert sum(b["n"] for b in out["vehicles_by_range"]["moving"].values()) == out["n_moving"]["Vehicle"] > 0
+    for by in ("vehicles_by_range", "vehicles_by_points"):  # every vehicle falls in one of these bins
+        assert sum(b["n"] for b in out[by]["moving"].values()) == out["n_moving"]["Vehicle"] > 0
     # Exact boxes score the same at every IoU; a moving pedestrian beside a static one (BEV IoU >= 0.1) has its
     # prediction left out of moving_only with the static one's, so that can be a little below 1. (A box of a moving
     # object beyond the region would be a false alarm by the protocol: here a car past 34 m, left out above.)
@@ -59,6 +60,30 @@ def test_perfect_moving_predictions_score_the_moving_ceiling(synth_root: Path, t
     assert out["all"]["0.5"] == out["ceiling"]["moving"] < 1.0
     # Perfect boxes of more of the GT never score less: the vehicles are a subset of all but the pedestrians.
     assert 0.0 < out["ceiling"]["vehicles"] <= out["ceiling"]["no_pedestrians"] < 1.0
+
+
+def test_points_in_gt_counts_the_vehicle_and_not_the_road_under_it() -> None:
+    """detector_diagnostics.points_in_gt: a car 15 m ahead (cam frame, bottom at y = 1.7): a point on its side and
+    one on its roof count, one on the road under it (within the clearance), one beside it and one above it do not;
+    with the velo frame turned and moved, the same points give the same counts."""
+    diag = _bench("detector_diagnostics")
+    car = np.array([[2.0, 1.7, 15.0, 1.5, 1.8, 4.2, -np.pi / 2]])  # heading +z: 4.2 m along z, 1.8 m along x
+    pts_cam = np.array(
+        [
+            [2.85, 1.0, 16.0],  # on its side
+            [2.0, 0.25, 14.0],  # on its roof (top at y = 0.2)
+            [2.0, 1.65, 15.0],  # road, 5 cm above the bottom face
+            [3.1, 1.0, 15.0],  # beside it
+            [2.0, 0.1, 15.0],  # above it
+        ]
+    )
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # velo (x fwd, z up) to cam
+    T[:3, 3] = [0.1, -0.2, 0.3]
+    pts_velo = (pts_cam - T[:3, 3]) @ T[:3, :3]  # the inverse transform, row vectors
+    assert diag.points_in_gt(pts_velo, car, T).tolist() == [2]
+    assert diag.points_in_gt(pts_velo[:1], car, T).tolist() == [1]
+    assert diag.points_in_gt(pts_velo[2:], car, T).tolist() == [0]
 
 
 def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() -> None:
