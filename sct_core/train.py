@@ -111,8 +111,9 @@ class TrainConfig:
     :func:`cast_shadows`): each drops the scan points beyond a random range (``shadow_range_m``) within a random
     azimuth interval (``shadow_deg`` wide) ahead of the sensor, as a car or a pole nearer the sensor hides what lies
     behind it. The pseudo-GT crops and tracks every point, so the targets of an object the network sees only in
-    part are its whole box: meant for the occluded parked vehicles the tiny preset misses (docs/method.md). Off (0)
-    until measured against the preset; prediction never drops points."""
+    part are its whole box: meant for the occluded parked vehicles the tiny preset misses. Off (0): with 3, the
+    tiny preset boxes more of them but no better at BEV IoU 0.5 and worse at 0.7 (docs/method.md, runs SA, SA1);
+    prediction never drops points."""
     shadow_deg: tuple[float, float] = (2.0, 12.0)
     """Range of the width (degrees of azimuth) of a shadow (``shadows``)."""
     shadow_range_m: tuple[float, float] = (5.0, 30.0)
