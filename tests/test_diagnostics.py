@@ -64,8 +64,8 @@ def test_perfect_moving_predictions_score_the_moving_ceiling(synth_root: Path, t
 
 def test_points_in_gt_counts_the_vehicle_and_not_the_road_under_it() -> None:
     """detector_diagnostics.points_in_gt: a car 15 m ahead (cam frame, bottom at y = 1.7): a point on its side and
-    one on its roof count, one on the road under it (within the clearance), one beside it and one above it do not;
-    with the velo frame turned and moved, the same points give the same counts."""
+    one on its roof count, one on the road under it (within the clearance), one beside it and one above it do not.
+    The points are given in a velo frame turned and moved from the cam's, so the box is taken through T_cam_velo."""
     diag = _bench("detector_diagnostics")
     car = np.array([[2.0, 1.7, 15.0, 1.5, 1.8, 4.2, -np.pi / 2]])  # heading +z: 4.2 m along z, 1.8 m along x
     pts_cam = np.array(
