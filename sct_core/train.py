@@ -45,6 +45,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from torch.utils.data import DataLoader, Dataset
 
 from sct_core import kitti
@@ -128,7 +129,15 @@ class TrainConfig:
     and is no higher on average (0.32-0.41 at IoU 0.5, 0.12-0.21 at 0.7, against 0.36-0.38 and 0.19-0.21;
     docs/method.md, runs AN, AO, AP), so it is off. Prediction never turns the scan."""
 
+    ema: float = 0.0
+    """Decay of an exponential moving average of the weights (and BatchNorm statistics), updated after every step
+    (``w_ema <- ema * w_ema + (1 - ema) * w``); model.pt holds the average, checkpoint.pt both it and the weights
+    being trained. The pseudo-GT is always sampled from the network being trained, as the paper's is. 0: off, and
+    model.pt holds the trained weights themselves."""
+
     def __post_init__(self) -> None:
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"train.ema must be a decay in [0, 1) (0: off), got {self.ema}")
         if not 0.0 <= self.rotate_deg <= 180.0:
             raise ValueError(f"train.rotate_deg must be a half-range in [0, 180] degrees, got {self.rotate_deg}")
         if not 0.0 <= self.flip_y <= 1.0:
@@ -697,9 +706,20 @@ def train(
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total_steps) / total_steps))
     )
+    # The average is of the underlying module, never of a DDP wrapper: every rank holds the same weights after a
+    # step, so each keeps the same average and rank 0 writes it.
+    ema = (
+        AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.train.ema), use_buffers=True)
+        if cfg.train.ema > 0
+        else None
+    )
     start_epoch, step = 0, 0
     if state is not None:
         model.load_state_dict(state["model"])
+        if ema is not None:
+            if "ema" not in state:
+                raise ValueError(f"--resume: {ckpt_path} holds no weight average (train.ema) to continue")
+            ema.load_state_dict(state["ema"])
         optimiser.load_state_dict(state["optimiser"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
@@ -707,7 +727,7 @@ def train(
     if rank == 0:
         if resume:
             _metrics_upto(metrics, start_epoch - 1)  # drop what the killed run logged after its checkpoint
-            _repair_model_file(out / "model.pt", model, cfg, start_epoch - 1)
+            _repair_model_file(out / "model.pt", _exported(model, ema), cfg, start_epoch - 1)
         else:
             # No checkpoint: whatever a killed first epoch logged belongs to no finished epoch.
             metrics.unlink(missing_ok=True)
@@ -727,6 +747,7 @@ def train(
                 model,
                 optimiser,
                 scheduler,
+                ema,
                 dataset,
                 cfg,
                 epoch,
@@ -753,10 +774,16 @@ def train(
                             "rng": _rng_state(),
                             "model_config": dataclasses.asdict(cfg.model),
                             "experiment": cfg.to_json(),
+                            **({"ema": ema.state_dict()} if ema is not None else {}),
                         },
                         ckpt_path,
                     )
-                    save_model(out / "model.pt", model, cfg.model, {"epoch": epoch, "experiment": cfg.to_json()})
+                    save_model(
+                        out / "model.pt",
+                        _exported(model, ema),
+                        cfg.model,
+                        {"epoch": epoch, "experiment": cfg.to_json()},
+                    )
                     last_done = epoch
                     plot_curves(metrics, out / "curves.png")
             if max_steps is not None and step >= max_steps:
@@ -780,11 +807,17 @@ def train(
     return summary
 
 
+def _exported(model: torch.nn.Module, ema: AveragedModel | None) -> torch.nn.Module:
+    """The network model.pt holds: the weight average when ``train.ema`` keeps one, else the trained weights."""
+    return model if ema is None else ema.module
+
+
 def _train_epoch(
     net: torch.nn.Module,
     model: torch.nn.Module,
     optimiser: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler,
+    ema: AveragedModel | None,
     dataset: FrameDataset,
     cfg: ExperimentConfig,
     epoch: int,
@@ -830,6 +863,8 @@ def _train_epoch(
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
             optimiser.step()
             scheduler.step()
+            if ema is not None:
+                ema.update_parameters(model)
             step += 1
             n_batches += 1
             epoch_loss += stats["loss"]

@@ -42,12 +42,13 @@ def test_every_preset_trains_two_steps_on_cpu(
     assert model.cfg == cfg.model and state["epoch"] == 0
 
 
+@pytest.mark.parametrize("ema", [0.0, 0.9])
 def test_resume_repeats_the_uninterrupted_run(
-    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    ema: float, synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
     base = ExperimentConfig.tiny()
-    cfg = dataclasses.replace(_cfg(base, epochs=3), train=dataclasses.replace(_cfg(base, 3).train, batch_size=1))
+    cfg = dataclasses.replace(_cfg(base, epochs=3), train=dataclasses.replace(_cfg(base, 3).train, ema=ema))
     train(synth_root, tmp_path / "whole", cfg, device="cpu", progress=False)
     # The same run killed after its first epoch, then resumed.
     first = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train))
@@ -63,6 +64,25 @@ def test_resume_repeats_the_uninterrupted_run(
     assert split == pytest.approx(whole, rel=1e-6, abs=1e-7)
     state = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)
     assert state["epoch"] == 2 and not list((tmp_path / "split").glob(".*.tmp"))
+    # The model files agree to the last bit: with ema, the average too was carried over the kill.
+    exported = {run: load_model(tmp_path / run / "model.pt")[0].state_dict() for run in ("whole", "split")}
+    for k, v in exported["whole"].items():
+        assert torch.equal(v, exported["split"][k]), k
+    trained = state["model"]
+    differs = [k for k, v in trained.items() if v.is_floating_point() and not torch.equal(v, exported["split"][k])]
+    if ema == 0:
+        assert "ema" not in state and not differs
+    else:
+        # model.pt holds the average, not the weights being trained, and is what checkpoint.pt's average holds.
+        assert differs and "n_averaged" in state["ema"]
+        for k, v in exported["split"].items():
+            assert torch.equal(v, state["ema"][f"module.{k}"]), k
+
+
+def test_ema_is_a_decay_below_one() -> None:
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match=r"train\.ema"):
+            TrainConfig(ema=bad)
 
 
 def test_a_new_run_never_overwrites_an_old_one(
