@@ -435,6 +435,7 @@ ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {
     "train.shadows": 0,
     "train.shadow_deg": [2.0, 12.0],
     "train.shadow_range_m": [5.0, 30.0],
+    "train.ema": 0.0,
 }
 """Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
 
