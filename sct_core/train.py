@@ -45,7 +45,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import torch
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torch.optim.swa_utils import AveragedModel
 from torch.utils.data import DataLoader, Dataset
 
 from sct_core import kitti
@@ -129,15 +129,18 @@ class TrainConfig:
     and is no higher on average (0.32-0.41 at IoU 0.5, 0.12-0.21 at 0.7, against 0.36-0.38 and 0.19-0.21;
     docs/method.md, runs AN, AO, AP), so it is off. Prediction never turns the scan."""
 
-    ema: float = 0.0
-    """Decay of an exponential moving average of the weights (and BatchNorm statistics), updated after every step
-    (``w_ema <- ema * w_ema + (1 - ema) * w``); model.pt holds the average, checkpoint.pt both it and the weights
-    being trained. The pseudo-GT is always sampled from the network being trained, as the paper's is. 0: off, and
-    model.pt holds the trained weights themselves."""
+    swa: float = 0.0
+    """Share of the epochs, the last ones, whose end-of-epoch weights (and BatchNorm statistics) model.pt holds the
+    mean of (stochastic weight averaging, on the schedule's own learning rate): 0.5 averages the weights after each
+    epoch of the second half (:func:`swa_first_epoch`). checkpoint.pt keeps the mean and the weights being trained;
+    the pseudo-GT is always sampled from the network being trained, as the paper's is, so the training itself is
+    the run without it. 0: off, model.pt holds the last weights. A moving average after every step (decay 0.998,
+    tried first) kept a share of the initial BatchNorm variances far above the trained ones and scored 0.28 at BEV
+    IoU 0.5 (docs/method.md, runs EM0, EM1)."""
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.ema < 1.0:
-            raise ValueError(f"train.ema must be a decay in [0, 1) (0: off), got {self.ema}")
+        if not 0.0 <= self.swa <= 1.0:
+            raise ValueError(f"train.swa must be a share of the epochs in [0, 1] (0: off), got {self.swa}")
         if not 0.0 <= self.rotate_deg <= 180.0:
             raise ValueError(f"train.rotate_deg must be a half-range in [0, 180] degrees, got {self.rotate_deg}")
         if not 0.0 <= self.flip_y <= 1.0:
@@ -194,10 +197,11 @@ class ExperimentConfig:
     def tiny() -> ExperimentConfig:
         """A narrow network (0.76 M parameters) and a short schedule for a CPU: 26 epochs of every sixth frame of
         0000-0009, a new sixth in each epoch (2392 steps of 2 frames on the embedded data; 25-40 minutes on one or
-        two threads); the checkpoint shipped in ``assets/`` is this preset's."""
+        two threads), model.pt the mean of the weights after each epoch of the second half (``train.swa``); the
+        checkpoint shipped in ``assets/`` is this preset's."""
         return ExperimentConfig(
             name="tiny",
-            train=TrainConfig(epochs=26, batch_size=2, frame_stride=6, stride_rotate=True, log_every=5),
+            train=TrainConfig(epochs=26, batch_size=2, frame_stride=6, stride_rotate=True, log_every=5, swa=0.5),
             model=ModelConfig.tiny(),
         )
 
@@ -706,20 +710,17 @@ def train(
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total_steps) / total_steps))
     )
-    # The average is of the underlying module, never of a DDP wrapper: every rank holds the same weights after a
-    # step, so each keeps the same average and rank 0 writes it.
-    ema = (
-        AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.train.ema), use_buffers=True)
-        if cfg.train.ema > 0
-        else None
-    )
+    # The mean is of the underlying module, never of a DDP wrapper: every rank holds the same weights after a
+    # step, so each keeps the same mean and rank 0 writes it.
+    swa = AveragedModel(model, use_buffers=True) if cfg.train.swa > 0 else None
+    swa_first = swa_first_epoch(cfg.train)
     start_epoch, step = 0, 0
     if state is not None:
         model.load_state_dict(state["model"])
-        if ema is not None:
-            if "ema" not in state:
-                raise ValueError(f"--resume: {ckpt_path} holds no weight average (train.ema) to continue")
-            ema.load_state_dict(state["ema"])
+        if swa is not None:
+            if "swa" not in state:
+                raise ValueError(f"--resume: {ckpt_path} holds no weight average (train.swa) to continue")
+            swa.load_state_dict(state["swa"])
         optimiser.load_state_dict(state["optimiser"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
@@ -727,7 +728,7 @@ def train(
     if rank == 0:
         if resume:
             _metrics_upto(metrics, start_epoch - 1)  # drop what the killed run logged after its checkpoint
-            _repair_model_file(out / "model.pt", _exported(model, ema), cfg, start_epoch - 1)
+            _repair_model_file(out / "model.pt", _exported(model, swa), cfg, start_epoch - 1)
         else:
             # No checkpoint: whatever a killed first epoch logged belongs to no finished epoch.
             metrics.unlink(missing_ok=True)
@@ -747,7 +748,6 @@ def train(
                 model,
                 optimiser,
                 scheduler,
-                ema,
                 dataset,
                 cfg,
                 epoch,
@@ -760,6 +760,8 @@ def train(
                 max_steps,
             )
             step = summary["step"]
+            if swa is not None and epoch >= swa_first:
+                swa.update_parameters(model)
             if rank == 0:
                 with sigint_deferred():
                     with metrics.open("a") as f:
@@ -774,13 +776,13 @@ def train(
                             "rng": _rng_state(),
                             "model_config": dataclasses.asdict(cfg.model),
                             "experiment": cfg.to_json(),
-                            **({"ema": ema.state_dict()} if ema is not None else {}),
+                            **({"swa": swa.state_dict()} if swa is not None else {}),
                         },
                         ckpt_path,
                     )
                     save_model(
                         out / "model.pt",
-                        _exported(model, ema),
+                        _exported(model, swa),
                         cfg.model,
                         {"epoch": epoch, "experiment": cfg.to_json()},
                     )
@@ -807,9 +809,18 @@ def train(
     return summary
 
 
-def _exported(model: torch.nn.Module, ema: AveragedModel | None) -> torch.nn.Module:
-    """The network model.pt holds: the weight average when ``train.ema`` keeps one, else the trained weights."""
-    return model if ema is None else ema.module
+def swa_first_epoch(train_cfg: TrainConfig) -> int:
+    """The first epoch (0-based) whose end-of-epoch weights ``train.swa`` averages: the last
+    ``round(epochs * swa)`` epochs, at least the last one; ``epochs`` (none) when it is off."""
+    if train_cfg.swa <= 0:
+        return train_cfg.epochs
+    return train_cfg.epochs - max(1, round(train_cfg.epochs * train_cfg.swa))
+
+
+def _exported(model: torch.nn.Module, swa: AveragedModel | None) -> torch.nn.Module:
+    """The network model.pt holds: the weight mean once ``train.swa`` has averaged an epoch, else the trained
+    weights."""
+    return model if swa is None or int(swa.n_averaged) == 0 else swa.module
 
 
 def _train_epoch(
@@ -817,7 +828,6 @@ def _train_epoch(
     model: torch.nn.Module,
     optimiser: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler,
-    ema: AveragedModel | None,
     dataset: FrameDataset,
     cfg: ExperimentConfig,
     epoch: int,
@@ -863,8 +873,6 @@ def _train_epoch(
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
             optimiser.step()
             scheduler.step()
-            if ema is not None:
-                ema.update_parameters(model)
             step += 1
             n_batches += 1
             epoch_loss += stats["loss"]

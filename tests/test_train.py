@@ -42,13 +42,13 @@ def test_every_preset_trains_two_steps_on_cpu(
     assert model.cfg == cfg.model and state["epoch"] == 0
 
 
-@pytest.mark.parametrize("ema", [0.0, 0.9])
+@pytest.mark.parametrize("swa", [0.0, 1.0])
 def test_resume_repeats_the_uninterrupted_run(
-    ema: float, synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    swa: float, synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
     base = ExperimentConfig.tiny()
-    cfg = dataclasses.replace(_cfg(base, epochs=3), train=dataclasses.replace(_cfg(base, 3).train, ema=ema))
+    cfg = dataclasses.replace(_cfg(base, epochs=3), train=dataclasses.replace(_cfg(base, 3).train, swa=swa))
     train(synth_root, tmp_path / "whole", cfg, device="cpu", progress=False)
     # The same run killed after its first epoch, then resumed.
     first = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train))
@@ -64,25 +64,52 @@ def test_resume_repeats_the_uninterrupted_run(
     assert split == pytest.approx(whole, rel=1e-6, abs=1e-7)
     state = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)
     assert state["epoch"] == 2 and not list((tmp_path / "split").glob(".*.tmp"))
-    # The model files agree to the last bit: with ema, the average too was carried over the kill.
+    # The model files agree to the last bit: with swa, the mean too was carried over the kill.
     exported = {run: load_model(tmp_path / run / "model.pt")[0].state_dict() for run in ("whole", "split")}
     for k, v in exported["whole"].items():
         assert torch.equal(v, exported["split"][k]), k
     trained = state["model"]
     differs = [k for k, v in trained.items() if v.is_floating_point() and not torch.equal(v, exported["split"][k])]
-    if ema == 0:
-        assert "ema" not in state and not differs
+    if swa == 0:
+        assert "swa" not in state and not differs
     else:
-        # model.pt holds the average, not the weights being trained, and is what checkpoint.pt's average holds.
-        assert differs and "n_averaged" in state["ema"]
+        # model.pt holds the mean, not the weights being trained, and is what checkpoint.pt's mean holds.
+        assert differs and int(state["swa"]["n_averaged"]) == 3
         for k, v in exported["split"].items():
-            assert torch.equal(v, state["ema"][f"module.{k}"]), k
+            assert torch.equal(v, state["swa"][f"module.{k}"]), k
 
 
-def test_ema_is_a_decay_below_one() -> None:
-    for bad in (-0.1, 1.0):
-        with pytest.raises(ValueError, match=r"train\.ema"):
-            TrainConfig(ema=bad)
+def test_swa_model_is_the_mean_of_the_last_epochs_weights(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """train.swa = 0.5 of 4 epochs: model.pt holds the mean of the weights and BatchNorm statistics after epochs 3
+    and 4 (0-based 2 and 3), and before epoch 3 ends the weights themselves."""
+    from sct_core.train import swa_first_epoch
+
+    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
+    base = _cfg(ExperimentConfig.tiny(), epochs=4)
+    cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, swa=0.5))
+    assert swa_first_epoch(cfg.train) == 2 and swa_first_epoch(base.train) == 4
+    run = tmp_path / "run"
+    after: list[dict[str, torch.Tensor]] = []
+    for epochs in range(1, 5):  # one epoch per call, resumed: the weights after each epoch are in checkpoint.pt
+        train(synth_root, run, cfg, device="cpu", progress=False, resume=epochs > 1, max_steps=epochs)
+        state = torch.load(run / "checkpoint.pt", weights_only=True)
+        assert state["epoch"] == epochs - 1
+        after.append(state["model"])
+        exported = load_model(run / "model.pt")[0].state_dict()
+        if epochs <= 2:
+            assert all(torch.equal(v, after[-1][k]) for k, v in exported.items())
+    for k, v in exported.items():
+        if v.is_floating_point():
+            torch.testing.assert_close(v, (after[2][k] + after[3][k]) / 2, rtol=1e-6, atol=1e-7, msg=k)
+    assert any(not torch.equal(exported[k], after[3][k]) for k in exported if exported[k].is_floating_point())
+
+
+def test_swa_is_a_share_of_the_epochs() -> None:
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match=r"train\.swa"):
+            TrainConfig(swa=bad)
 
 
 def test_a_new_run_never_overwrites_an_old_one(
@@ -435,7 +462,7 @@ ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {
     "train.shadows": 0,
     "train.shadow_deg": [2.0, 12.0],
     "train.shadow_range_m": [5.0, 30.0],
-    "train.ema": 0.0,
+    "train.swa": 0.0,
 }
 """Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
 
