@@ -454,17 +454,9 @@ def test_rotated_training_frame_turns_the_bev_and_nothing_the_pseudo_gt_reads(
     assert summary["step"] >= 1
 
 
-ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {
-    "train.rotate_deg": 0.0,
-    "pgt.amodal_occlusion": False,
-    "pgt.ignore_parts": False,
-    "pgt.hold_parts": False,
-    "train.shadows": 0,
-    "train.shadow_deg": [2.0, 12.0],
-    "train.shadow_range_m": [5.0, 30.0],
-    "train.swa": 0.0,
-}
-"""Settings the shipped checkpoint's config predates, with the value that reproduces its training."""
+ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {}
+"""Settings the shipped checkpoint's config predates, with the value that reproduces its training (none: the
+checkpoint of 2026-12-21 stores every setting there is)."""
 
 
 def test_the_shipped_checkpoint_is_the_tiny_preset_with_todays_defaults() -> None:
