@@ -89,7 +89,9 @@ def test_swa_model_is_the_mean_of_the_last_epochs_weights(
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
     base = _cfg(ExperimentConfig.tiny(), epochs=4)
     cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, swa=0.5))
-    assert swa_first_epoch(cfg.train) == 2 and swa_first_epoch(base.train) == 4
+    off = dataclasses.replace(base.train, swa=0.0)
+    assert swa_first_epoch(cfg.train) == 2 and swa_first_epoch(off) == 4
+    assert swa_first_epoch(ExperimentConfig.tiny().train) == 13  # the preset averages epochs 14-26
     run = tmp_path / "run"
     after: list[dict[str, torch.Tensor]] = []
     for epochs in range(1, 5):  # one epoch per call, resumed: the weights after each epoch are in checkpoint.pt
