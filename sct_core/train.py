@@ -135,8 +135,8 @@ class TrainConfig:
     epoch of the second half (:func:`swa_first_epoch`). checkpoint.pt keeps the mean and the weights being trained;
     the pseudo-GT is always sampled from the network being trained, as the paper's is, so the training itself is
     the run without it. 0: off, model.pt holds the last weights. A moving average after every step (decay 0.998,
-    tried first) kept a share of the initial BatchNorm variances far above the trained ones and scored 0.28 at BEV
-    IoU 0.5 (docs/method.md, runs EM0, EM1)."""
+    tried first) kept a share of the initial BatchNorm variances far above the trained ones and scored 0.28 and
+    0.42 at BEV IoU 0.5 on two seeds (docs/method.md, runs EM0, EM1)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.swa <= 1.0:
