@@ -63,8 +63,7 @@ def main() -> None:
     stop = threading.Event()
     from playwright.sync_api import sync_playwright
 
-    with sync_playwright() as p:
-        ctx = launch(p)
+    with sync_playwright() as p, launch(p) as ctx:
         page = ctx.new_page()
         page.goto(app.url)
         while not app.sessions:
@@ -87,7 +86,6 @@ def main() -> None:
             session.update()
             cold.append(time.perf_counter() - t0)
         pts = len(session.shown.points_velo)
-        ctx.close()
     stop.set()
     app.stop()
     rec = {

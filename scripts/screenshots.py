@@ -53,8 +53,7 @@ def app_screenshot(seq: kitti.TrackingSequence, prepared: PreparedSequence, fram
         thread = threading.Thread(target=app.run, args=(stop,), daemon=True)
         thread.start()
         try:
-            with sync_playwright() as p:
-                ctx = launch(p, width=1600, height=1000)
+            with sync_playwright() as p, launch(p, width=1600, height=1000) as ctx:
                 page = ctx.new_page()
                 page.goto(app.url)
                 _wait(lambda: len(app.sessions) == 1, "the browser tab")
@@ -69,7 +68,6 @@ def app_screenshot(seq: kitti.TrackingSequence, prepared: PreparedSequence, fram
                 time.sleep(4.0)  # let the browser draw the new camera and the GUI settle
                 out.parent.mkdir(parents=True, exist_ok=True)
                 page.screenshot(path=str(out))
-                ctx.close()
         finally:
             stop.set()
             thread.join(timeout=10)
@@ -86,14 +84,12 @@ def report_screenshot(root: Path, seq_name: str, frame: int, out: Path) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         report = Path(tmp) / "report"
         run_render(root, seq_name, (frame, frame + 3, 1), report, checkpoint=checkpoint, progress=False)
-        with sync_playwright() as p:
-            ctx = launch(p, width=1400, height=1800)
+        with sync_playwright() as p, launch(p, width=1400, height=1800) as ctx:
             page = ctx.new_page()
             page.goto((report / "index.html").as_uri())
             page.wait_for_load_state("load")
             time.sleep(1.0)
             page.screenshot(path=str(out))
-            ctx.close()
 
 
 def main() -> None:

@@ -4,6 +4,7 @@ moves the server's frame, audit buttons write rows, and two tabs keep their own 
 from __future__ import annotations
 
 import socket
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -75,10 +76,20 @@ def _audit_available() -> bool:
 @pytest.fixture
 def browser() -> Iterator[object]:
     playwright = pytest.importorskip("playwright.sync_api")
-    with playwright.sync_playwright() as p:
-        ctx = launch(p)
+    with playwright.sync_playwright() as p, launch(p) as ctx:
         yield ctx
-        ctx.close()
+
+
+def test_the_profile_folder_goes_with_the_browser(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    playwright = pytest.importorskip("playwright.sync_api")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where launch makes the profile folder
+    with playwright.sync_playwright() as p, launch(p, width=320, height=240) as ctx:
+        profiles = list(tmp_path.glob("sct-chromium-*"))
+        assert len(profiles) == 1 and profiles[0].is_dir()
+        page = ctx.new_page()
+        page.set_content("<p>sct</p>")
+        assert page.inner_text("p") == "sct"
+    assert not profiles[0].exists(), f"{profiles[0]} outlived the browser"
 
 
 def test_app_in_a_browser(app, browser) -> None:  # noqa: ANN001
