@@ -6,11 +6,11 @@ nearly the same box). Each kept box is then replaced by the confidence-weighted 
 the threshold predict within ``vote_radius_m`` of its centre (box voting): every pixel on an object regresses the
 same box, and their mean is steadier than the one box at the peak. With ``refine`` (the default) each box is then
 fitted again to the scan points about it, the way the static pseudo-GT boxes are fitted to frame t
-(:func:`refine_boxes`). With ``flip`` (the default) the output decoded is the mean of the network's outputs for
-the BEV image and for its mirror in y, and with ``turns_deg`` for the scan turned about the sensor too
-(:func:`network_output`). Each box gets the KITTI type of the nearest
-anchor size. ``run_predict`` writes a sequence's predictions as one KITTI results file (label_02 layout plus
-score), the input of ``sct-core evaluate``.
+(:func:`refine_boxes`), and a refitted box that overlaps a better one is dropped (``refit_nms_iou``). With
+``flip`` (the default) the output decoded is the mean of the network's outputs for the BEV image and for its
+mirror in y, and with ``turns_deg`` for the scan turned about the sensor too (:func:`network_output`). Each box
+gets the KITTI type of the nearest anchor size. ``run_predict`` writes a sequence's predictions as one KITTI
+results file (label_02 layout plus score), the input of ``sct-core evaluate``.
 """
 
 from __future__ import annotations
@@ -76,6 +76,13 @@ class DecodeConfig:
     refine_iou: float = 0.1
     """A refitted box replaces the network's only if their BEV IoU is at least this (else it fitted something
     else about the same place)."""
+    refit_nms_iou: float = 0.1
+    """With ``refine``: rotated NMS once more, after the refit and the long boxes, at this BEV IoU (1 keeps every
+    box). Two peaks whose network boxes overlap less than ``nms_iou`` are often refitted to the same cluster of
+    points, or one onto the edge of its neighbour's; objects do not overlap in BEV, and a refitted box lies on its
+    object's points, so a box that overlaps a higher-scored refitted one is a duplicate or a box beside an object.
+    On the synthetic test split it lifts the tcr BEV mAP at IoU 0.5 of each of the preset's three seeds (docs/method.md,
+    "Overlapping boxes after the refit")."""
     flip: bool = True
     """Test-time flip: run the network on the BEV image and on its mirror (velo y -> -y, the columns reversed) and
     decode the mean of the two outputs (:func:`network_output`). Not in the paper; a road scene mirrored is still
@@ -102,6 +109,8 @@ class DecodeConfig:
                 raise ValueError(f"turns_deg (--turns): each turn must be non-zero and within +-45 degrees, not {a}")
         if not 0.0 <= self.refine_iou <= 1.0:
             raise ValueError(f"refine_iou must be in [0, 1], got {self.refine_iou}")
+        if not 0.0 <= self.refit_nms_iou <= 1.0:
+            raise ValueError(f"refit_nms_iou (--refit-nms-iou) must be in [0, 1], got {self.refit_nms_iou}")
         if not (len(self.long_lw_m) == 2 and all(math.isfinite(v) and v > 0.0 for v in self.long_lw_m)):
             raise ValueError(f"long_lw_m must be a positive (length, width) in metres, got {self.long_lw_m}")
         if not self.support_radius_m > 0.0:
@@ -406,6 +415,44 @@ def anchor_types(dims_lwh: np.ndarray, model_cfg: ModelConfig) -> list[str]:
     return [ANCHOR_TYPES[i] if i < len(ANCHOR_TYPES) else f"Anchor{i}" for i in nearest]
 
 
+def boxes_on_the_scan(
+    boxes_velo: np.ndarray,
+    scores: np.ndarray,
+    points_cam: np.ndarray,
+    T_cam_velo: np.ndarray,
+    cfg: DecodeConfig,
+    pgt: PseudoGTConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The decoded boxes placed on the scan (``DecodeConfig.refine``): refitted (:func:`refine_boxes`), extended
+    to long vehicles with ``cfg.long_boxes`` (:func:`extend_boxes`), then the boxes that overlap a higher-scored one
+    above ``cfg.refit_nms_iou`` dropped.
+
+    Args:
+        boxes_velo: (N, 7) ``x, y, z, l, w, h, yaw``, velo frame, highest score first (:func:`decode_boxes`).
+        scores: (N,) their scores.
+        points_cam: (M, 3) candidate points of the scan (ground left out), rectified camera frame.
+        T_cam_velo: (4, 4) velo -> rectified camera.
+        cfg: the decode settings.
+        pgt: the fit's settings; default ``PseudoGTConfig()``.
+
+    Returns:
+        boxes_velo (K, 7) and scores (K,), K <= N, highest score first.
+    """
+    pgt = pgt if pgt is not None else PseudoGTConfig()
+    labels = None
+    if pgt.cluster_m is not None:  # computed once for the refit and the extension, as the refit computed them
+        labels = point_clusters(torch.as_tensor(points_cam, dtype=torch.float32), pgt.cluster_m).numpy()
+    boxes_velo, _ = refine_boxes(boxes_velo, points_cam, T_cam_velo, cfg.refine_iou, pgt, labels)
+    if cfg.long_boxes:
+        boxes_velo, _, keep = extend_boxes(boxes_velo, points_cam, T_cam_velo, cfg.long_lw_m, pgt, labels)
+        boxes_velo, scores = boxes_velo[keep], scores[keep]
+    if cfg.refit_nms_iou < 1.0 and len(boxes_velo):
+        # nms_bev's order is by descending score, which the boxes already have: the rows keep their order.
+        keep = nms_bev(boxes_velo, scores, cfg.refit_nms_iou)
+        boxes_velo, scores = boxes_velo[keep], scores[keep]
+    return boxes_velo, scores
+
+
 def labels_from_output(
     raw: torch.Tensor,
     model_cfg: ModelConfig,
@@ -428,14 +475,7 @@ def labels_from_output(
     if cfg.refine:
         if points_cam is None:
             raise ValueError("DecodeConfig.refine fits the boxes to the scan: pass its candidate points (points_cam)")
-        pgt = pgt if pgt is not None else PseudoGTConfig()
-        labels = None
-        if pgt.cluster_m is not None:  # computed once for the refit and the extension, as the refit computed them
-            labels = point_clusters(torch.as_tensor(points_cam, dtype=torch.float32), pgt.cluster_m).numpy()
-        boxes_velo, _ = refine_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.refine_iou, pgt, labels)
-        if cfg.long_boxes:
-            boxes_velo, _, keep = extend_boxes(boxes_velo, points_cam, calib.T_cam_velo, cfg.long_lw_m, pgt, labels)
-            boxes_velo, scores = boxes_velo[keep], scores[keep]
+        boxes_velo, scores = boxes_on_the_scan(boxes_velo, scores, points_cam, calib.T_cam_velo, cfg, pgt)
     boxes_cam = boxes_velo_to_cam(boxes_velo, calib.T_cam_velo)
     bbox, _ = boxes_cam_to_image(boxes_cam, calib.P2)
     return kitti.Labels.from_boxes_cam(

@@ -246,6 +246,39 @@ def test_refine_fits_a_parked_car_that_the_network_placed_beside_it() -> None:
     assert refined.tolist() == [False, False] and np.array_equal(kept, net)
 
 
+def test_boxes_refitted_onto_one_car_are_kept_once() -> None:
+    """Two peaks on one car whose network boxes overlap too little for the decode's NMS (BEV IoU 0.23) are both
+    refitted to the car; the NMS after the refit keeps the higher-scored one. A box on a second car alongside,
+    0.7 m from the first, stays."""
+    from sct_core.geometry import bev_iou_velo
+    from sct_core.predict import boxes_on_the_scan
+
+    pts = np.vstack(
+        [
+            _faces_seen(np.array([-3.5, 0.9, 15.0]), 4.2, 1.8, 1.5, "sr"),  # velo (15, 3.5): the car
+            _faces_seen(np.array([3.0, 0.9, 15.0]), 4.2, 1.8, 1.5, "sr"),  # velo (15, -3): another, on the right
+        ]
+    )
+    net = np.array(
+        [
+            [14.4, 3.2, -0.9, 4.0, 1.5, 1.5, 0.1],
+            [16.5, 3.6, -0.9, 4.0, 1.5, 1.5, 0.0],
+            [15.2, -3.1, -0.9, 4.0, 1.6, 1.5, 0.0],
+        ]
+    )
+    scores = np.array([0.9, 0.6, 0.5])
+    assert bev_iou_velo(net[:1], net[1:2])[0, 0] < DecodeConfig().nms_iou
+    gt = np.array([[15.0, 3.5, -0.9, 4.2, 1.8, 1.5, 0.0], [15.0, -3.0, -0.9, 4.2, 1.8, 1.5, 0.0]])
+    every, every_scores = boxes_on_the_scan(net, scores, pts, T_CAM_VELO, DecodeConfig(refit_nms_iou=1.0))
+    assert every_scores.tolist() == scores.tolist()
+    assert (bev_iou_velo(every, gt).max(axis=1) > 0.9).all()  # all three refitted, two of them onto one car
+    boxes, kept = boxes_on_the_scan(net, scores, pts, T_CAM_VELO, DecodeConfig())
+    assert kept.tolist() == [0.9, 0.5]
+    np.testing.assert_allclose(boxes, every[[0, 2]])
+    with pytest.raises(ValueError, match="refit_nms_iou"):
+        DecodeConfig(refit_nms_iou=-0.1)
+
+
 def test_refine_keeps_the_network_box_of_a_car_that_shows_one_short_face() -> None:
     """The rear alone (1.8 m) could be a car's rear or a side cut short: the fit cannot tell its length from it,
     so the network's box stays; the same car with its side in view is refitted."""
