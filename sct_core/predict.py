@@ -81,8 +81,8 @@ class DecodeConfig:
     box). Two peaks whose network boxes overlap less than ``nms_iou`` are often refitted to the same cluster of
     points, or one onto the edge of its neighbour's; objects do not overlap in BEV, and a refitted box lies on its
     object's points, so a box that overlaps a higher-scored refitted one is a duplicate or a box beside an object.
-    On the synthetic test split it lifts the tcr BEV mAP at IoU 0.5 of each of the preset's three seeds (docs/method.md,
-    "Overlapping boxes after the refit")."""
+    On the synthetic test split it lifts the tcr BEV mAP at IoU 0.5 of each of the tiny preset's three seeds, their
+    mean from 0.575 to 0.584 (docs/method.md, "Overlapping boxes after the refit")."""
     flip: bool = True
     """Test-time flip: run the network on the BEV image and on its mirror (velo y -> -y, the columns reversed) and
     decode the mean of the two outputs (:func:`network_output`). Not in the paper; a road scene mirrored is still

@@ -191,8 +191,9 @@ def test_predict_decodes_and_refits_with_the_settings_the_model_was_trained_with
     synth_root: Path, tmp_path: Path
 ) -> None:
     """The same weights under three runs' settings: a 5.5 m vehicle anchor decodes longer cars, and a refit that
-    needs more points than any crop holds (``pgt.min_points``) leaves exactly the network's boxes, which the
-    paper's settings refit."""
+    needs more points than any crop holds (``pgt.min_points``) leaves exactly the network's boxes (with every box
+    kept after the refit: the NMS after it also drops network boxes that overlap), which the paper's settings
+    refit."""
     trained, _ = load_model(ASSET)
     runs = {
         "paper": ExperimentConfig.tiny(),
@@ -211,10 +212,13 @@ def test_predict_decodes_and_refits_with_the_settings_the_model_was_trained_with
         ckpt = tmp_path / f"{name}.pt"
         save_model(ckpt, model, model.cfg, {"experiment": experiment.to_json()})
         out[name] = run_predict(ckpt, synth_root, SYNTH_SEQ, tmp_path / name, progress=False).read_bytes()
+    every = DecodeConfig(refit_nms_iou=1.0)
+    unfitted = run_predict(tmp_path / "no_fit.pt", synth_root, SYNTH_SEQ, tmp_path / "unfitted", every, progress=False)
     raw = run_predict(
         tmp_path / "paper.pt", synth_root, SYNTH_SEQ, tmp_path / "raw", DecodeConfig(refine=False), progress=False
     )
-    assert out["no_fit"] == raw.read_bytes() != out["paper"]
+    assert unfitted.read_bytes() == raw.read_bytes() != out["paper"]
+    assert out["no_fit"] != out["paper"]
     lengths = {}
     for name in ("paper", "long"):
         labels = kitti.read_labels(tmp_path / name / f"{SYNTH_SEQ}.txt")
