@@ -256,19 +256,19 @@ def test_boxes_refitted_onto_one_car_are_kept_once() -> None:
     pts = np.vstack(
         [
             _faces_seen(np.array([-3.5, 0.9, 15.0]), 4.2, 1.8, 1.5, "sr"),  # velo (15, 3.5): the car
-            _faces_seen(np.array([3.0, 0.9, 15.0]), 4.2, 1.8, 1.5, "sr"),  # velo (15, -3): another, on the right
+            _faces_seen(np.array([-1.0, 0.9, 15.0]), 4.2, 1.8, 1.5, "sr"),  # velo (15, 1): parked beside it
         ]
     )
     net = np.array(
         [
             [14.4, 3.2, -0.9, 4.0, 1.5, 1.5, 0.1],
             [16.5, 3.6, -0.9, 4.0, 1.5, 1.5, 0.0],
-            [15.2, -3.1, -0.9, 4.0, 1.6, 1.5, 0.0],
+            [15.2, 1.1, -0.9, 4.0, 1.6, 1.5, 0.0],
         ]
     )
     scores = np.array([0.9, 0.6, 0.5])
     assert bev_iou_velo(net[:1], net[1:2])[0, 0] < DecodeConfig().nms_iou
-    gt = np.array([[15.0, 3.5, -0.9, 4.2, 1.8, 1.5, 0.0], [15.0, -3.0, -0.9, 4.2, 1.8, 1.5, 0.0]])
+    gt = np.array([[15.0, 3.5, -0.9, 4.2, 1.8, 1.5, 0.0], [15.0, 1.0, -0.9, 4.2, 1.8, 1.5, 0.0]])
     every, every_scores = boxes_on_the_scan(net, scores, pts, T_CAM_VELO, DecodeConfig(refit_nms_iou=1.0))
     assert every_scores.tolist() == scores.tolist()
     assert (bev_iou_velo(every, gt).max(axis=1) > 0.9).all()  # all three refitted, two of them onto one car
