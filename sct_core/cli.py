@@ -401,8 +401,8 @@ def predict(
         refine: refit each box to the scan's points about it, as the static pseudo-GT boxes are fitted
             (--no-refine: the network's boxes as they are).
         refine_iou: a refitted box replaces the network's only if their BEV IoU is at least this.
-        refit_nms_iou: with --refine, BEV IoU above which a refitted box that overlaps a higher-scored one is dropped
-            (NMS again after the refit; 1: every box kept).
+        refit_nms_iou: with --refine, BEV IoU above which a box that overlaps a higher-scored one after the refit is
+            dropped (NMS again after the refit; 1: every box kept).
         long_boxes: with --refine, a box whose cluster of points runs on past it is refitted to the whole cluster
             where that is a vehicle longer than every anchor (a truck, a bus), and the boxes on it dropped
             (--no-long-boxes: every box keeps to its anchor's size).

@@ -79,8 +79,9 @@ class DecodeConfig:
     refit_nms_iou: float = 0.1
     """With ``refine``: rotated NMS once more, after the refit and the long boxes, at this BEV IoU (1 keeps every
     box). Two peaks whose network boxes overlap less than ``nms_iou`` are often refitted to the same cluster of
-    points, or one onto the edge of its neighbour's; objects do not overlap in BEV, and a refitted box lies on its
-    object's points, so a box that overlaps a higher-scored refitted one is a duplicate or a box beside an object.
+    points, or one onto the edge of its neighbour's; objects do not overlap in BEV, so a box that overlaps a
+    higher-scored one after the refit is a duplicate or a box beside an object. Boxes the refit left as the network
+    put them take part too: sparing them loses most of the gain.
     On the synthetic test split it lifts the tcr BEV mAP at IoU 0.5 of each of the tiny preset's three seeds, their
     mean from 0.575 to 0.584 (docs/method.md, "Overlapping boxes after the refit")."""
     flip: bool = True
