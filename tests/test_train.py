@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -461,14 +462,31 @@ ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {}
 checkpoint of 2026-12-21 stores every setting there is)."""
 
 
-def test_the_shipped_checkpoint_is_the_tiny_preset_with_todays_defaults() -> None:
-    """assets/README.md says `sct-core train --preset tiny` made assets/sct_tiny.pt: its stored experiment config
-    is the preset's as the code defines it now (a changed default needs a new checkpoint, or a note there)."""
-    import json
+def shipped_command_overrides(readme: Path) -> list[str]:
+    """The ``--set`` overrides of the training command on the ``| command |`` row of assets/README.md."""
+    rows = [line for line in readme.read_text().splitlines() if line.startswith("| command |")]
+    assert len(rows) == 1, f"{readme}: expected one '| command |' row, found {len(rows)}"
+    command = re.search(r"`([^`]*sct-core train[^`]*)`", rows[0])
+    assert command is not None, f"{readme}: the command row names no `sct-core train ...` command"
+    words = command.group(1).split()
+    overrides, taking = [], False
+    for word in words:
+        if word.startswith("--"):
+            taking = word == "--set"
+        elif taking:
+            overrides.append(word)
+    return overrides
 
-    path = Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt"
+
+def test_the_shipped_checkpoint_is_the_documented_command_with_todays_defaults() -> None:
+    """assets/README.md gives the `sct-core train --preset tiny [--set ...]` command that made
+    assets/sct_tiny.pt: its stored experiment config is that command's as the code defines it now (a changed
+    default needs a new checkpoint, or a note there)."""
+    repo = Path(__file__).resolve().parents[1]
+    path = repo / "assets" / "sct_tiny.pt"
     stored = torch.load(path, map_location="cpu", weights_only=True)["experiment"]
-    want = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig.tiny())))
+    overrides = shipped_command_overrides(repo / "assets" / "README.md")
+    want = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig.tiny().with_overrides(overrides))))
     stored = json.loads(json.dumps(stored))
     # Settings added after the checkpoint was trained: absent from its config, and today's default must be the
     # value that does what the code did before they existed.
@@ -483,7 +501,22 @@ def test_the_shipped_checkpoint_is_the_tiny_preset_with_todays_defaults() -> Non
         if stored.get(sec, {}).get(k) != v
     }
     diff.update({k: (stored.get(k), v) for k, v in want.items() if not isinstance(v, dict) and stored.get(k) != v})
-    assert diff == {}, f"assets/sct_tiny.pt was trained with other settings (stored, now): {diff}"
+    assert diff == {}, f"assets/sct_tiny.pt was trained with other settings than {overrides} (stored, now): {diff}"
+
+
+def test_the_command_row_gives_its_overrides(tmp_path: Path) -> None:
+    """The overrides are read from the command row alone, each word after --set up to the next option."""
+    readme = tmp_path / "README.md"
+    readme.write_text(
+        "| data | `sct-core train --set train.seed=5` |\n"
+        "| command | `SCT_DATA=D sct-core train --preset tiny --set train.seed=1 model.width=8 --out RUN`, then `cp` |\n"
+    )
+    assert shipped_command_overrides(readme) == ["train.seed=1", "model.width=8"]
+    readme.write_text("| command | `SCT_DATA=D sct-core train --preset tiny --out RUN` |\n")
+    assert shipped_command_overrides(readme) == []
+    readme.write_text("| data | nothing |\n")
+    with pytest.raises(AssertionError, match=re.escape("one '| command |' row")):
+        shipped_command_overrides(readme)
 
 
 def test_loss_footprint_supervises_the_box_of_every_pixel_in_a_target_footprint() -> None:
