@@ -198,7 +198,7 @@ class ExperimentConfig:
         """A narrow network (0.76 M parameters) and a short schedule for a CPU: 26 epochs of every sixth frame of
         0000-0009, a new sixth in each epoch (2392 steps of 2 frames on the embedded data; 25-40 minutes on one or
         two threads), model.pt the mean of the weights after each epoch of the second half (``train.swa``); the
-        checkpoint shipped in ``assets/`` is this preset's."""
+        checkpoint shipped in ``assets/`` is this preset's with ``train.seed=1`` (assets/README.md)."""
         return ExperimentConfig(
             name="tiny",
             train=TrainConfig(epochs=26, batch_size=2, frame_stride=6, stride_rotate=True, log_every=5, swa=0.5),

@@ -19,6 +19,7 @@ from sct_core.predict import DecodeConfig, run_predict
 from sct_core.train import ExperimentConfig, checkpoint_settings, load_model, save_model, train
 
 from .conftest import SYNTH_SEQ
+from .test_train import shipped_command_overrides
 
 ASSET = Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt"
 
@@ -97,9 +98,12 @@ def test_configs_round_trip_through_json_and_missing_fields_take_defaults() -> N
         ExperimentConfig.from_json(d, source="run/config.json")
 
 
-def test_the_shipped_checkpoint_reads_as_the_tiny_preset() -> None:
+def test_the_shipped_checkpoint_reads_as_its_command() -> None:
+    """The settings read back from assets/sct_tiny.pt are the tiny preset with the overrides of the training
+    command in assets/README.md."""
     _, state = load_model(ASSET)
-    assert checkpoint_settings(state, str(ASSET)) == ExperimentConfig.tiny()
+    overrides = shipped_command_overrides(ASSET.parent / "README.md")
+    assert checkpoint_settings(state, str(ASSET)) == ExperimentConfig.tiny().with_overrides(overrides)
 
 
 def test_a_bare_model_file_reads_with_its_own_anchors(tmp_path: Path) -> None:
