@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -468,7 +469,7 @@ def shipped_command_overrides(readme: Path) -> list[str]:
     assert len(rows) == 1, f"{readme}: expected one '| command |' row, found {len(rows)}"
     command = re.search(r"`([^`]*sct-core train[^`]*)`", rows[0])
     assert command is not None, f"{readme}: the command row names no `sct-core train ...` command"
-    words = command.group(1).split()
+    words = shlex.split(command.group(1))  # as a shell splits it: a quoted override stays one word
     overrides, taking = [], False
     for word in words:
         if word.startswith("--"):
