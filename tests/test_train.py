@@ -510,7 +510,8 @@ def test_the_command_row_gives_its_overrides(tmp_path: Path) -> None:
     readme = tmp_path / "README.md"
     readme.write_text(
         "| data | `sct-core train --set train.seed=5` |\n"
-        "| command | `SCT_DATA=D sct-core train --preset tiny --set train.seed=1 model.width=8 --out RUN`, then `cp` |\n"
+        "| command | `SCT_DATA=D sct-core train --preset tiny --set train.seed=1 model.width=8 --out RUN`,"
+        " then `cp` |\n"
     )
     assert shipped_command_overrides(readme) == ["train.seed=1", "model.width=8"]
     readme.write_text("| command | `SCT_DATA=D sct-core train --preset tiny --out RUN` |\n")
