@@ -77,8 +77,17 @@ def ensure_sequences(data_root: DataRoot, seqs: Iterable[str], progress: bool = 
     """
     seqs = list(seqs)
     if data_root.origin == "default":
-        from sct_core.synth.generate import SynthConfig, generate
+        from sct_core.synth.generate import KITTI_TRACKING_FRAMES, SynthConfig, generate, is_complete
 
+        # Only the embedded set's own sequences are generated on demand (minutes each): a typo such as 9999 is an
+        # error, not a long wait. A sequence written there with `sct-core synth` is used as it is.
+        unknown = [s for s in seqs if s not in KITTI_TRACKING_FRAMES and not is_complete(data_root.path, s)]
+        if unknown:
+            ids = sorted(KITTI_TRACKING_FRAMES)
+            raise kitti.UnknownSequenceError(
+                f"sequence {', '.join(unknown)} is not in the embedded synthetic data set, which has {ids[0]}-"
+                f"{ids[-1]} (KITTI tracking's training sequences); pass --root for a KITTI folder of your own"
+            )
         generate(data_root.path, seqs, SynthConfig(), progress=progress)
         return data_root
     ds = data_root.dataset()

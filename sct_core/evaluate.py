@@ -24,8 +24,8 @@ whose numbers the paper's tables quote:
 
 Inputs are :class:`sct_core.kitti.Labels` (``boxes_cam`` layout, cam frame) and P2 (3, 4) per sequence; the
 output is one JSON-able metrics dict (:func:`evaluate_frames`). Only :func:`load_predictions`,
-:func:`evaluate_sequences` and :func:`run_evaluate` do I/O (label_02, calib and predictions; never scans or
-images).
+:func:`evaluate_sequences` and :func:`run_evaluate` do I/O (label_02, calib and predictions, the scans' file
+names for the frame count and the image_02 PNG headers for the image size; never a scan's or image's content).
 
 Speed: frames are batched into padded (frames, predictions, GT) arrays (chunks of frames of similar size).
 An upper bound from axis-aligned boxes discards pairs whose BEV IoU cannot reach the lowest threshold (their
@@ -38,8 +38,6 @@ the 2-core CPU (``benchmarks/bench_evaluate.py``).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -48,7 +46,17 @@ from typing import Literal
 import numpy as np
 
 from sct_core import geometry
-from sct_core.kitti import Labels, TrackingSequence, read_ab3dmot_dir, read_calib, read_labels, read_object_labels
+from sct_core.kitti import (
+    KittiFormatError,
+    Labels,
+    TrackingSequence,
+    read_ab3dmot_dir,
+    read_calib,
+    read_labels,
+    read_object_labels,
+    seq_name,
+)
+from sct_core.outputs import check_output, write_json_atomic
 
 __all__ = [
     "THRESHOLDS",
@@ -80,6 +88,10 @@ CLASS_GROUPS: dict[str, tuple[str, ...]] = {
     "Cyclist": ("Cyclist",),
 }
 """The classes of the paper's Table II and the label types each one gathers."""
+
+IGNORED_TYPES: tuple[str, ...] = ("DontCare", "Misc")
+"""Label types KITTI defines that the evaluation ignores on purpose. Any other type outside :data:`GT_TYPES` (a
+misspelling such as ``car``) is counted and reported (``gt_unknown_types``), never dropped without a word."""
 
 Protocol = Literal["tcr", "pooled"]
 PredictionFormat = Literal["kitti", "ab3dmot"]
@@ -601,11 +613,6 @@ def _evaluate_flat(
 # ----------------------------------------------------------------------------------------------------
 
 
-def _seq_name(seq: str | int) -> str:
-    s = str(seq).strip()
-    return f"{int(s):04d}" if s.isdigit() else s
-
-
 def load_predictions(pred_dir: str | Path, seq: str | int, fmt: PredictionFormat = "kitti") -> Labels:
     """Read the predictions of one sequence (cam-frame boxes with scores).
 
@@ -619,7 +626,7 @@ def load_predictions(pred_dir: str | Path, seq: str | int, fmt: PredictionFormat
         FileNotFoundError naming the missing folder or file; KittiFormatError (``file:line``) for a bad line;
         ValueError for rows without a score.
     """
-    pred_dir, name = Path(pred_dir), _seq_name(seq)
+    pred_dir, name = Path(pred_dir), seq_name(seq)
     if not pred_dir.is_dir():
         raise FileNotFoundError(f"prediction folder not found: {pred_dir}")
     if fmt == "ab3dmot":
@@ -646,19 +653,6 @@ def load_predictions(pred_dir: str | Path, seq: str | int, fmt: PredictionFormat
     return labels
 
 
-def _png_size(folder: Path) -> tuple[int, int] | None:
-    """(width, height) from the header of the first PNG in a folder, or None."""
-    if not folder.is_dir():
-        return None
-    for path in sorted(folder.glob("*.png")):
-        with path.open("rb") as fh:
-            head = fh.read(24)
-        if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-            return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-        return None
-    return None
-
-
 def evaluate_sequences(
     root: str | Path,
     seqs: Sequence[str | int],
@@ -671,35 +665,46 @@ def evaluate_sequences(
     """Evaluate predictions on KITTI tracking sequences; reads only label_02/SSSS.txt, calib/SSSS.txt and
     the predictions.
 
-    The frame count N of a sequence is ``n_frames[seq]`` if given, else the larger of the label file's highest
-    frame + 1 and the highest velodyne (or image_02) frame + 1 where those folders exist (a partial folder
-    never shortens a sequence); frames 0..N-2 are evaluated.
-    The image size is read from the first image_02 PNG header if there is one, else ``cfg.image_size``.
+    The frame count N of a sequence is ``n_frames[seq]`` if given, else the highest velodyne frame + 1 where the
+    sequence has scans, else the label file's highest frame + 1; frames 0..N-2 are evaluated. A label row of a
+    frame past the sequence's scans is a KittiFormatError naming its line: such a row would add hundreds of empty
+    frames to the average without a word.
+    The image size is the sequence's own, from the headers of all its image_02 PNGs (they must agree:
+    :attr:`sct_core.kitti.TrackingSequence.image_size`), else ``cfg.image_size``.
 
     Returns:
         The :func:`evaluate_frames` metrics, with ``settings`` extended by root, split, format, predictions and
-        per sequence ``{"n_frames", "n_frames_source", "image_size"}``.
+        per sequence ``{"n_frames", "n_frames_source", "image_size"}``, and ``gt_unknown_types``: the label
+        rows of types neither evaluated nor ignored on purpose (:data:`IGNORED_TYPES`), per type.
     """
     split_dir = Path(root) / split
-    names = [_seq_name(s) for s in seqs]
+    names = [seq_name(s) for s in seqs]
     if not names:
         raise ValueError("no sequences to evaluate")
     gt_parts, pred_parts, gt_frames, pred_frames, frame_seq = [], [], [], [], []
     P2s: list[np.ndarray] = []
     sizes: list[tuple[int, int]] = []
     per_seq: dict[str, dict] = {}
+    unknown: dict[str, int] = {}
     for i, name in enumerate(names):
-        labels = read_labels(split_dir / "label_02" / f"{name}.txt")
+        label_path = split_dir / "label_02" / f"{name}.txt"
+        labels = read_labels(label_path)
         P2s.append(read_calib(split_dir / "calib" / f"{name}.txt", require_imu=False).P2)
         n_labels = int(labels.frame.max()) + 1 if len(labels) else 0
-        n_files = TrackingSequence(split_dir, name).num_frames  # 0 without velodyne/image_02 folders
+        sequence = TrackingSequence(split_dir, name)
+        scans = sequence.frames("velodyne")
+        n_files = scans[-1] + 1 if scans else 0  # a sequence's frames are its scans' (images may be a sample)
         if n_frames is not None and name in n_frames:
             count, source = int(n_frames[name]), "given"
-        elif n_files > n_labels:
-            count, source = n_files, "velodyne/image_02 files (highest frame + 1)"
+        elif n_files:
+            count, source = n_files, "velodyne files (highest frame + 1)"
+            if n_labels > n_files:
+                _label_past_scans(label_path, labels, n_files)
         else:
             count, source = n_labels, "label_02 (highest frame + 1)"
-        sizes.append(_png_size(split_dir / "image_02" / name) or tuple(cfg.image_size))
+        for t in labels.type[~np.isin(labels.type, cfg.gt_types + IGNORED_TYPES)]:
+            unknown[str(t)] = unknown.get(str(t), 0) + 1
+        sizes.append(sequence.image_size if sequence.frames("image_02") else tuple(cfg.image_size))
         n_eval, offset = max(count - 1, 0), len(frame_seq)
         for table, parts, frames in (
             (labels, gt_parts, gt_frames),
@@ -727,7 +732,21 @@ def evaluate_sequences(
         "format": fmt,
         "sequences": per_seq,
     }
+    metrics["gt_unknown_types"] = dict(sorted(unknown.items()))
     return metrics
+
+
+def _label_past_scans(path: Path, labels: Labels, n_files: int) -> None:
+    """Raise KittiFormatError naming the first line of ``path`` whose frame has no scan (frame >= ``n_files``)."""
+    bad = int(labels.frame[np.flatnonzero(labels.frame >= n_files)[0]])
+    lineno = next(
+        (i for i, raw in enumerate(path.read_bytes().splitlines(), 1) if raw.split()[:1] == [str(bad).encode()]),
+        0,
+    )
+    raise KittiFormatError(
+        f"{path}:{lineno}: frame {bad} has no scan (the sequence's scans are frames 0..{n_files - 1}); a label of a "
+        "frame outside the sequence would be evaluated as a frame without predictions"
+    )
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -778,8 +797,12 @@ def run_evaluate(
     out: str | Path = "metrics.json",
     cfg: EvalConfig = EvalConfig(),
     split: str = "training",
+    force: bool = False,
 ) -> dict:
     """``sct-core evaluate``: evaluate, write ``out`` (metrics JSON) atomically, return the metrics.
+
+    ``out`` is checked first (:func:`sct_core.outputs.check_output`): never a folder, a prediction or label file
+    read here, or an existing file that is not a metrics file unless ``force``.
 
     Args:
         root: KITTI tracking root (holds ``split/label_02`` and ``split/calib``).
@@ -790,27 +813,39 @@ def run_evaluate(
         out: metrics JSON path; written to a temporary file beside it, then renamed.
         cfg: evaluation settings.
         split: "training" (the only split with labels).
+        force: replace an existing ``out`` that is not a metrics file.
 
     Returns:
         The metrics dict; print ``markdown_table(metrics, protocol)`` for the table.
     """
     if protocol not in ("tcr", "pooled"):
         raise ValueError(f"protocol must be 'tcr' or 'pooled', got {protocol!r}")
-    names = [s for s in (seqs.split(",") if isinstance(seqs, str) else seqs) if str(s).strip()]
+    names = [seq_name(s) for s in (seqs.split(",") if isinstance(seqs, str) else seqs) if str(s).strip()]
+    split_dir = Path(root) / split
+    pred_files = [Path(predictions) / f"{n}.txt" for n in names] + [Path(predictions) / n for n in names]
+    check_output(
+        out,
+        "--out",
+        kind="file",
+        inputs={
+            "--predictions": [Path(predictions), *pred_files],
+            "label_02": [split_dir / "label_02" / f"{n}.txt" for n in names],
+            "calib": [split_dir / "calib" / f"{n}.txt" for n in names],
+        },
+        own=is_metrics_file,
+        force=force,
+        command="sct-core evaluate",
+    )
     metrics = evaluate_sequences(root, names, predictions, fmt, cfg, split)
     metrics["settings"]["protocol"] = protocol
-    _write_json_atomic(Path(out), metrics)
+    write_json_atomic(out, metrics)
     return metrics
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+def is_metrics_file(path: Path) -> bool:
+    """Whether ``path`` is a metrics file :func:`run_evaluate` wrote (its top-level keys), so it may be replaced."""
     try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=1, allow_nan=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and {"tcr", "pooled", "settings"} <= data.keys()

@@ -29,7 +29,7 @@ from __future__ import annotations
 import errno
 import functools
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Literal
@@ -170,6 +170,21 @@ def write_velodyne(path: str | Path, points: np.ndarray) -> None:
     if points.ndim != 2 or points.shape[1] != 4:
         raise ValueError(f"points must be (N, 4) x, y, z, intensity, got shape {points.shape}")
     points.astype("<f4").tofile(_mkparent(path))
+
+
+def png_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of a PNG from its header (24 bytes read, nothing decoded).
+
+    KittiFormatError naming the file when it is not a PNG; FileNotFoundError when it is absent.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise _not_found("KITTI image", path)
+    with path.open("rb") as fh:
+        head = fh.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise KittiFormatError(f"{path}: not a PNG image (its header does not read as one)")
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -529,10 +544,15 @@ def poses_to_oxts(
     return out
 
 
+_ROTATION_TOL = 1e-3
+"""Largest |R^T R - I| entry of a pose read from a file (its values are printed to a few digits)."""
+
+
 def read_poses(path: str | Path) -> np.ndarray:
     """Read ``poses/SSSS.txt`` (per line 12 values, a 3x4 camera -> world matrix) -> T_w_cam (T, 4, 4).
 
-    KittiFormatError naming ``path:line`` for a line without 12 values or with a non-numeric or non-finite one.
+    KittiFormatError naming ``path:line`` for a line without 12 values, with a non-numeric or non-finite one, or
+    whose 3x3 block is not a rotation (a zero line, say).
     """
     path = Path(path)
     rows = []
@@ -540,6 +560,15 @@ def read_poses(path: str | Path) -> np.ndarray:
         values = _floats(line.split(), path, lineno, line, finite=True)
         if len(values) != 12:
             raise KittiFormatError(f"{path}:{lineno}: expected 12 pose values (3x4), got {len(values)}")
+        R = np.array(values, dtype=np.float64).reshape(3, 4)[:, :3]
+        # A pose is rigid: a zero or garbled line would otherwise surface much later as "Singular matrix" from
+        # an inversion, with no file named. The files carry about 6 digits, so allow rounding well above that.
+        err = float(np.abs(R.T @ R - np.eye(3)).max())
+        if err > _ROTATION_TOL or np.linalg.det(R) <= 0.0:
+            raise KittiFormatError(
+                f"{path}:{lineno}: the pose's 3x3 rotation block is not a rotation (|R^T R - I| = {err:.3g}, "
+                f"det {np.linalg.det(R):.3g}); each line is a rigid 3x4 camera-to-world transform"
+            )
         rows.append(values)
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     T[:, :3, :] = np.array(rows, dtype=np.float64).reshape(-1, 3, 4)
@@ -862,7 +891,7 @@ def read_ab3dmot(path: str | Path) -> Labels:
 
 def read_ab3dmot_dir(root: str | Path, seq: str | int) -> Labels:
     """Merge ``root/<Class>/SSSS.txt`` over every class folder that has the sequence; rows sorted by frame."""
-    root, name = Path(root), _seq_name(seq)
+    root, name = Path(root), seq_name(seq)
     if not root.is_dir():
         raise _not_found("AB3DMOT detection folder", root)
     files = sorted(d / f"{name}.txt" for d in root.iterdir() if (d / f"{name}.txt").is_file())
@@ -879,11 +908,19 @@ _FRAME_RE = re.compile(r"^\d{6}$")
 _MODALITIES = {"velodyne": ("velodyne", ".bin"), "image_02": ("image_02", ".png")}
 Modality = Literal["velodyne", "image_02"]
 
+IMAGE_SIZE = (1242, 375)
+"""(W, H) of KITTI's image_02, for a sequence without images."""
 
-def _seq_name(seq: str | int) -> str:
-    """0, '0', '0000' -> '0000'."""
-    s = str(int(seq)) if isinstance(seq, int | np.integer) else str(seq)
-    return f"{int(s):04d}" if s.isdigit() else s
+
+def seq_name(seq: str | int, option: str = "sequence") -> str:
+    """A sequence number as KITTI names it: 0, '0', '10', '0010' -> '0000', '0000', '0010', '0010'.
+
+    ValueError naming ``option`` (e.g. ``--seq``) for anything but a whole number in 0..9999.
+    """
+    text = str(int(seq)) if isinstance(seq, int | np.integer) else str(seq).strip()
+    if not (text.isascii() and text.isdigit() and int(text) <= 9999):
+        raise ValueError(f"{option} must be a sequence number in 0000-9999 such as 0010, got {seq!r}")
+    return f"{int(text):04d}"
 
 
 def _frame_numbers(folder: Path, ext: str) -> list[int]:
@@ -918,7 +955,7 @@ class KittiTracking:
 
     def sequence(self, seq: str | int) -> TrackingSequence:
         """One sequence by name ('0001') or number (1); UnknownSequenceError lists the available ones."""
-        name, available = _seq_name(seq), self.sequences()
+        name, available = seq_name(seq), self.sequences()
         if name not in available:
             raise UnknownSequenceError(
                 f"sequence {name!r} not in {self.split_dir}; available: {', '.join(available) or 'none'}"
@@ -973,6 +1010,38 @@ class TrackingSequence:
         """Per modality, the frames in 0..num_frames-1 without a file."""
         n = self.num_frames
         return {m: sorted(set(range(n)) - set(self.frames(m))) for m in _MODALITIES}
+
+    def frames_with_successors(self, K: int) -> list[int]:
+        """Frames t whose scans t, t+1, ..., t+K all exist: the frames the method can track K frames forward.
+
+        Every command that tracks (prepare's tracks, pseudo-gt, train) takes these and skips the others.
+        """
+        have = set(self.frames("velodyne"))
+        return [t for t in sorted(have) if all(t + k in have for k in range(1, K + 1))]
+
+    @functools.cached_property
+    def image_size(self) -> tuple[int, int]:
+        """(W, H) of the sequence's image_02 frames, read from every PNG header (cheap: no decoding).
+
+        KITTI's sequences differ slightly in size (1224 x 370 to 1242 x 376), so the size is the sequence's own;
+        its frames must agree. Without images, KITTI's 1242 x 375. KittiFormatError naming the first frame whose
+        size differs from that of most frames (the odd one is named, whichever frame it is).
+        """
+        frames = self.frames("image_02")
+        if not frames:
+            return IMAGE_SIZE
+        sizes = [png_size(self.image_path(t)) for t in frames]
+        values, counts = np.unique(np.array(sizes), axis=0, return_counts=True)
+        common = tuple(int(v) for v in values[int(np.argmax(counts))])
+        odd = [(t, wh) for t, wh in zip(frames, sizes, strict=True) if wh != common]
+        if odd:
+            (t, (w, h)), n = odd[0], len(frames) - len(odd)
+            raise KittiFormatError(
+                f"{self.image_path(t)}: image is {w} x {h} pixels, but {n} of the {len(frames)} image_02 frames "
+                f"of sequence {self.name} are {common[0]} x {common[1]}; every frame must have the same size"
+                + (f" ({len(odd)} frames differ)" if len(odd) > 1 else "")
+            )
+        return common  # type: ignore[return-value]
 
     @functools.cached_property
     def calib(self) -> Calib:
@@ -1068,27 +1137,65 @@ class KittiObject:
         return read_object_labels(self._path("label_2", i, ".txt"), frame=i)
 
 
+def check_sequence(s: TrackingSequence) -> list[str]:
+    """What every command would refuse in a sequence, one line each (empty: it reads cleanly).
+
+    Checked without decoding a scan or an image: the calibration and pose files parse (and the poses cover every
+    frame), each scan's size is a whole number of points, every image_02 PNG header has the sequence's size, the
+    label file parses.
+    """
+    problems: list[str] = []
+
+    def check(read: Callable[[], object]) -> None:
+        try:
+            read()
+        except (KittiFormatError, FileNotFoundError, ValueError) as exc:
+            line = " ".join(str(exc).split())
+            if line not in problems:  # the poses read the calib too: one bad file, one line
+                problems.append(line)
+
+    check(lambda: s.calib)
+    check(lambda: s.T_w_cam)
+    check(lambda: s.image_size)
+    check(lambda: s.labels)
+    for t in s.frames("velodyne"):
+        path = s.velodyne_path(t)
+        if (size := path.stat().st_size) % 16:
+            problems.append(f"{path}: size {size} bytes is not a multiple of 16 (4 float32 per point)")
+    return problems
+
+
 def info(root: str | Path, seq: str | None = None, split: str = "training") -> dict:
     """A JSON-able summary of a tracking dataset, per sequence (or only ``seq``).
 
     Per sequence: num_frames; frame counts (velodyne, image_02, label_frames: frames with a label row, oxts
     and poses lines); missing_frames per modality (velodyne and image_02: frames in 0..num_frames-1 without a
     file; oxts and poses: frames past the file's last line, empty when there is no such file);
-    label_counts per type (DontCare included); num_tracks. Malformed files raise as their readers do (the
-    message names ``path:line``); nothing is skipped silently.
+    label_counts per type (DontCare included); num_tracks; ``problems``: what :func:`check_sequence` finds, one
+    line each naming the file (the other commands refuse such a sequence). Nothing is skipped silently.
     """
     dataset = KittiTracking(root, split)
     names = [dataset.sequence(seq).name] if seq is not None else dataset.sequences()
     out: dict = {"root": str(dataset.root), "split": split, "sequences": {}}
     for name in names:
         s = TrackingSequence(dataset.split_dir, name)
-        labels = s.labels if s.labels is not None else Labels.empty()
+        problems = check_sequence(s)
+        try:
+            labels = s.labels if s.labels is not None else Labels.empty()
+        except KittiFormatError:  # listed in problems
+            labels = Labels.empty()
         types, counts = np.unique(labels.type, return_counts=True)
-        n_oxts = 0 if s.oxts is None else len(s.oxts)
-        n_poses = len(read_poses(s.poses_path)) if s.poses_path.is_file() else 0
+        try:
+            n_oxts = 0 if s.oxts is None else len(s.oxts)
+        except KittiFormatError:
+            n_oxts = 0
+        try:
+            n_poses = len(read_poses(s.poses_path)) if s.poses_path.is_file() else 0
+        except KittiFormatError:
+            n_poses = 0
         # Frames past a pose file's end: T_w_cam refuses a sequence whose pose source is short, so say which.
         pose_gaps = {
-            "oxts": list(range(n_oxts, s.num_frames)) if s.oxts is not None else [],
+            "oxts": list(range(n_oxts, s.num_frames)) if s.oxts_path.is_file() else [],
             "poses": list(range(n_poses, s.num_frames)) if s.poses_path.is_file() else [],
         }
         out["sequences"][name] = {
@@ -1103,5 +1210,6 @@ def info(root: str | Path, seq: str | None = None, split: str = "training") -> d
             "missing_frames": {**s.missing_frames(), **pose_gaps},
             "label_counts": {str(t): int(c) for t, c in zip(types, counts, strict=True)},
             "num_tracks": int(np.unique(labels.track_id[labels.track_id >= 0]).size),
+            "problems": problems,
         }
     return out

@@ -12,7 +12,7 @@ import pytest
 
 from sct_core.cli import run
 from sct_core.data import cache_dir, resolve_root
-from sct_core.prepare import _atomic_write
+from sct_core.outputs import atomic_write
 from sct_core.synth import FORMAT_VERSION
 
 from .conftest import SYNTH_FRAMES, SYNTH_SEQ
@@ -71,7 +71,7 @@ def test_two_writers_of_one_cache_file_do_not_collide(tmp_path: Path) -> None:
             both_written.wait()  # both temporary files exist before either is renamed
 
         try:
-            _atomic_write(target, writer)
+            atomic_write(target, writer)
         except BaseException as e:  # noqa: BLE001 - reported by the assertion below
             errors.append(e)
 
@@ -88,7 +88,7 @@ def test_two_writers_of_one_cache_file_do_not_collide(tmp_path: Path) -> None:
         raise OSError("disk full")
 
     with pytest.raises(OSError, match="disk full"):
-        _atomic_write(target, failing)
+        atomic_write(target, failing)
     assert [f.name for f in target.parent.iterdir()] == ["meta.json"] and "half" not in target.read_text()
 
 
