@@ -4,9 +4,42 @@ back over writes that must finish together (``train``'s epoch end, ``sct-viz ren
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import multiprocessing
+import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def die_with_parent() -> None:
+    """In a worker process's initializer: have the kernel kill the worker (SIGKILL) when its parent dies.
+
+    A worker of a ``ProcessPoolExecutor`` waits on its call queue, whose write end it inherited: when the parent is
+    killed outright (``kill -9``, the OOM killer) no EOF ever comes and the worker would live on, holding memory and
+    cores. Linux's ``prctl(PR_SET_PDEATHSIG)`` sends the signal when the thread that started the worker ends; the
+    pools here start their workers from the thread that runs them, which outlives the pool. A no-op off Linux and
+    outside a multiprocessing child.
+
+    The parent may die between the worker's start and this call, and then no signal comes: the worker checks the
+    parent multiprocessing captured before the worker started (its pid, and a pipe that closes when it exits) and
+    exits at once if that parent is gone.
+    """
+    parent = multiprocessing.parent_process()
+    if parent is None or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)  # the running program's symbols, libc's among them
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        return  # a libc without prctl: the worker keeps Python's own behaviour
+    # Reparented: the parent died before prctl. Under forkserver the direct parent is the server, not the pool's
+    # process, so a differing pid alone proves nothing; the pipe then decides.
+    if os.getppid() != parent.pid and not parent.is_alive():
+        os._exit(1)
 
 
 @contextlib.contextmanager

@@ -178,8 +178,14 @@ def test_complete_sequences_are_skipped_and_incomplete_ones_redone(tmp_path: Pat
     assert generate(tmp_path, ["0001"], cfg, progress=False) == ["0001"]
     assert is_complete(tmp_path, "0001")
     assert generate(tmp_path, ["0001"], cfg, progress=False) == []
-    (tmp_path / "training" / "synth" / "0001.json").unlink()  # as if interrupted before the end
+    # As if interrupted before the end: the summary not written yet, the folder of the frames' records there.
+    (tmp_path / "training" / "synth" / "0001.json").unlink()
+    (tmp_path / "training" / "synth" / ".partial" / "0001").mkdir(parents=True)
     assert generate(tmp_path, ["0001"], cfg, progress=False) == ["0001"]
+    # With neither, the generator cannot tell the sequence its own: it keeps it.
+    (tmp_path / "training" / "synth" / "0001.json").unlink()
+    with pytest.raises(ValueError, match="sequence 0001 there was not written by sct-core synth"):
+        generate(tmp_path, ["0001"], cfg, progress=False)
 
 
 def test_a_sequence_of_another_format_is_refused_and_kept(tmp_path: Path) -> None:

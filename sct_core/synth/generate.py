@@ -52,7 +52,7 @@ from sct_core.synth.render import (
     render_frame,
 )
 from sct_core.synth.scene import Scene, make_scene
-from sct_core.workers import sigint_ignored
+from sct_core.workers import die_with_parent, sigint_ignored
 
 #: Frame counts of the KITTI tracking training sequences 0000-0011 (0010 and 0011 are the paper's test split).
 KITTI_TRACKING_FRAMES = {
@@ -156,6 +156,51 @@ def is_complete(root: Path, seq: str) -> bool:
     return True
 
 
+_SEQUENCE_FILES = (
+    ("velodyne", ""),
+    ("image_02", ""),
+    ("calib", ".txt"),
+    ("oxts", ".txt"),
+    ("poses", ".txt"),
+    ("label_02", ".txt"),
+)
+
+
+def check_target(root: Path, seqs: Iterable[str]) -> None:
+    """Refuse to write synthetic sequences where they would replace or mix with data the generator did not write.
+
+    ``root/training`` must be new or empty, or one this generator wrote (it holds ``training/synth/``), and no
+    sequence to write may have files there of another origin (neither a finished summary ``synth/SSSS.json`` nor
+    an interrupted run's records). Without this a slip of ``--out`` overwrote a real KITTI download's scans,
+    images and calibration, and its new oxts file took the place of the real poses.
+
+    Raises:
+        sct_core.outputs.OutputError naming the folder and what it holds.
+    """
+    from sct_core.outputs import OutputError, check_output
+
+    root = Path(root)
+    check_output(root, "--out", kind="dir", command="sct-core synth")
+    split = root / "training"
+    if not split.is_dir() or not any(split.iterdir()):
+        return  # a new data set (whatever else the folder holds, its training/ is the generator's alone)
+    if not (split / "synth").is_dir():
+        holds = ", ".join(sorted(p.name for p in split.iterdir())[:6])
+        raise OutputError(
+            f"--out {root} holds a data set the generator did not write ({split}: {holds}); sct-core synth writes "
+            "only into a new folder or one it made (with training/synth/): pick another --out"
+        )
+    for seq in seqs:
+        if (split / "synth" / f"{seq}.json").is_file() or _partial_dir(root, seq).is_dir():
+            continue
+        found = [split / sub / f"{seq}{ext}" for sub, ext in _SEQUENCE_FILES if (split / sub / f"{seq}{ext}").exists()]
+        if found:
+            raise OutputError(
+                f"--out {root}: sequence {seq} there was not written by sct-core synth ({found[0]} exists); "
+                "synth never replaces it: pick another --out or other --seqs"
+            )
+
+
 def kitti_calib() -> kitti.Calib:
     """KITTI's real tracking calibration (sequence 0000), the rig the generator simulates."""
     return kitti.Calib(
@@ -191,6 +236,7 @@ def _init_worker(
     if single_thread:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a worker process: the main process handles Ctrl-C
         cv2.setNumThreads(1)
+        die_with_parent()
     rig = Rig.kitti()
     _WORKER.update(
         scene=scene,
@@ -370,15 +416,17 @@ def generate_sequence(
     scene = make_scene(seq, seq_index, n_frames, cfg.seed)
     rig = Rig.kitti()
     split = root / "training"
+    partial = _partial_dir(root, seq)
+    if not resume:
+        shutil.rmtree(partial, ignore_errors=True)
+    # Before any file of the sequence: the mark that it is the generator's, which a rerun may redo (check_target).
+    partial.mkdir(parents=True, exist_ok=True)
     calib = kitti_calib()
     kitti.write_calib(split / "calib" / f"{seq}.txt", calib, style="tracking")
     T_w_imu = rig.T_w_imu(scene.ego_ground)
     kitti.write_oxts(split / "oxts" / f"{seq}.txt", kitti.poses_to_oxts(T_w_imu))
 
     key = _record_key(cfg, seq)
-    partial = _partial_dir(root, seq)
-    if not resume:
-        shutil.rmtree(partial, ignore_errors=True)
     done = _read_records(root, seq, key)
     results: list[dict] = list(done.values())
     todo = [f for f in range(n_frames) if f not in done]
@@ -513,12 +561,15 @@ def generate(
 ) -> list[str]:
     """Generate the sequences that are not complete yet; returns the ones generated.
 
+    ``root`` is checked first (:func:`check_target`): the generator never writes over data it did not make.
     Ctrl-C keeps the finished sequences and the finished frames of the current one (the next call continues
     there) and raises KeyboardInterrupt with a one-line message saying so.
     """
     from tqdm import tqdm
 
     root = Path(root)
+    seqs = list(seqs)
+    check_target(root, seqs)
     todo = [s for s in seqs if force or not is_complete(root, s)]
     if not todo:
         return []
@@ -532,6 +583,7 @@ def generate(
         ) as bar:
             for seq in todo:
                 bar.set_postfix_str(seq)
+                _partial_dir(root, seq).mkdir(parents=True, exist_ok=True)  # marks it the generator's (check_target)
                 (root / "training" / "synth" / f"{seq}.json").unlink(missing_ok=True)
                 generate_sequence(root, seq, cfg, on_frame=lambda _f: bar.update(1), resume=not force)
                 finished.append(seq)
