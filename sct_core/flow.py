@@ -19,6 +19,8 @@ Middlebury ``.flo``.
 
 from __future__ import annotations
 
+import hashlib
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -33,6 +35,7 @@ __all__ = [
     "FileFlow",
     "FlowProvider",
     "flow_endpoint_error",
+    "flow_folder_stamp",
     "make_flow_provider",
     "read_flow_file",
     "read_flow_png",
@@ -48,7 +51,7 @@ DIS_PRESETS: dict[str, int] = {
 
 _PNG_OFFSET = 2.0**15
 _PNG_SCALE = 64.0
-_FLO_MAGIC = 202021.25
+FLO_MAGIC = 202021.25
 _FLO_UNKNOWN = 1e9  # Middlebury: components above this mean "unknown flow"
 
 FLOW_FILE_SUFFIXES = (".npy", ".png", ".flo")
@@ -139,7 +142,7 @@ def _finite_flow(flow: np.ndarray, path: Path) -> tuple[np.ndarray, np.ndarray]:
 def _read_flo(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Middlebury .flo: float32 magic 202021.25, int32 width, int32 height, then (H, W, 2) float32."""
     raw = path.read_bytes()
-    if len(raw) < 12 or np.frombuffer(raw, np.float32, 1, 0)[0] != np.float32(_FLO_MAGIC):
+    if len(raw) < 12 or np.frombuffer(raw, np.float32, 1, 0)[0] != np.float32(FLO_MAGIC):
         raise ValueError(f"{path}: not a Middlebury .flo file (bad magic number)")
     w, h = (int(v) for v in np.frombuffer(raw, np.int32, 2, 4))
     if w <= 0 or h <= 0 or len(raw) != 12 + 8 * w * h:
@@ -171,6 +174,22 @@ def read_flow_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     except ValueError as err:
         raise ValueError(f"{path}: not a plain .npy array ({err})") from err
     return _finite_flow(np.asarray(array), path)
+
+
+def flow_folder_stamp(flow_dir: str | Path) -> str:
+    """10 hex digits that change when a folder of flow files does: a hash of its resolved path and the sorted names,
+    sizes and modification times of its flow files (one ``stat`` per file; no file is read).
+
+    Caches computed from the folder (the point tracks) are keyed by it, so that another folder of the same name,
+    or the same folder with new flow, is never taken for the one they were computed from.
+    """
+    folder = Path(flow_dir).expanduser().resolve()
+    digest = hashlib.sha1(str(folder).encode())
+    with os.scandir(folder) as entries:
+        files = sorted((e.name, e.stat()) for e in entries if e.name.lower().endswith(FLOW_FILE_SUFFIXES))
+    for name, st in files:
+        digest.update(f"\0{name}\0{st.st_size}\0{st.st_mtime_ns}".encode())
+    return digest.hexdigest()[:10]
 
 
 # ---------------------------------------------------------------------------------------------- providers
@@ -222,22 +241,46 @@ class ExactFlow:
 
 
 class FileFlow:
-    """User-computed flow (e.g. RAFT): ``flow_dir / NNNNNN.npy`` (H, W, 2), or ``.png`` (KITTI), or ``.flo``."""
+    """User-computed flow (e.g. RAFT): ``flow_dir / NNNNNN.npy`` (H, W, 2), or ``.png`` (KITTI), or ``.flo``.
 
-    def __init__(self, flow_dir: str | Path) -> None:
+    ``image_size``: (W, H) of the sequence's images, which every flow file must have (flow of another size, say
+    computed on images cropped to 1240 x 370, would be sampled at the wrong pixels); None: not checked.
+    """
+
+    def __init__(self, flow_dir: str | Path, image_size: tuple[int, int] | None = None) -> None:
         self.flow_dir = Path(flow_dir)
         if not self.flow_dir.is_dir():
             raise FileNotFoundError(f"flow directory not found: {self.flow_dir}")
         self.name = f"file:{self.flow_dir}"
+        self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
 
-    def flow(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+    def path(self, t: int) -> Path | None:
+        """The flow file of frame t -> t+1 (the first of NNNNNN.npy / .png / .flo there), None when there is none."""
         stem = _frame_name(t)
         for suffix in FLOW_FILE_SUFFIXES:
             path = self.flow_dir / f"{stem}{suffix}"
             if path.is_file():
-                return read_flow_file(path)
-        tried = ", ".join(stem + s for s in FLOW_FILE_SUFFIXES)
-        raise FileNotFoundError(f"{self.flow_dir}: no flow file for frame {t} -> {t + 1} (looked for {tried})")
+                return path
+        return None
+
+    def check_size(self, path: Path, size: tuple[int, int]) -> None:
+        """Raise ValueError naming ``path`` when a flow file's (W, H) ``size`` is not :attr:`image_size`."""
+        if self.image_size is not None and tuple(size) != self.image_size:
+            w, h = self.image_size
+            raise ValueError(
+                f"{path}: flow is {size[0]} x {size[1]} pixels, but the images are {w} x {h}; the flow files "
+                "must be computed on the sequence's own images, at their full size"
+            )
+
+    def flow(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        path = self.path(t)
+        if path is None:
+            stem = _frame_name(t)
+            tried = ", ".join(stem + s for s in FLOW_FILE_SUFFIXES)
+            raise FileNotFoundError(f"{self.flow_dir}: no flow file for frame {t} -> {t + 1} (looked for {tried})")
+        flow, valid = read_flow_file(path)
+        self.check_size(path, (flow.shape[1], flow.shape[0]))
+        return flow, valid
 
     def __repr__(self) -> str:
         return f"FileFlow({str(self.flow_dir)!r})"
@@ -312,6 +355,7 @@ def make_flow_provider(
     *,
     flow_dir_exact: str | Path | None = None,
     image_loader: Callable[[int], np.ndarray] | None = None,
+    image_size: tuple[int, int] | None = None,
 ) -> FlowProvider:
     """Provider for a flow spec (the CLI's ``--flow`` value).
 
@@ -320,6 +364,7 @@ def make_flow_provider(
             directory path.
         flow_dir_exact: the sequence's ``ROOT/<split>/flow_02/SSSS`` (needed for ``"synthetic"``).
         image_loader: frame index -> (H, W, 3) uint8 RGB image (needed for ``"dis"``).
+        image_size: (W, H) of the images, which the files of a flow directory must have (:class:`FileFlow`).
 
     Raises:
         ValueError: unknown spec (the message lists the accepted forms), unknown DIS preset, or a missing
@@ -343,7 +388,7 @@ def make_flow_provider(
             raise ValueError(f"flow spec {spec!r} computes flow from the images: pass image_loader")
         return DisFlow(image_loader, preset)
     if text and Path(text).expanduser().is_dir():
-        return FileFlow(Path(text).expanduser())
+        return FileFlow(Path(text).expanduser(), image_size)
     raise ValueError(f"unknown flow spec {spec!r} (no such directory either); accepted: {_ACCEPTED_SPECS}")
 
 

@@ -9,15 +9,27 @@ Cache layout, under ``cache_dir(root)/<split>/<seq>/`` (see :mod:`sct_core.data`
 
     poses.npy                    (T, 4, 4) float64 T_w_cam
     depth/NNNNNN.png             D^(t), KITTI depth PNG (metres * 256, 0 = no return)
-    flow-<name>/NNNNNN.png       Phi^(t) for computed flows (DIS), KITTI flow PNG; exact synthetic flow and
-                                 user flow folders are read where they are and never copied
-    tracks-<flow>-K<K>/NNNNNN.npz  point tracks of frame t (sct_core.track.Tracks) and the rows of all its
+    flow-dis-<preset>/NNNNNN.png Phi^(t) computed by DIS, KITTI flow PNG; exact synthetic flow and user flow
+                                 folders are read where they are and never copied
+    tracks-<key>-K<K>/NNNNNN.npz point tracks of frame t (sct_core.track.Tracks) and the rows of all its
                                  candidate points, for frames whose K successors have scans
-    meta.json                    what was prepared, with which settings
+    meta.json                    what was prepared, with which settings (the flow spec and its key)
+
+``<key>`` (:attr:`PreparedSequence.flow_key`) says what the tracks were computed from: ``dis-<preset>`` for DIS
+(computed from the sequence's own images), ``synthetic-<stamp>`` for the exact flow, ``<folder name>-<stamp>``
+for a folder of the user's flow, where ``<stamp>`` (:func:`sct_core.flow.flow_folder_stamp`) hashes the folder's
+resolved path and its files' names, sizes and modification times. Another folder of the same name, or new flow
+in the same folder, gets tracks of its own; the tracks of the old key are no longer read.
 
 Every file is written to a temporary name and renamed, so an interrupted ``prepare`` leaves only whole files
 and the next run continues where it stopped. On Ctrl-C (worker processes ignore it and finish their current
-frame) :func:`prepare_sequence` raises KeyboardInterrupt with a one-line count of the frames kept.
+frame) :func:`prepare_sequence` raises KeyboardInterrupt with a one-line count of the frames kept. Worker
+processes die with the main process, even when it is killed outright (:func:`sct_core.workers.die_with_parent`).
+
+A cache file damaged all the same (a full disk, a copy cut short, a file edited by hand) is recomputed, never an
+error: ``prepare`` checks each file cheaply (:meth:`PreparedSequence.is_cached`) and rewrites those that fail,
+counting them in ``meta.json`` (``cache_files_repaired``); the readers recompute, and rewrite, a file that fails to
+decode.
 
 Malformed inputs are refused before anything is written, with the file named (see :func:`prepare_sequence`); the
 only skips are documented and counted in ``meta.json``: frames without a scan (``frames_without_scan``) and scan
@@ -29,8 +41,9 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import signal
-import uuid
+import struct
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -41,11 +54,22 @@ import numpy as np
 from sct_core import kitti
 from sct_core.bev import BevConfig
 from sct_core.depth import DepthLookup, read_depth_png, sparse_depth, write_depth_png
-from sct_core.flow import FlowProvider, make_flow_provider, read_flow_png, write_flow_png
+from sct_core.flow import (
+    FLO_MAGIC,
+    FLOW_FILE_SUFFIXES,
+    ExactFlow,
+    FileFlow,
+    FlowProvider,
+    flow_folder_stamp,
+    make_flow_provider,
+    read_flow_png,
+    write_flow_png,
+)
+from sct_core.outputs import atomic_write
 from sct_core.track import Tracks, candidate_points, track_points, velo_rows_to_cam
-from sct_core.workers import sigint_ignored
+from sct_core.workers import die_with_parent, sigint_ignored
 
-IMAGE_SIZE = (1242, 375)  # (W, H) of KITTI's image_02
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # a PNG's last 12 bytes: the empty IEND chunk and its CRC
 
 
 def default_flow_spec(seq: kitti.TrackingSequence) -> str:
@@ -61,27 +85,57 @@ def flow_cache_name(spec: str) -> str | None:
     return None
 
 
-def _atomic_write(path: Path, writer: Callable[[Path], None]) -> None:
-    """``writer(tmp)`` then rename ``tmp`` over ``path``: a reader never sees a half-written file. The temporary
-    name is the process's own (pid and a random token; the suffix stays, the writers pick the format by it), so
-    two runs preparing the same cache at once do not rename each other's file away."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+def flow_file_size(path: str | Path) -> tuple[int, int]:
+    """(W, H) of a flow file from its header alone (:func:`read_flow_file`'s formats), for checking a folder of
+    flow against the images before reading it.
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: not a flow file of its suffix's format.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".png":
+        return kitti.png_size(path)
+    if suffix == ".flo":
+        with path.open("rb") as fh:
+            head = fh.read(12)
+        if len(head) < 12 or struct.unpack("<f", head[:4])[0] != np.float32(FLO_MAGIC):
+            raise ValueError(f"{path}: not a Middlebury .flo file (bad magic number)")
+        w, h = struct.unpack("<ii", head[4:12])
+        return int(w), int(h)
+    if suffix == ".npy":
+        try:
+            shape = np.load(path, mmap_mode="r", allow_pickle=False).shape  # maps the file: reads the header only
+        except FileNotFoundError:
+            raise
+        except (OSError, ValueError, EOFError) as err:
+            raise ValueError(f"{path}: not a plain .npy array ({err})") from err
+        if len(shape) != 3 or shape[2] != 2:
+            raise ValueError(f"{path}: flow must be (H, W, 2), got shape {shape}")
+        return int(shape[1]), int(shape[0])
+    raise ValueError(f"{path}: unknown flow file type {suffix!r}; expected one of {FLOW_FILE_SUFFIXES}")
+
+
+def _png_whole(path: Path, size: tuple[int, int]) -> bool:
+    """Whether a cached PNG is of (W, H) ``size`` and not cut short, from its first 24 and last 12 bytes (the IHDR
+    header and the IEND chunk; nothing is decoded). Damage inside passes here and fails the reader's decode."""
     try:
-        writer(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        if kitti.png_size(path) != size:
+            return False
+        with path.open("rb") as fh:
+            fh.seek(-len(_PNG_END), os.SEEK_END)
+            return fh.read() == _PNG_END
+    except (OSError, ValueError):
+        return False
 
 
-def image_size_of(seq: kitti.TrackingSequence) -> tuple[int, int]:
-    """(W, H) of the sequence's images (KITTI's 1242 x 375 when there are none to look at)."""
-    frames = seq.frames("image_02")
-    if not frames:
-        return IMAGE_SIZE
-    img = seq.image(frames[0])
-    return int(img.shape[1]), int(img.shape[0])
+def _rewrite(path: Path, writer: Callable[[Path], None]) -> None:
+    """Replace a damaged cache file by its recomputed content, atomically. A cache that cannot be written (read-only,
+    full) is left as it is: the caller has the recomputed value all the same, and ``prepare`` reports the file."""
+    try:
+        atomic_write(path, writer)
+    except OSError:
+        pass
 
 
 class PreparedSequence:
@@ -92,6 +146,9 @@ class PreparedSequence:
         cache: its cache folder (``cache_dir(root) / split / seq``).
         flow_spec: ``"synthetic"``, ``"dis"``, ``"dis:<preset>"`` or a folder of flow files; None picks
             :func:`default_flow_spec`.
+
+    A cache file that fails to load (truncated, damaged, of another image size) is recomputed and rewritten by
+    the reader that meets it; the happy path decodes each file once, as before.
     """
 
     def __init__(self, seq: kitti.TrackingSequence, cache: Path, flow_spec: str | None = None) -> None:
@@ -99,13 +156,12 @@ class PreparedSequence:
         self.cache = Path(cache)
         self.flow_spec = flow_spec or default_flow_spec(seq)
         self._provider: FlowProvider | None = None
-        self._image_size: tuple[int, int] | None = None
+        self._flow_key: str | None = None
 
     @property
     def image_size(self) -> tuple[int, int]:
-        if self._image_size is None:
-            self._image_size = image_size_of(self.seq)
-        return self._image_size
+        """(W, H) of the sequence's images (:attr:`sct_core.kitti.TrackingSequence.image_size`)."""
+        return self.seq.image_size
 
     def depth_path(self, t: int) -> Path:
         return self.cache / "depth" / f"{t:06d}.png"
@@ -115,7 +171,7 @@ class PreparedSequence:
         return None if name is None else self.cache / name / f"{t:06d}.png"
 
     def image(self, t: int) -> np.ndarray:
-        """image_02 of frame t, checked to have the sequence's size (that of its first image).
+        """image_02 of frame t, checked to have the sequence's size (:attr:`image_size`).
 
         A differing image would give a flow field of another size than the depth images, and DIS's own check
         names frame numbers, not the file.
@@ -124,8 +180,8 @@ class PreparedSequence:
         w, h = self.image_size
         if image.shape[:2] != (h, w):
             raise kitti.KittiFormatError(
-                f"{self.seq.image_path(t)}: image is {image.shape[1]} x {image.shape[0]} pixels, but the first "
-                f"image of sequence {self.seq.name} is {w} x {h}; every image_02 frame must have the same size"
+                f"{self.seq.image_path(t)}: image is {image.shape[1]} x {image.shape[0]} pixels, but the images "
+                f"of sequence {self.seq.name} are {w} x {h}; every image_02 frame must have the same size"
             )
         return image
 
@@ -141,12 +197,33 @@ class PreparedSequence:
         """
         return self._depth_and_dropped(t)[0]
 
+    def is_cached(self, path: Path) -> bool:
+        """Whether the cache file ``path`` (a depth or flow PNG, a tracks ``.npz``, ``poses.npy``) is there and
+        whole, judged cheaply: a PNG by its first 24 and last 12 bytes (IHDR size = the images', IEND present), an
+        ``.npz`` by its zip directory (at its end, under a kilobyte), ``poses.npy`` by loading it (T x 128 bytes).
+        A file cut short fails; damage inside a file passes and is caught by the reader when it decodes it."""
+        if path.suffix == ".png":
+            return _png_whole(path, self.image_size)
+        if path.suffix == ".npz":
+            return Tracks.file_is_whole(str(path))
+        if path == self.cache / "poses.npy":
+            return self._cached_poses() is not None
+        raise ValueError(f"{path}: not a file of the prepared cache")
+
     def depth(self, t: int) -> np.ndarray:
-        """(H, W) float32 D^(t) (P2 projective depth in metres, 0 = no return)."""
+        """(H, W) float32 D^(t) (P2 projective depth in metres, 0 = no return); a cached file that does not decode
+        as a depth PNG of the images' size is recomputed and rewritten."""
         path = self.depth_path(t)
-        if path.is_file():
-            return read_depth_png(path)
-        return self.compute_depth(t)
+        if not path.is_file():
+            return self.compute_depth(t)
+        w, h = self.image_size
+        try:
+            return read_depth_png(path, expected_shape=(h, w))
+        except ValueError:
+            pass  # damaged: recomputed below from the scan, which is what the file held
+        depth = self.compute_depth(t)
+        _rewrite(path, lambda tmp: write_depth_png(tmp, depth))
+        return depth
 
     def depth_lookup(self, t: int) -> DepthLookup:
         """Nearest-valid-depth index of D^(t) (built in O(HW); look-ups are O(1))."""
@@ -159,38 +236,77 @@ class PreparedSequence:
                 self.flow_spec,
                 flow_dir_exact=self.seq.split_dir / "flow_02" / self.seq.name,
                 image_loader=self.image,
+                image_size=self.image_size,
             )
         return self._provider
 
+    @property
+    def flow_key(self) -> str:
+        """What the caches computed from the flow (the tracks) are keyed by: ``dis-<preset>`` for DIS, else the
+        folder the flow is read from (the synthetic exact flow, a user's folder), as ``synthetic-<stamp>`` /
+        ``<folder name>-<stamp>`` (:func:`sct_core.flow.flow_folder_stamp`: its path and files' sizes and times)."""
+        if self._flow_key is None:
+            name = flow_cache_name(self.flow_spec)
+            if name is not None:
+                self._flow_key = name.removeprefix("flow-")
+            else:
+                provider = self.provider
+                if not isinstance(provider, ExactFlow | FileFlow):
+                    raise TypeError(f"flow provider {provider!r} reads no folder to key its caches by")
+                folder = provider.flow_dir.expanduser().resolve()
+                # The name is for people reading the cache folder; the stamp is what tells folders apart.
+                label = "synthetic" if isinstance(provider, ExactFlow) else re.sub(r"[^\w.-]+", "_", folder.name)
+                self._flow_key = f"{label or 'flow'}-{flow_folder_stamp(folder)}"
+        return self._flow_key
+
     def flow(self, t: int) -> tuple[np.ndarray, np.ndarray]:
-        """Phi^(t): (H, W, 2) float32 flow from image t to t+1 and (H, W) bool valid mask."""
+        """Phi^(t): (H, W, 2) float32 flow from image t to t+1 and (H, W) bool valid mask; a cached file that does
+        not decode as a flow PNG of the images' size is recomputed and rewritten."""
         path = self.flow_path(t)
-        if path is not None and path.is_file():
-            return read_flow_png(path)
-        return self.provider.flow(t)
+        if path is None or not path.is_file():
+            return self.provider.flow(t)
+        w, h = self.image_size
+        try:
+            flow, valid = read_flow_png(path)
+            if flow.shape[:2] == (h, w):
+                return flow, valid
+        except ValueError:
+            pass  # damaged: recomputed below from the images
+        flow, valid = self.provider.flow(t)
+        _rewrite(path, lambda tmp: write_flow_png(tmp, flow, valid))
+        return flow, valid
+
+    def _cached_poses(self) -> np.ndarray | None:
+        """poses.npy, or None when it is missing, does not load, or is not (>= T, 4, 4): damaged, or written for a
+        shorter version of the sequence (its rows must not index out of range later)."""
+        try:
+            T = np.load(self.cache / "poses.npy", allow_pickle=False)
+        except (OSError, ValueError, EOFError):  # FileNotFoundError among them
+            return None
+        if not isinstance(T, np.ndarray) or T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) < self.seq.num_frames:
+            return None
+        return T
 
     @property
     def T_w_cam(self) -> np.ndarray:
-        """(T, 4, 4) camera-to-world poses (from the cache, else from OxTS / poses.txt)."""
-        path = self.cache / "poses.npy"
-        if path.is_file():
-            T = np.load(path)
-            # A cache written for another version of the sequence (or damaged) must not index out of range later.
-            if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) < self.seq.num_frames:
-                raise ValueError(
-                    f"{path}: cached poses have shape {T.shape}, expected ({self.seq.num_frames}, 4, 4) or more "
-                    "rows; delete it to recompute"
-                )
+        """(T, 4, 4) camera-to-world poses (from the cache, else from OxTS / poses.txt); a cached poses.npy that
+        does not load as (>= T, 4, 4) is recomputed and rewritten."""
+        T = self._cached_poses()
+        if T is not None:
             return T
-        return self.seq.T_w_cam
+        T = self.seq.T_w_cam
+        path = self.cache / "poses.npy"
+        if path.exists():
+            _rewrite(path, lambda tmp: np.save(tmp, T))
+        return T
 
     def T_t_tk(self, t: int, k: int) -> np.ndarray:
         """(4, 4) camera t+k -> camera t (the paper's T_{t+k}^t)."""
         return kitti.relative_pose(self.T_w_cam, t, k)
 
     def tracks_path(self, t: int, K: int) -> Path:
-        flow = (flow_cache_name(self.flow_spec) or f"flow-{Path(self.flow_spec).name}").removeprefix("flow-")
-        return self.cache / f"tracks-{flow}-K{K}" / f"{t:06d}.npz"
+        """``cache / tracks-<flow_key>-K<K> / NNNNNN.npz``: tracks of other flow, or another K, never mix."""
+        return self.cache / f"tracks-{self.flow_key}-K{K}" / f"{t:06d}.npz"
 
     def compute_tracks(
         self, t: int, K: int, bev: BevConfig | None = None, match: Literal["image", "depth"] = "image"
@@ -238,11 +354,20 @@ class PreparedSequence:
         return tracks, self.frame_points(t, bev, points, tracks)[1] if all_points else None
 
     def tracks(self, t: int, K: int) -> Tracks:
-        """Valid tracks of frame t (from the cache when prepared, computed otherwise)."""
+        """Valid tracks of frame t (from the cache when prepared, computed otherwise); a cached file that does not
+        load as tracks over K frames is recomputed and rewritten."""
         path = self.tracks_path(t, K)
-        if path.is_file():
-            return Tracks.load(str(path))
+        damaged = path.is_file()
+        if damaged:
+            try:
+                tracks = Tracks.load(str(path))
+                if tracks.K == K:
+                    return tracks
+            except ValueError:
+                pass  # damaged: recomputed below
         tr = self.compute_tracks(t, K)
+        if damaged:
+            _rewrite(path, lambda tmp: tr.save(str(tmp)))
         keep = tr.valid
         return Tracks(tr.point_index[keep], tr.positions[:, keep], np.ones(int(keep.sum()), bool), tr.candidates)
 
@@ -251,18 +376,21 @@ class PreparedSequence:
 _STATE: dict[str, PreparedSequence] = {}
 
 
-def _init(split_dir: str, name: str, cache: str, flow_spec: str) -> None:
+def _init(split_dir: str, name: str, cache: str, flow_spec: str, flow_key: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a worker process: the main process handles Ctrl-C
-    _STATE["p"] = PreparedSequence(kitti.TrackingSequence(Path(split_dir), name), Path(cache), flow_spec)
+    die_with_parent()
+    p = PreparedSequence(kitti.TrackingSequence(Path(split_dir), name), Path(cache), flow_spec)
+    p._flow_key = flow_key  # the main process's: the workers write where it counts, even if the folder changes
+    _STATE["p"] = p
 
 
 def _tracks_job(args: tuple[int, int]) -> int:
     t, K = args
     p = _STATE["p"]
     path = p.tracks_path(t, K)
-    if not path.is_file():
+    if not p.is_cached(path):
         tracks = p.compute_tracks(t, K)
-        _atomic_write(path, lambda tmp: tracks.save(str(tmp)))
+        atomic_write(path, lambda tmp: tracks.save(str(tmp)))
     return t
 
 
@@ -271,13 +399,13 @@ def _job(t: int) -> int:
     p = _STATE["p"]
     dropped = 0
     dpath = p.depth_path(t)
-    if not dpath.is_file():
+    if not p.is_cached(dpath):
         depth, dropped = p._depth_and_dropped(t)
-        _atomic_write(dpath, lambda tmp: write_depth_png(tmp, depth))
+        atomic_write(dpath, lambda tmp: write_depth_png(tmp, depth))
     fpath = p.flow_path(t)
-    if fpath is not None and t + 1 < p.seq.num_frames and not fpath.is_file():
+    if fpath is not None and t + 1 < p.seq.num_frames and not p.is_cached(fpath):
         flow, valid = p.provider.flow(t)
-        _atomic_write(fpath, lambda tmp: write_flow_png(tmp, flow, valid))
+        atomic_write(fpath, lambda tmp: write_flow_png(tmp, flow, valid))
     return dropped
 
 
@@ -305,7 +433,7 @@ def _run_jobs(
             pool = ProcessPoolExecutor(
                 workers,
                 initializer=_init,
-                initargs=(str(seq.split_dir), seq.name, str(prepared.cache), prepared.flow_spec),
+                initargs=(str(seq.split_dir), seq.name, str(prepared.cache), prepared.flow_spec, prepared.flow_key),
             )
             jobs = pool.map(job, todo)  # submits every item, starting the workers, with Ctrl-C ignored
         try:
@@ -326,11 +454,19 @@ def _check_inputs(prepared: PreparedSequence, todo: list[int]) -> None:
     """
     seq = prepared.seq
     _ = seq.calib  # KittiFormatError (path:line, key) or FileNotFoundError
-    _ = prepared.T_w_cam  # a pose line per frame (kitti.TrackingSequence.T_w_cam)
+    if prepared._cached_poses() is None:  # (not prepared.T_w_cam, which would rewrite a damaged cache file)
+        _ = seq.T_w_cam  # a pose line per frame (kitti.TrackingSequence.T_w_cam)
     for t in todo:
         path = seq.velodyne_path(t)
         if (size := path.stat().st_size) % 16:
             raise kitti.KittiFormatError(f"{path}: size {size} bytes is not a multiple of 16 (4 float32 per point)")
+    provider = prepared.provider
+    if isinstance(provider, FileFlow):
+        # The first flow file's header only: flow of another size than the images would otherwise fail in the
+        # tracks, after the depth of every frame. Every file is checked again when it is read (FileFlow.flow).
+        first = next((path for t in range(seq.num_frames - 1) if (path := provider.path(t)) is not None), None)
+        if first is not None:
+            provider.check_size(first, flow_file_size(first))
     if prepared.flow_path(0) is None:
         return  # flow read from files: no images needed here
     needed = sorted({u for t in todo if t + 1 < seq.num_frames for u in (t, t + 1)})
@@ -361,11 +497,26 @@ def prepare_sequence(
     ``frames_without_scan`` (frames in 0..num_frames-1 with no velodyne file: skipped, nothing cached for them)
     and ``points_dropped_now`` (NaN / inf scan rows dropped by the reader in the frames prepared now).
 
-    Raises, before anything is written, naming the file: FileNotFoundError for a sequence without scans, a missing
-    calib or pose file, or (for computed flows) a missing image of a frame pair; KittiFormatError for a malformed
-    calib / oxts / poses file, fewer pose lines than frames, or a scan whose size is not a whole number of points.
-    Later, a corrupt image or one of another size than the first is a KittiFormatError naming it.
+    A cached file that is there but not whole (:meth:`PreparedSequence.is_cached`: cut short, of another image
+    size) counts as not done: it is recomputed, and counted in ``cache_files_repaired``. ``flow_key`` names the
+    flow the tracks were computed from (:attr:`PreparedSequence.flow_key`).
+
+    A sequence too short for K (no frame with K successors) gets no tracks: ``tracks_now`` and ``tracks_before``
+    are 0.
+
+    Raises, before anything is written, naming the option: ValueError for ``workers`` < 1 or ``K`` < 1. Naming
+    the file: FileNotFoundError for a sequence without scans, a missing calib or pose file, or (for computed
+    flows) a missing image of a frame pair; KittiFormatError for a malformed calib / oxts / poses file, fewer pose
+    lines than frames, a scan whose size is not a whole number of points, or images of differing sizes;
+    ValueError for a folder of flow files whose first file is not of the images' size. Later, a corrupt image is
+    a KittiFormatError naming it, and a flow file of another size a ValueError.
     """
+    if workers < 1:
+        raise ValueError(
+            f"--workers must be at least 1 (1 = in this process, N > 1 = N worker processes), got {workers}"
+        )
+    if K is not None and K < 1:
+        raise ValueError(f"--K must be at least 1 (frames each point is tracked forward), got {K}")
     cache = Path(cache)
     prepared = PreparedSequence(seq, cache, flow_spec)
     spec = prepared.flow_spec
@@ -373,23 +524,34 @@ def prepare_sequence(
     frames = seq.frames("velodyne")
     if not frames:
         raise FileNotFoundError(f"sequence {seq.name} has no velodyne scans under {seq.split_dir / 'velodyne'}")
+    broken: set[Path] = set()
+
+    def cached(path: Path) -> bool:
+        """Whether ``path`` is cached and whole (a few small reads); one there but broken is noted, to be counted
+        once the jobs have rewritten it."""
+        if prepared.is_cached(path):
+            return True
+        if path.exists():
+            broken.add(path)
+        return False
 
     def done(t: int) -> bool:
         f = prepared.flow_path(t)
-        return prepared.depth_path(t).is_file() and (f is None or t + 1 >= seq.num_frames or f.is_file())
+        files = [prepared.depth_path(t)] + ([] if f is None or t + 1 >= seq.num_frames else [f])
+        return all([cached(path) for path in files])  # a list, not a generator: every broken file is noted
 
     todo = [t for t in frames if not done(t)]
     _check_inputs(prepared, todo)
     poses_path = cache / "poses.npy"
-    if not poses_path.is_file():
+    if not cached(poses_path):
         T_w_cam = seq.T_w_cam
-        _atomic_write(poses_path, lambda tmp: np.save(tmp, T_w_cam))
+        atomic_write(poses_path, lambda tmp: np.save(tmp, T_w_cam))
     have = set(frames)
     # Tracks of t need the depth of t+1..t+K and the flow of t..t+K-1: frames whose K successors all have scans.
     track_frames = [] if K is None else [t for t in frames if all(t + k in have for k in range(1, K + 1))]
 
     def tracked(t: int) -> bool:
-        return K is not None and prepared.tracks_path(t, K).is_file()
+        return K is not None and cached(prepared.tracks_path(t, K))
 
     tracks_todo = [t for t in track_frames if not tracked(t)]
     dropped = 0
@@ -409,6 +571,7 @@ def prepare_sequence(
         "seq": seq.name,
         "frames": len(frames),
         "flow": spec,
+        "flow_key": prepared.flow_key,
         "flow_cache": flow_cache_name(spec),
         "prepared_now": len(todo),
         "prepared_before": len(frames) - len(todo),
@@ -417,7 +580,8 @@ def prepare_sequence(
         "tracks_before": len(track_frames) - len(tracks_todo),
         "frames_without_scan": seq.num_frames - len(frames),
         "points_dropped_now": dropped,
+        "cache_files_repaired": len(broken),
         "cache": str(cache),
     }
-    _atomic_write(cache / "meta.json", lambda tmp: tmp.write_text(json.dumps(meta, indent=2)))
+    atomic_write(cache / "meta.json", lambda tmp: tmp.write_text(json.dumps(meta, indent=2)))
     return meta

@@ -19,6 +19,8 @@ fitted to the same points.
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from dataclasses import dataclass
 from typing import Literal
 
@@ -63,13 +65,44 @@ class Tracks:
 
     @staticmethod
     def load(path: str) -> Tracks:
-        with np.load(path) as z:
-            return Tracks(
-                point_index=z["point_index"].astype(np.int64),
-                positions=z["positions"].astype(np.float32),
-                valid=z["valid"].astype(bool),
-                candidates=z["candidates"].astype(np.int64) if "candidates" in z.files else None,
+        """Read a file written by :meth:`save`.
+
+        Raises:
+            FileNotFoundError: no such file. ValueError naming the file: it does not load (truncated, damaged: a zip
+                member's CRC fails, a key is missing) or its arrays do not fit together.
+        """
+        try:
+            with np.load(path) as z:
+                tracks = Tracks(
+                    point_index=z["point_index"].astype(np.int64),
+                    positions=z["positions"].astype(np.float32),
+                    valid=z["valid"].astype(bool),
+                    candidates=z["candidates"].astype(np.int64) if "candidates" in z.files else None,
+                )
+        except FileNotFoundError:
+            raise
+        # What numpy and zipfile raise for a truncated or damaged .npz; none of them names the file.
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+            raise ValueError(f"{path}: not a readable tracks file ({type(err).__name__}: {err})") from err
+        m = len(tracks.point_index)
+        if tracks.positions.ndim != 3 or tracks.positions.shape[1:] != (m, 3) or tracks.valid.shape != (m,):
+            raise ValueError(
+                f"{path}: tracks of {m} points with positions {tracks.positions.shape} and valid "
+                f"{tracks.valid.shape}; expected (K+1, {m}, 3) and ({m},)"
             )
+        return tracks
+
+    @staticmethod
+    def file_is_whole(path: str) -> bool:
+        """Whether a file written by :meth:`save` is whole, judged cheaply: its zip directory (at the file's end,
+        under a kilobyte) reads and names the arrays :meth:`load` needs. A truncated file fails; damage inside a
+        member passes here and fails :meth:`load`'s CRC check."""
+        try:
+            with zipfile.ZipFile(path) as z:
+                names = set(z.namelist())
+        except (OSError, zipfile.BadZipFile):
+            return False
+        return {"point_index.npy", "positions.npy", "valid.npy"} <= names
 
 
 def ground_plane(
