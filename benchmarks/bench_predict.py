@@ -23,7 +23,6 @@ from sct_core import kitti
 from sct_core.bev import BevConfig
 from sct_core.data import ensure_sequences, resolve_root
 from sct_core.predict import DecodeConfig, predict_frame
-from sct_core.prepare import image_size_of
 from sct_core.train import load_model
 
 
@@ -40,7 +39,7 @@ def main() -> None:
     root = ensure_sequences(resolve_root(None), [args.seq]).path
     seq = kitti.KittiTracking(root, "training").sequence(args.seq)
     model, _ = load_model(args.checkpoint, torch.device("cpu"))
-    bev, size = BevConfig(), image_size_of(seq)
+    bev, size = BevConfig(), seq.image_size
     frames = seq.frames("velodyne")
     chosen = [frames[i] for i in np.linspace(0, len(frames) - 1, args.frames).astype(int)]
     scans = {t: seq.velodyne(t).points for t in chosen}

@@ -22,6 +22,7 @@ import tyro
 
 from sct_core import kitti
 from sct_core.data import cache_dir, ensure_sequences, parse_frames, resolve_root
+from sct_core.outputs import check_output
 
 RootArg = Annotated[
     Path | None,
@@ -34,6 +35,8 @@ RootArg = Annotated[
 # `--set` takes several items and may be given more than once (`--set a=1 b=2 --set c=3`): each occurrence is one
 # group, and the groups are joined in order (_set_items). A plain tuple would keep the last occurrence alone and drop
 # the earlier ones without a word.
+Split = Literal["training", "testing"]
+
 SetArg = Annotated[
     tuple[tuple[str, ...], ...],
     tyro.conf.arg(
@@ -62,20 +65,17 @@ def _set_items(groups: tuple[tuple[str, ...], ...]) -> tuple[str, ...]:
     return tuple(item for group in groups for item in group)
 
 
-def _seq_name(seq: str) -> str:
-    try:
-        return f"{int(seq):04d}"
-    except ValueError:
-        raise ValueError(f"--seq must be a sequence number such as 0010, got {seq!r}") from None
-
-
 def info(
     root: RootArg = None,
     seq: str | None = None,
     json_out: Annotated[bool, tyro.conf.arg(name="json")] = False,
-    split: str = "training",
+    split: Split = "training",
 ) -> None:
     """Describe a KITTI tracking folder: sequences, frames per modality, missing frames, labels per type.
+
+    Each sequence is also checked as the other commands read it, without decoding scans or images: calibration,
+    poses (a line per frame), scan sizes, image sizes (every PNG header), labels. Problems are listed under their
+    sequence, and then the exit status is 2.
 
     Args:
         root: KITTI tracking root.
@@ -85,7 +85,7 @@ def info(
     """
     data_root = resolve_root(root)
     if seq is not None:
-        seq = _seq_name(seq)
+        seq = kitti.seq_name(seq, "--seq")
         ensure_sequences(data_root, [seq])
     elif data_root.origin == "default" and not data_root.path.is_dir():
         raise FileNotFoundError(
@@ -94,20 +94,30 @@ def info(
         )
     report = kitti.info(data_root.path, seq, split)
     report["root_origin"] = data_root.origin
+    bad = {name: s["problems"] for name, s in report["sequences"].items() if s["problems"]}
     if json_out:
         print(json.dumps(report, indent=2))
-        return
-    print(f"KITTI tracking root: {data_root.path} ({data_root.origin}{', synthetic' if data_root.synthetic else ''})")
-    for name, s in report["sequences"].items():
-        counts = ", ".join(f"{k} {v}" for k, v in s["frames"].items())
-        print(f"  {name}: {counts}")
-        missing = {k: v for k, v in s.get("missing_frames", {}).items() if v}
-        for k, v in missing.items():
-            shown = ", ".join(map(str, v[:10])) + (" ..." if len(v) > 10 else "")
-            print(f"    missing {k}: {len(v)} frames ({shown})")
-        if s.get("label_counts"):
-            labels = ", ".join(f"{t} {n}" for t, n in sorted(s["label_counts"].items()))
-            print(f"    labels: {labels}; tracks {s.get('num_tracks', 0)}")
+    else:
+        origin = f"{data_root.origin}{', synthetic' if data_root.synthetic else ''}"
+        print(f"KITTI tracking root: {data_root.path} ({origin})")
+        for name, s in report["sequences"].items():
+            counts = ", ".join(f"{k} {v}" for k, v in s["frames"].items())
+            print(f"  {name}: {counts}")
+            missing = {k: v for k, v in s.get("missing_frames", {}).items() if v}
+            for k, v in missing.items():
+                shown = ", ".join(map(str, v[:10])) + (" ..." if len(v) > 10 else "")
+                print(f"    missing {k}: {len(v)} frames ({shown})")
+            if s.get("label_counts"):
+                labels = ", ".join(f"{t} {n}" for t, n in sorted(s["label_counts"].items()))
+                print(f"    labels: {labels}; tracks {s.get('num_tracks', 0)}")
+            for problem in s["problems"]:
+                print(f"    problem: {problem}")
+    if bad:
+        n = sum(len(v) for v in bad.values())
+        raise kitti.KittiFormatError(
+            f"{n} problem(s) in sequence(s) {', '.join(bad)} of {data_root.path} (listed above); the other "
+            f"commands refuse them. The first: {next(iter(bad.values()))[0]}"
+        )
 
 
 def synth(
@@ -123,6 +133,7 @@ def synth(
     A street with buildings, trees, poles, parked and moving cars, cyclists and pedestrians, seen by an
     HDL-64E-like LiDAR and KITTI's left camera, with exact flow (flow_02/) and depth (depth_02/) beside the KITTI
     files. Finished sequences are skipped unless --force; an interrupted one continues from its finished frames.
+    --out must be a new folder or one synth made: it never writes into a data set of other origin.
 
     Args:
         out: output root (training/ is created inside).
@@ -130,11 +141,14 @@ def synth(
         frames: frames per sequence; default: KITTI's own lengths scaled by 0.3 for 0000-0009 and by 0.1 for the
             others (at least 20).
         seed: random seed; the same seed gives the same files.
-        workers: worker processes; 0 = all CPU cores.
-        force: regenerate sequences that are already complete.
+        workers: worker processes, 0 or more; 0 = all CPU cores.
+        force: regenerate sequences that are already complete (only ever the generator's own: a folder holding
+            data it did not write is refused, with or without --force).
     """
     from sct_core.synth.generate import SynthConfig, generate, parse_seqs
 
+    if workers < 0:
+        raise ValueError(f"--workers must be 0 (every CPU core) or more, got {workers}")
     names = parse_seqs(seqs)
     cfg = SynthConfig(seed=seed, frames=frames, workers=workers)
     for name in names:
@@ -149,8 +163,8 @@ def prepare(
     root: RootArg = None,
     flow: str | None = None,
     workers: int = 1,
-    split: str = "training",
-    K: int = 3,
+    split: Split = "training",
+    K: int | None = None,
 ) -> None:
     """Cache the sparse depth images, optic flow, poses and point tracks of a sequence for training and the viewer.
 
@@ -162,24 +176,41 @@ def prepare(
         flow: 'synthetic' (the generator's exact flow), 'dis' / 'dis:fast' / 'dis:ultrafast' / 'dis:medium'
             (OpenCV DIS), or a folder of NNNNNN.npy / .png flow files (e.g. RAFT output); default: synthetic
             where available, else dis.
-        workers: worker processes.
+        workers: worker processes, 1 or more (1: in this process).
         split: training or testing.
-        K: frames each point is tracked forward (the pseudo-GT's K; training prepares its own).
+        K: frames each point is tracked forward, 1 .. the sequence's frames - 1; default: the pseudo-GT's K (3),
+            and no tracks for a sequence too short for it (training prepares its own).
     """
     from sct_core.prepare import prepare_sequence
+    from sct_core.pseudo_gt import PseudoGTConfig
 
-    if K < 1:
+    if workers < 1:
+        raise ValueError(f"--workers must be at least 1 (1: in this process), got {workers}")
+    if K is not None and K < 1:
         raise ValueError(f"--K must be at least 1, got {K}")
-
-    name = _seq_name(seq)
+    name = kitti.seq_name(seq, "--seq")
     data_root = ensure_sequences(resolve_root(root), [name])
     sequence = kitti.KittiTracking(data_root.path, split).sequence(name)
+    n = sequence.num_frames
+    if K is not None and K >= n:
+        raise ValueError(f"--K must be less than the {n} frames of sequence {name} (1..{n - 1}), got {K}")
+    K = PseudoGTConfig().K if K is None else K
     meta = prepare_sequence(sequence, cache_dir(data_root.path) / split / name, flow, workers=workers, K=K)
     print(
         f"prepared {meta['seq']}: {meta['frames']} frames (flow {meta['flow']}), "
         f"{meta['prepared_now']} now, {meta['prepared_before']} already; tracks (K = {K}) of "
         f"{meta['tracks_now'] + meta['tracks_before']} frames, {meta['tracks_now']} now; cache {meta['cache']}"
     )
+    if meta["frames_without_scan"]:
+        print(f"  skipped {meta['frames_without_scan']} frame(s) without a scan (nothing cached for them)")
+    if meta["cache_files_repaired"]:
+        print(f"  recomputed {meta['cache_files_repaired']} damaged cache file(s)")
+
+
+def _frames_text(frames: list[int]) -> str:
+    """``[3, 4, 9]`` -> ``"3 frames (3, 4, 9)"``, the first ten shown."""
+    shown = ", ".join(map(str, frames[:10])) + (" ..." if len(frames) > 10 else "")
+    return f"{len(frames)} frame{'s' if len(frames) != 1 else ''} ({shown})"
 
 
 def _frame_range(spec: str | None) -> tuple[int, int] | None:
@@ -201,8 +232,9 @@ def pseudo_gt(
     dense: bool = False,
     flow: str | None = None,
     device: str = "cpu",
-    split: str = "training",
+    split: Split = "training",
     overrides: PgtSetArg = (),
+    force: bool = False,
 ) -> None:
     """Generate pseudo-GT boxes for frames of a sequence: KITTI results files, per-frame traces and summary.json.
 
@@ -210,10 +242,12 @@ def pseudo_gt(
     start of training. The settings are the checkpoint's run's (the paper's without one); --set pgt.FIELD=VALUE
     changes them. With GT present, summary.json holds the pseudo-GT precision and the recall of moving objects.
     Resumable: traces already in --out made with the same settings are reused (the draws of frame t are seeded by t).
+    A frame whose scans t..t+K are not all there is skipped, and the skipped frames are printed.
 
     Args:
         seq: sequence, e.g. 0010.
-        out: output folder (SSSS.txt, traces/SSSS/NNNNNN.npz, summary.json).
+        out: output folder (SSSS.txt, traces/SSSS/NNNNNN.npz, summary.json); never in a data set's modality
+            folders, and files there that are not a pseudo-GT output are replaced only with --force.
         root: KITTI tracking root.
         frames: frame range A:B (B excluded); default: every frame with K frames after it.
         checkpoint: trained model checkpoint (from sct-core train).
@@ -221,10 +255,11 @@ def pseudo_gt(
         flow: optic flow source, as for `sct-core prepare`.
         device: cpu or cuda.
         split: training or testing.
+        force: write into an --out holding files that are not a pseudo-GT output.
     """
     from sct_core.pseudo_gt_job import run_pseudo_gt
 
-    name = _seq_name(seq)
+    name = kitti.seq_name(seq, "--seq")
     data_root = ensure_sequences(resolve_root(root), [name])
     summary = run_pseudo_gt(
         data_root.path,
@@ -238,6 +273,7 @@ def pseudo_gt(
         device=device,
         split=split,
         overrides=_set_items(overrides),
+        force=force,
     )
     line = (
         f"pseudo-gt {name} ({summary['mode']}): {summary['n_frames']} frames, "
@@ -247,6 +283,8 @@ def pseudo_gt(
         + (f", static held at confidence 1 {summary['n_held']}" if summary.get("n_held") else "")
     )
     print(line)
+    if skipped := summary["frames_skipped"]:
+        print(f"  skipped {_frames_text(skipped)} without scans at t..t+{summary['K']} to track")
     q = summary.get("quality")
     if q:
 
@@ -276,17 +314,22 @@ def evaluate(
     seqs: str = "0010,0011",
     format: Literal["kitti", "ab3dmot"] = "kitti",
     protocol: Literal["tcr", "pooled"] = "tcr",
-    split: str = "training",
+    split: Split = "training",
     pred_region: bool = False,
+    force: bool = False,
 ) -> None:
     """Class-agnostic object discovery mAP (BEV and 2D, IoU 0.1-0.7) and per-class accuracy against KITTI GT.
 
-    Reads only label_02 and calib (no scans, no images). Both protocols are always computed and written to the
-    metrics file; --protocol picks the one shown first.
+    Reads label_02, calib and the predictions, the scans' file names (a sequence's frames are those with a scan:
+    a label of a frame without one is an error) and the images' PNG headers (the image size; they must agree),
+    never a scan's or an image's content. GT rows of types that are neither evaluated nor ignored on purpose
+    (DontCare, Misc), e.g. a misspelt 'car', are counted and printed per type. Both protocols are always computed
+    and written to the metrics file; --protocol picks the one shown first.
 
     Args:
         predictions: folder of predictions: SSSS.txt results files (kitti) or <Class>/SSSS.txt (ab3dmot).
-        out: metrics JSON to write.
+        out: metrics JSON to write; an existing file is replaced only if it is a metrics file (else --force), and
+            never one of the prediction or label files read.
         root: KITTI tracking root.
         seqs: sequences to evaluate, e.g. 0010,0011.
         format: prediction file layout.
@@ -294,15 +337,22 @@ def evaluate(
         split: training or testing.
         pred_region: also drop the predictions whose centre lies outside the ground-truth region (-16 <= X <= 16,
             2 <= Z <= 34 m); TCR's code keeps every one whose centre is in the image.
+        force: replace an existing --out that is not a metrics file.
     """
-    from sct_core.evaluate import EvalConfig, markdown_table, run_evaluate
+    from sct_core.evaluate import GT_TYPES, IGNORED_TYPES, EvalConfig, markdown_table, run_evaluate
     from sct_core.synth.generate import parse_seqs
 
     names = parse_seqs(seqs)
     data_root = ensure_sequences(resolve_root(root), names)
     cfg = EvalConfig(pred_region=pred_region)
-    metrics = run_evaluate(data_root.path, names, predictions, format, protocol, out, cfg, split)
+    metrics = run_evaluate(data_root.path, names, predictions, format, protocol, out, cfg, split, force=force)
     print(markdown_table(metrics, protocol))
+    if unknown := metrics["gt_unknown_types"]:
+        counts = ", ".join(f"{t} {n}" for t, n in unknown.items())
+        print(
+            f"note: {sum(unknown.values())} GT row(s) of types not evaluated, by type: {counts} "
+            f"(evaluated: {', '.join(GT_TYPES)}; ignored: {', '.join(IGNORED_TYPES)})"
+        )
     print(f"wrote {out}")
 
 
@@ -331,32 +381,43 @@ def train(
         out: run folder (config.json, metrics.jsonl, curves.png, checkpoint.pt, model.pt).
         root: KITTI tracking root.
         preset: kitti (the paper's settings; the default) or tiny (CPU); with --resume, the run's own.
-        epochs: override the preset's number of epochs.
+        epochs: the number of epochs, at least 1; default from the preset.
         resume: continue the run in --out from its last checkpoint.
         device: auto (CUDA when available), cpu or cuda.
         seqs: training sequences (default 0000-0009).
-        batch_size: frames per step (per GPU under torchrun); default from the preset.
-        workers: data-loading worker processes; default from the preset.
+        batch_size: frames per step (per GPU under torchrun), at least 1; default from the preset.
+        workers: data-loading worker processes, 0 (in the main process) or more; default from the preset.
         flow: optic flow of the point tracks, as for `sct-core prepare` (synthetic, dis, dis:<preset> or a folder
             of flow files); default: the generator's exact flow where the data set has it, else dis.
     """
     import dataclasses
 
     from sct_core.synth.generate import parse_seqs
-    from sct_core.train import PRESETS, run_settings
+    from sct_core.train import PRESETS, is_run_folder, run_settings
     from sct_core.train import train as run_train
 
+    # Checked as given: 0 is a value, not "the preset's" (which leaving the option out means).
+    for option, value, least in (("--epochs", epochs, 1), ("--batch-size", batch_size, 1), ("--workers", workers, 0)):
+        if value is not None and value < least:
+            raise ValueError(f"{option} must be at least {least}, got {value}")
+    check_output(
+        out,
+        "--out",
+        kind="dir",
+        writes=["config.json", "metrics.jsonl", "curves.png", "model.pt", "checkpoint.pt"],
+        inputs={"--root": root},
+        own=lambda _path: is_run_folder(Path(out)),
+        command="sct-core train",
+    )
     cfg = run_settings(Path(out) / "checkpoint.pt") if resume and preset is None else PRESETS[preset or "kitti"]()
     names = tuple(parse_seqs(seqs)) if seqs else cfg.seqs
     t = cfg.train
     t = dataclasses.replace(
         t,
-        epochs=epochs or t.epochs,
-        batch_size=batch_size or t.batch_size,
+        epochs=t.epochs if epochs is None else epochs,
+        batch_size=t.batch_size if batch_size is None else batch_size,
         num_workers=t.num_workers if workers is None else workers,
     )
-    if t.epochs < 1 or t.batch_size < 1:
-        raise ValueError("--epochs and --batch-size must be at least 1")
     cfg = dataclasses.replace(cfg, seqs=names, train=t, flow=flow or cfg.flow).with_overrides(_set_items(overrides))
     data_root = ensure_sequences(resolve_root(root), list(names))
     summary = run_train(data_root.path, out, cfg, resume=resume, device=device)
@@ -383,42 +444,47 @@ def predict(
     flip: bool = True,
     turns: tuple[float, ...] = (),
     device: Literal["cpu", "cuda"] = "cpu",
-    split: str = "training",
+    split: Split = "training",
+    force: bool = False,
 ) -> None:
     """Detect boxes in every frame of a sequence (peak picking and rotated NMS) as a KITTI results file.
+
+    Frames without a scan are skipped and counted. Beside the results, predict.json records per sequence what made
+    them: the checkpoint and its sha256, every decode setting, the frames predicted and skipped.
 
     Args:
         checkpoint: model.pt or checkpoint.pt written by `sct-core train`.
         seq: sequence, e.g. 0010.
-        out: output folder; SSSS.txt is written there (type from the nearest anchor, track id -1, score last).
+        out: output folder; SSSS.txt is written there (type from the nearest anchor, track id -1, score last), and
+            predict.json; never in a data set's modality folders (label_02 ...), and a file there that is not an
+            earlier prediction (one predict.json lists) is replaced only with --force.
         root: KITTI tracking root.
-        score_threshold: smallest confidence kept.
-        nms_iou: BEV IoU above which the lower-scored box is suppressed.
-        vote_radius: metres; each kept box becomes the confidence-weighted mean of the boxes predicted this close to
-            it (0: the peak's box alone).
+        score_threshold: smallest confidence kept, in [0, 1].
+        nms_iou: BEV IoU above which the lower-scored box is suppressed, in [0, 1].
+        vote_radius: metres, in [0, 10]; each kept box becomes the confidence-weighted mean of the boxes predicted
+            this close to it (0: the peak's box alone).
         support: score each box by its confidence times s / (1 + s), s the confidence of the pixels that predict its
             centre per pixel of its footprint (--no-support: the peak's confidence).
         refine: refit each box to the scan's points about it, as the static pseudo-GT boxes are fitted
             (--no-refine: the network's boxes as they are).
-        refine_iou: a refitted box replaces the network's only if their BEV IoU is at least this.
-        refit_nms_iou: with --refine, BEV IoU above which a box that overlaps a higher-scored one after the refit is
-            dropped (NMS again after the refit; 1: every box kept).
+        refine_iou: a refitted box replaces the network's only if their BEV IoU is at least this, in [0, 1].
+        refit_nms_iou: with --refine, BEV IoU in [0, 1] above which a box that overlaps a higher-scored one after
+            the refit is dropped (NMS again after the refit; 1: every box kept).
         long_boxes: with --refine, a box whose cluster of points runs on past it is refitted to the whole cluster
             where that is a vehicle longer than every anchor (a truck, a bus), and the boxes on it dropped
             (--no-long-boxes: every box keeps to its anchor's size).
         flip: decode the mean of the network's outputs for the BEV image and for its mirror in y (--no-flip: one
             pass, the image alone).
-        turns: degrees, e.g. --turns 5 -5: also look at the scan turned about the sensor by each angle (each with
-            its mirror under the flip) and decode the mean of every look; each turn costs the passes of one more
-            image.
+        turns: degrees, each non-zero within +-45, e.g. --turns 5 -5: also look at the scan turned about the sensor
+            by each angle (each with its mirror under the flip) and decode the mean of every look; each turn costs
+            the passes of one more image.
         device: cpu or cuda.
         split: training or testing.
+        force: replace files in --out that are not an earlier prediction.
     """
-    from sct_core.predict import DecodeConfig, run_predict
+    from sct_core.predict import DecodeConfig, read_prediction_records, run_predict
 
-    name = _seq_name(seq)
-    data_root = ensure_sequences(resolve_root(root), [name])
-    Path(out).mkdir(parents=True, exist_ok=True)
+    name = kitti.seq_name(seq, "--seq")
     cfg = DecodeConfig(
         score_threshold=score_threshold,
         nms_iou=nms_iou,
@@ -431,8 +497,17 @@ def predict(
         flip=flip,
         turns_deg=turns,
     )
-    path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split)
-    print(f"wrote {path}")
+    data_root = ensure_sequences(resolve_root(root), [name])
+    path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split, force=force)
+    record = (read_prediction_records(Path(out)) or {}).get(name)
+    if record is None:  # predict.json unreadable after the run: the results file is still whole
+        print(f"wrote {path}")
+        return
+    skipped = record["frames_without_scan"]
+    print(
+        f"wrote {path}: {record['boxes']} boxes in {record['frames']} frames"
+        + (f"; skipped {_frames_text(skipped)} without a scan" if skipped else "")
+    )
 
 
 COMMANDS = {

@@ -15,6 +15,9 @@ results file (label_02 layout plus score), the input of ``sct-core evaluate``.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +42,7 @@ from sct_core.geometry import (
     transform_points,
 )
 from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_of_looks, mirror_y_raw, unturn_raw
-from sct_core.prepare import IMAGE_SIZE, image_size_of
+from sct_core.outputs import atomic_write, check_output, write_json_atomic
 from sct_core.pseudo_gt import PseudoGTConfig, anchors_lwh, boxes_fit_to_velo, static_boxes
 from sct_core.track import candidate_points
 
@@ -105,16 +108,26 @@ class DecodeConfig:
     """The largest (length, width) in metres of an extended box (``long_boxes``)."""
 
     def __post_init__(self) -> None:
+        # Checked once, here, whether the settings come from the command line or from code; each message names the
+        # field and its option of `sct-core predict`.
+        for name, option in (("score_threshold", "--score-threshold"), ("nms_iou", "--nms-iou")):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise ValueError(f"{name} ({option}) must be in [0, 1], got {value}")
+        if not (math.isfinite(self.vote_radius_m) and 0.0 <= self.vote_radius_m <= 10.0):
+            raise ValueError(f"vote_radius_m (--vote-radius) must be in [0, 10] metres, got {self.vote_radius_m}")
+        if not 1 <= self.max_boxes <= 10000:
+            raise ValueError(f"max_boxes must be in [1, 10000], got {self.max_boxes}")
         for a in self.turns_deg:
             if not (math.isfinite(a) and 0.0 < abs(a) <= 45.0):
                 raise ValueError(f"turns_deg (--turns): each turn must be non-zero and within +-45 degrees, not {a}")
         if not 0.0 <= self.refine_iou <= 1.0:
-            raise ValueError(f"refine_iou must be in [0, 1], got {self.refine_iou}")
+            raise ValueError(f"refine_iou (--refine-iou) must be in [0, 1], got {self.refine_iou}")
         if not 0.0 <= self.refit_nms_iou <= 1.0:
             raise ValueError(f"refit_nms_iou (--refit-nms-iou) must be in [0, 1], got {self.refit_nms_iou}")
         if not (len(self.long_lw_m) == 2 and all(math.isfinite(v) and v > 0.0 for v in self.long_lw_m)):
             raise ValueError(f"long_lw_m must be a positive (length, width) in metres, got {self.long_lw_m}")
-        if not self.support_radius_m > 0.0:
+        if not (math.isfinite(self.support_radius_m) and self.support_radius_m > 0.0):
             raise ValueError(f"support_radius_m must be positive (metres), got {self.support_radius_m}")
 
 
@@ -492,7 +505,7 @@ def predict_frame(
     bev_cfg: BevConfig,
     cfg: DecodeConfig,
     device: torch.device,
-    image_size: tuple[int, int] = IMAGE_SIZE,
+    image_size: tuple[int, int] = kitti.IMAGE_SIZE,
     pgt: PseudoGTConfig | None = None,
 ) -> kitti.Labels:
     """KITTI result rows of one scan (N, >= 3 velo points; track id -1, score last). ``image_size`` (W, H) bounds
@@ -516,27 +529,48 @@ def run_predict(
     device: str = "cpu",
     split: str = "training",
     progress: bool = True,
+    force: bool = False,
 ) -> Path:
-    """Predict every frame of a sequence; writes ``out/SSSS.txt`` and returns its path.
+    """Predict every frame with a scan of a sequence; writes ``out/SSSS.txt`` and its record in
+    ``out/predict.json``, and returns the path of SSSS.txt.
 
-    The sequence is the unit of work: SSSS.txt is written whole (temporary file, rename) after the last frame, so
-    an existing file is never left half-rewritten. The BEV grid and the refit's settings are those the checkpoint
-    was trained with (:func:`sct_core.train.checkpoint_settings`). Ctrl-C raises KeyboardInterrupt with a one-line
-    message saying nothing of this sequence was written.
+    ``out`` is checked before any work (:func:`sct_core.outputs.check_output`): never a data set's modality folder
+    (a results file in label_02 would replace the labels), never over a file that is not an earlier prediction
+    (one ``predict.json`` lists) unless ``force``. The sequence is the unit of work: SSSS.txt is written whole
+    (temporary file, rename) after the last frame, so an existing file is never left half-rewritten. The BEV grid
+    and the refit's settings are those the checkpoint was trained with
+    (:func:`sct_core.train.checkpoint_settings`). Ctrl-C raises KeyboardInterrupt with a one-line message saying
+    nothing of this sequence was written.
+
+    The record (:func:`prediction_record`): the checkpoint's path and sha256, every decode setting, the data and
+    the frames predicted and skipped (frames without a scan).
     """
     from tqdm import tqdm
 
     from sct_core.train import checkpoint_settings, load_model
 
+    out = Path(out)
+    check_output(
+        out,
+        "--out",
+        kind="dir",
+        writes=[f"{seq_name}.txt", PREDICT_RECORD],
+        inputs={"--checkpoint": checkpoint, "--root": root},
+        own=lambda path: _is_own_prediction(out, path),
+        force=force,
+        command="sct-core predict",
+    )
     cfg = cfg or DecodeConfig()
     dev = torch.device(device)
     model, state = load_model(checkpoint, dev)
     run = checkpoint_settings(state, str(checkpoint))
     seq = kitti.KittiTracking(root, split).sequence(seq_name)
     bev_cfg = run.bev
-    path = Path(out) / f"{seq_name}.txt"
+    path = out / f"{seq_name}.txt"
     frames = seq.frames("velodyne")
-    image_size = image_size_of(seq)
+    if not frames:
+        raise FileNotFoundError(f"sequence {seq_name} has no velodyne scans under {seq.split_dir / 'velodyne'}")
+    image_size = seq.image_size
     rows: list[kitti.Labels] = []
     try:
         with tqdm(frames, desc=f"predict {seq_name}", unit="frame", disable=not progress) as bar:
@@ -550,7 +584,51 @@ def run_predict(
             f"sequence is done ({before}); run the same command again"
         ) from None
     labels = kitti.Labels.concat([r for r in rows if len(r)]) if any(len(r) for r in rows) else kitti.Labels.empty()
-    tmp = path.with_name(f".{path.name}.tmp")
-    kitti.write_labels(tmp, labels)
-    tmp.replace(path)
+    record = {
+        "file": path.name,
+        "checkpoint": str(checkpoint),
+        "checkpoint_sha256": file_sha256(checkpoint),
+        "root": str(root),
+        "split": split,
+        "device": dev.type,
+        "frames": len(frames),
+        "frames_without_scan": sorted(set(range(seq.num_frames)) - set(frames)),
+        "boxes": len(labels),
+        "decode": json.loads(json.dumps(dataclasses.asdict(cfg))),
+    }
+    atomic_write(path, lambda tmp: kitti.write_labels(tmp, labels))
+    records = read_prediction_records(out) or {}
+    write_json_atomic(out / PREDICT_RECORD, {"sequences": {**records, seq_name: record}})
     return path
+
+
+PREDICT_RECORD = "predict.json"
+"""The record ``run_predict`` keeps beside its results: per sequence, what made the file (:func:`run_predict`)."""
+
+
+def read_prediction_records(folder: Path) -> dict[str, dict] | None:
+    """Sequence -> record of the results files ``run_predict`` wrote in ``folder``; None where ``folder`` holds
+    no such record (or a ``predict.json`` of another kind)."""
+    try:
+        data = json.loads((Path(folder) / PREDICT_RECORD).read_text())
+    except (OSError, ValueError):
+        return None
+    seqs = data.get("sequences") if isinstance(data, dict) else None
+    return {k: v for k, v in seqs.items() if isinstance(v, dict)} if isinstance(seqs, dict) else None
+
+
+def _is_own_prediction(folder: Path, path: Path) -> bool:
+    """A file in ``folder`` that ``run_predict`` wrote: its record, or a results file the record lists."""
+    records = read_prediction_records(folder)
+    if records is None:
+        return False
+    return path.name == PREDICT_RECORD or path.stem in records
+
+
+def file_sha256(path: str | Path) -> str:
+    """The sha256 of a file, hex (read in 1 MiB pieces)."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        while chunk := fh.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()

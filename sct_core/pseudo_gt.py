@@ -299,9 +299,21 @@ class Trace:
 
     @staticmethod
     def load(path: str | Path) -> Trace:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files if k != "meta"}
-            meta = json.loads(str(z["meta"]))
+        """The trace saved at ``path``; ValueError naming it when it is not one (truncated, foreign, or holding
+        pickled objects, which are never loaded: numpy's advice to allow them is not passed on)."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files if k != "meta"}
+                meta = json.loads(str(z["meta"]))
+        except FileNotFoundError:
+            raise
+        except Exception as exc:
+            raise ValueError(
+                f"{path}: not a pseudo-GT trace ({exc.__class__.__name__}); traces are .npz files of plain arrays "
+                "and a 'meta' entry, as sct-core pseudo-gt writes them"
+            ) from None
+        if not isinstance(meta, dict):
+            raise ValueError(f"{path}: not a pseudo-GT trace (its 'meta' entry is not a JSON object)")
         return Trace(arrays, meta)
 
 

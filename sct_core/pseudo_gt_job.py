@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import statistics
 import time
 from collections.abc import Iterable, Sequence
@@ -43,6 +42,7 @@ from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.geometry import bev_iou_cam, boxes_cam_to_image, boxes_cam_to_velo, points_in_boxes_velo
 from sct_core.model import ModelConfig, SCTNet, decode
+from sct_core.outputs import atomic_write, check_output
 from sct_core.prepare import PreparedSequence
 from sct_core.pseudo_gt import PseudoGTConfig, Trace, pgt_scores, pseudo_gt_frame
 from sct_core.workers import sigint_deferred
@@ -169,8 +169,13 @@ def run_pseudo_gt(
     progress: bool = True,
     split: str = "training",
     overrides: Sequence[str] = (),
+    force: bool = False,
 ) -> dict:
     """Run the pseudo-GT stage over frames [a, b) of a sequence and write its outputs (module docstring).
+
+    ``out`` is checked before any work (:func:`sct_core.outputs.check_output`): never in a data set's modality
+    folders, never over files of another origin unless ``force``. Frames in [a, b) without scans at t..t+K are
+    skipped and listed in the summary's ``frames_skipped``.
 
     ``cfg`` None: the pseudo-GT settings the checkpoint was trained with (the paper's without one), with
     ``overrides`` (``pgt.FIELD=VALUE`` items, as ``sct-core train --set`` takes them) applied; the BEV grid is
@@ -183,6 +188,17 @@ def run_pseudo_gt(
     stray = [item for item in overrides if not item.startswith("pgt.")]
     if stray:
         raise ValueError(f"--set {' '.join(stray)}: the pseudo-GT takes pgt.* settings only")
+    out = Path(out)
+    check_output(
+        out,
+        "--out",
+        kind="dir",
+        writes=[f"{seq_name}.txt", "summary.json"],
+        inputs={"--checkpoint": checkpoint, "--root": root},
+        own=lambda _path: is_pseudo_gt_folder(out),
+        force=force,
+        command="sct-core pseudo-gt",
+    )
     dev = torch.device(device)
     model, model_origin, run = load_model(checkpoint, dev)
     cfg = cfg or run.with_overrides(overrides).pgt
@@ -191,15 +207,18 @@ def run_pseudo_gt(
     last = seq.num_frames - cfg.K  # frames with K successors
     a, b = frames if frames is not None else (0, last)
     b = min(b, last)
-    if a < 0 or a >= b:
+    # The one rule of every command that tracks: a frame is used when it and its K successors have scans; the
+    # others are skipped, counted in the summary and printed.
+    usable = [t for t in seq.frames_with_successors(cfg.K) if a <= t < b]
+    skipped = sorted(set(range(max(a, 0), b)) - set(usable))
+    if a < 0 or not usable:
         raise ValueError(
             f"--frames {a}:{b} holds no frame with {cfg.K} frames after it in sequence {seq_name} "
-            f"({seq.num_frames} frames)"
+            f"({seq.num_frames} frames" + (f", {len(skipped)} without the scans to track them)" if skipped else ")")
         )
     bev_cfg = run.bev
     calib = seq.calib
     T_cam_velo = torch.tensor(calib.T_cam_velo, dtype=torch.float32, device=dev)
-    out = Path(out)
     (out / "traces" / seq_name).mkdir(parents=True, exist_ok=True)
     rows: list[kitti.Labels] = []
     static_rows: list[kitti.Labels] = []  # the static boxes among rows (PseudoGTConfig.static_box)
@@ -219,7 +238,7 @@ def run_pseudo_gt(
     }
     trace_dir = out / "traces" / seq_name
     try:
-        with tqdm(range(a, b), desc=f"pseudo-gt {seq_name}", unit="frame", disable=not progress) as bar:
+        with tqdm(usable, desc=f"pseudo-gt {seq_name}", unit="frame", disable=not progress) as bar:
             for t in bar:
                 trace_path = trace_dir / f"{t:06d}.npz"
                 trace = _reusable_trace(trace_path, {**settings, "frame": t})
@@ -260,16 +279,17 @@ def run_pseudo_gt(
                         static_rows.append(rows[-1].select(np.nonzero(static)[0]))
     except KeyboardInterrupt:
         raise KeyboardInterrupt(
-            f"interrupted: traces of {len(times)} of {b - a} frames kept in {trace_dir}; {seq_name}.txt and "
+            f"interrupted: traces of {len(times)} of {len(usable)} frames kept in {trace_dir}; {seq_name}.txt and "
             "summary.json are written at the end: run the same command again to continue from the kept traces"
         ) from None
     labels = kitti.Labels.concat(rows) if rows else kitti.Labels.empty()
-    kitti.write_labels(out / f"{seq_name}.txt", labels)
+    atomic_write(out / f"{seq_name}.txt", lambda tmp: kitti.write_labels(tmp, labels))
     summary: dict = {
         "mode": "dense" if dense else "sampled",
         "seq": seq_name,
         "frames": [a, b],
-        "n_frames": b - a,
+        "n_frames": len(usable),
+        "frames_skipped": skipped,
         "model": model_origin,
         "flow": prepared.flow_spec,
         "K": cfg.K,
@@ -284,16 +304,23 @@ def run_pseudo_gt(
         "config": settings["config"],  # the pseudo-GT settings (the checkpoint's run's unless given)
     }
     if seq.has_labels:
-        gt = gt_by_frame(seq, range(a, b))
-        summary["quality"] = pseudo_gt_quality(seq, labels, range(a, b), gt=gt)
+        gt = gt_by_frame(seq, usable)
+        summary["quality"] = pseudo_gt_quality(seq, labels, usable, gt=gt)
         summary["quality"]["ignored"] = ignore_quality(seq, negatives, gt=gt)
         if static_rows:
-            static = pseudo_gt_quality(seq, kitti.Labels.concat(static_rows), range(a, b), gt=gt)
+            static = pseudo_gt_quality(seq, kitti.Labels.concat(static_rows), usable, gt=gt)
             summary["quality"]["static_boxes"] = {"precision": static["precision"], "n": static["n_pseudo_gt"]}
-    tmp = out / ".summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, out / "summary.json")
+    atomic_write(out / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
     return summary
+
+
+def is_pseudo_gt_folder(folder: Path) -> bool:
+    """Whether ``folder`` holds the output of :func:`run_pseudo_gt` (its summary.json), which it may replace."""
+    try:
+        summary = json.loads((Path(folder) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(summary, dict) and {"mode", "seq", "n_positive", "config"} <= summary.keys()
 
 
 def _frame_trace(
@@ -392,7 +419,7 @@ def ignore_quality(
 def pseudo_gt_quality(
     seq: kitti.TrackingSequence,
     pgt: kitti.Labels,
-    frames: range,
+    frames: Sequence[int],
     iou_thr: float = 0.5,
     gt: dict[int, FrameGT] | None = None,
 ) -> dict:

@@ -275,7 +275,8 @@ def epoch_frames(n_usable: dict[str, int], stride: int, rotate: bool, epoch: int
     """The (seq, t) training frames of one epoch.
 
     Args:
-        n_usable: sequence -> number of frames with K frames after them (frames 0 .. n - 1 are usable).
+        n_usable: sequence -> number of frames usable (with K frames after them); the picks are indices 0 .. n - 1
+            into them (the frames themselves where none is missing).
         stride: ``train.frame_stride``.
         rotate: ``train.stride_rotate``: epoch e takes t = e mod stride, e mod stride + stride, ... (floor(n /
             stride) frames of each sequence, the same number in every epoch; a sequence shorter than the stride
@@ -295,15 +296,20 @@ class FrameDataset(Dataset):
         self.root = Path(root)
         self.cfg = cfg
         self.prepared: dict[str, PreparedSequence] = {}
-        self._n_usable: dict[str, int] = {}
-        """Sequence -> number of frames with K frames after them."""
+        self._usable: dict[str, list[int]] = {}
+        """Sequence -> its frames whose scans t..t+K all exist (the others are skipped, as every command does)."""
         self.items: list[tuple[str, int]] = []
         """(seq, t) of the epoch under way, set with :attr:`epoch`."""
+        self.skipped: dict[str, list[int]] = {}
+        """Sequence -> its frames left out for a missing scan at t..t+K (only sequences with such frames)."""
         ds = kitti.KittiTracking(self.root, split)
         for s in seqs:
             seq = ds.sequence(s)
             self.prepared[s] = PreparedSequence(seq, cache_dir(self.root) / split / s, cfg.flow)
-            self._n_usable[s] = seq.num_frames - cfg.pgt.K
+            self._usable[s] = seq.frames_with_successors(cfg.pgt.K)
+            gaps = sorted(set(range(seq.num_frames - cfg.pgt.K)) - set(self._usable[s]))
+            if gaps:
+                self.skipped[s] = gaps
         self.epoch = 0
         if not self.items:
             raise ValueError(f"no training frames with {cfg.pgt.K} frames after them in sequences {list(seqs)}")
@@ -317,7 +323,9 @@ class FrameDataset(Dataset):
     @epoch.setter
     def epoch(self, value: int) -> None:
         self._epoch = value
-        self.items = epoch_frames(self._n_usable, self.cfg.train.frame_stride, self.cfg.train.stride_rotate, value)
+        counts = {s: len(frames) for s, frames in self._usable.items()}
+        picks = epoch_frames(counts, self.cfg.train.frame_stride, self.cfg.train.stride_rotate, value)
+        self.items = [(s, self._usable[s][i]) for s, i in picks]
 
     def __len__(self) -> int:
         return len(self.items)
@@ -572,12 +580,24 @@ def save_model(path: Path, model: torch.nn.Module, model_cfg: ModelConfig, extra
     _atomic_save({"model": model.state_dict(), "model_config": dataclasses.asdict(model_cfg), **(extra or {})}, path)
 
 
-def model_config_from(d: dict) -> ModelConfig:
-    """ModelConfig from its asdict() form (tuples come back from JSON/torch as lists)."""
+def model_config_from(d: dict, source: str = "model config") -> ModelConfig:
+    """ModelConfig from its asdict() form (tuples come back from JSON/torch as lists); ValueError naming
+    ``source`` for an entry that is not a dict, an unknown key or a value the config refuses."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{source}: model_config is a {type(d).__name__}, not a dict of settings")
+    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    if unknown := sorted(set(d) - known):
+        raise ValueError(
+            f"{source}: model_config has unknown setting(s) {', '.join(map(str, unknown))}; it was not written by "
+            f"this version of sct-core train (known: {', '.join(sorted(known))})"
+        )
     d = dict(d)
-    if "anchor_dims_lwh" in d:
-        d["anchor_dims_lwh"] = tuple(tuple(float(x) for x in a) for a in d["anchor_dims_lwh"])
-    return ModelConfig(**d)
+    try:
+        if "anchor_dims_lwh" in d:
+            d["anchor_dims_lwh"] = tuple(tuple(float(x) for x in a) for a in d["anchor_dims_lwh"])
+        return ModelConfig(**d)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: bad model_config ({exc})") from None
 
 
 def _read_checkpoint(path: Path) -> dict:
@@ -585,7 +605,12 @@ def _read_checkpoint(path: Path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a corrupt or foreign file: say which
-        raise ValueError(f"{path}: not a loadable sct checkpoint ({exc.__class__.__name__}: {exc})") from None
+        # torch's message suggests loading with weights_only=False, which would run whatever code the file holds:
+        # never pass that advice on. The exception's class says enough of what went wrong.
+        raise ValueError(
+            f"{path}: not a loadable sct checkpoint ({exc.__class__.__name__}; sct loads only plain tensors and "
+            "settings, never code: a file written by sct-core train reads)"
+        ) from None
     if not isinstance(state, dict) or "model" not in state or "model_config" not in state:
         raise ValueError(f"{path}: not an sct checkpoint (needs 'model' and 'model_config' entries)")
     return state
@@ -597,8 +622,17 @@ def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[SCTNet, 
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     state = _read_checkpoint(path)
-    model = SCTNet(model_config_from(state["model_config"]))
-    model.load_state_dict(state["model"])
+    model = SCTNet(model_config_from(state["model_config"], str(path)))
+    weights = state["model"]
+    if not isinstance(weights, dict):
+        raise ValueError(f"{path}: its 'model' entry is a {type(weights).__name__}, not the network's weights")
+    try:
+        model.load_state_dict(weights)
+    except RuntimeError as exc:  # missing / unexpected keys, or a tensor of another shape: another network
+        first = " ".join(str(exc).split())[:300]
+        raise ValueError(
+            f"{path}: its weights are not those of the network its model_config describes ({first})"
+        ) from None
     return model.to(device).eval(), state
 
 
@@ -705,6 +739,10 @@ def train(
     model = SCTNet(cfg.model).to(dev)
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
     dataset = FrameDataset(root, cfg.seqs, cfg)
+    if rank == 0:
+        for s, gaps in dataset.skipped.items():
+            shown = ", ".join(map(str, gaps[:10])) + (" ..." if len(gaps) > 10 else "")
+            print(f"sequence {s}: skipped {len(gaps)} frame(s) without scans at t..t+{cfg.pgt.K} ({shown})")
     steps_per_epoch = math.ceil(len(dataset) / (cfg.train.batch_size * world))
     total_steps = steps_per_epoch * cfg.train.epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -909,6 +947,16 @@ def _train_epoch(
     }
 
 
+def is_run_folder(folder: Path) -> bool:
+    """Whether ``folder`` holds a training run (its config.json is an experiment config), whose files
+    :func:`train` may write again (a run killed before its first checkpoint is started afresh)."""
+    try:
+        config = json.loads((Path(folder) / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(config, dict) and {f.name for f in dataclasses.fields(ExperimentConfig)} <= config.keys()
+
+
 RESUME_FREE_SETTINGS = frozenset({"train.num_workers"})
 """Settings a resumed run may change: they do not change a single number it computes."""
 
@@ -944,7 +992,7 @@ def checkpoint_settings(state: dict, source: str = "checkpoint") -> ExperimentCo
     or for a bare model file the defaults about its model config. Prediction and the viewer take the BEV grid and
     the pseudo-GT settings (the box refit's anchors) from here, so that a model trained with other settings is
     read as it was trained."""
-    model_cfg = model_config_from(state["model_config"])
+    model_cfg = model_config_from(state["model_config"], source)
     if "experiment" not in state:  # the pseudo-GT's anchors are the model's, on camera axes (w, h, l)
         anchors = tuple((w, h, l) for l, w, h in model_cfg.anchor_dims_lwh)
         names = ANCHOR_NAMES if len(anchors) == len(ANCHOR_NAMES) else tuple(f"Anchor{i}" for i in range(len(anchors)))

@@ -396,7 +396,8 @@ def test_a_pickle_that_runs_code_is_refused_by_load_model(tmp_path: Path) -> Non
     torch.save({"model": _RunsShell(f"touch {marker}"), "model_config": vars(ModelConfig.tiny())}, evil)
     with pytest.raises(ValueError, match="not a loadable sct checkpoint") as info:
         load_model(evil)
-    assert "weights_only" in str(info.value).lower() or "unsupported global" in str(info.value).lower()
+    # It says why, and never suggests the unsafe load that would run the file's code.
+    assert "never code" in str(info.value) and "weights_only" not in str(info.value)
     assert not marker.exists()
 
 
