@@ -41,7 +41,7 @@ def main(seq: str = "0010", frame: int = 0, root: Path | None = None, out: Path 
         root: KITTI tracking root (default: $SCT_KITTI_ROOT, else the embedded synthetic data set).
         out: PNG to write.
     """
-    name = f"{int(seq):04d}"
+    name = kitti.seq_name(seq, "--seq")
     data_root = ensure_sequences(resolve_root(root), [name])
     sequence = kitti.KittiTracking(data_root.path).sequence(name)
     calib = sequence.calib

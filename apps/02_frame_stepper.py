@@ -24,7 +24,7 @@ def main(seq: str = "0010", root: Path | None = None, port: int = 8080) -> None:
         root: KITTI tracking root (default: $SCT_KITTI_ROOT, else the embedded synthetic data set).
         port: port to listen on (bound on 127.0.0.1 only).
     """
-    name = f"{int(seq):04d}"
+    name = kitti.seq_name(seq, "--seq")
     data_root = ensure_sequences(resolve_root(root), [name])
     app = App(kitti.KittiTracking(data_root.path).sequence(name), port=port)
     print(f"open {app.url}")

@@ -47,7 +47,7 @@ def main(
         port: port of the viewer (bound on 127.0.0.1).
         serve: open the viewer after writing the traces (--no-serve: only write them).
     """
-    name = f"{int(seq):04d}"
+    name = kitti.seq_name(seq, "--seq")
     a, b = (int(x) for x in frames.split(":"))
     data_root = ensure_sequences(resolve_root(root), [name])
     cache = cache_dir(data_root.path) / "training" / name

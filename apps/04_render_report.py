@@ -12,6 +12,7 @@ from pathlib import Path
 
 import tyro
 
+from sct_core import kitti
 from sct_core.data import ensure_sequences, resolve_root
 from sct_viz.report import parse_frames, run_render
 
@@ -34,7 +35,7 @@ def main(
         predictions: folder of SSSS.txt KITTI results files to compare with the GT.
         checkpoint: trained model (makes predictions when --predictions is not given).
     """
-    name = f"{int(seq):04d}"
+    name = kitti.seq_name(seq, "--seq")
     data_root = ensure_sequences(resolve_root(root), [name])
     summary = run_render(data_root.path, name, parse_frames(frames), out, predictions, checkpoint)
     print(f"{len(summary['frames'])} frames rendered: open {Path(out) / 'index.html'}")

@@ -9,6 +9,8 @@ requested state; the server's update loop builds the tab's :class:`~sct_viz.scen
 
 from __future__ import annotations
 
+import errno
+import json
 import logging
 import socket
 import threading
@@ -20,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from sct_core import kitti
+from sct_viz.audit import AuditWriteError
 from sct_viz.scene import FLAG_COLOUR, STATIC_CROP_COLOUR, FrameScene, frame_scene
 from sct_viz.sources import Sources
 
@@ -44,17 +47,79 @@ AUDIT_BUTTONS = {
 
 
 class PortInUseError(OSError):
-    """The requested host:port cannot be bound."""
+    """The requested host:port cannot be resolved or bound; the message names --host or --port."""
+
+
+def host_addresses(host: str, port: int = 0) -> list[tuple[socket.AddressFamily, tuple]]:
+    """The (family, socket address) pairs ``host`` binds to, as the server resolves it (IPv4 and IPv6 alike).
+
+    Raises:
+        ValueError: ``port`` is outside 0..65535.
+        PortInUseError: ``host`` is neither an address nor a name this machine resolves.
+    """
+    check_port_number(port)
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as exc:
+        why = exc.strerror if isinstance(exc, socket.gaierror) else str(exc)
+        raise PortInUseError(
+            f"--host {host} cannot be resolved ({why}): give an address of this machine such as 127.0.0.1 or ::1"
+        ) from None
+    # getaddrinfo lists an address once per protocol; the server binds each address once.
+    return list(dict.fromkeys((family, addr[:2]) for family, _, _, _, addr in infos))
+
+
+def check_port_number(port: int) -> None:
+    """ValueError naming --port unless ``port`` is a TCP port number (0: any free port, chosen at start-up)."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ValueError(
+            f"--port must be a TCP port 0..65535 (0: any free port; the printed URL names it), got {port!r}"
+        )
+
+
+def is_loopback(host: str) -> bool:
+    """Whether every address ``host`` resolves to is a loopback address (only this machine can connect)."""
+    import ipaddress
+
+    return all(ipaddress.ip_address(addr[0].split("%")[0]).is_loopback for _, addr in host_addresses(host))
 
 
 def check_port(host: str, port: int) -> None:
-    """Fail early, with the address in the message, when ``host:port`` is taken."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError as exc:
-            raise PortInUseError(f"cannot listen on {host}:{port} ({exc.strerror}); pick another --port") from None
+    """Fail early, with the option to change in the message, when ``host:port`` cannot be listened on."""
+    for family, addr in host_addresses(host, port):
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if family == socket.AF_INET6:  # as the server binds it: "::" is IPv6 alone, not both families
+                s.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+            try:
+                s.bind(addr)
+            except OSError as exc:
+                if exc.errno == errno.EADDRINUSE:
+                    hint = "the port is in use; pick another --port"
+                elif exc.errno == errno.EACCES:
+                    hint = "a port below 1024 needs privileges; pick another --port"
+                elif exc.errno in (errno.EADDRNOTAVAIL, errno.EAFNOSUPPORT):
+                    hint = f"--host {host} is not an address of this machine; bind 127.0.0.1, ::1 or 0.0.0.0"
+                else:
+                    hint = "check --host and --port"
+                raise PortInUseError(f"cannot listen on {_host_port(addr[0], port)} ({exc.strerror}): {hint}") from None
+
+
+def _host_port(host: str, port: int) -> str:
+    """``host:port`` with an IPv6 address in brackets, as in a URL."""
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+@dataclass
+class PendingAudit:
+    """An audit write a tab asked for that the database does not hold yet: ``kind`` "record" (``args``: the
+    keywords of :meth:`~sct_viz.audit.AuditStore.record`) or "undo" (those of ``undo_last``)."""
+
+    kind: str
+    args: dict
+
+    def describe(self) -> str:
+        return f"{self.args['action']} on `{self.args['box']}`" if self.kind == "record" else "undo"
 
 
 @dataclass
@@ -100,6 +165,13 @@ class Session:
         # One float per switch (benchmarks/bench_viewer_load.py reads it).
         self.switch_s: deque[float] = deque(maxlen=SWITCH_HISTORY)
         self._requested_at: float | None = None
+        # Audit actions (and undos) this tab took that are not in the database yet, oldest first: a write that
+        # failed keeps its action here, shown in the tab, until a retry (the Retry button, or the next action,
+        # which saves these first) writes it. One lock orders the tab's saves, which viser's thread pool may run
+        # at the same time.
+        self.pending: list[PendingAudit] = []
+        self._audit_lock = threading.Lock()
+        self._audit_note: object | None = None
         self._build_gui()
 
     # ------------------------------------------------------------------------------------------------ GUI
@@ -148,6 +220,7 @@ class Session:
             self.note = gui.add_text("Note", "")
             save_note = gui.add_button("Save note")
             undo = gui.add_button("Undo my last action")
+            self.retry = gui.add_button("Retry saving", visible=False, color="red")
             self.audit_md = gui.add_markdown("" if self.app.audit else "_no audit database (--audit-db)_")
         with gui.add_folder("Images"):
             self.image = gui.add_image(np.zeros((375, 1242, 3), np.uint8), label="Camera (image_02)", format="jpeg")
@@ -205,6 +278,7 @@ class Session:
             lambda e: self.on_click(np.asarray(e.ray_origin, float), np.asarray(e.ray_direction, float))
         )
         undo.on_click(lambda _e: self.undo())
+        self.retry.on_click(lambda _e: self.save_pending())
 
     # --------------------------------------------------------------------------------------------- requests
     def request(self, frame: int, move_slider: bool = False) -> None:
@@ -267,30 +341,98 @@ class Session:
             self.audit_md.content = "_select a box first_"
             return
         fields = self._box_fields(box)
-        try:
-            row = store.record(
-                self.app.sources.seq.name,
-                frame,
-                box,
-                action,
-                note=note,
-                client=f"tab-{self.client.client_id}",
-                box_fields=fields,
-            )  # type: ignore[attr-defined]
-        except ValueError as exc:  # e.g. a note over the length limit: tell the auditor instead of failing silently
-            self.audit_md.content = f"_not saved: {exc}_"
-            return
-        self.audit_md.content = f"saved #{row}: {action} on `{box}`"
-        with self.lock:
-            self.state.dirty = True
+        record = {
+            "seq": self.app.sources.seq.name,
+            "frame": frame,
+            "box": box,
+            "action": action,
+            "note": note,
+            "client": f"tab-{self.client.client_id}",  # type: ignore[attr-defined]
+            "box_fields": fields,
+            "time_s": time.time(),  # the time of the click, kept when a failed write is retried
+        }
+        with self._audit_lock:
+            self.pending.append(PendingAudit("record", record))
+        self.save_pending()
 
     def undo(self) -> None:
         if self.app.audit is None:
             return
-        done = self.app.audit.undo_last(f"tab-{self.client.client_id}")  # type: ignore[attr-defined]
-        self.audit_md.content = f"undone #{done['id']}: {done['action']}" if done else "_nothing to undo_"
+        with self._audit_lock:
+            if self.pending and self.pending[-1].kind == "record":
+                # This tab's last action never reached the database: taking it back is dropping it.
+                dropped = self.pending.pop()
+                self.audit_md.content = f"undone (it was not saved): {dropped.describe()}" + self._pending_text()
+                self.retry.visible = bool(self.pending)
+                return
+            self.pending.append(PendingAudit("undo", {"client": f"tab-{self.client.client_id}"}))  # type: ignore[attr-defined]
+        self.save_pending()
+
+    def save_pending(self) -> None:
+        """Write this tab's pending audit actions in order, each in its own transaction.
+
+        The first write that fails (:class:`~sct_viz.audit.AuditWriteError`: read-only file, full disk, lock
+        timeout) stops the pass: it and the later actions stay pending, the tab says so (the audit text, a
+        notification and the Retry button) and the server logs it. An action the store refuses for its fields
+        (ValueError) could never be written: it is dropped with the reason shown.
+        """
+        store = self.app.audit
+        if store is None:
+            return
+        lines: list[str] = []
+        with self._audit_lock:
+            while self.pending:
+                item = self.pending[0]
+                try:
+                    if item.kind == "record":
+                        row = store.record(**item.args)
+                        lines.append(f"saved #{row}: {item.args['action']} on `{item.args['box']}`")
+                    else:
+                        done = store.undo_last(**item.args)
+                        lines.append(f"undone #{done['id']}: {done['action']}" if done else "_nothing to undo_")
+                except AuditWriteError as exc:
+                    log.warning(
+                        "tab %s: audit write failed, %d kept pending: %s",
+                        item.args.get("client"),
+                        len(self.pending),
+                        exc,
+                    )
+                    self._show_failure(str(exc), lines)
+                    return
+                except ValueError as exc:  # e.g. a note over the length limit: tell the auditor, not fail silently
+                    lines.append(f"_not saved: {exc}_")
+                self.pending.pop(0)
+            self.retry.visible = False
+            if self._audit_note is not None:  # the failure it announced is over
+                self._audit_note.remove()  # type: ignore[attr-defined]
+                self._audit_note = None
+            self.audit_md.content = "  \n".join(lines)
         with self.lock:
             self.state.dirty = True
+
+    def _show_failure(self, why: str, saved: list[str]) -> None:
+        n = len(self.pending)
+        text = (
+            f"**not saved:** {why}. {n} action{'s' if n != 1 else ''} of this tab kept pending: "
+            "press *Retry saving* (or act again) once the database can be written; closing the tab loses "
+            "them (the server's log lists them)."
+        )
+        self.audit_md.content = "  \n".join([*saved, text])
+        self.retry.visible = True
+        if self._audit_note is not None:
+            self._audit_note.remove()  # type: ignore[attr-defined]
+        self._audit_note = self.client.add_notification(  # type: ignore[attr-defined]
+            "Audit action not saved", text.replace("**", "").replace("*", ""), color="red", with_close_button=True
+        )
+
+    def _pending_text(self) -> str:
+        n = len(self.pending)
+        return f"  \n{n} action{'s' if n != 1 else ''} still pending: press *Retry saving*" if n else ""
+
+    def unsaved(self) -> list[dict]:
+        """The pending actions as JSON-able dicts (for the server's log when the tab closes with some)."""
+        with self._audit_lock:
+            return [{"kind": p.kind, **p.args} for p in self.pending]
 
     def _box_fields(self, box_id: str) -> dict | None:
         fs = self.shown
@@ -584,7 +726,7 @@ class App:
 
     @property
     def url(self) -> str:
-        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+        return f"http://{_host_port(self.server.get_host(), self.server.get_port())}"
 
     def _connect(self, client: object) -> None:
         session = Session(self, client)
@@ -593,7 +735,18 @@ class App:
 
     def _disconnect(self, client: object) -> None:
         with self._lock:
-            self.sessions.pop(client.client_id, None)  # type: ignore[attr-defined]
+            session = self.sessions.pop(client.client_id, None)  # type: ignore[attr-defined]
+        if session is not None:
+            self._last_save(session)
+
+    def _last_save(self, session: Session) -> None:
+        """A closing tab's pending audit actions: one more try, and what still fails goes to the log, whole, so
+        that it can be recorded by hand rather than vanish."""
+        if not session.pending:
+            return
+        session.save_pending()
+        for action in session.unsaved():
+            log.error("audit action lost with its tab (the database could not be written): %s", json.dumps(action))
 
     def update(self) -> list[float]:
         """One pass of the update loop over every tab; returns the seconds each update took."""
@@ -624,6 +777,10 @@ class App:
             time.sleep(0.01)
 
     def stop(self) -> None:
+        with self._lock:
+            sessions = list(self.sessions.values())
+        for session in sessions:
+            self._last_save(session)
         self.server.stop()
         if self.audit is not None:
             self.audit.close()

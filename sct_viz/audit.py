@@ -22,6 +22,13 @@ does not fsync the WAL at each commit, so a power cut or kernel crash can lose t
 every commit, and at the rate a person clicks the cost (one fsync per action) is invisible. So an action whose
 :meth:`AuditStore.record` has returned is never lost.
 
+Writability: a store opened for writing proves it can write before it is handed out, by a write transaction that
+is rolled back (not by permission bits, which say nothing for root or a read-only mount): a read-only file, a
+folder where SQLite cannot create the ``-wal`` / ``-shm`` files beside it, or a full disk is refused at once with
+:class:`AuditStoreError` naming the file and why. A write that fails later (the disk fills, the file system turns
+read-only, another process holds the write lock past the timeout) raises :class:`AuditWriteError`: nothing of that
+action was written, and the same call can be made again (the app keeps the action pending and retries it).
+
 Safety of other files: a path that holds anything but an sct audit database (random bytes, another application's
 SQLite database, a truncated or corrupt one) is inspected read-only and refused with :class:`AuditStoreError`; the
 store never writes to it. A missing or zero-byte file is a new store.
@@ -31,6 +38,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import operator
 import os
 import re
@@ -87,6 +95,35 @@ CREATE INDEX IF NOT EXISTS actions_by_client ON actions (client, undone, id);
 
 class AuditStoreError(ValueError):
     """The file is not a usable sct audit database (foreign, corrupt, a directory, closed, read-only)."""
+
+
+class AuditWriteError(AuditStoreError):
+    """A write of an action (or an undo) failed in SQLite; nothing of it was written and it can be retried."""
+
+
+def _write_problem(path: Path, exc: sqlite3.Error) -> str:
+    """Why SQLite could not write ``path``, in words, for a one-line message."""
+    code = getattr(exc, "sqlite_errorname", "") or ""
+    folder = path.parent
+    if path.exists() and not os.access(path, os.W_OK):
+        why = "the file is read-only"
+    elif not os.access(folder, os.W_OK):
+        why = f"its folder {folder} is read-only (SQLite writes {path.name}-wal and {path.name}-shm beside it)"
+    elif code.startswith("SQLITE_READONLY"):
+        why = "the file (or the file system) is read-only"
+    elif code.startswith("SQLITE_CANTOPEN"):
+        why = f"SQLite cannot open it for writing or create {path.name}-wal / {path.name}-shm in {folder}"
+    elif code == "SQLITE_FULL":
+        why = "the disk is full"
+    elif code in ("SQLITE_BUSY", "SQLITE_LOCKED"):
+        why = "another process holds its write lock"
+    elif code.startswith("SQLITE_IOERR"):
+        why = "a disk I/O error"
+    elif code == "SQLITE_NOTADB":
+        why = "it is not an SQLite database"
+    else:
+        why = "SQLite refused the write"
+    return f"{path}: cannot write the audit database: {why} ({exc})"
 
 
 # --------------------------------------------------------------------------------------------------- validation
@@ -267,7 +304,9 @@ class AuditStore:
         try:
             self._conn: sqlite3.Connection | None = self._connect(fresh)
         except sqlite3.Error as exc:
-            raise AuditStoreError(f"{self.path}: cannot open the audit database: {exc}") from None
+            if read_only:
+                raise AuditStoreError(f"{self.path}: cannot open the audit database: {exc}") from None
+            raise AuditStoreError(_write_problem(self.path, exc)) from None
 
     def _connect(self, fresh: bool) -> sqlite3.Connection:
         if self.read_only:
@@ -294,8 +333,26 @@ class AuditStore:
                 conn.close()
                 raise AuditStoreError(f"{self.path}: the file system does not support WAL mode (got {mode!r})")
             conn.execute("PRAGMA synchronous = FULL")  # fsync the WAL at each commit; see the module docstring
+            try:
+                self._probe_write(conn)
+            except sqlite3.Error:
+                conn.close()
+                raise
         conn.row_factory = sqlite3.Row
         return conn
+
+    @staticmethod
+    def _probe_write(conn: sqlite3.Connection) -> None:
+        """Raise sqlite3.Error unless ``conn`` can write: an update that changes nothing, rolled back.
+
+        ``BEGIN IMMEDIATE`` alone succeeds on a read-only file (SQLite checks only when a page is written), and
+        ``os.access`` is always true for root, so only a real write tells; the rollback leaves the file as it was.
+        """
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute("UPDATE meta SET value = value WHERE key = 'app'")
+        finally:
+            conn.execute("ROLLBACK")
 
     # ----------------------------------------------------------------------------------------------- plumbing
 
@@ -308,12 +365,24 @@ class AuditStore:
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
-        """One write transaction under the lock: committed on exit, rolled back on an exception."""
+        """One write transaction under the lock: committed on exit, rolled back on an exception.
+
+        An SQLite failure (read-only, disk full, lock timeout, at any statement or the commit) is raised as
+        :class:`AuditWriteError` after the rollback, so the caller knows nothing was written and may retry.
+        """
         with self._lock:
             conn = self._require(write=True)
-            with conn:  # commit() / rollback() of the BEGIN below
-                conn.execute("BEGIN IMMEDIATE")
-                yield conn
+            try:
+                with conn:  # commit() / rollback() of the BEGIN below
+                    conn.execute("BEGIN IMMEDIATE")
+                    yield conn
+            except sqlite3.Error as exc:
+                if conn.in_transaction:  # a failed COMMIT can leave the transaction open, holding the write lock
+                    try:
+                        conn.execute("ROLLBACK")
+                    except sqlite3.Error:
+                        pass
+                raise AuditWriteError(_write_problem(self.path, exc)) from None
 
     def __enter__(self) -> AuditStore:
         return self
@@ -339,6 +408,7 @@ class AuditStore:
         note: str = "",
         client: str = "",
         box_fields: dict | None = None,
+        time_s: float | None = None,
     ) -> int:
         """Record one action in its own committed transaction and return its id.
 
@@ -350,24 +420,34 @@ class AuditStore:
             note: free text, at most 2000 characters, stored verbatim.
             client: who acted (a browser client id), the unit of :meth:`undo_last`.
             box_fields: the box's fields to keep with the action (JSON-serialisable; numpy values are converted).
+            time_s: when the action was taken, seconds since the epoch; default now. An action retried after a
+                failed write keeps the time it was taken.
 
         Raises:
             ValueError: a field is invalid (the message names it); nothing is written.
+            AuditWriteError: SQLite could not write (the message says why); nothing is written, retry later.
         """
         frame_i = _validate(seq, frame, box, action, note, client)
         box_json = _box_json(box_fields)
+        if time_s is None:
+            time_s = time.time()
+        elif isinstance(time_s, bool) or not isinstance(time_s, int | float) or not math.isfinite(time_s):
+            raise ValueError(f"time_s must be a finite number of seconds since the epoch, got {time_s!r}")
         with self._transaction() as conn:
             cur = conn.execute(
                 "INSERT INTO actions (seq, frame, box, action, note, time, client, box_json) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (seq, frame_i, box, action, note, time.time(), client, box_json),
+                (seq, frame_i, box, action, note, float(time_s), client, box_json),
             )
             row_id = cur.lastrowid
         assert row_id is not None
         return int(row_id)
 
     def undo_last(self, client: str) -> dict | None:
-        """Mark ``client``'s latest live action undone (one transaction) and return it; None when it has none."""
+        """Mark ``client``'s latest live action undone (one transaction) and return it; None when it has none.
+
+        Raises AuditWriteError when SQLite could not write (nothing is changed; retry later).
+        """
         with self._transaction() as conn:
             row = conn.execute(
                 "SELECT * FROM actions WHERE client = ? AND undone = 0 ORDER BY id DESC LIMIT 1", (client,)
@@ -477,9 +557,38 @@ class AuditStore:
 
 # --------------------------------------------------------------------------------------------------- commands
 
+#: Keys of one JSONL export record (:meth:`AuditStore.actions`).
+_JSONL_KEYS = frozenset(EXPORT_COLUMNS[:-1]) | {"box_fields"}
+
+
+def is_export(path: Path) -> bool:
+    """Whether ``path`` is an earlier output of :meth:`AuditStore.export` (either format), which an export may
+    replace: an empty file (an export of no action), or one whose first line is the CSV header
+    (:data:`EXPORT_COLUMNS`) or a JSON object with exactly an exported action's keys. Anything else (unreadable,
+    binary, another program's file) is not. Only the first line is read, so a large foreign file costs nothing."""
+    try:
+        with Path(path).open("rb") as f:
+            first = f.readline(1 << 20)
+    except OSError:
+        return False
+    if not first:
+        return True
+    try:
+        line = first.decode("utf-8").rstrip("\r\n")
+        if line == ",".join(EXPORT_COLUMNS):
+            return True
+        record = json.loads(line)
+    except ValueError:  # UnicodeDecodeError and json.JSONDecodeError are ValueErrors
+        return False
+    return isinstance(record, dict) and set(record) == _JSONL_KEYS
+
 
 def export_command(db: Path, out: Path, format: ExportFormat = "jsonl", include_undone: bool = False) -> None:
     """Export an audit database to JSON lines or CSV (written atomically).
+
+    ``sct-viz audit export`` first refuses an ``out`` that is the database (or its -wal / -shm files), lies in a data
+    set, or is an existing file that is not an export (:func:`is_export`) unless ``--force``
+    (:func:`sct_viz.cli.audit_export`); this function replaces any file but the database itself.
 
     Args:
         db: the audit database to read; it must exist (it is opened read-only, never created).

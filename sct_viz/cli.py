@@ -11,6 +11,7 @@ import tyro
 from sct_core import kitti
 from sct_core.data import cache_dir, data_dir, ensure_sequences, resolve_root
 from sct_viz import DEFAULT_CHECKPOINT
+from sct_viz.audit import ExportFormat
 
 RootArg = Annotated[
     Path | None,
@@ -39,33 +40,79 @@ def serve(
         root: KITTI tracking root.
         checkpoint: trained model for predictions and the box image B~ (default: the checkpoint shipped in assets/
             when there is one, else an untrained model, whose pseudo-GT is that of the start of training).
-        predictions: folder of SSSS.txt KITTI results files to show instead of running the model.
-        traces: folder of SSSS/NNNNNN.npz pseudo-GT traces (from sct-core pseudo-gt); default: computed per frame.
-        audit_db: SQLite audit database (created if absent); default: audit.db in the sct data folder.
-        host: address to bind; 127.0.0.1 keeps the app private to this machine.
-        port: port to listen on.
+        predictions: folder of SSSS.txt KITTI results files to show instead of running the model; it must hold
+            SSSS.txt of the sequence (else an error: the model's boxes are never shown in their place).
+        traces: folder of SSSS/NNNNNN.npz pseudo-GT traces (from sct-core pseudo-gt); it must hold SSSS/ of the
+            sequence; default: computed per frame.
+        audit_db: SQLite audit database (created if absent); default: audit.db in the sct data folder. It must be
+            writable (a read-only file or folder is refused at start-up); an action whose write fails later stays
+            pending in its tab, which says so, until Retry saving writes it.
+        host: address to bind (IPv4 or IPv6, e.g. ::1); 127.0.0.1 keeps the app private to this machine. Any
+            other than a loopback address (0.0.0.0, ::, a LAN address) opens the app and its audit actions to the
+            network, with no login: a warning says so.
+        port: port to listen on, 0..65535 (0: any free port; the printed URL names it).
         split: training or testing.
     """
     from sct_core.prepare import PreparedSequence
-    from sct_viz.app import App
-    from sct_viz.sources import Sources
+    from sct_viz.app import App, check_port_number, is_loopback
+    from sct_viz.audit import AuditStore, AuditStoreError
+    from sct_viz.sources import Sources, predictions_file, traces_folder
 
+    name = kitti.seq_name(seq, "--seq")
+    # Every slip of the command line is told before the data set is generated or the model loads.
+    check_port_number(port)
+    if not is_loopback(host):  # also resolves the host: an unknown name is an error naming --host
+        print(
+            f"sct-viz: warning: --host {host} is not a loopback address: the app and its audit actions are open to "
+            f"anyone who can reach this machine on port {port}, with no login",
+            file=sys.stderr,
+            flush=True,
+        )
+    if predictions is not None:
+        predictions_file(predictions, name)
+    if traces is not None:
+        traces_folder(traces, name)
+    audit_db = audit_db or data_dir() / "audit.db"
     try:
-        name = f"{int(seq):04d}"
-    except ValueError:
-        raise ValueError(f"--seq must be a sequence number such as 0010, got {seq!r}") from None
+        AuditStore(audit_db).close()  # refuses a database it cannot write (it creates a missing one)
+    except AuditStoreError as exc:
+        raise AuditStoreError(f"--audit-db {exc}") from None
     data_root = ensure_sequences(resolve_root(root), [name])
     sequence = kitti.KittiTracking(data_root.path, split).sequence(name)
     if checkpoint is None and DEFAULT_CHECKPOINT.is_file():
         checkpoint = DEFAULT_CHECKPOINT
     prepared = PreparedSequence(sequence, cache_dir(data_root.path) / split / name)
     sources = Sources(sequence, prepared, predictions, checkpoint, traces)
-    app = App(sequence, host=host, port=port, sources=sources, audit_db=audit_db or data_dir() / "audit.db")
+    app = App(sequence, host=host, port=port, sources=sources, audit_db=audit_db)
     print(f"sct-viz: sequence {name} of {data_root.path} at {app.url}  (Ctrl-C to stop)", flush=True)
     try:
         app.run()
     finally:
         app.stop()
+
+
+def audit_export(
+    db: Path, out: Path, format: ExportFormat = "jsonl", include_undone: bool = False, force: bool = False
+) -> None:
+    """Export an audit database to JSON lines or CSV (written atomically).
+
+    Args:
+        db: the audit database to read; it must exist (it is opened read-only, never created).
+        out: the file to write; its folder is created when missing. An existing file is replaced only when it is an
+            earlier export (JSON lines or CSV of this command), or with --force; never the database itself, its
+            -wal / -shm files, or a file in a data set's folders.
+        format: jsonl (one JSON object per action) or csv (one row per action, box fields as JSON text).
+        include_undone: also export actions that were undone (their undone column is 1).
+        force: replace an existing --out that is not an export.
+    """
+    from sct_core.outputs import check_output
+    from sct_viz.audit import export_command, is_export
+
+    sidecars = [Path(db), *(Path(f"{db}-{s}") for s in ("wal", "shm", "journal"))]
+    check_output(
+        out, "--out", kind="file", inputs={"--db": sidecars}, own=is_export, force=force, command="sct-viz audit export"
+    )
+    export_command(db, out, format, include_undone)
 
 
 def audit(db: Path) -> None:
@@ -80,10 +127,10 @@ def audit(db: Path) -> None:
 
 
 def _commands() -> tuple[dict, dict]:
-    from sct_viz.audit import export_command, summary_command
+    from sct_viz.audit import summary_command
     from sct_viz.report import render
 
-    return {"serve": serve, "render": render, "audit": audit}, {"export": export_command, "summary": summary_command}
+    return {"serve": serve, "render": render, "audit": audit}, {"export": audit_export, "summary": summary_command}
 
 
 def run(argv: list[str] | None = None) -> int:

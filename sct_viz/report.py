@@ -14,11 +14,17 @@ fitted boxes, and the static crop of a held pixel). Inputs beside the KITTI root
 
 Outputs under ``OUT``:
 
+    render.json                 the record that OUT is a report folder, written first (what, when)
     frames/NNNNNN_3d.png        chase view          frames/NNNNNN_bev.png      top-down view of the BEV volume
     frames/NNNNNN_camera.png    image_02 + boxes    frames/NNNNNN_trace.png    close-up of the selected pixel
     pr_curves.png               pooled BEV precision-recall curves (with predictions and labels)
     index.html                  the page: images, per-frame counts, metrics table, PR curves, audit flags
-    summary.json                seq, frames, images, counts per frame, metrics, seconds_per_view (median)
+    summary.json                seq, frames, frames_skipped (requested, without a scan), images, counts per frame,
+                                metrics, seconds_per_view (median)
+
+``sct-viz render`` checks ``OUT`` before any work (:func:`sct_core.outputs.check_output`): never inside a data
+set's modality folders, never one of its inputs, and an existing file there is replaced only when ``OUT`` is a
+report folder already (its ``render.json`` or ``summary.json``) or with ``--force``.
 
 Missing modalities never stop a report: a frame without an image gets a placeholder camera panel, one without a
 trace a placeholder close-up, each with the reason in the page.
@@ -40,9 +46,15 @@ from pathlib import Path
 import numpy as np
 
 from sct_core import data, kitti
+from sct_core.outputs import write_json_atomic
 
 VIEWS = ("3d", "bev", "camera", "trace")
 AUDIT_COLUMNS = ("seq", "frame", "box", "action", "note", "time", "client")
+RENDER_RECORD = "render.json"
+#: Side of a rendered view in pixels. Open3D's CPU renderer (Filament on Mesa's llvmpipe) aborts the process when
+#: its colour buffer cannot be allocated (100000 x 720 did: "Unable to bind image"; 8192 x 8192 rendered, in 20 s):
+#: 4096 per side keeps a quarter of that below the largest seen to work, far more than a report page shows.
+VIEW_SIZE_PX = (16, 4096)
 
 
 # ------------------------------------------------------------------------------------------------- inputs
@@ -53,26 +65,134 @@ def parse_frames(spec: str) -> tuple[int, int, int]:
     return a, b, step
 
 
-def _select_frames(seq: kitti.TrackingSequence, frames: tuple[int, int, int]) -> tuple[list[int], list[str]]:
-    """The requested frames that have a scan; frames past the end are dropped with a note."""
+def check_numbers(iou_threshold: float, width: int, height: int) -> None:
+    """ValueError naming the option unless --iou-threshold is in (0, 1] and the view size within
+    :data:`VIEW_SIZE_PX`."""
+    if not 0.0 < iou_threshold <= 1.0:  # NaN fails too
+        raise ValueError(f"--iou-threshold must be in (0, 1], got {iou_threshold}")
+    lo, hi = VIEW_SIZE_PX
+    for option, value in (("--width", width), ("--height", height)):
+        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+            raise ValueError(f"{option} must be {lo}..{hi} pixels (what the CPU renderer handles), got {value!r}")
+
+
+def check_inputs(name: str, predictions: Path | None, traces: Path | None) -> None:
+    """FileNotFoundError naming the option when a given --predictions or --traces holds nothing of sequence
+    ``name``: a report without the layer asked for would pass for one with it."""
+    if predictions is not None:
+        path = Path(predictions)
+        if path.is_file():
+            if path.name != f"{name}.txt":
+                raise FileNotFoundError(
+                    f"--predictions {path} is not named {name}.txt: pass the folder holding {name}.txt"
+                )
+        elif not path.is_dir():
+            raise FileNotFoundError(f"--predictions {path}: no such folder")
+        elif not ((path / f"{name}.txt").is_file() or (path / name).is_dir()):
+            raise FileNotFoundError(
+                f"--predictions {path} has neither {name}.txt nor {name}/NNNNNN.txt: no predictions of sequence {name}"
+            )
+    if traces is not None:
+        from sct_viz.sources import traces_folder
+
+        traces_folder(traces, name)
+
+
+def is_report_folder(out: Path) -> bool:
+    """Whether ``out`` holds a report of :func:`run_render` (its render.json, or a summary.json of a report), whose
+    files a new render may replace."""
+    for name, keys in ((RENDER_RECORD, {"command"}), ("summary.json", {"seq", "frames_spec", "images", "index"})):
+        try:
+            record = json.loads((Path(out) / name).read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(record, dict) and keys <= record.keys():
+            if name != RENDER_RECORD or record["command"] == "sct-viz render":
+                return True
+    return False
+
+
+def _writes(out: Path, name: str, frames: tuple[int, int, int], predicting: bool, generating: bool) -> list[str]:
+    """The files a render into ``out`` writes that may be there already (relative to ``out``)."""
+    files = [RENDER_RECORD, "index.html", "summary.json", "pr_curves.png"]
+    if predicting:
+        files += [f"predictions/{name}.txt", "predictions/predict.json"]
+    if generating:
+        runs = [Path("pseudo_gt")] + [p.relative_to(out) for p in (out / "pseudo_gt").glob("*-*") if p.is_dir()]
+        files += [str(r / f) for r in runs for f in (f"{name}.txt", "summary.json")]
+    wanted = range(*frames)
+    if (out / "frames").is_dir():  # only what is there can be replaced: no need to list a long range's names
+        for path in (out / "frames").glob("*_*.png"):
+            t, _, view = path.stem.partition("_")
+            if t.isdigit() and int(t) in wanted and view in VIEWS:
+                files.append(f"frames/{path.name}")
+    return files
+
+
+def check_render_out(
+    out: Path,
+    name: str,
+    frames: tuple[int, int, int],
+    *,
+    root: Path,
+    predictions: Path | None,
+    traces: Path | None,
+    checkpoint: Path | None,
+    audit_db: Path | None,
+    force: bool,
+) -> None:
+    """Refuse an ``--out`` a render must not write (:func:`sct_core.outputs.check_output`), before any work: inside a
+    data set's modality folders, one of the inputs, or a folder with files that are not a report's without
+    ``force``."""
+    from sct_core.outputs import check_output
+
+    out = Path(out)
+    check_output(
+        out,
+        "--out",
+        kind="dir",
+        writes=_writes(
+            out, name, frames, predicting=predictions is None and checkpoint is not None, generating=traces is None
+        ),
+        inputs={
+            "--root": root,
+            "--predictions": predictions,
+            "--traces": traces,
+            "--checkpoint": checkpoint,
+            "--audit-db": audit_db,
+        },
+        own=lambda _path: is_report_folder(out),
+        force=force,
+        command="sct-viz render",
+    )
+
+
+def _select_frames(seq: kitti.TrackingSequence, frames: tuple[int, int, int]) -> tuple[list[int], list[int]]:
+    """The requested frames that have a scan, and the requested ones without (skipped); ValueError when none has."""
     a, b, step = frames
     have = set(seq.frames("velodyne"))
-    wanted = list(range(a, b, step))
+    wanted = range(a, min(b, seq.num_frames), step)  # past the last scan is only the end of the sequence
     chosen = [t for t in wanted if t in have]
     if not chosen:
-        span = f"{min(have)}..{max(have)}" if have else "none"
+        span = _ranges(sorted(have)) if have else "none"
         raise ValueError(f"--frames {a}:{b}:{step} selects no frame of sequence {seq.name} (frames with scans: {span})")
-    notes = []
-    if len(chosen) < len(wanted):
-        missing = [t for t in wanted if t not in have]
-        notes.append(f"{len(missing)} requested frame(s) have no scan and were skipped: {_ranges(missing)}")
-    return chosen, notes
+    skipped = [t for t in wanted if t not in have]
+    return chosen, skipped
 
 
-def _ranges(values: list[int]) -> str:
-    if len(values) <= 6:
-        return ", ".join(map(str, values))
-    return f"{values[0]}, {values[1]}, ..., {values[-1]}"
+def _skip_note(skipped: list[int]) -> str:
+    n = len(skipped)
+    return f"skipped {n} requested frame{'s' if n != 1 else ''} without a scan: {_ranges(skipped)}"
+
+
+def _ranges(values: list[int], most: int = 8) -> str:
+    """Frame numbers in compact runs, ``[0, 1, 2, 3, 5, 8, 9]`` -> ``"0..3, 5, 8, 9"``; past ``most`` runs, the
+    first ones and how many more."""
+    runs = _runs(sorted(values))
+    parts = [f"{a}" if b - a == 1 else f"{a}, {a + 1}" if b - a == 2 else f"{a}..{b - 1}" for a, b in runs[:most]]
+    if len(runs) > most:
+        parts.append(f"... ({len(runs) - most} more)")
+    return ", ".join(parts)
 
 
 def _runs(frames: list[int]) -> list[tuple[int, int]]:
@@ -93,6 +213,7 @@ def _predictions(
     predictions: Path | None,
     checkpoint: Path | None,
     progress: bool,
+    force: bool = False,
 ) -> tuple[kitti.Labels | None, Path | None]:
     """The sequence's predictions and the folder holding ``SSSS.txt`` (for the evaluation), or (None, None)."""
     from sct_core.evaluate import load_predictions
@@ -104,7 +225,7 @@ def _predictions(
 
         pred_dir = out / "predictions"
         pred_dir.mkdir(parents=True, exist_ok=True)
-        run_predict(Path(checkpoint), root, seq.name, pred_dir, progress=progress)
+        run_predict(Path(checkpoint), root, seq.name, pred_dir, progress=progress, force=force)
     else:
         pred_dir = Path(predictions)
         if pred_dir.is_file():  # the results file itself was given
@@ -125,6 +246,7 @@ def _traces(
     checkpoint: Path | None,
     progress: bool,
     K: int,
+    force: bool = False,
 ) -> tuple[dict[int, Path], list[str], float]:
     """Trace file per frame (where one exists or could be made), notes, and the seconds spent generating. ``K``:
     the frames the checkpoint's run tracks forward (run_pseudo_gt tracks with it)."""
@@ -162,6 +284,7 @@ def _traces(
             checkpoint=checkpoint,
             progress=progress,
             split=seq.split_dir.name,
+            force=force,
         )
         found.update({t: dest / "traces" / seq.name / f"{t:06d}.npz" for t in range(a, b)})
     return found, notes, time.perf_counter() - start
@@ -373,6 +496,7 @@ def run_render(
     audit_db: Path | None = None,
     split: str = "training",
     progress: bool = True,
+    force: bool = False,
 ) -> dict:
     """Render the report of frames ``range(*frames)`` of one sequence into ``out`` (module docstring).
 
@@ -386,10 +510,15 @@ def run_render(
             the pseudo-GT sampling when traces are generated.
         traces: folder holding ``SSSS/NNNNNN.npz`` traces, or None to generate them.
         iou_threshold: BEV IoU at which predictions and pseudo-GT count as matching a GT box.
-        width, height: size of the rendered views in pixels.
+        width, height: size of the rendered views in pixels, each within :data:`VIEW_SIZE_PX`.
         audit_db: sqlite audit database (read only), or None.
         split: "training" or "testing".
         progress: show progress bars.
+        force: passed to the predictions and pseudo-GT runs into ``out`` (replace files not of their making).
+
+    Every argument is checked before anything is written (a missing --predictions or --traces folder included:
+    FileNotFoundError naming it); ``out`` itself is checked by :func:`check_render_out`, which ``sct-viz render``
+    calls first.
 
     Returns:
         The summary written to ``out/summary.json``.
@@ -407,15 +536,22 @@ def run_render(
     a, b, step = (int(v) for v in frames)
     if a < 0 or b <= a or step < 1:
         raise ValueError(f"frames must be (A, B, STEP) with 0 <= A < B and STEP >= 1 (B exclusive), got {frames}")
-    if not 0.0 < iou_threshold <= 1.0:
-        raise ValueError(f"--iou-threshold must be in (0, 1], got {iou_threshold}")
+    check_numbers(iou_threshold, width, height)
     sequence = kitti.KittiTracking(root, split).sequence(seq)
     name = sequence.name
-    frame_list, notes = _select_frames(sequence, (a, b, step))
-    out.mkdir(parents=True, exist_ok=True)
+    check_inputs(name, predictions, traces)
+    frame_list, skipped = _select_frames(sequence, (a, b, step))
+    notes = [_skip_note(skipped)] if skipped else []
+    if past := len(range(a, b, step)) - len(range(a, min(b, sequence.num_frames), step)):
+        notes.append(f"{past} requested frame(s) past the end of the sequence (last frame {sequence.num_frames - 1})")
+    # First: the record that this folder is a report, so that a rerun after Ctrl-C may replace what this run wrote.
+    write_json_atomic(
+        out / RENDER_RECORD,
+        {"command": "sct-viz render", "seq": name, "frames_spec": f"{a}:{b}:{step}", "started": time.time()},
+    )
     (out / "frames").mkdir(exist_ok=True)
 
-    pred_labels, pred_dir = _predictions(root, sequence, out, predictions, checkpoint, progress)
+    pred_labels, pred_dir = _predictions(root, sequence, out, predictions, checkpoint, progress, force)
     import torch
 
     from sct_core.pseudo_gt_job import load_model
@@ -423,7 +559,7 @@ def run_render(
     run = load_model(checkpoint, torch.device("cpu"))[2]  # the model's run: its grid (outlined) and its K
     bev_cfg = run.bev
     trace_paths, trace_notes, pgt_seconds = _traces(
-        root, sequence, frame_list, out, traces, checkpoint, progress, run.pgt.K
+        root, sequence, frame_list, out, traces, checkpoint, progress, run.pgt.K, force
     )
     notes += trace_notes
 
@@ -502,6 +638,7 @@ def run_render(
         "root": str(root),
         "frames": frame_list,
         "frames_spec": f"{a}:{b}:{step}",
+        "frames_skipped": skipped,
         "images": [str(out / p) for r in records for p in r["images"].values()],
         "counts": {str(r["frame"]): r["counts"] for r in records},
         "notes": {"report": notes, **{str(r["frame"]): r["notes"] for r in records if r["notes"]}},
@@ -539,38 +676,57 @@ def render(
     width: int = 1280,
     height: int = 720,
     iou_threshold: float = 0.5,
+    force: bool = False,
 ) -> None:
     """Render a static HTML report of a sequence's frames (no display needed): chase and BEV views of points and
     boxes, the camera image, a close-up of the pseudo-GT trace, per-frame counts, metrics and PR curves.
 
     Args:
         seq: sequence to render, e.g. 0010.
-        out: output folder; gets index.html, summary.json, pr_curves.png and frames/NNNNNN_{3d,bev,camera,trace}.png.
+        out: output folder; gets render.json, index.html, summary.json, pr_curves.png and
+            frames/NNNNNN_{3d,bev,camera,trace}.png. Checked first: never inside a data set's folders (label_02, ...)
+            nor one of the inputs; files already there are replaced only when it holds a report (or with --force).
         root: KITTI tracking root; default: $SCT_KITTI_ROOT, else the embedded synthetic data set (generated on
             first use).
-        frames: frames A:B:STEP (B exclusive; A:B means step 1); frames past the end of the sequence are skipped.
-        predictions: folder holding SSSS.txt KITTI results files (score last) to compare with the GT.
+        frames: frames A:B:STEP (B exclusive; A:B means step 1); requested frames without a scan are skipped,
+            counted and printed; frames past the end of the sequence are left out.
+        predictions: folder holding SSSS.txt KITTI results files (score last) to compare with the GT; it must hold
+            the sequence's SSSS.txt (or SSSS/NNNNNN.txt).
         checkpoint: sct checkpoint; makes the predictions (into OUT/predictions) when --predictions is not given,
             and drives the pseudo-GT sampling when traces are generated; default without --predictions: the
             checkpoint shipped in assets/.
-        traces: folder holding pseudo-GT traces SSSS/NNNNNN.npz (sct-core pseudo-gt's traces/); default: generate
-            them for the rendered frames into OUT/pseudo_gt (sampled mode; untrained model without --checkpoint).
+        traces: folder holding pseudo-GT traces SSSS/NNNNNN.npz (sct-core pseudo-gt's traces/; it must hold SSSS/);
+            default: generate them for the rendered frames into OUT/pseudo_gt (sampled mode; untrained model
+            without --checkpoint).
         audit_db: sqlite audit database (table actions) whose flags of this sequence the report lists; read only.
-        width: width of the rendered views in pixels.
-        height: height of the rendered views in pixels.
-        iou_threshold: BEV IoU at which a prediction or pseudo-GT box matches a GT box (TP green, FP red).
+        width: width of the rendered views in pixels, 16..4096.
+        height: height of the rendered views in pixels, 16..4096.
+        iou_threshold: BEV IoU at which a prediction or pseudo-GT box matches a GT box (TP green, FP red), in (0, 1].
+        force: replace files in --out that are not a report's.
     """
     from sct_core.data import ensure_sequences, resolve_root
     from sct_viz import DEFAULT_CHECKPOINT
 
-    try:
-        name = f"{int(seq):04d}"
-    except ValueError:
-        raise ValueError(f"--seq must be a sequence number such as 0010, got {seq!r}") from None
+    name = kitti.seq_name(seq, "--seq")
     spec = parse_frames(frames)
-    data_root = ensure_sequences(resolve_root(root), [name])
+    check_numbers(iou_threshold, width, height)
+    check_inputs(name, predictions, traces)
+    data_root = resolve_root(root)
     if checkpoint is None and predictions is None and DEFAULT_CHECKPOINT.is_file():
         checkpoint = DEFAULT_CHECKPOINT
+    # Before any work (generating the data set included): a refused --out has nothing written.
+    check_render_out(
+        Path(out),
+        name,
+        spec,
+        root=data_root.path,
+        predictions=predictions,
+        traces=traces,
+        checkpoint=checkpoint,
+        audit_db=audit_db,
+        force=force,
+    )
+    data_root = ensure_sequences(data_root, [name])
     summary = run_render(
         data_root.path,
         name,
@@ -583,6 +739,7 @@ def render(
         width=width,
         height=height,
         audit_db=audit_db,
+        force=force,
     )
     per_view = summary["seconds_per_view"]
     print(
@@ -590,3 +747,5 @@ def render(
         f"({per_view:.2f} s per view): {summary['index']}",
         flush=True,
     )
+    if summary["frames_skipped"]:
+        print(f"  {_skip_note(summary['frames_skipped'])}", flush=True)

@@ -62,15 +62,52 @@ class CachedSequence:
         return getattr(self._seq, name)
 
 
+def predictions_file(predictions: Path, name: str) -> Path:
+    """The results file ``SSSS.txt`` of sequence ``name`` that ``--predictions`` names (the folder holding it, or
+    the file itself); FileNotFoundError naming the option when there is none."""
+    path = Path(predictions)
+    if path.is_file():
+        if path.name != f"{name}.txt":
+            raise FileNotFoundError(
+                f"--predictions {path} is not named {name}.txt: pass the folder holding {name}.txt of sequence {name}"
+            )
+        return path
+    if not path.is_dir():
+        raise FileNotFoundError(f"--predictions {path}: no such folder")
+    if not (path / f"{name}.txt").is_file():
+        raise FileNotFoundError(f"--predictions {path} has no {name}.txt: no predictions of sequence {name} there")
+    return path / f"{name}.txt"
+
+
+def traces_folder(traces: Path, name: str) -> Path:
+    """The folder ``TRACES/SSSS`` of sequence ``name``'s traces that ``--traces`` names; FileNotFoundError naming
+    the option when it is missing."""
+    path = Path(traces)
+    if not path.is_dir():
+        raise FileNotFoundError(f"--traces {path}: no such folder")
+    if not (path / name).is_dir():
+        # sct-core pseudo-gt --out OUT writes OUT/traces/SSSS: passing OUT is the likely slip
+        hint = f"; did you mean --traces {path / 'traces'}?" if (path / "traces" / name).is_dir() else ""
+        raise FileNotFoundError(
+            f"--traces {path} has no folder {name}/ of sequence {name} (traces are TRACES/{name}/NNNNNN.npz){hint}"
+        )
+    return path / name
+
+
 class Sources:
     """The sequence and everything derived from it that the app draws.
 
     Args:
         seq: the sequence.
         prepared: its depth/flow/track cache (tracks are computed on demand when not prepared).
-        predictions_dir: folder with ``SSSS.txt`` KITTI results files, or None.
+        predictions_dir: folder with ``SSSS.txt`` KITTI results files (or that file itself), or None.
         checkpoint: a trained model (predictions and B~ come from it when given), or None (untrained B~).
         traces_dir: folder with ``SSSS/NNNNNN.npz`` pseudo-GT traces, or None (computed per frame on demand).
+
+    Raises:
+        FileNotFoundError: a given ``predictions_dir`` or ``traces_dir`` does not exist or holds nothing of this
+            sequence (``SSSS.txt``, ``SSSS/``); the message names the option. Shown instead, the checkpoint's boxes
+            or computed traces would pass for the ones asked for.
     """
 
     def __init__(
@@ -83,6 +120,9 @@ class Sources:
     ) -> None:
         from sct_core.pseudo_gt_job import load_model
 
+        # Checked before the model loads: a missing folder is a slip of the command line, told at once.
+        predictions_path = predictions_file(predictions_dir, seq.name) if predictions_dir is not None else None
+        self.traces_dir = traces_folder(traces_dir, seq.name) if traces_dir is not None else None
         self.seq = CachedSequence(seq)  # type: ignore[assignment]
         self.prepared = prepared
         self._prefetcher = ThreadPoolExecutor(1, thread_name_prefix="sct-prefetch")
@@ -92,14 +132,9 @@ class Sources:
         self.pgt_cfg: PseudoGTConfig = run.pgt
         self.notes: list[str] = []
         self.predictions: kitti.Labels | None = None
-        if predictions_dir is not None:
-            path = Path(predictions_dir) / f"{seq.name}.txt"
-            if path.is_file():
-                self.predictions = kitti.read_labels(path)
-            else:
-                self.notes.append(f"no predictions: {path} is missing, prediction layer off")
+        if predictions_path is not None:
+            self.predictions = kitti.read_labels(predictions_path)
         self.predict_online = self.predictions is None and checkpoint is not None
-        self.traces_dir = Path(traces_dir) / seq.name if traces_dir is not None else None
         self._cache = _LRU(16)
         self._lock = threading.Lock()  # torch modules are not re-entrant across threads
         self.frames = seq.frames("velodyne")
