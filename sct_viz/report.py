@@ -264,12 +264,14 @@ def _traces(
     from sct_core.pseudo_gt_job import run_pseudo_gt
 
     last = seq.num_frames - K  # frames with K successors
-    can = [t for t in frames if t < last]
-    if len(can) < len(frames):
-        notes.append(
-            f"no pseudo-GT for frame(s) {_ranges([t for t in frames if t >= last])}: "
-            f"tracking needs {K} frames after them"
-        )
+    # Only frames whose scans t..t+K all exist can be tracked (the rule of every command that tracks): a frame
+    # before a missing scan gets a note like one near the end, not a failed pseudo-GT run that stops the report.
+    trackable = set(seq.frames_with_successors(K))
+    can = [t for t in frames if t in trackable]
+    if past := [t for t in frames if t >= last]:
+        notes.append(f"no pseudo-GT for frame(s) {_ranges(past)}: tracking needs {K} frames after them")
+    if gaps := [t for t in frames if t < last and t not in trackable]:
+        notes.append(f"no pseudo-GT for frame(s) {_ranges(gaps)}: a scan of the {K} frames after them is missing")
     runs = _runs(can)
     start = time.perf_counter()
     found: dict[int, Path] = {}
