@@ -37,7 +37,7 @@ def main() -> None:
     kappa = torch.full((centres.shape[0],), 0.01)
     T = torch.from_numpy(seq.calib.T_cam_velo).float()
     tracks = [prep.tracks(t, 3) for t in range(args.frames)]
-    # Every candidate point of frame t, read before the clock starts (the default static_points="all" uses them).
+    # Every candidate point of frame t (what the static extensions look at), read before the clock starts.
     frame_pts = [torch.from_numpy(prep.frame_points(t)[1]) for t in range(args.frames)]
     summary = {}
     for mode, dense in (("sampled", False), ("dense", True)):

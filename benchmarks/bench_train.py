@@ -3,7 +3,7 @@ each preset on the embedded synthetic sequence 0010 (tracks prepared beforehand,
 is its compute (``seconds`` in metrics.jsonl) and its wait for the batch (``data_seconds``: scans, BEV, tracks).
 
     .venv/bin/python benchmarks/bench_train.py [--steps 6] [--device cpu|cuda] [--presets tiny,kitti]
-        [--pgt static_points=tracked --pgt cluster_m=None]   (PseudoGTConfig fields set for every preset)
+        [--pgt cluster_m=None --pgt recentre=0]   (PseudoGTConfig fields set for every preset)
 """
 
 from __future__ import annotations

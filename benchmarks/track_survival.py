@@ -1,4 +1,4 @@
-"""Which points on GT vehicles keep their tracks (docs/method.md, cause 4; PseudoGTConfig.box_points).
+"""Which points on GT vehicles keep their tracks (docs/method.md, cause 4).
 
 For every ``--every``-th frame of each sequence, the candidate points of frame t (track.candidate_points) inside a
 GT vehicle's box, and the share of them whose K-frame track survives (track.track_points: a track ends when it

@@ -220,8 +220,6 @@ def fit_amodal(
     fit_margin: float = 1.25,
     min_seen: float = 0.6,
     window_y: torch.Tensor | None = None,
-    occluders: torch.Tensor | None = None,
-    may_hide: torch.Tensor | None = None,
 ) -> AmodalBoxes:
     """Box of each set at a given yaw, completed to an anchor's size where a side was not seen.
 
@@ -239,7 +237,7 @@ def fit_amodal(
     the band itself whatever the height of the object.) The completing anchor is the smallest of the set's rows
     (in increasing size) whose length and width are at least the visible ones divided by ``fit_margin``; a set
     larger than each of them is left as measured. The pseudo-GT passes one row per set, the anchor whose crop was
-    chosen (``PseudoGTConfig.amodal_anchor``).
+    chosen.
 
     Args:
         points: (M, 3) point positions, camera frame of t (x right, y down, z forward).
@@ -252,11 +250,6 @@ def fit_amodal(
         fit_margin: tolerance of the visible extents over an anchor's.
         min_seen: fraction of an anchor's length or width under which that extent counts as unseen.
         window_y: (S, 2) camera-y bounds (upper, lower; y points down) of each set's crop, or None.
-        occluders: (M', 3) points of the same scan (camera frame) that may hide a set's near face, or None. An
-            unseen length whose near face has one of them in front of it (:func:`near_face_hidden`) grows half
-            towards the sensor and half away: the near end of a car behind another is hidden, not
-            absent, and how much of it is hidden is unknown.
-        may_hide: (S,) bool, the sets whose near face the occluders are tested for (None: every set).
 
     Returns:
         :class:`AmodalBoxes`; empty sets get zero dims at the origin.
@@ -297,18 +290,8 @@ def fit_amodal(
         grow = torch.where(unseen, (want - visible).clamp(min=0), torch.zeros_like(visible))
         # Horizontal axes: grow away from the sensor, i.e. keep the face nearer to it.
         near_low = o_local < (hi + lo) / 2
-        toward = torch.zeros_like(grow)  # the part of the growth on the sensor's side
-        if occluders is not None and occluders.numel():
-            # The near end of the length, at the middle of the width.
-            near_end = torch.where(near_low[:, 0], lo[:, 0], hi[:, 0])
-            face = torch.stack([near_end, torch.zeros_like(near_end), (hi[:, 2] + lo[:, 2]) / 2], dim=-1)
-            band = window_y if window_y is not None else torch.stack([lo[:, 1], hi[:, 1]], dim=-1) + mean[:, 1:2]
-            hidden = near_face_hidden(occluders, to_camera(face), band) & (lengths > 0) & unseen[:, 0]
-            if may_hide is not None:
-                hidden = hidden & may_hide.to(dev)
-            toward[:, 0] = torch.where(hidden, grow[:, 0] / 2, 0.0)
-        new_hi = torch.where(near_low, hi + grow - toward, hi + toward)
-        new_lo = torch.where(near_low, lo - toward, lo - grow + toward)
+        new_hi = torch.where(near_low, hi + grow, hi)
+        new_lo = torch.where(near_low, lo, lo - grow)
         # Height (camera y points down): the top stays, the box grows downwards ...
         new_hi[:, 1] = hi[:, 1] + grow[:, 1]
         new_lo[:, 1] = lo[:, 1]
@@ -328,35 +311,6 @@ def fit_amodal(
         visible_dims=visible.float(),
         completed_by=completed_by,
     )
-
-
-def near_face_hidden(
-    occluders: torch.Tensor,
-    faces: torch.Tensor,
-    band_y: torch.Tensor,
-    angle_rad: float = 0.02,
-    gap_m: float = 0.5,
-) -> torch.Tensor:
-    """(S,) bool: something lies in front of each set's near face, seen from the sensor at the origin of the
-    camera frame.
-
-    It counts as hidden when an occluder lies within ``angle_rad`` of the line of sight to the face in azimuth,
-    more than ``gap_m`` nearer the sensor, and between the band's camera-y bounds. :func:`fit_amodal` tests the
-    near end of the length only: split widths moved parked cars seen past the car parked before them towards the
-    road (BEV IoU 0.59 instead of 0.82 for those seen from behind, docs/method.md).
-
-    Args:
-        occluders: (M', 3) points, camera frame.
-        faces: (S, 3) centre of each set's near face, camera frame.
-        band_y: (S, 2) camera-y bounds (upper, lower; y points down) an occluder must lie between.
-    """
-    q = occluders.to(faces.device, torch.float32)
-    q_az, q_r = torch.atan2(q[:, 0], q[:, 2]), torch.hypot(q[:, 0], q[:, 2])  # azimuth, range in the x-z plane
-    f_az, f_r = torch.atan2(faces[:, 0], faces[:, 2]), torch.hypot(faces[:, 0], faces[:, 2])
-    d_az = torch.remainder(q_az[None] - f_az[:, None] + torch.pi, 2 * torch.pi) - torch.pi  # (S, M')
-    band = band_y.to(faces.device, torch.float32)
-    in_band = (q[None, :, 1] >= band[:, :1]) & (q[None, :, 1] <= band[:, 1:])
-    return ((d_az.abs() <= angle_rad) & (q_r[None] < (f_r - gap_m)[:, None]) & in_band).any(dim=1)
 
 
 def consistent_members(

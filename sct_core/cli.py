@@ -279,7 +279,6 @@ def pseudo_gt(
         f"pseudo-gt {name} ({summary['mode']}): {summary['n_frames']} frames, "
         f"{summary['seconds_per_frame'] * 1000:.1f} ms/frame, |U+| {summary['n_positive']}, "
         f"|U-| {summary['n_negative']}, anchors {summary['anchors_chosen']}"
-        + (f", ignored as no anchor holds them {summary['n_oversized']}" if summary.get("n_oversized") else "")
         + (f", static held at confidence 1 {summary['n_held']}" if summary.get("n_held") else "")
     )
     print(line)

@@ -344,14 +344,13 @@ class PreparedSequence:
         return candidate_points(scan, calib.T_cam_velo, calib.P2, self.image_size, bev)
 
     def pseudo_gt_inputs(
-        self, t: int, K: int, all_points: bool, bev: BevConfig | None = None, points: np.ndarray | None = None
-    ) -> tuple[Tracks, np.ndarray | None]:
-        """What the pseudo-GT of frame t reads from the cache: its valid tracks and, with ``all_points``
-        (``PseudoGTConfig.needs_points_t``), every candidate point of frame t, (M', 3) float64 rectified camera
-        frame (:meth:`frame_points`, from the tracks' candidates); None otherwise. ``points``: frame t's (N, 4)
-        velo scan when the caller has read it."""
+        self, t: int, K: int, bev: BevConfig | None = None, points: np.ndarray | None = None
+    ) -> tuple[Tracks, np.ndarray]:
+        """What the pseudo-GT of frame t reads from the cache: its valid tracks and every candidate point of frame
+        t, (M', 3) float64 rectified camera frame (:meth:`frame_points`, from the tracks' candidates). ``points``:
+        frame t's (N, 4) velo scan when the caller has read it."""
         tracks = self.tracks(t, K)
-        return tracks, self.frame_points(t, bev, points, tracks)[1] if all_points else None
+        return tracks, self.frame_points(t, bev, points, tracks)[1]
 
     def tracks(self, t: int, K: int) -> Tracks:
         """Valid tracks of frame t (from the cache when prepared, computed otherwise); a cached file that does not

@@ -1,10 +1,22 @@
 """Pseudo-ground truth for one frame, and the trace of how it was made (paper: "Sampling" and "Pseudo-Ground Truth
 Box Generation").
 
-``pseudo_gt_frame`` runs sampling -> cropping (one cylinder per anchor) -> boxes fitted to the tracked point sets
-for k = 0..K -> moving / inconsistency / kappa -> anchor choice, all batched on the device of its inputs, and
-returns the training targets (:class:`PseudoGT`) with a :class:`Trace` holding every intermediate the viewer shows.
-The dense mode takes every pixel of the 152 x 152 output and every anchor.
+:func:`pseudo_gt_frame` runs the paper's steps, then the extensions beyond it, each a function of its own, all
+batched on the device of its inputs:
+
+1. :func:`sample_step`: N drawn pixels (every pixel of the 152 x 152 output in the dense mode) and their robust
+   confidence;
+2. :func:`crop_and_track_step`: one cylinder per anchor about each predicted centre (equation 1), the members
+   that moved with their set, and a box fitted to them for k = 0..K;
+3. :func:`score_step`: moving, inconsistency and kappa (equations 3-5), U+ / U- and the chosen anchor;
+4. :func:`static_pixels_step` (extension): object-like static U- pixels left out of the confidence loss, or held
+   at 1 when the network finds them;
+5. :func:`refit_step` (extension): each U+ target refitted at frame t with the yaw of its motion, completed to its
+   anchor and re-cropped about its box;
+6. :func:`static_targets_step` (extension): the held pixels boxed from frame t alone.
+
+It returns the training targets (:class:`PseudoGT`) and a :class:`Trace` holding every intermediate the viewer
+shows.
 
 Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate points, K+1 frames):
 
@@ -19,32 +31,29 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
                                  fitted to these only
     box_centre (P, A, K+1, 3), box_dims (P, A, K+1, 3) (length, height, width), box_ry (P, A, K+1), n_points (P, A)
     moving (P, A), inconsistency (P, A), kappa (P, A) (-inf: not a candidate)
-    chosen_anchor (P,) int64 (-1: U-; an oversized row keeps its anchor), positive (P,) bool (U+)
-    ignored (P,) bool            pixels left out of the confidence loss (PseudoGTConfig.static_ignore, .oversize)
-    oversized (P,) bool          of those, the sets that passed as U+ but no anchor holds (PseudoGTConfig.oversize)
+    chosen_anchor (P,) int64 (-1: U-), positive (P,) bool (U+)
+    ignored (P,) bool            pixels left out of the confidence loss (PseudoGTConfig.static_ignore)
     held (P,) bool               object-like static pixels with a confidence target of 1
                                  (PseudoGTConfig.static_confident); the positive ones have a box from frame t
                                  (PseudoGTConfig.static_box)
     short_face (P,) bool         held pixels whose crop showed one face no longer than the anchor's width: no box
-                                 with PseudoGTConfig.static_short_face="skip", a box across it with "width"
     completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.amodal)
     pgt_pixel (U,) rows of P in U+, pgt_boxes_cam (U, 7) KITTI x,y,z,h,w,l,ry, pgt_boxes_velo (U, 7)
-    frame_points (M', 3) float32 the points of frame t the object-like test and the static boxes saw, camera frame
-                                 of t: ``points_t`` with PseudoGTConfig.static_points="all", else ``positions[0]``
+    frame_points (M', 3) float32 every candidate point of frame t (``points_t``), camera frame of t: what the
+                                 object-like test and the static boxes saw
     static_member_row (E',), static_member_point (E',) int32   the final crop of each held pixel's static box
                                  (:func:`static_boxes`): row of P, row of frame_points; empty when no pixel is
                                  held or PseudoGTConfig.static_box is off
     meta: JSON string (seq, frame, mode, K, config)
 
 Older traces lack ``frame_points``, ``static_member_row`` and ``static_member_point`` (and some ``ignored``,
-``oversized``, ``held``, ``short_face``): readers take those keys as optional.
+``held``, ``short_face``): readers take those keys as optional.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -62,21 +71,33 @@ from sct_core.boxfit import (
     motion_yaw,
 )
 from sct_core.crop import Crops, crop_band_y, crop_cylinders, nearest_cluster, point_clusters
-from sct_core.sampling import near_points, robust_confidence, sample_pixels
+from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
 
 ANCHOR_NAMES = ("Pedestrian", "Cyclist", "Car")
-SIGHT_DEG = 45.0
-"""PseudoGTConfig.static_short_face="sight": a short face within this angle of the line of sight (BEV) is a side:
-the turned short faces of docs/method.md (cause 2) lie within it, the others beyond it."""
 #: The paper's anchors (a_x, a_y, a_z) in metres, rectified camera axes (width, height, length for ry = 0 is
 #: rotated: a_z runs forward), in the order of ANCHOR_NAMES.
 ANCHORS_CAM = ((0.45, 1.70, 0.27), (0.54, 1.90, 1.75), (1.88, 1.63, 4.58))
 
+#: Settings removed from PseudoGTConfig, with the one value each now always has (docs/experiments.md says why). A
+#: stored config (a checkpoint's, ``--set``) may still name them with that value; any other value is an error.
+REMOVED_SETTINGS: dict[str, object] = {
+    "amodal_occlusion": False,
+    "amodal_anchor": "chosen",
+    "oversize": "keep",
+    "ignore_parts": False,
+    "hold_parts": False,
+    "static_short_face": "skip",
+    "box_points": "tracked",
+    "static_points": "all",
+    "low_draws": "all",
+}
+
 
 @dataclass(frozen=True)
 class PseudoGTConfig:
-    """The pseudo-GT stage; defaults are the paper's numbers (choices where it is silent: docs/method.md)."""
+    """The pseudo-GT stage. The paper's settings come first; the rest configure the extensions beyond it
+    (docs/method.md), each of which can be switched back to the paper's behaviour."""
 
     tau: float = 0.08
     """Confidence threshold splitting B~ into the high and the low set."""
@@ -99,146 +120,50 @@ class PseudoGTConfig:
     min_points: int = 5
     """Smallest cropped set that can become a pseudo-GT box."""
     max_track_residual_m: float | None = 1.0
-    """Drop the points of a set whose displacement over the K frames is more than this from the set's mean
-    (:func:`sct_core.boxfit.consistent_members`); None keeps every tracked point, as the paper."""
+    """Drop the points of a set whose displacement over the K frames is this far from the set's mean: a track that
+    slid onto the background stretches the boxes (:func:`sct_core.boxfit.consistent_members`). None: the paper."""
     yaw_pca: Literal["ground", "3d"] = "ground"
-    """Principal axis in the ground plane (default) or in 3D."""
+    """Principal axis in the ground plane, so a pedestrian gets its footprint's yaw; "3d": the paper's text."""
     box_centre: Literal["mean", "extent"] = "mean"
-    """Box centre of the fits that are scored: mean of the points (the paper) or middle of the extents."""
-    target_yaw: Literal["motion", "pca"] = "motion"
-    """Yaw of the pseudo-GT box: the direction the set moved from frame t to t+K ("motion") or the principal
-    axis of frame t ("pca", the paper's fit). docs/method.md: the principal axis of a car seen from behind runs
-    along its width."""
-    amodal: bool = True
-    """Complete the pseudo-GT box to an anchor's size where a side was not seen (``amodal_anchor``), growing it away
-    from the sensor (:func:`sct_core.boxfit.fit_amodal`); False: the extents of the visible points, as the paper."""
-    amodal_margin: float = 1.25
-    """How far (factor) the visible length and width may exceed an anchor's and still be completed by it."""
-    amodal_min_seen: float = 0.6
-    """A visible length or width under this fraction of the completing anchor's counts as unseen and is grown to
-    the anchor's. 1 makes every box at least its anchor's size; with boxes completed to the chosen anchor it
-    scored no better than 0.6 after 26 epochs (docs/method.md, "Where the detector falls short", runs H and I)."""
-    amodal_occlusion: bool = False
-    """Grow the unseen length of a moving set that comes towards the sensor half towards it where something nearer
-    hides its near end, its front (every candidate point of frame t, or the tracked ones with
-    ``static_points="tracked"``, as occluders; :func:`sct_core.boxfit.near_face_hidden`). An oncoming car behind
-    another shows its cabin and not its bonnet; grown away from the sensor from the cabin, its box lies a metre past
-    it. With run AM's model, on format 1's test split, it lifts the median BEV IoU of the oncoming moving vehicles'
-    boxes from 0.46 to 0.57 and boxes 0.47 of the cut ones at IoU 0.5 instead of none; on the training split the
-    Vehicle precision / recall of the moving is 0.71 / 0.54 instead of 0.69 / 0.55. Tested on every set, it also
-    pulled cars driving away towards the sensor (recall 0.47). Trained with it, the tiny preset finds 0.75-0.79 of
-    the moving test vehicles at BEV IoU 0.5 instead of 0.66 and fewer parked ones, and scores tcr BEV 0.32-0.33 at
-    IoU 0.5 instead of 0.37-0.38 (docs/method.md, "Where the moving targets miss", run AQ). False (default): always
-    away from the sensor."""
-    amodal_anchor: Literal["smallest", "chosen"] = "chosen"
-    """Anchor a box is completed to: the one whose crop became U+ (chosen), provided it holds the visible extents,
-    or the smallest whose length and width hold them. A car whose crop holds a 1.5 m stretch of it fits the
-    Cyclist anchor, and "smallest" made 0.09 of the car targets 1.75 m boxes; the network then predicted cars
-    about 1 m short (docs/method.md, "Where the detector falls short", cause 1)."""
+    """Centre of the scored boxes: mean of the points (the paper) or middle of the extents."""
     anchor_hold: float | None = 0.9
-    """The anchor of a pixel whose sets of several anchors pass the score: None, the largest, as the paper picks;
-    a share, the smallest whose set holds at least that share of the largest one's points (score.score_boxes).
-    A Car cylinder about a cyclist holds only the cyclist, so the paper's rule completes it to a 4.58 m car box:
-    on crops centred on the moving GT objects (benchmarks/pseudo_gt_quality.py) no cyclist box reaches IoU 0.5,
-    against 0.59 completed to the smallest anchor holding the set, which made car fragments Cyclist boxes
-    (docs/method.md, cause 1), and 0.41 with 0.9. Trained with 0.9 (run AG, as every run since), the tiny
-    preset scores tcr BEV 0.36 / 0.18 and 0.37 / 0.22 (seed 1) against 0.33 / 0.13 and 0.37 / 0.18 with None
-    (run AF)."""
-    oversize: Literal["keep", "ignore"] = "keep"
-    """A U+ set that no anchor (amodal_anchor) holds: "keep" its measured box as the target; "ignore" it: not U+
-    (no box target) and out of the confidence loss; the offset prior holds it as it holds every U- pixel. At 10 m
-    the Car crop of a car also holds the side of the car in the next lane, and the two move alike over K frames.
-    "ignore" raised the pseudo-GT precision but trained a weaker detector (docs/method.md, runs F and G; only with
-    ``amodal``)."""
+    """Of a pixel's passing anchors, the smallest whose set holds this share of the largest one's points: a Car
+    cylinder about a cyclist holds only the cyclist (:func:`sct_core.score.score_boxes`). None: the largest, the
+    paper."""
+    target_yaw: Literal["motion", "pca"] = "motion"
+    """Yaw of a U+ target: the direction the set moved over the K frames; a car's rear gives a principal axis along
+    its width. "pca": the paper's fit."""
+    amodal: bool = True
+    """Complete a U+ target to its chosen anchor's size where a side was not seen, growing it away from the sensor
+    (:func:`sct_core.boxfit.fit_amodal`). False: the extents of the visible points, the paper."""
+    amodal_margin: float = 1.25
+    """How far (factor) visible extents may exceed an anchor's and still be completed by it."""
+    amodal_min_seen: float = 0.6
+    """A visible length or width under this share of the anchor's counts as unseen and is grown to the anchor's."""
     recentre: int = 3
-    """Times the pseudo-GT box of a U+ pixel is fitted again to a crop (its chosen anchor's) centred on the box
-    fitted before (0: the box of the pixel's own crop). Only with ``target_yaw="motion"`` or ``amodal``."""
+    """Times a target box is fitted again to a crop centred on the box before: a crop off the object's centre cuts
+    it. 0: the box of the pixel's own crop."""
     static_ignore: bool = True
-    """Leave out of the confidence loss the U- pixels whose crop at frame t holds something of an anchor's shape
-    (:func:`object_like`): a parked car is not moving, so it is U-, yet it is the mobile object the detector must
-    find; pushed to 0 it teaches the network to tell parked from moving cars by where they stand. False: every
-    U- pixel's confidence is pulled to 0, as the paper."""
-    ignore_parts: bool = False
-    """With static_ignore, also leave out of the confidence loss the U- pixels whose context crop holds a part of
-    something no larger than an anchor (the ``part`` of :func:`object_like`: ``min_points`` points, no side past the
-    anchor's times ``amodal_margin``, but lower or shorter than static_min_height and static_min_side ask). A car parked
-    behind another shows the scan its roof alone, and a car far away a few of its rows, so static_ignore trains them as
-    negatives, and the network learns to miss every vehicle it sees in part. Such pixels get no box; they are held at a
-    confidence of 1 only with hold_parts. Trained with it (runs BG, BG1, BG2), the tiny preset finds more of the parked
-    test vehicles (0.61-0.64 at IoU 0.5 against 0.56-0.58) and scores as the default does (tcr BEV mAP 0.51 / 0.38 over
-    three seeds): clutter of a car's size is no longer pulled down either (docs/method.md, "Which vehicles are
-    missed")."""
-    hold_parts: bool = False
-    """With ignore_parts, hold the pixels it leaves out whose robust confidence is above static_confident at a
-    confidence target of 1, as static_confident holds whole objects, with no box target: what the network
-    already finds in part stays found. Trained with it (run BH) the false alarms doubled (tcr BEV 0.39 at IoU
-    0.5)."""
+    """Leave out of the confidence loss the U- pixels whose crop at frame t looks like an object (:func:`object_like`):
+    a parked car does not move, yet it is what the detector must find. False: every U- is pulled to 0, the paper."""
     static_confident: float | None = 0.3
-    """Of the object-like static U- pixels (static_ignore), those whose robust confidence is above this get a
-    confidence target of 1 instead of being left out ("held"): what the network already finds and has an anchor's
-    shape stays found. Left out, the parked cars were found early in training and lost late (docs/method.md, runs
-    H and K). None: all are left out."""
+    """Of those object-like U- pixels, hold the ones with a robust confidence above this at a target of 1: what the
+    network already finds stays found. None: all are left out."""
     static_box: bool = True
-    """Also give the held pixels (static_confident) a box target: fitted to frame t's points of the largest anchor's
-    crop that looks like an object, at the edge direction of L-shape fitting (:func:`sct_core.boxfit.lshape_yaw`;
-    the longer visible side is the length; one no longer than the anchor's width is left to static_short_face),
-    completed to that anchor and re-cropped ``recentre`` times. They become U+ with that anchor. False:
-    held pixels have a confidence target only, and a parked car's box is never supervised (docs/method.md, runs K
-    and M)."""
-    static_short_face: Literal["width", "skip", "sight"] = "skip"
-    """A static box whose longer visible side is no longer than the anchor's width (times amodal_margin) shows one
-    short face: a car's rear, or a side cut short by the crop or an occluder, which frame t alone cannot tell apart.
-    "skip": give the pixel no box (it stays held, with a confidence target only); "width": take the face as the
-    width (the rear); "sight": the length if the face runs within SIGHT_DEG of the line of sight (a side seen
-    at a grazing angle shows only its near part), else the width (a face seen face-on shows all of itself). With
-    run M's model on synthetic 0001/0004/0007, 0.40 of the 351 car boxes taken as widths were turned a quarter,
-    against 0.02 of the other 763, and training with "skip" (run T) found more of the moving vehicles at IoU 0.5
-    (0.52 against 0.31); on those crops the line of sight tells side from rear for about 0.96 of them
-    (benchmarks/static_boxes.py; docs/method.md, cause 2)."""
-    box_points: Literal["tracked", "all"] = "tracked"
-    """Which points of frame t the target boxes are fitted to (the refit of the chosen sets, the static boxes and
-    the object-like test): "tracked", the candidate points whose tracks survived (``positions[0]``), or "all",
-    every candidate point of frame t in the crop (``points_t`` of :func:`pseudo_gt_frame`), as the paper's
-    Q^(t) is every point of P^(t) in the cylinder. Tracks end at depth edges (track.track_points), and on the
-    synthetic sequences only 0.11-0.57 of the points on oncoming vehicles and 0.27-0.76 of those on parked ones
-    keep one (benchmarks/track_survival.py), so with "tracked" a box is fitted to a fragment (a roof without its
-    front) and completed from the wrong end. The motion and consistency scores always use the tracked points.
-    Trained with "all" (run AC), the tiny preset scores within a seed's spread of "tracked" in tcr BEV mAP, so
-    "tracked" stays the default (docs/method.md, cause 4)."""
-    static_points: Literal["tracked", "all"] = "all"
-    """Which points of frame t the parts that look at frame t alone use, the object-like test and the static boxes:
-    "tracked" (``positions[0]``) or "all" (``points_t``, every candidate point, tracked or not). A parked car keeps
-    only 0.27-0.76 of its tracks (benchmarks/track_survival.py), and nothing of those two parts needs a track.
-    box_points="all" implies "all" here. With cluster_m, the default since run AF (docs/method.md): the tiny preset
-    scores tcr BEV 0.33 / 0.13 at IoU 0.5 / 0.7 (seed 1: 0.37 / 0.18) against 0.29 / 0.14 (0.28 / 0.11) with
-    "tracked" and None (run P)."""
+    """Give the held pixels a box target from frame t alone (:func:`static_boxes`), so parked cars' boxes are
+    supervised too; a crop showing one short face gets none (a rear and a cut side look alike)."""
     cluster_m: float | None = 0.3
-    """Voxel side (m) of the connected clusters of the points the object-like test and the static boxes use
-    (crop.point_clusters). When set, each of their crops keeps only the cluster of its member nearest its centre
-    (crop.nearest_cluster), so that a crop about a car parked in a row drops the cars before and behind it, and one
-    about a car under a tree drops the crown. None keeps every point of the cylinder, as equation 1 does. On run P's
-    pseudo-GT draws on synthetic 0001 and 0004 (every point of frame t), 0.3 m makes the object-like test pass 0.62
-    of the U- draws on parked vehicles instead of 0.22, and 0.072 of those off every GT object instead of 0.057
-    (docs/method.md, cause 2, and run AF). The refit of the moving sets keeps whole crops: clusters there cut
-    moving cars."""
-
+    """Voxel side (m) of the point clusters that the object-like test and the static boxes cut their crops to, so a
+    car parked in a row drops its neighbours (:func:`sct_core.crop.nearest_cluster`). None: whole cylinders."""
     static_min_side: float = 0.6
-    """Smallest longer horizontal side, as a fraction of the anchor's width, of an object-like crop (a car seen
-    from behind shows its width only; static_ignore)."""
+    """Smallest longer horizontal side of an object-like crop, as a share of the anchor's width."""
     static_min_height: float = 0.5
-    """Smallest visible height, as a fraction of the anchor's, of an object-like crop (static_ignore)."""
-    low_draws: Literal["all", "near_points"] = "all"
-    """Where the N/2 draws below tau come from: "all", every low-confidence pixel, as the paper; "near_points",
-    the low-confidence pixels whose predicted centre has a tracked point of frame t within about the smallest
-    anchor's crop radius (:func:`sct_core.sampling.near_points`, cells of that side), the others only where those
-    run short. About 2 % of the output pixels hold a tracked point (synthetic 0001), so nearly every uniform draw
-    crops empty ground or a crop around an object seen from metres away; pedestrians, whose crops are 0.26 m wide,
-    were drawn near in 8 of 131 moving pedestrian- and cyclist-frames of 0000-0004 (docs/method.md)."""
+    """Smallest visible height of an object-like crop, as a share of the anchor's."""
     static_context_m: float = 0.5
-    """The object-like test crops a wider cylinder than equation 1's: this much is added to both ends of each
-    horizontal anchor side, so that a crop which cut a larger structure sees it go on (static_ignore)."""
+    """The object-like test's crop is this much wider at both ends of each side, so a larger structure is seen to
+    go on."""
     static_context_height: float = 2.0
-    """... and a taller one: the anchor's height times this, so that a wall shows more height than any anchor."""
+    """... and this many times taller, so a wall shows more height than any anchor."""
 
     def __post_init__(self) -> None:
         if not self.anchors_cam or any(len(a) != 3 or min(a) <= 0 for a in self.anchors_cam):
@@ -250,14 +175,32 @@ class PseudoGTConfig:
             )
         if self.K < 1 or self.n_samples < 1:
             raise ValueError(f"pgt.K and pgt.n_samples must be at least 1, got {self.K} and {self.n_samples}")
-
-    @property
-    def needs_points_t(self) -> bool:
-        """Whether :func:`pseudo_gt_frame` needs ``points_t``, every candidate point of frame t."""
-        return self.box_points == "all" or self.static_points == "all"
+        if self.cluster_m is not None and not self.cluster_m > 0:
+            raise ValueError(f"pgt.cluster_m must be a positive voxel side (m) or None, got {self.cluster_m}")
+        if self.recentre < 0:
+            raise ValueError(f"pgt.recentre must be 0 or more, got {self.recentre}")
 
     def anchors(self, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.tensor(self.anchors_cam, dtype=torch.float32, device=device)
+
+    @staticmethod
+    def migrate(d: dict, source: str) -> dict:
+        """A stored pgt section without the :data:`REMOVED_SETTINGS` it may name with their kept value.
+
+        Raises:
+            ValueError naming ``source`` and the setting when one has another value: the run used an alternative
+            this version no longer has.
+        """
+        out = dict(d)
+        for key, kept in REMOVED_SETTINGS.items():
+            if key in out:
+                value = out.pop(key)
+                if value != kept:
+                    raise ValueError(
+                        f"{source}: pgt.{key}={value!r} is no longer supported: this version always works as "
+                        f"pgt.{key}={kept!r} did (docs/experiments.md says why)"
+                    )
+        return out
 
 
 @dataclass
@@ -265,7 +208,7 @@ class PseudoGT:
     """Training targets at the P drawn pixels (velo frame, the model's output space).
 
     ``pixel_index`` (P,), ``positive`` (P,) U+, ``ignore`` (P,) pixels left out of the confidence loss (object-like
-    static U-, U+ sets no anchor holds: PseudoGTConfig.static_ignore, .oversize); for
+    static U-: PseudoGTConfig.static_ignore); for
     U+ rows: ``centre_velo`` (P, 3), ``dims_lwh`` (P, 3), ``yaw_velo`` (P,) in [-pi/2, pi/2); ``kappa`` (P,)
     confidence target (1 for U+, 0 for U-); ``static`` (P,) the U+ pixels whose box comes from frame t alone
     (PseudoGTConfig.static_box).
@@ -374,9 +317,8 @@ def object_like(
     n_sets: int,
     lwh: torch.Tensor,
     cfg: PseudoGTConfig,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Which cropped sets look, at frame t alone, like an object of their anchor's size, and which like a part of
-    one: (S,) bool each, from one fit.
+) -> torch.Tensor:
+    """(S,) bool: which cropped sets look, at frame t alone, like an object of their anchor's size (one fit).
 
     The sets are context crops (:func:`context_anchors`: wider and taller than the anchor). The box fitted to a
     set's points at frame t (principal axis in the ground plane) must hold at least ``cfg.min_points`` points;
@@ -393,10 +335,6 @@ def object_like(
         n_sets: S = P * A.
         lwh: (A, 3) anchors (length, height, width) (:func:`anchors_lwh`).
         cfg: the stage's settings.
-
-    Returns:
-        ``(whole, part)``: ``part`` leaves out the smallest side and height (PseudoGTConfig.ignore_parts); ``whole``
-        is ``part`` with them.
     """
     A = lwh.shape[0]
     fit = fit_boxes(points[None], set_id, point, n_sets, points.new_zeros(n_sets, 3), cfg.yaw_pca, "extent")
@@ -404,10 +342,8 @@ def object_like(
     # Longer and shorter horizontal side: the principal axis is the one of most variance, not of most extent.
     dims = torch.stack([d[:, [0, 2]].amax(1), d[:, 1], d[:, [0, 2]].amin(1)], dim=-1)
     a = lwh.to(points.device, torch.float32).repeat(n_sets // A, 1)
-    m = cfg.amodal_margin
-    part = (fit.n_points >= cfg.min_points) & (dims <= a * m).all(dim=1)
-    whole = part & (dims[:, 0] >= cfg.static_min_side * a[:, 2]) & (dims[:, 1] >= cfg.static_min_height * a[:, 1])
-    return whole, part
+    part = (fit.n_points >= cfg.min_points) & (dims <= a * cfg.amodal_margin).all(dim=1)
+    return part & (dims[:, 0] >= cfg.static_min_side * a[:, 2]) & (dims[:, 1] >= cfg.static_min_height * a[:, 1])
 
 
 def pgt_scores(arrays: dict) -> np.ndarray:
@@ -427,7 +363,8 @@ def static_boxes(
     cfg: PseudoGTConfig,
     labels: torch.Tensor | None = None,
 ) -> tuple[AmodalBoxes, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Boxes of R static objects from frame t alone (PseudoGTConfig.static_box).
+    """Boxes of R static objects from frame t alone (PseudoGTConfig.static_box): L-shape yaw, the longer visible
+    side as the length, completed to the anchor and re-cropped ``cfg.recentre`` times.
 
     Args:
         points: (M, 3) candidate points, camera frame of t.
@@ -439,8 +376,8 @@ def static_boxes(
 
     Returns:
         (:class:`sct_core.boxfit.AmodalBoxes` of R rows, (R,) points in each final crop, (R,) bool: the longer
-        visible side of the final crop is no longer than the anchor's width times amodal_margin, and was taken as
-        the width (PseudoGTConfig.static_short_face), and the members of the final crops, the points each box
+        visible side of the final crop is no longer than the anchor's width times amodal_margin (one short face,
+        taken as the width), and the members of the final crops, the points each box
         was fitted to, as (E,) pairs: object (row 0..R-1) and point (row of ``points``)).
     """
     A = anchors.shape[0]
@@ -457,18 +394,12 @@ def static_boxes(
         n_pts = torch.bincount(sid, minlength=R)
         phi = lshape_yaw(points, sid, pid, R)  # an edge direction, in [0, pi/2)
         seen = fit_amodal(points, sid, pid, R, phi, None).visible_dims
-        # The longer visible side is the length, unless it is no longer than the anchor's width: a car seen from
-        # behind shows its width only ("width"), or ("sight") unless it runs across the line of sight.
+        # The longer visible side is the length, unless it is no longer than the anchor's width: then the crop shows
+        # one short face, taken as the width here and flagged ``short`` (the caller gives such a pixel no box).
         first = seen[:, 0] >= seen[:, 2]  # the longer visible side runs along phi
         longer = torch.where(first, seen[:, 0], seen[:, 2])
         short = longer <= lwh[:, 2] * cfg.amodal_margin
         along = first != short
-        if cfg.static_short_face == "sight":
-            face = torch.where(first, phi, phi + torch.pi / 2)  # KITTI ry: direction (cos, -sin) in (x, z)
-            sight = torch.nn.functional.normalize(centre[:, [0, 2]], dim=1)
-            cos_to_sight = (torch.cos(face) * sight[:, 0] - torch.sin(face) * sight[:, 1]).abs()
-            grazing = cos_to_sight >= math.cos(math.radians(SIGHT_DEG))
-            along = torch.where(short, first == grazing, along)
         phi = torch.where(along, phi, phi + torch.pi / 2)
         phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
         box = fit_amodal(
@@ -487,6 +418,238 @@ def static_boxes(
     return box, n_pts, short, sid, pid
 
 
+@dataclass(frozen=True)
+class _Draw:
+    """Step 1, sampling: the P drawn pixels, their robust confidence and predicted centres (camera frame of t)."""
+
+    index: torch.Tensor  # (P,) flat pixel index
+    high: torch.Tensor  # (P,) bool, drawn from the high-confidence set
+    robust: torch.Tensor  # (P,) robust confidence (keeps kappa's graph)
+    centres_cam: torch.Tensor  # (P, 3)
+
+
+@dataclass(frozen=True)
+class _Tracked:
+    """Step 2, crop and track: the cylinders of equation 1 at frame t, their members that moved with their set,
+    and the boxes fitted to the tracked members for k = 0..K."""
+
+    crops: Crops  # every member, sets s * A + a
+    consistent: torch.Tensor  # (E,) bool, per member of ``crops``
+    set_id: torch.Tensor  # the consistent members' sets and points
+    point: torch.Tensor
+    boxes: FittedBoxes  # (P * A) sets over K+1 frames
+
+
+@dataclass
+class _Targets:
+    """The per-pixel outcome the steps after scoring refine: U+ / left out / held, and the box target."""
+
+    positive: torch.Tensor  # (P,) bool U+
+    ignore: torch.Tensor  # (P,) bool left out of the confidence loss
+    held: torch.Tensor  # (P,) bool confidence target 1 without motion (static_confident)
+    anchor: torch.Tensor  # (P,) chosen anchor (-1: U-)
+    centre: torch.Tensor  # (P, 3) box target, camera frame of t
+    dims: torch.Tensor  # (P, 3) length, height, width
+    ry: torch.Tensor  # (P,)
+    completed_by: torch.Tensor  # (P,) anchor the box was completed to (-1: none)
+    static: torch.Tensor  # (P,) bool, box from frame t alone
+    short_face: torch.Tensor  # (P,) bool, held crop with one short face (no box)
+    static_row: torch.Tensor  # (E',) pixel row of each final static crop member
+    static_point: torch.Tensor  # (E',) its row of the frame points
+
+
+def sample_step(
+    centres_velo: torch.Tensor,
+    kappa: torch.Tensor,
+    T_cam_velo: torch.Tensor,
+    cfg: PseudoGTConfig,
+    dense: bool,
+    generator: torch.Generator | None,
+) -> _Draw:
+    """Sampling (paper: "Sampling"): N/2 pixels above and below tau (every pixel when ``dense``), and the
+    robust confidence of each, the mean of its ``cfg.knn`` nearest predicted centres."""
+    sample = sample_pixels(kappa, kappa.numel() if dense else cfg.n_samples, cfg.tau, generator)
+    idx = sample.index
+    robust = robust_confidence(kappa, centres_velo, idx, cfg.knn)
+    centres_cam = _transform(T_cam_velo, centres_velo[idx].detach().float())
+    return _Draw(idx, sample.high, robust, centres_cam)
+
+
+def crop_and_track_step(
+    positions: torch.Tensor, centres_cam: torch.Tensor, anchors: torch.Tensor, cfg: PseudoGTConfig
+) -> _Tracked:
+    """Cropping and tracking (equation 1 and "Box Fitting"): one cylinder per anchor about each centre over the
+    tracked points of frame t, the members whose track moved with the set (``cfg.max_track_residual_m``), and a
+    box fitted to them in each of the K+1 frames."""
+    crops = crop_cylinders(positions[0], centres_cam, anchors)
+    consistent = torch.ones_like(crops.set_id, dtype=torch.bool)
+    if cfg.max_track_residual_m is not None:
+        consistent = consistent_members(positions, crops.set_id, crops.point, crops.n_sets, cfg.max_track_residual_m)
+    set_id, point = crops.set_id[consistent], crops.point[consistent]
+    A = anchors.shape[0]
+    boxes = fit_boxes(
+        positions, set_id, point, crops.n_sets, centres_cam.repeat_interleave(A, dim=0), cfg.yaw_pca, cfg.box_centre
+    )
+    return _Tracked(crops, consistent, set_id, point, boxes)
+
+
+def score_step(tracked: _Tracked, anchors: torch.Tensor, cfg: PseudoGTConfig) -> Scores:
+    """Scoring and selection (equations 3-5): moving, inconsistency and kappa per anchor, U+ / U- and the chosen
+    anchor."""
+    return score_boxes(
+        tracked.boxes,
+        anchors.shape[0],
+        anchors.prod(dim=1),
+        cfg.lambda_moving,
+        cfg.lambda_inconsistency,
+        cfg.eta,
+        cfg.min_points,
+        cfg.anchor_hold,
+    )
+
+
+def static_pixels_step(
+    frame_points: torch.Tensor,
+    labels: torch.Tensor | None,
+    draw: _Draw,
+    positive: torch.Tensor,
+    anchors: torch.Tensor,
+    cfg: PseudoGTConfig,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Extension, static pixels (``cfg.static_ignore``, ``cfg.static_confident``): the U- pixels whose context crop
+    of frame t looks like an object are left out of the confidence loss, or held at 1 when the network already
+    finds them. Returns ``(ignore, held, like)``, (P,), (P,) and (P, A) bool."""
+    P, A = positive.shape[0], anchors.shape[0]
+    none = torch.zeros_like(positive)
+    if not cfg.static_ignore:
+        return none, none, torch.zeros(P, A, dtype=torch.bool, device=positive.device)
+    # Frame t alone, every cropped point: a parked car's tracks are as noisy as the background's.
+    ctx = crop_frame(frame_points, draw.centres_cam, context_anchors(anchors, cfg), labels)
+    like = object_like(frame_points, ctx.set_id, ctx.point, ctx.n_sets, anchors_lwh(anchors), cfg).view(P, A)
+    ignore = ~positive & like.any(dim=1)
+    held = none
+    if cfg.static_confident is not None:
+        held = ignore & (draw.robust.detach() > cfg.static_confident)
+        ignore = ignore & ~held
+    return ignore, held, like
+
+
+def refit_step(
+    positions: torch.Tensor,
+    draw: _Draw,
+    tracked: _Tracked,
+    scores: Scores,
+    anchors: torch.Tensor,
+    cfg: PseudoGTConfig,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Extension, target refit (``cfg.target_yaw``, ``cfg.amodal``, ``cfg.recentre``): the scores judge the sets as
+    the paper fits them; the box target of a chosen set is fitted again at frame t with the yaw of its motion,
+    completed to its anchor's size, and re-cropped about the box ``cfg.recentre`` times.
+
+    Returns:
+        ``(centre, dims, ry, completed_by)`` of every pixel (P rows; the U+ rows are the targets); without either
+        extension the chosen anchor's box of frame t as fitted, and no completion.
+    """
+    P, A = draw.index.numel(), anchors.shape[0]
+    device = positions.device
+    boxes, pos = tracked.boxes, scores.positive
+    chosen = scores.anchor.clamp(min=0)
+    set_of = torch.arange(P, device=device) * A + chosen
+    completed_by = torch.full((P,), -1, dtype=torch.long, device=device)
+    if not (cfg.target_yaw == "motion" or cfg.amodal):
+        return boxes.centre[set_of, 0], boxes.dims[set_of, 0], boxes.ry[set_of, 0], completed_by
+    lwh = anchors_lwh(anchors)
+    frame_pts = positions[0]
+
+    def yaw(fitted: FittedBoxes, rows: torch.Tensor) -> torch.Tensor:
+        return (
+            motion_yaw(fitted.centre[rows, 0], fitted.centre[rows, -1])
+            if cfg.target_yaw == "motion"
+            else -fitted.ry[rows, 0]
+        )
+
+    def completing(rows: torch.Tensor) -> torch.Tensor | None:  # (R, 1, 3): each row's chosen anchor
+        return lwh[chosen[rows]][:, None, :] if cfg.amodal else None
+
+    keep = (tracked.set_id % A) == chosen[tracked.set_id // A]
+    refit = fit_amodal(
+        frame_pts,
+        tracked.set_id[keep] // A,
+        tracked.point[keep],
+        P,
+        yaw(boxes, set_of),
+        completing(torch.arange(P, device=device)),
+        fit_margin=cfg.amodal_margin,
+        min_seen=cfg.amodal_min_seen,
+        window_y=crop_band_y(draw.centres_cam, anchors[chosen, 1]),
+    )
+    c0, d0, r0 = refit.centre.clone(), refit.dims.clone(), refit.ry.clone()
+    comp = refit.completed_by.clone()
+    u = torch.nonzero(pos, as_tuple=True)[0]
+    all_u = torch.arange(u.numel(), device=device)
+    for _ in range(cfg.recentre if u.numel() else 0):
+        # Crop again around the box just fitted: a crop off the object's centre cuts it, and its box is a part of
+        # the object (module docstring of boxfit.fit_amodal).
+        again = crop_cylinders(frame_pts, c0[u], anchors)
+        own = (again.set_id % A) == chosen[u][again.set_id // A]
+        sid, pid = again.set_id[own] // A, again.point[own]
+        if cfg.max_track_residual_m is not None:
+            ok = consistent_members(positions, sid, pid, u.numel(), cfg.max_track_residual_m)
+            sid, pid = sid[ok], pid[ok]
+        seq_boxes = fit_boxes(positions, sid, pid, u.numel(), c0[u], cfg.yaw_pca, cfg.box_centre)
+        re = fit_amodal(
+            frame_pts,
+            sid,
+            pid,
+            u.numel(),
+            yaw(seq_boxes, all_u),
+            completing(u),
+            fit_margin=cfg.amodal_margin,
+            min_seen=cfg.amodal_min_seen,
+            window_y=crop_band_y(c0[u], anchors[chosen[u], 1]),
+        )
+        big = seq_boxes.n_points >= cfg.min_points  # a re-crop that lost the object keeps the box before
+        c0[u[big]], d0[u[big]], r0[u[big]], comp[u[big]] = (
+            re.centre[big],
+            re.dims[big],
+            re.ry[big],
+            re.completed_by[big],
+        )
+    completed_by = torch.where((comp >= 0) & pos, chosen, -1)
+    return c0, d0, r0, completed_by
+
+
+def static_targets_step(
+    frame_points: torch.Tensor,
+    labels: torch.Tensor | None,
+    draw: _Draw,
+    targets: _Targets,
+    like: torch.Tensor,
+    anchors: torch.Tensor,
+    cfg: PseudoGTConfig,
+) -> None:
+    """Extension, static targets (``cfg.static_box``): each held pixel gets the box of frame t's points of the
+    largest anchor its crop looks like (:func:`static_boxes`) and becomes U+ with that anchor; a crop showing one
+    short face gets no box (it stays held). Updates ``targets`` in place."""
+    held = targets.held
+    if not (cfg.static_box and bool(held.any())):
+        return
+    h = torch.nonzero(held, as_tuple=True)[0]
+    vol = anchors_lwh(anchors).prod(dim=1)
+    # The largest anchor the crop looks like, as the paper picks the largest of several surviving anchors.
+    a_h = torch.argmax(torch.where(like[h], vol, -1.0), dim=1)
+    box, n_pts, short, sid, pid = static_boxes(frame_points, draw.centres_cam[h], a_h, anchors, cfg, labels)
+    targets.static_row, targets.static_point = h[sid], pid
+    targets.short_face[h] = short
+    ok = (box.completed_by >= 0) & (n_pts >= cfg.min_points) & ~short
+    hb = h[ok]
+    targets.centre[hb], targets.dims[hb], targets.ry[hb] = box.centre[ok], box.dims[ok], box.ry[ok]
+    targets.completed_by[hb] = a_h[ok]
+    targets.anchor[hb] = a_h[ok]
+    targets.positive[hb] = True
+    targets.static[hb] = True
+
+
 def pseudo_gt_frame(
     centres_velo: torch.Tensor,
     kappa: torch.Tensor,
@@ -498,9 +661,11 @@ def pseudo_gt_frame(
     point_index: np.ndarray | None = None,
     meta: dict | None = None,
     with_trace: bool = True,
-    points_t: torch.Tensor | None = None,
+    *,
+    points_t: torch.Tensor,
 ) -> tuple[PseudoGT, Trace | None]:
-    """Pseudo-GT of one frame.
+    """Pseudo-GT of one frame: the paper's steps (sample; crop and track; score and choose), then the extensions
+    (static pixels; target refit; static targets), then the trace.
 
     Args:
         centres_velo: (h * w, 3) predicted box centres of B~ (velo frame), in the output's row-major order.
@@ -513,228 +678,109 @@ def pseudo_gt_frame(
         point_index: (M,) scan rows of the candidate points (stored in the trace).
         meta: extra fields for the trace (sequence, frame).
         with_trace: also return the trace.
-        points_t: (M', 3) every candidate point of frame t (tracked or not), camera frame of t: what the target
-            boxes are fitted to with ``cfg.box_points == "all"``, and the object-like test and the static boxes
-            use with ``cfg.static_points == "all"`` (required then, ``cfg.needs_points_t``); ignored otherwise.
+        points_t: (M', 3) every candidate point of frame t (tracked or not), camera frame of t: what the static
+            extensions look at (nothing of them needs a track, and a parked car keeps few).
     """
     device = centres_velo.device
-    for name in ("box_points", "static_points"):
-        if getattr(cfg, name) not in ("tracked", "all"):
-            raise ValueError(f"PseudoGTConfig.{name} must be 'tracked' or 'all', got {getattr(cfg, name)!r}")
-    if cfg.cluster_m is not None and not cfg.cluster_m > 0:
-        raise ValueError(f"PseudoGTConfig.cluster_m must be a positive voxel side (m) or None, got {cfg.cluster_m}")
-    if cfg.needs_points_t and points_t is None:
-        raise ValueError(
-            f"PseudoGTConfig box_points={cfg.box_points!r}, static_points={cfg.static_points!r} needs points_t, "
-            "every candidate point of frame t"
-        )
-    all_pts = None if points_t is None or not cfg.needs_points_t else points_t.to(device=device, dtype=torch.float32)
-    frame_pts = all_pts if all_pts is not None and cfg.box_points == "all" else positions[0]
-    static_pts = all_pts if all_pts is not None else positions[0]
     if positions.shape[0] != cfg.K + 1:
         raise ValueError(f"positions hold {positions.shape[0] - 1} tracked frames, the config says K = {cfg.K}")
-    labels = point_clusters(static_pts, cfg.cluster_m) if cfg.cluster_m is not None else None
+    frame_points = points_t.to(device=device, dtype=torch.float32)
+    labels = point_clusters(frame_points, cfg.cluster_m) if cfg.cluster_m is not None else None
     T_cam_velo = T_cam_velo.to(device=device, dtype=torch.float32)
     T_velo_cam = torch.linalg.inv(T_cam_velo)
-    if cfg.low_draws not in ("all", "near_points"):
-        raise ValueError(f"PseudoGTConfig.low_draws must be 'all' or 'near_points', got {cfg.low_draws!r}")
     anchors = cfg.anchors(device)
-    low_pool = None
-    if cfg.low_draws == "near_points" and not dense:
-        radius = float(torch.linalg.norm(anchors[:, [0, 2]], dim=1).min()) / 2  # crop_cylinders' radius
-        low_pool = near_points(centres_velo.detach(), _transform(T_velo_cam, positions[0].float()), radius)
-    sample = sample_pixels(kappa, kappa.numel() if dense else cfg.n_samples, cfg.tau, generator, low_pool)
-    idx = sample.index
-    robust = robust_confidence(kappa, centres_velo, idx, cfg.knn)
-    centres_cam = _transform(T_cam_velo, centres_velo[idx].detach().float())
-    A = anchors.shape[0]
-    crops = crop_cylinders(positions[0], centres_cam, anchors)
-    consistent = torch.ones_like(crops.set_id, dtype=torch.bool)
-    if cfg.max_track_residual_m is not None:
-        consistent = consistent_members(positions, crops.set_id, crops.point, crops.n_sets, cfg.max_track_residual_m)
-    set_id, point = crops.set_id[consistent], crops.point[consistent]
-    boxes: FittedBoxes = fit_boxes(
-        positions,
-        set_id,
-        point,
-        crops.n_sets,
-        centres_cam.repeat_interleave(A, dim=0),
-        cfg.yaw_pca,
-        cfg.box_centre,
-    )
-    volume = anchors.prod(dim=1)
-    scores: Scores = score_boxes(
-        boxes, A, volume, cfg.lambda_moving, cfg.lambda_inconsistency, cfg.eta, cfg.min_points, cfg.anchor_hold
-    )
-    P = idx.numel()
-    pos = scores.positive
-    lwh = anchors_lwh(anchors)
-    ignore = torch.zeros_like(pos)
-    if cfg.static_ignore:
-        # Frame t alone, every cropped point: a parked car's tracks are as noisy as the background's.
-        ctx = crop_frame(static_pts, centres_cam, context_anchors(anchors, cfg), labels)
-        like, part = object_like(static_pts, ctx.set_id, ctx.point, ctx.n_sets, lwh, cfg)
-        ignore = ~pos & like.view(P, A).any(dim=1)
-    held = torch.zeros_like(pos)
-    held_parts = torch.zeros_like(pos)
-    if cfg.static_ignore and cfg.static_confident is not None:
-        held = ignore & (robust.detach() > cfg.static_confident)
-        ignore = ignore & ~held
-    if cfg.static_ignore and cfg.ignore_parts:
-        parts = ~pos & ~held & ~ignore & part.view(P, A).any(dim=1)
-        if cfg.hold_parts and cfg.static_confident is not None:
-            # Held for their confidence alone: ``held`` (the static boxes) stays the whole objects.
-            held_parts = parts & (robust.detach() > cfg.static_confident)
-            parts = parts & ~held_parts
-        ignore = ignore | parts
-    chosen = scores.anchor.clamp(min=0)
-    set_of = torch.arange(P, device=device) * A + chosen
-    c0 = boxes.centre[set_of, 0]
-    d0 = boxes.dims[set_of, 0]
-    r0 = boxes.ry[set_of, 0]
-    completed_by = torch.full((P,), -1, dtype=torch.long, device=device)
-    oversized = torch.zeros_like(pos)
-    if cfg.target_yaw == "motion" or cfg.amodal:
-        # The scores above judge the sets as the paper fits them; the training target of a chosen set is fitted
-        # again, at frame t only, with the yaw of its motion and completed to an anchor's size.
-        phi = motion_yaw(boxes.centre[set_of, 0], boxes.centre[set_of, -1]) if cfg.target_yaw == "motion" else -r0
-        occluders = oncoming = None
-        if cfg.amodal_occlusion:
-            # Sets coming towards the sensor (their range falls from t to t+K): the near end is their front.
-            travel = (boxes.centre[set_of, -1] - boxes.centre[set_of, 0])[:, [0, 2]]
-            oncoming = (travel * boxes.centre[set_of, 0][:, [0, 2]]).sum(dim=1) < 0
-            occluders = static_pts
-        if cfg.box_points == "all":
-            at_t = crop_cylinders(frame_pts, centres_cam, anchors)
-            keep = (at_t.set_id % A) == chosen[at_t.set_id // A]
-            fit_set, fit_point = at_t.set_id[keep] // A, at_t.point[keep]
-        else:
-            keep = (set_id % A) == chosen[set_id // A]
-            fit_set, fit_point = set_id[keep] // A, point[keep]
-        by_size = torch.argsort(lwh.prod(dim=1))
 
-        def completing(rows: torch.Tensor) -> torch.Tensor | None:
-            # (A, 3) every anchor, smallest first, or (R, 1, 3) each row's chosen anchor.
-            if not cfg.amodal:
-                return None
-            return lwh[by_size] if cfg.amodal_anchor == "smallest" else lwh[chosen[rows]][:, None, :]
-
-        refit = fit_amodal(
-            frame_pts,
-            fit_set,
-            fit_point,
-            P,
-            phi,
-            completing(torch.arange(P, device=device)),
-            fit_margin=cfg.amodal_margin,
-            min_seen=cfg.amodal_min_seen,
-            window_y=crop_band_y(centres_cam, anchors[chosen, 1]),
-            occluders=occluders,
-            may_hide=oncoming,
-        )
-        c0, d0, r0 = refit.centre.clone(), refit.dims.clone(), refit.ry.clone()
-        comp = refit.completed_by.clone()
-        u = torch.nonzero(pos, as_tuple=True)[0]
-        for _ in range(cfg.recentre if u.numel() else 0):
-            # Crop again around the box just fitted: a crop off the object's centre cuts it, and its box is a
-            # part of the object (module docstring of boxfit.fit_amodal).
-            again = crop_cylinders(positions[0], c0[u], anchors)
-            own = (again.set_id % A) == chosen[u][again.set_id // A]
-            sid, pid = again.set_id[own] // A, again.point[own]
-            if cfg.max_track_residual_m is not None:
-                ok = consistent_members(positions, sid, pid, u.numel(), cfg.max_track_residual_m)
-                sid, pid = sid[ok], pid[ok]
-            seq_boxes = fit_boxes(positions, sid, pid, u.numel(), c0[u], cfg.yaw_pca, cfg.box_centre)
-            phi_u = (
-                motion_yaw(seq_boxes.centre[:, 0], seq_boxes.centre[:, -1])
-                if cfg.target_yaw == "motion"
-                else -seq_boxes.ry[:, 0]
-            )
-            if cfg.box_points == "all":
-                again_t = crop_cylinders(frame_pts, c0[u], anchors)
-                own_t = (again_t.set_id % A) == chosen[u][again_t.set_id // A]
-                sid, pid = again_t.set_id[own_t] // A, again_t.point[own_t]
-            re = fit_amodal(
-                frame_pts,
-                sid,
-                pid,
-                u.numel(),
-                phi_u,
-                completing(u),
-                fit_margin=cfg.amodal_margin,
-                min_seen=cfg.amodal_min_seen,
-                window_y=crop_band_y(c0[u], anchors[chosen[u], 1]),
-                occluders=occluders,
-                may_hide=None if oncoming is None else oncoming[u],
-            )
-            big = seq_boxes.n_points >= cfg.min_points  # a re-crop that lost the object keeps the first box
-            c0[u[big]], d0[u[big]], r0[u[big]], comp[u[big]] = (
-                re.centre[big],
-                re.dims[big],
-                re.ry[big],
-                re.completed_by[big],
-            )
-        done = (comp >= 0) & pos
-        completed_by = torch.where(done, by_size[comp.clamp(min=0)] if cfg.amodal_anchor == "smallest" else chosen, -1)
-        if cfg.amodal and cfg.oversize == "ignore":
-            oversized = pos & (comp < 0)
-            pos = pos & ~oversized
-            ignore = ignore | oversized
-    anchor = scores.anchor.clone()
-    static = torch.zeros_like(pos)
-    short_face = torch.zeros_like(pos)
-    # The final static crops (trace only): pixel rows and rows of static_pts.
-    static_row = static_pid = torch.zeros(0, dtype=torch.long, device=device)
-    if cfg.static_box and bool(held.any()):
-        h = torch.nonzero(held, as_tuple=True)[0]
-        vol = lwh.prod(dim=1)
-        # The largest anchor the crop looks like, as the paper picks the largest of several surviving anchors.
-        a_h = torch.argmax(torch.where(like.view(P, A)[h], vol, -1.0), dim=1)
-        box, n_pts, short, static_sid, static_pid = static_boxes(static_pts, centres_cam[h], a_h, anchors, cfg, labels)
-        static_row = h[static_sid]
-        short_face[h] = short
-        ok = (box.completed_by >= 0) & (n_pts >= cfg.min_points)
-        if cfg.static_short_face == "skip":
-            ok = ok & ~short
-        hb = h[ok]
-        c0, d0, r0 = c0.clone(), d0.clone(), r0.clone()
-        c0[hb], d0[hb], r0[hb] = box.centre[ok], box.dims[ok], box.ry[ok]
-        completed_by[hb] = a_h[ok]
-        anchor[hb] = a_h[ok]
-        pos = pos.clone()
-        pos[hb] = True
-        static[hb] = True
-    velo = boxes_fit_to_velo(c0, d0, r0, T_velo_cam)
-    result = PseudoGT(
-        pixel_index=idx,
-        positive=pos,
+    draw = sample_step(centres_velo, kappa, T_cam_velo, cfg, dense, generator)
+    tracked = crop_and_track_step(positions, draw.centres_cam, anchors, cfg)
+    scores = score_step(tracked, anchors, cfg)
+    ignore, held, like = static_pixels_step(frame_points, labels, draw, scores.positive, anchors, cfg)
+    centre, dims, ry, completed_by = refit_step(positions, draw, tracked, scores, anchors, cfg)
+    empty = torch.zeros(0, dtype=torch.long, device=device)
+    targets = _Targets(
+        positive=scores.positive.clone(),
         ignore=ignore,
+        held=held,
+        anchor=scores.anchor.clone(),
+        centre=centre.clone(),
+        dims=dims.clone(),
+        ry=ry.clone(),
+        completed_by=completed_by,
+        static=torch.zeros_like(scores.positive),
+        short_face=torch.zeros_like(scores.positive),
+        static_row=empty,
+        static_point=empty,
+    )
+    static_targets_step(frame_points, labels, draw, targets, like, anchors, cfg)
+
+    pos = targets.positive
+    velo = boxes_fit_to_velo(targets.centre, targets.dims, targets.ry, T_velo_cam)
+    result = PseudoGT(
+        pixel_index=draw.index,
+        positive=pos,
+        ignore=targets.ignore,
         centre_velo=velo[:, :3],
         dims_lwh=velo[:, 3:6],
         yaw_velo=velo[:, 6],
-        kappa=(pos | held | held_parts).float(),
-        kappa_robust_pred=robust,
-        anchor=anchor,
-        static=static,
+        kappa=(pos | held).float(),
+        kappa_robust_pred=draw.robust,
+        anchor=targets.anchor,
+        static=targets.static,
     )
     if not with_trace:
         return result, None
+    return result, _trace(
+        draw,
+        tracked,
+        scores,
+        targets,
+        velo,
+        kappa,
+        centres_velo,
+        positions,
+        frame_points,
+        anchors,
+        cfg,
+        dense,
+        point_index,
+        meta,
+    )
+
+
+def _trace(
+    draw: _Draw,
+    tracked: _Tracked,
+    scores: Scores,
+    targets: _Targets,
+    velo: torch.Tensor,
+    kappa: torch.Tensor,
+    centres_velo: torch.Tensor,
+    positions: torch.Tensor,
+    frame_points: torch.Tensor,
+    anchors: torch.Tensor,
+    cfg: PseudoGTConfig,
+    dense: bool,
+    point_index: np.ndarray | None,
+    meta: dict | None,
+) -> Trace:
+    """The trace of one frame (module docstring)."""
+    P, A = draw.index.numel(), anchors.shape[0]
+    boxes, pos = tracked.boxes, targets.positive
     u = torch.nonzero(pos, as_tuple=True)[0]
     n = lambda t: t.detach().cpu().numpy()  # noqa: E731
     arrays = {
-        "pixel_index": n(idx),
-        "pixel_high": n(sample.high),
-        "kappa_raw": n(kappa.detach()[idx]),
-        "kappa_robust": n(robust),
-        "centre_velo": n(centres_velo.detach()[idx]),
-        "centre_cam": n(centres_cam),
+        "pixel_index": n(draw.index),
+        "pixel_high": n(draw.high),
+        "kappa_raw": n(kappa.detach()[draw.index]),
+        "kappa_robust": n(draw.robust),
+        "centre_velo": n(centres_velo.detach()[draw.index]),
+        "centre_cam": n(draw.centres_cam),
         "anchors_cam": n(anchors),
         "anchor_names": np.array(cfg.anchor_names),
         "point_index": np.asarray(point_index if point_index is not None else np.arange(positions.shape[1])),
         "positions": n(positions).astype(np.float32),
-        "member_set": n(crops.set_id).astype(np.int32),
-        "member_point": n(crops.point).astype(np.int32),
-        "member_consistent": n(consistent),
+        "member_set": n(tracked.crops.set_id).astype(np.int32),
+        "member_point": n(tracked.crops.point).astype(np.int32),
+        "member_consistent": n(tracked.consistent),
         "box_centre": n(boxes.centre).reshape(P, A, -1, 3),
         "box_dims": n(boxes.dims).reshape(P, A, -1, 3),
         "box_ry": n(boxes.ry).reshape(P, A, -1),
@@ -742,19 +788,18 @@ def pseudo_gt_frame(
         "moving": n(scores.moving),
         "inconsistency": n(scores.inconsistency),
         "kappa": n(scores.kappa),
-        "chosen_anchor": n(anchor),
-        "completed_by": n(completed_by),
+        "chosen_anchor": n(targets.anchor),
+        "completed_by": n(targets.completed_by),
         "positive": n(pos),
-        "ignored": n(ignore),
-        "oversized": n(oversized),
-        "held": n(held | held_parts),
-        "short_face": n(short_face),
+        "ignored": n(targets.ignore),
+        "held": n(targets.held),
+        "short_face": n(targets.short_face),
         "pgt_pixel": n(u),
-        "pgt_boxes_cam": n(boxes_fit_to_kitti(c0[u], d0[u], r0[u])),
+        "pgt_boxes_cam": n(boxes_fit_to_kitti(targets.centre[u], targets.dims[u], targets.ry[u])),
         "pgt_boxes_velo": n(velo[u]),
-        "frame_points": n(static_pts).astype(np.float32),
-        "static_member_row": n(static_row).astype(np.int32),
-        "static_member_point": n(static_pid).astype(np.int32),
+        "frame_points": n(frame_points).astype(np.float32),
+        "static_member_row": n(targets.static_row).astype(np.int32),
+        "static_member_point": n(targets.static_point).astype(np.int32),
     }
     info = {"mode": "dense" if dense else "sampled", "K": cfg.K, "config": dataclasses.asdict(cfg), **(meta or {})}
-    return result, Trace(arrays, info)
+    return Trace(arrays, info)

@@ -10,7 +10,7 @@ Outputs under ``--out``:
     SSSS.txt                    pseudo-GT boxes of U+ in label_02 results layout (type from the chosen anchor,
                                 track id -1, score = kappa of the chosen anchor, 0 for a static box)
     traces/SSSS/NNNNNN.npz      the trace of every frame (sct_core.pseudo_gt module docstring)
-    summary.json                mode, frames, seconds_per_frame, |U+|/|U-|/oversized/held, anchors chosen, the
+    summary.json                mode, frames, seconds_per_frame, |U+|/|U-|/held, anchors chosen, the
                                 pseudo-GT settings (config), and with GT:
                                 precision of U+ boxes (BEV IoU >= 0.5 with a GT box) and recall of GT objects moving
                                 faster than 0.5 m/s, per class and overall; the precision of the static boxes
@@ -223,7 +223,7 @@ def run_pseudo_gt(
     rows: list[kitti.Labels] = []
     static_rows: list[kitti.Labels] = []  # the static boxes among rows (PseudoGTConfig.static_box)
     times: list[float] = []
-    n_pos = n_neg = n_ign = n_over = n_held = 0
+    n_pos = n_neg = n_ign = n_held = 0
     negatives: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame -> U- centres (velo), ignored
     anchors_chosen = np.zeros(len(cfg.anchor_names), dtype=np.int64)
     settings = {
@@ -253,17 +253,13 @@ def run_pseudo_gt(
                         trace.save(trace_path)
                     times.append(float(trace.meta["seconds"]))
                 pos = trace.arrays["positive"]
-                # Oversized sets passed as U+ but no anchor holds them: neither U+ nor U- (PseudoGTConfig.oversize).
-                over = trace.arrays.get("oversized", np.zeros_like(pos))
-                neg = ~pos & ~over
                 n_pos += int(pos.sum())
-                n_neg += int(neg.sum())
-                n_over += int(over.sum())
+                n_neg += int((~pos).sum())
                 held = trace.arrays.get("held", np.zeros_like(pos))
                 n_held += int(held.sum())
-                ignored = trace.arrays.get("ignored", np.zeros_like(pos)) & ~over
+                ignored = trace.arrays.get("ignored", np.zeros_like(pos))
                 n_ign += int(ignored.sum())
-                negatives[t] = (trace.arrays["centre_velo"][neg], ignored[neg])
+                negatives[t] = (trace.arrays["centre_velo"][~pos], ignored[~pos])
                 chosen = trace.arrays["chosen_anchor"][pos]
                 anchors_chosen += np.bincount(chosen, minlength=len(cfg.anchor_names))
                 boxes = trace.arrays["pgt_boxes_cam"]
@@ -298,7 +294,6 @@ def run_pseudo_gt(
         "n_positive": n_pos,
         "n_negative": n_neg,
         "n_ignored": n_ign,
-        "n_oversized": n_over,
         "n_held": n_held,
         "anchors_chosen": dict(zip(cfg.anchor_names, anchors_chosen.tolist(), strict=True)),
         "config": settings["config"],  # the pseudo-GT settings (the checkpoint's run's unless given)
@@ -337,7 +332,7 @@ def _frame_trace(
 ) -> Trace:
     """Pseudo-GT trace of frame t, its draws seeded by t; ``meta["seconds"]`` times pseudo_gt_frame alone."""
     points = seq.velodyne(t).points
-    tracks, points_t = prepared.pseudo_gt_inputs(t, cfg.K, cfg.needs_points_t, bev_cfg, points)
+    tracks, points_t = prepared.pseudo_gt_inputs(t, cfg.K, bev_cfg, points)
     with torch.no_grad():
         bev = torch.from_numpy(encode_bev(points, bev_cfg))[None].to(dev)
         decoded = decode(model(bev), model.cfg, bev_cfg)
@@ -357,7 +352,7 @@ def _frame_trace(
         generator=torch.Generator().manual_seed(t),
         point_index=tracks.point_index,
         meta=meta,
-        points_t=None if points_t is None else torch.from_numpy(points_t),
+        points_t=torch.from_numpy(points_t),
     )
     if dev.type == "cuda":
         torch.cuda.synchronize()

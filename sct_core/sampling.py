@@ -29,7 +29,6 @@ def sample_pixels(
     n: int = 60,
     tau: float = 0.08,
     generator: torch.Generator | None = None,
-    low_pool: torch.Tensor | None = None,
 ) -> Sample:
     """Draw ``n`` pixels, ``n // 2`` from each side of ``tau``.
 
@@ -38,8 +37,6 @@ def sample_pixels(
         n: N; ``n >= h * w`` returns every pixel (the dense mode).
         tau: the split threshold.
         generator: random generator (on the device of ``kappa``) for reproducible draws.
-        low_pool: (h * w,) bool, or None: the low set's draws come from these pixels (uniformly), and from the
-            other low pixels only where these run short.
     """
     flat = kappa.detach().reshape(-1)
     total = flat.numel()
@@ -60,39 +57,10 @@ def sample_pixels(
         return pool[perm[:k]]
 
     chosen_hi = draw(hi_idx, want_hi)
-    if low_pool is None:
-        chosen_lo = draw(lo_idx, want_lo)
-    else:
-        pool = low_pool.reshape(-1).to(flat.device)
-        first = draw(torch.nonzero(~high_mask & pool, as_tuple=True)[0], want_lo)
-        rest = draw(torch.nonzero(~high_mask & ~pool, as_tuple=True)[0], want_lo - first.numel())
-        chosen_lo = torch.cat([first, rest])
+    chosen_lo = draw(lo_idx, want_lo)
     index = torch.cat([chosen_hi, chosen_lo])
     high = torch.cat([torch.ones_like(chosen_hi, dtype=torch.bool), torch.zeros_like(chosen_lo, dtype=torch.bool)])
     return Sample(index=index, high=high)
-
-
-def near_points(centres_velo: torch.Tensor, points_velo: torch.Tensor, cell_m: float) -> torch.Tensor:
-    """(P,) bool: whether some point lies in the BEV cell (side ``cell_m``, velo x-y) of each centre or in one of
-    its 8 neighbours: every point within ``cell_m`` of a centre is found, none farther than ``2 * sqrt(2) * cell_m``.
-
-    Args:
-        centres_velo: (P, 3) box centres, velo frame.
-        points_velo: (M, 3) points, velo frame.
-        cell_m: cell side in metres.
-    """
-    if points_velo.shape[0] == 0:
-        return torch.zeros(centres_velo.shape[0], dtype=torch.bool, device=centres_velo.device)
-    offset, stride = 1 << 20, 1 << 21  # keys of cells within +-2^20 cells of the origin (250 km at 0.25 m)
-
-    def cells(xy: torch.Tensor) -> torch.Tensor:
-        ij = torch.floor(xy / cell_m).long() + offset
-        return ij[..., 0] * stride + ij[..., 1]
-
-    occupied = torch.unique(cells(points_velo[:, :2].float()))
-    shifts = torch.tensor([[dx, dy] for dx in (-1, 0, 1) for dy in (-1, 0, 1)], device=centres_velo.device)
-    keys = cells(centres_velo[:, :2].float())[:, None] + shifts[:, 0] * stride + shifts[:, 1]  # (P, 9)
-    return torch.isin(keys, occupied.to(keys.device)).any(dim=1)
 
 
 def _knn_bruteforce(queries: torch.Tensor, centres: torch.Tensor, kk: int, chunk: int = 2048) -> torch.Tensor:

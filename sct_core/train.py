@@ -213,6 +213,8 @@ class ExperimentConfig:
     def from_json(d: dict, source: str = "experiment config") -> ExperimentConfig:
         """The config from its :meth:`to_json` form; fields it lacks take their defaults, and every section is
         checked as its constructor checks it. ``source`` names the file or argument in the error."""
+        if isinstance(d, dict) and isinstance(d.get("pgt"), dict):
+            d = {**d, "pgt": PseudoGTConfig.migrate(d["pgt"], source)}
         try:
             return msgspec.convert(d, ExperimentConfig)
         except msgspec.ValidationError as exc:
@@ -334,7 +336,7 @@ class FrameDataset(Dataset):
         s, t = self.items[i]
         p = self.prepared[s]
         points = p.seq.velodyne(t).points
-        tracks, points_t = p.pseudo_gt_inputs(t, self.cfg.pgt.K, self.cfg.pgt.needs_points_t, self.cfg.bev, points)
+        tracks, points_t = p.pseudo_gt_inputs(t, self.cfg.pgt.K, self.cfg.bev, points)
         seen = points
         T_cam_velo = p.seq.calib.T_cam_velo
         if self.cfg.train.drop_points > 0:
@@ -354,9 +356,8 @@ class FrameDataset(Dataset):
             "T_cam_velo": torch.from_numpy(T_cam_velo).float(),
             "seq": s,
             "frame": t,
+            "points_t": torch.from_numpy(points_t),
         }
-        if points_t is not None:
-            item["points_t"] = torch.from_numpy(points_t)
         return item
 
 
@@ -429,7 +430,7 @@ def collate(items: list[dict]) -> dict:
         "T_cam_velo": [it["T_cam_velo"] for it in items],
         "seq": [it["seq"] for it in items],
         "frame": [it["frame"] for it in items],
-        **({"points_t": [it["points_t"] for it in items]} if "points_t" in items[0] else {}),
+        "points_t": [it["points_t"] for it in items],
     }
 
 
@@ -471,7 +472,7 @@ def training_loss(
             cfg.pgt,
             generator=generator,
             with_trace=False,
-            points_t=batch["points_t"][b].to(device) if "points_t" in batch else None,
+            points_t=batch["points_t"][b].to(device),
         )
         idx = target.pixel_index
         rows, cols = idx // w, idx % w

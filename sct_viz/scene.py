@@ -129,8 +129,7 @@ class PixelDetail:
     table: list[dict]  # per anchor: name, n_points, moving, inconsistency, kappa, chosen
     positive: bool
     chosen_anchor: int
-    ignored: bool = False  # left out of the confidence loss (PseudoGTConfig.static_ignore, .oversize)
-    oversized: bool = False  # passed as U+, but no anchor holds its set (PseudoGTConfig.oversize)
+    ignored: bool = False  # left out of the confidence loss (PseudoGTConfig.static_ignore)
     held: bool = False  # object-like, static and found: confidence target 1 (PseudoGTConfig.static_confident)
     short_face: bool = False  # held, and its crop showed one face no longer than the anchor's width
     # (n, 3) velo: frame t's points in the held pixel's final static crop, what its static box was fitted to
@@ -139,17 +138,14 @@ class PixelDetail:
 
     @property
     def status(self) -> str:
-        """``U+``, ``U-``, ``U- ignored`` (object-like but not moving) or ``ignored: no anchor holds it`` (a U+
-        set larger than every anchor): the confidence of the last two is not supervised. A static object-like
-        pixel the network found is ``U+ static`` (with a box from frame t) or ``U- held at 1`` (confidence only;
-        ``U- held at 1, one short face`` when its crop showed a face that may be a rear or a cut side: no box,
-        PseudoGTConfig.static_short_face)."""
+        """``U+``, ``U-`` or ``U- ignored`` (object-like but not moving: its confidence is not supervised). A
+        static object-like pixel the network found is ``U+ static`` (with a box from frame t) or ``U- held at 1``
+        (confidence only; ``U- held at 1, one short face`` when its crop showed a face that may be a rear or a cut
+        side: no box)."""
         if self.positive:
             return "U+ static" if self.held else "U+"
         if self.held:
             return "U- held at 1, one short face" if self.short_face else "U- held at 1"
-        if self.oversized:
-            return "ignored: no anchor holds it"
         return "U- ignored" if self.ignored else "U-"
 
 
@@ -376,7 +372,6 @@ def pixel_detail(trace_arrays: dict, row: int, T_velo_cam: np.ndarray, output_wi
         positive=bool(a["positive"][row]),
         chosen_anchor=int(a["chosen_anchor"][row]),
         ignored=bool(a["ignored"][row]) if "ignored" in a else False,
-        oversized=bool(a["oversized"][row]) if "oversized" in a else False,
         held=bool(a["held"][row]) if "held" in a else False,
         short_face=bool(a["short_face"][row]) if "short_face" in a else False,
         static_points=static_points,

@@ -203,7 +203,7 @@ class Sources:
         def make() -> dict:
             net = self._network(frame)
             cfg = self.pgt_cfg
-            tracks, points_t = self.prepared.pseudo_gt_inputs(frame, cfg.K, cfg.needs_points_t, self.bev_cfg)
+            tracks, points_t = self.prepared.pseudo_gt_inputs(frame, cfg.K, self.bev_cfg)
             d = net["decoded"]
             with self._lock:
                 _, trace = pseudo_gt_frame(
@@ -214,7 +214,7 @@ class Sources:
                     cfg,
                     generator=torch.Generator().manual_seed(frame),
                     point_index=tracks.point_index,
-                    points_t=None if points_t is None else torch.from_numpy(points_t),
+                    points_t=torch.from_numpy(points_t),
                 )
             return trace.arrays  # type: ignore[union-attr]
 

@@ -141,13 +141,11 @@ def test_pseudo_gt_command_writes_results_traces_and_summary(
     summary = json.loads((out / "summary.json").read_text())
     assert summary["mode"] == "sampled" and summary["model"] == "untrained"
     assert summary["n_frames"] == SYNTH_FRAMES - 3 and summary["seconds_per_frame"] > 0
-    assert summary["n_positive"] + summary["n_negative"] + summary["n_oversized"] == 60 * summary["n_frames"]
+    assert summary["n_positive"] + summary["n_negative"] == 60 * summary["n_frames"]
     assert set(summary["quality"]["precision"]) == {"Vehicle", "Pedestrian", "Cyclist", "all"}
     traces = [Trace.load(f) for f in sorted((out / "traces" / SYNTH_SEQ).glob("*.npz"))]
-    ignored = sum(int((t.arrays["ignored"] & ~t.arrays["oversized"]).sum()) for t in traces)
-    assert sum(int(t.arrays["oversized"].sum()) for t in traces) == summary["n_oversized"]
+    ignored = sum(int(t.arrays["ignored"].sum()) for t in traces)
     assert all(not (t.arrays["ignored"] & t.arrays["positive"]).any() for t in traces)  # no U+ is ignored
-    assert all(not (t.arrays["oversized"] & ~t.arrays["ignored"]).any() for t in traces)
     ig = summary["quality"]["ignored"]
     assert summary["n_ignored"] == ignored == ig["n_ignored"]
     n_neg = ig["n_negative_in_static_gt"] + ig["n_negative_outside_gt"]

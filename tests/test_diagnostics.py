@@ -86,20 +86,17 @@ def test_points_in_gt_counts_the_vehicle_and_not_the_road_under_it() -> None:
     assert diag.points_in_gt(pts_velo[2:], car, T).tolist() == [0]
 
 
-def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() -> None:
-    """benchmarks/static_boxes.py on one frame whose answer is known: a static car showing its 1.8 m rear (a short
-    face) and one showing its 4.2 m side, both held and boxed. Against GT equal to the first box and to the second
-    turned a quarter: IoU 1 and not turned, then turned."""
-    import torch
-
+def test_static_boxes_benchmark_scores_known_boxes() -> None:
+    """benchmarks/static_boxes.py on a frame whose answer is known: of two held static cars, the one showing a
+    4.2 m side is boxed from frame t (the other shows one short face: no box). Against its own box as GT: IoU 1,
+    not turned; against that box turned a quarter: turned. A stored box the settings do not give is refused."""
     from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
 
     from .test_pseudo_gt import rear_and_side_scene
 
     bench = _bench("static_boxes")
     K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
-    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
-    points_t = positions[0]  # every point of the scene kept its track
+    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
     _, trace = pseudo_gt_frame(
         centres_velo,
         torch.full((2,), 0.6),
@@ -108,55 +105,22 @@ def test_static_boxes_benchmark_scores_known_boxes_and_finds_the_short_face() ->
         cfg,
         dense=True,
         meta={"frame": 0},
-        points_t=points_t,
+        points_t=positions[0],
     )
     boxes = trace.arrays["pgt_boxes_cam"].copy()
-    gt_boxes = boxes.copy()
-    gt_boxes[1, 6] += np.pi / 2
-    gt = kitti.Labels.from_boxes_cam(0, gt_boxes, ["Car", "Van"])
-    recs = bench.frame_rows(trace, gt, points_t.numpy())
-    assert [r["short"] for r in recs] == [True, False]
-    assert recs[0]["iou"] == pytest.approx(1.0, abs=1e-4) and recs[0]["dyaw"] < 1e-4 and recs[0]["cls"] == "Vehicle"
-    assert 0.0 < recs[1]["iou"] < 0.5 and recs[1]["dyaw"] == pytest.approx(np.pi / 2, abs=1e-4)
+    assert len(boxes) == 1
+    recs = bench.frame_rows(trace, kitti.Labels.from_boxes_cam(0, boxes, ["Car"]))
+    assert len(recs) == 1 and recs[0]["iou"] == pytest.approx(1.0, abs=1e-4) and recs[0]["dyaw"] < 1e-4
+    assert recs[0]["cls"] == "Vehicle"
+    turned = boxes.copy()
+    turned[0, 6] += np.pi / 2
+    recs = bench.frame_rows(trace, kitti.Labels.from_boxes_cam(0, turned, ["Car"]))
+    assert 0.0 < recs[0]["iou"] < 0.5 and recs[0]["dyaw"] == pytest.approx(np.pi / 2, abs=1e-4)
     out = bench.summarise(recs, n_held=2)
-    assert out["n_boxed"] == 2 and out["turned"] == 0.5 and out["short_face"]["turned"] == 0.0
-    assert out["short_face"]["turned_rest"] == 1.0 and out["short_face"]["share"] == 0.5
-    # the short face runs along the line of sight (x = 3 m, z about 15 m), so its box's length runs across it
-    assert recs[0]["length_to_sight_deg"] > 60.0
-    assert out["short_face"]["by_length_to_sight"] == {
-        "under_45": {"n": 0, "turned": None},
-        "45_or_more": {"n": 1, "turned": 0.0},
-    }
-    trace.arrays["pgt_boxes_cam"][0, 0] += 0.5  # a stored box the settings do not give: refused
+    assert out["n_held"] == 2 and out["n_boxed"] == 1 and out["turned"] == 1.0
+    trace.arrays["pgt_boxes_cam"][0, 0] += 0.5
     with pytest.raises(ValueError, match="recomputed differ"):
-        bench.frame_rows(trace, gt, points_t.numpy())
-
-
-def test_static_boxes_benchmark_recomputes_boxes_made_from_every_point_in_clusters() -> None:
-    """A trace made with static_points="all" and cluster_m (the middle car of a parked row, boxed from every point
-    of frame t, its neighbours cut off) is recomputed from the frame's points, and needs them."""
-    from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
-
-    from .test_pseudo_gt import parked_row_scene
-
-    bench = _bench("static_boxes")
-    pts, T_cam_velo, centre_velo = parked_row_scene(np.random.default_rng(9))
-    K = 3
-    middle = pts[1500:3000]
-    kept = middle[np.abs(middle[:, 2] - 15.0) < 0.75]  # the tracked stretch: a short face alone
-    positions = torch.tensor(np.stack([kept] * (K + 1)), dtype=torch.float32)
-    cfg = PseudoGTConfig(K=K)  # static_points="all", cluster_m=0.3
-    pts_t = torch.tensor(pts, dtype=torch.float32)
-    _, trace = pseudo_gt_frame(
-        centre_velo, torch.tensor([0.6]), positions, T_cam_velo, cfg, dense=True, meta={"frame": 0}, points_t=pts_t
-    )
-    gt = kitti.Labels.from_boxes_cam(0, trace.arrays["pgt_boxes_cam"].copy(), ["Car"])
-    recs = bench.frame_rows(trace, gt, pts)
-    assert len(recs) == 1 and recs[0]["iou"] == pytest.approx(1.0, abs=1e-4) and not recs[0]["short"]
-    with pytest.raises(ValueError, match="every point"):
-        bench.frame_rows(trace, gt)
-    with pytest.raises(ValueError, match="recomputed differ"):  # the tracked stretch alone does not give that box
-        bench.frame_rows(trace, gt, kept)
+        bench.frame_rows(trace, kitti.Labels.from_boxes_cam(0, boxes, ["Car"]))
 
 
 class _FieldOf(torch.nn.Module):

@@ -223,7 +223,7 @@ def test_pseudo_gt_ctrl_c_keeps_traces_and_the_rerun_reuses_them(
     a = json.loads((whole / "summary.json").read_text())
     b = json.loads((cut / "summary.json").read_text())
     a.pop("seconds_per_frame"), b.pop("seconds_per_frame")
-    assert a == b and a["n_frames"] == n and a["n_positive"] + a["n_negative"] + a["n_oversized"] == 60 * n
+    assert a == b and a["n_frames"] == n and a["n_positive"] + a["n_negative"] == 60 * n
     for t in range(n):
         ta, tb = Trace.load(whole / "traces" / SYNTH_SEQ / f"{t:06d}.npz"), Trace.load(traces / f"{t:06d}.npz")
         assert ta.arrays.keys() == tb.arrays.keys()

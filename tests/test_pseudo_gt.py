@@ -158,48 +158,6 @@ def test_sampling_draws_half_from_each_set() -> None:
     assert untrained.index.numel() == 60 and not untrained.high.any()
 
 
-def test_near_points_finds_every_point_within_a_cell_and_none_beyond_three() -> None:
-    """near_points on random centres against a brute-force distance: each centre with a point within the cell side
-    is marked, none whose nearest point is farther than 2 * sqrt(2) cell sides."""
-    from sct_core.sampling import near_points
-
-    g = torch.Generator().manual_seed(3)
-    pts = torch.rand(300, 3, generator=g) * torch.tensor([30.0, 20.0, 2.0]) - torch.tensor([0.0, 10.0, 1.0])
-    centres = torch.rand(5000, 3, generator=g) * torch.tensor([32.0, 22.0, 2.0]) - torch.tensor([1.0, 11.0, 1.0])
-    cell = 0.26
-    got = near_points(centres, pts, cell)
-    nearest = torch.cdist(centres[:, :2], pts[:, :2]).min(dim=1).values
-    assert bool(got[nearest <= cell].all()) and not bool(got[nearest > 2 * 2**0.5 * cell].any())
-    assert 0 < int(got.sum()) < len(centres)
-    assert not near_points(centres, pts[:0], cell).any()
-
-
-def test_low_draws_near_points_draw_the_low_half_where_points_are() -> None:
-    """low_draws="near_points": the N/2 low-confidence draws fall on pixels near a tracked point (here a car's
-    pixels, 1 % of a 100 x 100 grid of centres), where the paper's uniform draw puts nearly none; the high half is
-    drawn as before."""
-    rng = np.random.default_rng(4)
-    K = 3
-    pts = box_surface_points(np.array([1.0, 0.8, 15.0]), np.array([4.2, 1.5, 1.8]), 0.0, 800, rng)
-    positions = torch.tensor(np.stack([pts + [0.8 * k, 0.0, 0.0] for k in range(K + 1)]), dtype=torch.float32)
-    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    xs, ys = torch.meshgrid(torch.linspace(2.5, 40, 100), torch.linspace(-18, 18, 100), indexing="ij")
-    centres_velo = torch.stack([xs.ravel(), ys.ravel(), torch.full((10000,), -0.9)], dim=1)
-    kappa = torch.full((10000,), 0.01)
-    kappa[:500] = 0.5  # a high set far from the car
-    near = []
-    for draws in ("all", "near_points"):
-        cfg = PseudoGTConfig(K=K, low_draws=draws)
-        _, trace = frame_targets(centres_velo, kappa, positions, T_cam_velo, cfg)
-        high = trace.arrays["pixel_high"]
-        assert int(high.sum()) == 30 and bool((trace.arrays["pixel_index"][high] < 500).all())
-        low = trace.arrays["centre_cam"][~high]  # cam: x right, z forward; the car's centre is at (1, 15)
-        near.append(int((np.hypot(low[:, 0] - 1.0, low[:, 2] - 15.0) < 3.0).sum()))
-    assert near[0] <= 3 and near[1] == 30
-    with pytest.raises(ValueError, match="low_draws"):
-        frame_targets(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K, low_draws="some"))
-
-
 def test_robust_confidence_is_the_mean_over_the_8_nearest() -> None:
     # A 5 x 5 grid of unit spacing: the centre's 8 nearest are its 8 grid neighbours.
     yy, xx = torch.meshgrid(torch.arange(5.0), torch.arange(5.0), indexing="ij")
@@ -313,41 +271,6 @@ def test_amodal_box_of_a_car_seen_from_behind_grows_away_from_the_sensor() -> No
         torch.tensor([0.0, 0, 30]),
     )
     assert box.centre[0, 2].item() == pytest.approx(10.05 - 4.58 / 2, abs=0.01)
-
-
-def test_amodal_length_of_a_car_whose_near_end_is_hidden_grows_both_ways() -> None:
-    """An oncoming car 20 m ahead (its length along camera z), of which only 2 m behind a hidden bonnet are seen,
-    with the car ahead of it 4-8 m nearer on the same line of sight. Grown away from the sensor the box starts at
-    the seen part; with that car as an occluder the unseen length is split, half towards the sensor. Without
-    anything in front (the car's own points as occluders) nothing changes, nor with the occluder off to the side;
-    the width is not split, and a set ``may_hide`` leaves out is not tested."""
-    rng = np.random.default_rng(5)
-
-    def block(x: float, z0: float, z1: float, n: int) -> np.ndarray:
-        return np.c_[rng.uniform(x - 0.9, x + 0.9, n), rng.uniform(0.2, 1.2, n), rng.uniform(z0, z1, n)]
-
-    car = torch.tensor(block(2.0, 19.8, 21.8, 300), dtype=torch.float32)
-    ahead = torch.tensor(block(2.0, 12.0, 16.2, 300), dtype=torch.float32)
-    aside = torch.tensor(block(-6.0, 12.0, 16.2, 300), dtype=torch.float32)
-    set_id, point = _pairs([300])
-    phi, anchor = torch.tensor([np.pi / 2]), LWH[2:3][None]  # length along z; the Car anchor
-    plain = fit_amodal(car, set_id, point, 1, phi, anchor)
-    near = float(car[:, 2].min())
-    assert plain.centre[0, 2].item() == pytest.approx(near + 4.58 / 2, abs=0.01)
-    hidden = fit_amodal(torch.cat([car, ahead]), set_id, point, 1, phi, anchor, occluders=torch.cat([car, ahead]))
-    seen = float(car[:, 2].max()) - near
-    assert hidden.dims[0, 0].item() == pytest.approx(4.58, abs=1e-4)
-    assert hidden.centre[0, 2].item() == pytest.approx(near - (4.58 - seen) / 2 + 4.58 / 2, abs=0.01)
-    assert torch.equal(hidden.dims, plain.dims) and hidden.centre[0, 0].item() == pytest.approx(
-        plain.centre[0, 0].item(), abs=1e-5
-    )
-    for occluders in (car, torch.cat([car, aside])):
-        free = fit_amodal(car, set_id, point, 1, phi, anchor, occluders=occluders)
-        assert torch.allclose(free.centre, plain.centre)
-    # A set left out of the test (may_hide: only sets coming towards the sensor) grows away as before.
-    both = torch.cat([car, ahead])
-    kept = fit_amodal(both, set_id, point, 1, phi, anchor, occluders=both, may_hide=torch.tensor([False]))
-    assert torch.allclose(kept.centre, plain.centre)
 
 
 def test_amodal_box_stands_on_the_road_when_its_crop_holds_the_bottom() -> None:
@@ -536,10 +459,10 @@ def _two_lanes(gap_z: float, K: int, rng: np.random.Generator) -> torch.Tensor:
     return torch.tensor(np.stack([scene + [0.8 * k, 0.0, 0.0] for k in range(K + 1)]), dtype=torch.float32)
 
 
-def test_a_crop_holding_two_cars_is_ignored_with_oversize_ignore() -> None:
+def test_a_crop_holding_two_cars_keeps_its_measured_box() -> None:
     """The Car cylinder (radius 2.47 m) about a car also holds the near side of the car in the next lane, 3 m
-    away, and both move alike: the set is 3.3 m wide, more than any anchor holds. "keep" makes that box the
-    target, "ignore" leaves the pixel out of the loss."""
+    away, and both move alike: the set is 3.3 m wide, more than any anchor holds, and its measured box is the
+    target, not completed. Lanes 6 m apart: the crop holds one car, completed to the Car anchor's width."""
     K = 3
     positions = _two_lanes(3.0, K, np.random.default_rng(8))
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
@@ -548,23 +471,17 @@ def test_a_crop_holding_two_cars_is_ignored_with_oversize_ignore() -> None:
     keep, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     assert keep.positive.tolist() == [True] and trace.arrays["completed_by"].tolist() == [-1]
     assert keep.dims_lwh[0, 1].item() > 1.88 * 1.25  # velo width: both cars' near sides
-    cfg = PseudoGTConfig(K=K, oversize="ignore")
-    dropped, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
-    assert dropped.positive.tolist() == [False] and dropped.ignore.tolist() == [True]
-    assert dropped.kappa.tolist() == [0.0] and trace.arrays["pgt_pixel"].size == 0
-    assert trace.arrays["oversized"].tolist() == [True] and trace.arrays["ignored"].tolist() == [True]
-    # Lanes 6 m apart: the crop holds one car, which stays U+.
     apart = _two_lanes(6.0, K, np.random.default_rng(8))
-    one, trace = frame_targets(centre_velo, kappa, apart, T_cam_velo, cfg, dense=True)
-    assert one.positive.tolist() == [True] and trace.arrays["oversized"].tolist() == [False]
+    one, trace = frame_targets(centre_velo, kappa, apart, T_cam_velo, PseudoGTConfig(K=K), dense=True)
+    assert one.positive.tolist() == [True] and trace.arrays["completed_by"].tolist() == [2]
     np.testing.assert_allclose(one.dims_lwh[0].numpy(), [4.2, 1.8, 1.63], atol=0.03)
 
 
 def test_a_short_stretch_of_a_moving_car_is_completed_to_the_chosen_anchor() -> None:
     """1.5 m of a car's side moving along its length: with the paper's anchor rule (anchor_hold None) the Car crop
-    is chosen (the largest anchor that passes). "smallest" completes it to the Cyclist anchor that holds it;
-    "chosen" (the default) to the Car anchor. With anchor_hold 0.9 (the default) the Cyclist crop, which holds the
-    whole stretch, is chosen and completed: a 1.5 m box, the price of boxing cyclists as cyclists."""
+    is chosen (the largest anchor that passes) and the box completed to the Car anchor. With anchor_hold 0.9 (the
+    default) the Cyclist crop, which holds the whole stretch, is chosen and completed: a 1.5 m box, the price of
+    boxing cyclists as cyclists."""
     rng = np.random.default_rng(9)
     K = 3
     side = np.c_[rng.uniform(-0.6, 0.6, 400) * 1.25, rng.uniform(0.2, 1.2, 400), rng.uniform(11.97, 12.03, 400)]
@@ -572,14 +489,10 @@ def test_a_short_stretch_of_a_moving_car_is_completed_to_the_chosen_anchor() -> 
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centre_velo = torch.tensor([[0.0, 0.7, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     kappa = torch.tensor([0.5])
-    cfg = PseudoGTConfig(K=K, amodal_anchor="smallest", anchor_hold=None)
-    small, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
-    assert small.positive.tolist() == [True] and small.anchor.tolist() == [2]
-    assert trace.arrays["completed_by"].tolist() == [1]
-    np.testing.assert_allclose(small.dims_lwh[0, :2].numpy(), [1.5, 0.54], atol=0.02)
     cfg = PseudoGTConfig(K=K, anchor_hold=None)
     chosen, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
-    assert chosen.positive.tolist() == [True] and trace.arrays["completed_by"].tolist() == [2]
+    assert chosen.positive.tolist() == [True] and chosen.anchor.tolist() == [2]
+    assert trace.arrays["completed_by"].tolist() == [2]
     np.testing.assert_allclose(chosen.dims_lwh[0].numpy(), [4.58, 1.88, 1.63], atol=0.02)
     held, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
     assert held.anchor.tolist() == [1] and trace.arrays["completed_by"].tolist() == [1]
@@ -634,35 +547,6 @@ def test_a_parked_car_is_left_out_of_the_confidence_loss_a_wall_and_a_pole_are_n
     assert not target.ignore.any()
 
 
-def test_ignore_parts_leaves_out_the_roof_of_a_car_hidden_behind_another_and_hold_parts_holds_it() -> None:
-    """pgt.ignore_parts: a car whose lower 1.2 m another hides shows 0.4 m of roof (a quarter of the Car anchor's
-    height, below static_min_height): a negative by default, left out with ignore_parts, never held; a wall as
-    long as a row of cars stays a negative. With hold_parts a confident roof is held at 1, with no box."""
-    rng = np.random.default_rng(3)
-    K = 3
-    # Camera frame, y down: the roof's band is 0.2-0.6 m above the ground at y = 1.6 (the car's top at y = 0).
-    roof = np.c_[rng.uniform(2.1, 3.9, 300), rng.uniform(0.0, 0.4, 300), rng.uniform(18.0, 22.2, 300)]
-    wall = box_surface_points(np.array([-7.0, -0.5, 14.0]), np.array([8.0, 4.0, 0.3]), np.pi / 2, 800, rng)
-    scene = np.concatenate([roof, wall])
-    positions = torch.tensor(np.stack([scene] * (K + 1)), dtype=torch.float32)
-    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    centres_velo = torch.tensor([[3.0, 0.2, 20.1], [-7.0, -0.5, 14.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    for parts, ignored in ((False, [False, False]), (True, [True, False])):
-        cfg = PseudoGTConfig(K=K, ignore_parts=parts)
-        for kappa in (0.01, 0.6):  # held needs the whole shape: a confident fragment is not pulled up either
-            target, _ = frame_targets(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
-            assert not target.positive.any()
-            assert target.ignore.tolist() == ignored and target.kappa.tolist() == [0.0, 0.0]
-    # hold_parts: the roof the network already finds (robust confidence above static_confident) is pulled up, with
-    # no box; below it the roof stays left out. The wall stays a negative either way.
-    cfg = PseudoGTConfig(K=K, ignore_parts=True, hold_parts=True)
-    for kappa, held in ((0.6, True), (0.01, False)):
-        target, trace = frame_targets(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
-        assert not target.positive.any() and not target.static.any()
-        assert target.kappa.tolist() == [float(held), 0.0] and target.ignore.tolist() == [not held, False]
-        assert trace.arrays["held"].tolist() == [held, False]
-
-
 def test_a_parked_car_the_network_finds_keeps_a_confidence_target_of_one() -> None:
     """static_confident: an object-like static U- pixel above the threshold is pulled up, not left out."""
     rng = np.random.default_rng(7)
@@ -694,63 +578,27 @@ def rear_and_side_scene() -> tuple[int, torch.Tensor, torch.Tensor, torch.Tensor
     return K, positions, T_cam_velo, centres_velo
 
 
-def test_amodal_occlusion_splits_the_length_of_an_oncoming_car_behind_another_and_of_no_car_driving_away() -> None:
-    """pgt.amodal_occlusion in the pseudo-GT of a frame: the cabin and rear (2 m) of a car coming towards the
-    sensor, a car 4-8 m nearer on the same line of sight in frame t's points. Off, its box grows away from the
-    sensor from the cabin; on, half of the unseen length grows towards it. The same points driving away (their
-    near end is a rear, seen) keep the box grown away."""
-    rng = np.random.default_rng(11)
-    K = 3
-    car = np.c_[rng.uniform(1.1, 2.9, 400), rng.uniform(0.2, 1.2, 400), rng.uniform(19.8, 21.8, 400)]
-    ahead = np.c_[rng.uniform(1.1, 2.9, 400), rng.uniform(0.2, 1.2, 400), rng.uniform(12.0, 16.2, 400)]
-    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    centre_velo = torch.tensor([[2.0, 0.7, 20.8]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    kappa = torch.tensor([0.5])
-    near, seen = float(car[:, 2].min()), float(car[:, 2].max() - car[:, 2].min())
-    for step, towards in ((-0.8, True), (0.8, False)):
-        positions = torch.tensor(np.stack([car + [0.0, 0.0, step * k] for k in range(K + 1)]), dtype=torch.float32)
-        points_t = torch.cat([positions[0], torch.tensor(ahead, dtype=torch.float32)])
-        out = {}
-        for on in (False, True):
-            cfg = PseudoGTConfig(K=K, amodal_occlusion=on)
-            target, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=points_t)
-            assert target.positive.tolist() == [True] and target.dims_lwh[0, 0].item() == pytest.approx(4.58, abs=0.02)
-            out[on] = target.centre_velo[0, 0].item()  # velo x = camera z
-        assert out[False] == pytest.approx(near + 4.58 / 2, abs=0.05)
-        if towards:
-            assert out[True] == pytest.approx(near - (4.58 - seen) / 2 + 4.58 / 2, abs=0.05)
-        else:
-            assert out[True] == pytest.approx(out[False], abs=1e-4)
-
-
-def test_held_static_cars_get_boxes_from_frame_t_across_the_face_they_show() -> None:
-    """static_box: one car shows a 1.8 m face (its rear), the other a 4.2 m side; both are static and held. The
-    rear's box runs across the face, grown to the Car anchor away from the sensor; the side keeps its length."""
+def test_held_static_cars_get_boxes_from_frame_t_unless_they_show_one_short_face() -> None:
+    """static_box: one car shows a 1.8 m face (its rear, or a side cut short: frame t alone cannot tell), the other
+    a 4.2 m side; both are static and held. The side gets a box of its length from frame t, grown to the Car
+    anchor's width away from the sensor; the short face gets none and stays held at 1."""
     K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
-    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
+    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
     target, trace = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
-    assert target.positive.tolist() == [True, True] and target.anchor.tolist() == [2, 2]
-    assert trace.arrays["held"].tolist() == [True, True]
-    # They passed no motion test: their kappa of equation 5 is not their score.
-    assert pgt_scores(trace.arrays).tolist() == [0.0, 0.0]
-    boxes = trace.arrays["pgt_boxes_cam"]  # x, y, z, h, w, l, ry
-    np.testing.assert_allclose(boxes[:, 5], [4.58, 4.2], atol=0.02)
-    # The rear face lies in the plane x = 3 (normal along x): the car extends from it along +x, away from the
-    # sensor; the side lies along z.
-    assert boxes[0, 0] == pytest.approx(3.0 + 4.58 / 2, abs=0.05) and abs(np.sin(boxes[0, 6])) < 0.05
-    assert boxes[1, 2] == pytest.approx(15.0, abs=0.05) and abs(np.cos(boxes[1, 6])) < 0.05
-    assert target.static.tolist() == [True, True]
+    assert target.positive.tolist() == [False, True] and target.static.tolist() == [False, True]
+    assert target.anchor.tolist()[1] == 2
+    assert target.kappa.tolist() == [1.0, 1.0] and trace.arrays["held"].tolist() == [True, True]
+    assert trace.arrays["short_face"].tolist() == [True, False]
+    # It passed no motion test: its kappa of equation 5 is not its score.
+    assert pgt_scores(trace.arrays).tolist() == [0.0]
+    box = trace.arrays["pgt_boxes_cam"][0]  # x, y, z, h, w, l, ry
+    assert box[5] == pytest.approx(4.2, abs=0.02) and box[4] == pytest.approx(1.88, abs=0.02)
+    # The side lies along z at x = -4: the box beside it, away from the sensor.
+    assert box[2] == pytest.approx(15.0, abs=0.05) and abs(np.cos(box[6])) < 0.05
+    assert box[0] == pytest.approx(-4.0 - 1.88 / 2, abs=0.05)
     without = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
     target, _ = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
     assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0] and not target.static.any()
-    # static_short_face="skip" (the default): the 1.8 m face could be a rear or a cut side, so that car gets no
-    # box; it stays held at 1. The 4.2 m side is longer than any width: boxed as before.
-    skip = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
-    target, trace = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, skip, dense=True)
-    assert target.positive.tolist() == [False, True] and target.static.tolist() == [False, True]
-    assert target.kappa.tolist() == [1.0, 1.0] and trace.arrays["held"].tolist() == [True, True]
-    assert trace.arrays["short_face"].tolist() == [True, False]
-    np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"], boxes[1:], atol=1e-6)
 
 
 def test_lshape_yaw_finds_the_edges_of_an_l_where_the_principal_axis_runs_between_them() -> None:
@@ -778,59 +626,6 @@ def test_lshape_yaw_finds_the_edges_of_an_l_where_the_principal_axis_runs_betwee
         3,
     )
     assert two[0].item() == pytest.approx(got) and two[2].item() == 0.0
-
-
-def test_static_short_face_by_line_of_sight_tells_a_rear_from_a_cut_side() -> None:
-    """static_short_face="sight": two static 1.8 m faces. One runs across the line of sight (a car's rear seen
-    from behind): the width, the box grown away from the sensor along the line of sight. The other runs along the
-    line of sight (a side seen at a grazing angle, cut short): the length, so the box runs along it."""
-    rng = np.random.default_rng(3)
-    K = 3
-    rear = box_surface_points(np.array([4.0, 0.8, 20.0]), np.array([1.8, 1.4, 0.05]), 0.0, 400, rng)  # spans x
-    side = box_surface_points(np.array([-4.0, 0.8, 15.0]), np.array([0.05, 1.4, 1.8]), 0.0, 400, rng)  # spans z
-    positions = torch.tensor(np.stack([np.concatenate([rear, side])] * (K + 1)), dtype=torch.float32)
-    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    centres_velo = torch.tensor([[4.0, 0.8, 20.5], [-4.3, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="sight")
-    target, trace = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
-    assert target.positive.tolist() == [True, True] and target.static.tolist() == [True, True]
-    assert trace.arrays["short_face"].tolist() == [True, True]
-    boxes = trace.arrays["pgt_boxes_cam"]  # x, y, z, h, w, l, ry; length along (cos ry, -sin ry) in (x, z)
-    # the rear: length along z (|sin ry| = 1), grown from the face at z = 20 away from the sensor
-    assert abs(np.sin(boxes[0, 6])) > 0.99 and boxes[0, 2] == pytest.approx(20.0 + 4.58 / 2, abs=0.1)
-    # the cut side: length along z too, the box beside the face, away from the sensor in x
-    assert abs(np.sin(boxes[1, 6])) > 0.99 and boxes[1, 0] == pytest.approx(-4.0 - 1.88 / 2, abs=0.1)
-    # "width" takes both as rears: the side's box turns a quarter
-    width = PseudoGTConfig(K=K, static_confident=0.3, static_box=True, static_short_face="width")
-    _, trace_w = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, width, dense=True)
-    assert abs(np.cos(trace_w.arrays["pgt_boxes_cam"][1, 6])) > 0.99
-
-
-def test_target_boxes_fitted_to_every_point_of_frame_t_recover_a_car_whose_front_lost_its_tracks() -> None:
-    """An oncoming car 14 m ahead whose front half lost its tracks (track.track_points ends a track that lands on
-    a nearer surface at a depth edge): the motion score needs only the tracked rear half, but the box of that half
-    is a 2.1 m fragment completed to the anchor from its near end, 2 m past the car. box_points="all" fits the box
-    to every point of frame t in the crop: the whole car."""
-    rng = np.random.default_rng(11)
-    K = 3
-    car = box_surface_points(np.array([0.0, 0.9, 14.0]), np.array([4.2, 1.5, 1.8]), -np.pi / 2, 1500, rng)
-    rear = car[car[:, 2] > 14.0]
-    positions = torch.tensor(np.stack([rear + [0.0, 0.0, -0.8 * k] for k in range(K + 1)]), dtype=torch.float32)
-    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    centre_velo = torch.tensor([[0.0, 0.9, 14.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    kappa = torch.tensor([0.5])
-    tracked, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K), dense=True)
-    cfg = PseudoGTConfig(K=K, box_points="all")
-    every, _ = frame_targets(
-        centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=torch.tensor(car, dtype=torch.float32)
-    )
-    assert tracked.positive.tolist() == every.positive.tolist() == [True]
-    # velo x = cam z: the car's centre is (14, 0) in velo x-y.
-    assert tracked.centre_velo[0, 0].item() > 15.0
-    torch.testing.assert_close(every.centre_velo[0, :2], torch.tensor([14.0, 0.0]), atol=0.05, rtol=0)
-    assert every.dims_lwh[0, 0].item() == pytest.approx(4.2, abs=0.05)
-    with pytest.raises(ValueError, match="points_t"):
-        pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
 
 
 # -------------------------------------------------------------------------------------------------- clusters
@@ -905,28 +700,25 @@ def test_clusters_let_a_car_parked_in_a_row_pass_the_object_like_test_and_get_it
         frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K, cluster_m=0.0), dense=True)
 
 
-def test_static_points_all_boxes_a_parked_car_whose_tracks_were_mostly_lost() -> None:
-    """Only a 1.5 m stretch of the middle car's side kept its tracks. The static box of the tracked points sees a
-    face no longer than a width, which static_short_face="skip" leaves without a box; static_points="all" boxes
-    the car from every point of frame t."""
+def test_static_boxes_use_every_point_of_frame_t_a_parked_car_whose_tracks_were_mostly_lost() -> None:
+    """Only a 1.5 m stretch of the middle car's side kept its tracks. A static box of the tracked points alone would
+    see a face no longer than a width, which gets no box; from every point of frame t (``points_t``) the car is
+    boxed whole."""
     K = 3
     pts, T_cam_velo, centre_velo = parked_row_scene(np.random.default_rng(9))
     middle = pts[1500:3000]
     kept = middle[np.abs(middle[:, 2] - 15.0) < 0.75]
     positions = torch.tensor(np.stack([kept] * (K + 1)), dtype=torch.float32)
     kappa = torch.tensor([0.6])
-    old = PseudoGTConfig(K=K, static_points="tracked")
-    tracked, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, old, dense=True)
+    cfg = PseudoGTConfig(K=K)  # cluster_m=0.3: the default
+    tracked, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)  # points_t: tracked
     assert trace.arrays["held"].tolist() == [True] and trace.arrays["short_face"].tolist() == [True]
     assert tracked.positive.tolist() == [False]
-    cfg = PseudoGTConfig(K=K)  # static_points="all", cluster_m=0.3: the defaults
     every, trace = frame_targets(
         centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=torch.tensor(pts, dtype=torch.float32)
     )
     assert every.positive.tolist() == [True] and every.static.tolist() == [True]
     assert trace.arrays["pgt_boxes_cam"][0, 5] == pytest.approx(4.2, abs=0.05)
-    with pytest.raises(ValueError, match="points_t"):
-        pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
 
 
 def test_the_trace_keeps_the_points_and_the_final_crop_each_static_box_was_fitted_to(tmp_path: Path) -> None:
@@ -940,7 +732,7 @@ def test_the_trace_keeps_the_points_and_the_final_crop_each_static_box_was_fitte
     centre_velo = torch.tensor([[10.0, 0.8, 30.0], [-4.0, 0.8, 16.5]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     middle = pts[1500:3000]
     positions = torch.tensor(np.stack([middle[np.abs(middle[:, 2] - 15.0) < 0.75]] * (K + 1)), dtype=torch.float32)
-    cfg = PseudoGTConfig(K=K)  # static_points="all", cluster_m=0.3, static_box: the defaults
+    cfg = PseudoGTConfig(K=K)  # cluster_m=0.3, static_box: the defaults
     points_t = torch.tensor(pts, dtype=torch.float32)
     kappa = torch.tensor([0.6, 0.6])
     target, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=points_t)
@@ -968,10 +760,9 @@ def test_the_trace_keeps_the_points_and_the_final_crop_each_static_box_was_fitte
     members = fp[a["static_member_point"]]
     box, *_ = static_boxes(members, *args, cfg)
     np.testing.assert_allclose(boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy(), a["pgt_boxes_cam"], atol=1e-4)
-    # static_points="tracked": the points of frame t are the tracked ones; the short face they show gets no box
-    # (static_short_face="skip") but the crop it would be fitted to is kept.
-    tracked = dataclasses.replace(cfg, static_points="tracked")
-    _, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, tracked, dense=True)
+    # With only the tracked points as frame t's, the short face they show gets no box, but the crop it would be
+    # fitted to is kept.
+    _, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=positions[0])
     assert trace is not None and trace.arrays["short_face"].tolist() == [False, True]
     np.testing.assert_array_equal(trace.arrays["frame_points"], positions[0].numpy())
     assert len(trace.arrays["static_member_point"]) > 0 and set(trace.arrays["static_member_row"].tolist()) == {1}
@@ -1019,3 +810,25 @@ def test_segment_extremes_equal_a_loop_over_segments_and_zero_the_empty_ones(see
         out = _segment_extreme(values, lengths, reduce)
         want = torch.stack([fn(v, 0) if len(v) else torch.zeros(5) for v in torch.split(values, lengths.tolist())])
         assert torch.equal(out, want), reduce
+
+
+def test_stored_configs_naming_removed_settings_load_only_with_their_kept_value(tmp_path: Path) -> None:
+    """A checkpoint's run config may name a setting this version removed: with the value it always has now it
+    loads (the shipped checkpoint's config names all of them); with another it is an error naming the file and
+    the setting, and ``--set`` of a removed setting names it as unknown."""
+    from sct_core.pseudo_gt import REMOVED_SETTINGS
+    from sct_core.pseudo_gt_job import load_model
+    from sct_core.train import ExperimentConfig
+
+    asset = Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt"
+    state = torch.load(asset, map_location="cpu", weights_only=True)
+    assert set(REMOVED_SETTINGS) <= set(state["experiment"]["pgt"])  # stored before they were removed
+    cfg = ExperimentConfig.from_json(state["experiment"], source=str(asset))
+    assert cfg.pgt == PseudoGTConfig()
+    changed = tmp_path / "old.pt"
+    state["experiment"]["pgt"]["box_points"] = "all"
+    torch.save(state, changed)
+    with pytest.raises(ValueError, match=r"old\.pt: pgt\.box_points='all' is no longer supported"):
+        load_model(changed, torch.device("cpu"))
+    with pytest.raises(ValueError, match="has no setting 'low_draws'"):
+        ExperimentConfig.tiny().with_overrides(["pgt.low_draws=near_points"])

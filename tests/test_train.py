@@ -274,26 +274,22 @@ def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pyt
         assert got["kappa_pos"] == plain["kappa_pos"] and got["kappa_neg"] == plain["kappa_neg"]
 
 
-@pytest.mark.parametrize("setting", [{}, {"box_points": "all"}])
-def test_frames_carry_every_candidate_point_when_boxes_are_fitted_to_them(
-    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, setting: dict
+def test_frames_carry_every_candidate_point_of_frame_t(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """pgt.static_points="all" (the default) or pgt.box_points="all": each training frame carries every candidate
-    point of frame t (tracked or not), the tracked ones among them, and training runs on them; with both
-    "tracked" a frame carries none."""
+    """Each training frame carries every candidate point of frame t (tracked or not: what the static extensions
+    look at), the tracked ones among them, and training runs on them."""
     from sct_core.train import FrameDataset, collate
 
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
-    base = _cfg(ExperimentConfig.tiny(), epochs=1)
-    cfg = dataclasses.replace(base, pgt=dataclasses.replace(base.pgt, **setting))
+    cfg = _cfg(ExperimentConfig.tiny(), epochs=1)
     item = FrameDataset(synth_root, cfg.seqs, cfg)[0]
     pts, tracked = item["points_t"].numpy(), item["positions"][0].numpy()
     assert pts.shape[1] == 3 and len(pts) > len(tracked) > 0
     # every tracked point is one of them (same frame, same camera frame)
     nearest = np.abs(pts[None, :, :] - tracked[:50, None, :]).sum(-1).min(axis=1)
     assert float(nearest.max()) < 1e-4
-    neither = dataclasses.replace(base, pgt=dataclasses.replace(base.pgt, static_points="tracked"))
-    assert "points_t" in collate([item]) and "points_t" not in FrameDataset(synth_root, base.seqs, neither)[0]
+    assert torch.equal(collate([item])["points_t"][0], item["points_t"])
     summary = train(synth_root, tmp_path / "run", cfg, device="cpu", progress=False, max_steps=1)
     assert summary["step"] >= 1
 
@@ -408,9 +404,8 @@ def test_prepare_caches_the_tracks_training_reads(synth_root: Path, tmp_path: Pa
         got_rows, got_cam = prepared.frame_points(t, None, scan, cached)
         np.testing.assert_array_equal(got_rows, rows)
         np.testing.assert_allclose(got_cam, cam, rtol=0, atol=1e-9)
-        _, points_t = prepared.pseudo_gt_inputs(t, K, True, None, scan)
+        _, points_t = prepared.pseudo_gt_inputs(t, K, None, scan)
         np.testing.assert_allclose(points_t, cam, rtol=0, atol=1e-9)
-        assert prepared.pseudo_gt_inputs(t, K, False)[1] is None
     narrow = BevConfig(x_range_m=(2.5, 20.0))
     rows_narrow, _ = prepared.frame_points(0, narrow, None, prepared.tracks(0, K))
     assert 0 < len(rows_narrow) < len(prepared.tracks(0, K).candidates)

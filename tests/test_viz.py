@@ -77,17 +77,16 @@ def test_serve_unknown_sequence_lists_available(synth_root: Path, capsys: pytest
 
 
 def test_pixel_status_names_why_a_pixel_is_left_out() -> None:
-    def status(positive: bool, ignored: bool, oversized: bool, held: bool = False, short: bool = False) -> str:
-        d = PixelDetail(0, (0, 0), True, 0.5, 0.5, [], [], [], [], positive, 2, ignored, oversized, held, short)
+    def status(positive: bool, ignored: bool, held: bool = False, short: bool = False) -> str:
+        d = PixelDetail(0, (0, 0), True, 0.5, 0.5, [], [], [], [], positive, 2, ignored, held, short)
         return d.status
 
-    assert status(True, False, False) == "U+"
-    assert status(False, False, False) == "U-"
-    assert status(False, True, False) == "U- ignored"
-    assert status(False, True, True) == "ignored: no anchor holds it"
-    assert status(False, False, False, held=True) == "U- held at 1"
-    assert status(False, False, False, held=True, short=True) == "U- held at 1, one short face"
-    assert status(True, False, False, held=True) == "U+ static"
+    assert status(True, False) == "U+"
+    assert status(False, False) == "U-"
+    assert status(False, True) == "U- ignored"
+    assert status(False, False, held=True) == "U- held at 1"
+    assert status(False, False, held=True, short=True) == "U- held at 1, one short face"
+    assert status(True, False, held=True) == "U+ static"
 
 
 def test_tp_fp_fn_sets_of_a_hand_built_frame() -> None:
