@@ -79,7 +79,7 @@ def main() -> None:
     print(
         f"predict per frame, 1 thread: {summary['network_only_flip']} ms network and decoding, "
         f"{summary['refine_flip']} ms refined ({summary['refine_flip_no_long_boxes']} ms with --no-long-boxes; one "
-        f"pass of the network: {summary['network_only']} / {summary['refine']} ms; with --turns 5 -5: "
+        f"pass of the network: {summary['network_only']} / {summary['refine']} ms; with --turns-deg 5 -5: "
         f"{summary['refine_flip_turns']} ms refined)"
     )
 

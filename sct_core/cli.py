@@ -13,6 +13,7 @@ no traceback is printed.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -22,6 +23,7 @@ import tyro
 
 from sct_core import kitti
 from sct_core.data import cache_dir, ensure_sequences, parse_frames, resolve_root
+from sct_core.decoding import DecodeConfig
 from sct_core.outputs import check_output
 
 RootArg = Annotated[
@@ -427,26 +429,30 @@ def train(
         )
 
 
+@dataclasses.dataclass(frozen=True)
+class _DecodeOptions(DecodeConfig):
+    """DecodeConfig as `sct-core predict` parses it: checked when predict builds the DecodeConfig, so that a value
+    out of range is the command's one-line error rather than the parser's."""
+
+    def __post_init__(self) -> None:
+        pass
+
+
+DEFAULT_DECODE = _DecodeOptions()
+
+
 def predict(
     checkpoint: Path,
     seq: str,
     out: Path,
     root: RootArg = None,
-    score_threshold: float = 0.1,
-    nms_iou: float = 0.25,
-    vote_radius: float = 1.0,
-    support: bool = True,
-    refine: bool = True,
-    refine_iou: float = 0.1,
-    refit_nms_iou: float = 0.1,
-    long_boxes: bool = True,
-    flip: bool = True,
-    turns: tuple[float, ...] = (),
+    decode: Annotated[_DecodeOptions, tyro.conf.OmitArgPrefixes] = DEFAULT_DECODE,
     device: Literal["cpu", "cuda"] = "cpu",
     split: Split = "training",
     force: bool = False,
 ) -> None:
-    """Detect boxes in every frame of a sequence (peak picking and rotated NMS) as a KITTI results file.
+    """Detect boxes in every frame of a sequence (peaks, rotated NMS, the refit to the scan) as a KITTI results
+    file.
 
     Frames without a scan are skipped and counted. Beside the results, predict.json records per sequence what made
     them: the checkpoint and its sha256, every decode setting, the frames predicted and skipped.
@@ -458,44 +464,15 @@ def predict(
             predict.json; never in a data set's modality folders (label_02 ...), and a file there that is not an
             earlier prediction (one predict.json lists) is replaced only with --force.
         root: KITTI tracking root.
-        score_threshold: smallest confidence kept, in [0, 1].
-        nms_iou: BEV IoU above which the lower-scored box is suppressed, in [0, 1].
-        vote_radius: metres, in [0, 10]; each kept box becomes the confidence-weighted mean of the boxes predicted
-            this close to it (0: the peak's box alone).
-        support: score each box by its confidence times s / (1 + s), s the confidence of the pixels that predict its
-            centre per pixel of its footprint (--no-support: the peak's confidence).
-        refine: refit each box to the scan's points about it, as the static pseudo-GT boxes are fitted
-            (--no-refine: the network's boxes as they are).
-        refine_iou: a refitted box replaces the network's only if their BEV IoU is at least this, in [0, 1].
-        refit_nms_iou: with --refine, BEV IoU in [0, 1] above which a box that overlaps a higher-scored one after
-            the refit is dropped (NMS again after the refit; 1: every box kept).
-        long_boxes: with --refine, a box whose cluster of points runs on past it is refitted to the whole cluster
-            where that is a vehicle longer than every anchor (a truck, a bus), and the boxes on it dropped
-            (--no-long-boxes: every box keeps to its anchor's size).
-        flip: decode the mean of the network's outputs for the BEV image and for its mirror in y (--no-flip: one
-            pass, the image alone).
-        turns: degrees, each non-zero within +-45, e.g. --turns 5 -5: also look at the scan turned about the sensor
-            by each angle (each with its mirror under the flip) and decode the mean of every look; each turn costs
-            the passes of one more image.
+        decode: the decoding settings, one option per field of DecodeConfig.
         device: cpu or cuda.
         split: training or testing.
         force: replace files in --out that are not an earlier prediction.
     """
-    from sct_core.predict import DecodeConfig, read_prediction_records, run_predict
+    from sct_core.predict import read_prediction_records, run_predict
 
     name = kitti.seq_name(seq, "--seq")
-    cfg = DecodeConfig(
-        score_threshold=score_threshold,
-        nms_iou=nms_iou,
-        vote_radius_m=vote_radius,
-        support=support,
-        refine=refine,
-        refine_iou=refine_iou,
-        refit_nms_iou=refit_nms_iou,
-        long_boxes=long_boxes,
-        flip=flip,
-        turns_deg=turns,
-    )
+    cfg = DecodeConfig(**{f.name: getattr(decode, f.name) for f in dataclasses.fields(DecodeConfig)})
     data_root = ensure_sequences(resolve_root(root), [name])
     path = run_predict(checkpoint, data_root.path, name, out, cfg, device, split, force=force)
     record = (read_prediction_records(Path(out)) or {}).get(name)

@@ -76,7 +76,6 @@ __all__ = [
 Reduction = Literal["none", "mean", "sum"]
 Normalise = Literal["sum", "mean_per_pixel"]
 KappaLoss = Literal["squared", "abs"]
-OffsetPriorOn = Literal["all", "background"]
 KappaTarget = Literal["one", "iou"]
 
 
@@ -215,11 +214,6 @@ class LossWeights:
     confidence, and decoding keeps its box; with ``"iou"`` it scores what its box is worth. Held pixels without a
     box keep their target of 1. Not in the paper; docs/method.md, runs N and P."""
 
-    offset_prior_on: OffsetPriorOn = "all"
-    """Which U- pixels the offset prior holds: ``"all"``, or ``"background"``: not those whose crop looks like an
-    object (the ``ignore`` pixels of :func:`sct_loss` and those with a confidence target above 0, the held static
-    ones), whose centres should follow the objects' boxes rather than stay on their own pillars."""
-
 
 PRED_KEYS = {"centre": 3, "dims": 3, "yaw": 0, "kappa": 0}
 """Keys of the ``pred`` / ``target`` dicts of :func:`sct_loss` and their trailing size (0: a (P,) vector)."""
@@ -315,12 +309,7 @@ def sct_loss(
     dk = (pred["kappa"] - target["kappa"]).to(dtype)  # (P,)
     dk = dk.square() if kappa_loss == "squared" else dk.abs()
     kappa_pos, kappa_neg = dk[positive].sum(), dk[negative & ~ignore].sum()
-    held_back = negative
-    if weights.offset_prior_on == "background":
-        held_back = negative & ~ignore & ~(target["kappa"].to(positive.device) > 0)
-    elif weights.offset_prior_on != "all":
-        raise ValueError(f"LossWeights.offset_prior_on must be 'all' or 'background', got {weights.offset_prior_on!r}")
-    offset_prior = bl1_sum(pred["offset"][held_back]) if "offset" in pred else dk.sum() * 0.0
+    offset_prior = bl1_sum(pred["offset"][negative]) if "offset" in pred else dk.sum() * 0.0
 
     scale = 1.0 / max(n, 1) if normalise == "mean_per_pixel" else 1.0
     parts = {

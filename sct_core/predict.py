@@ -19,7 +19,6 @@ import dataclasses
 import hashlib
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.boxfit import fit_amodal, lshape_yaw
 from sct_core.crop import point_clusters
+from sct_core.decoding import DecodeConfig
 from sct_core.geometry import (
     bev_intersection_area,
     bev_iou_pairs,
@@ -47,88 +47,6 @@ from sct_core.pseudo_gt import PseudoGTConfig, anchors_lwh, boxes_fit_to_velo, s
 from sct_core.track import candidate_points
 
 ANCHOR_TYPES = ("Pedestrian", "Cyclist", "Car")
-
-
-@dataclass(frozen=True)
-class DecodeConfig:
-    """Peak picking and NMS."""
-
-    score_threshold: float = 0.1
-    """Smallest confidence kept."""
-    max_boxes: int = 100
-    """Peaks kept per frame before NMS, highest first."""
-    nms_iou: float = 0.25
-    """BEV IoU above which the lower-scored of two boxes is dropped."""
-    vote_radius_m: float = 1.0
-    """Box voting: pixels whose predicted centre is this close (BEV) to a kept box's vote for it; 0 turns it off."""
-    support: bool = True
-    """Score each peak, before NMS, by its confidence times ``s / (1 + s)``, with ``s`` its support
-    (:func:`box_support`): the confidence-weighted count of pixels above the threshold whose predicted centre lies
-    within ``support_radius_m`` of the peak's, in units of the box's footprint in output pixels. Every pixel on and
-    around an object predicts its box; a box that few pixels agree on is one beside the object, which the
-    confidence map, broad around each object, still rates high. On the synthetic test split it lifts the tcr BEV
-    mAP at IoU 0.5 of each of seven tiny-preset models by 0.01-0.04 (docs/method.md, "Support")."""
-    support_radius_m: float = 1.0
-    """Metres: the pixels whose predicted centre lies this close (BEV) to a peak's support it (``support``); apart
-    from ``vote_radius_m`` so that turning voting off leaves the scores as they were."""
-    refine: bool = True
-    """Refit each kept box to the candidate points of the scan about it (:func:`refine_boxes`): the network finds
-    the objects, the points place them. Not in the paper, whose test time needs the BEV image alone; the scan is
-    the one the BEV image is made of. On the synthetic test split it lifts the shipped model's tcr BEV mAP from
-    0.43 to 0.52 at IoU 0.5 and from 0.22 to 0.33 at 0.7 (docs/method.md, "Refining the boxes on the scan")."""
-    refine_iou: float = 0.1
-    """A refitted box replaces the network's only if their BEV IoU is at least this (else it fitted something
-    else about the same place)."""
-    refit_nms_iou: float = 0.1
-    """With ``refine``: rotated NMS once more, after the refit and the long boxes, at this BEV IoU (1 keeps every
-    box). Two peaks whose network boxes overlap less than ``nms_iou`` are often refitted to the same cluster of
-    points, or one onto the edge of its neighbour's; objects do not overlap in BEV, so a box that overlaps a
-    higher-scored one after the refit is a duplicate or a box beside an object. Boxes the refit left as the network
-    put them take part too: sparing them loses most of the gain.
-    On the synthetic test split it lifts the tcr BEV mAP at IoU 0.5 of each of the tiny preset's three seeds, their
-    mean from 0.575 to 0.584 (docs/method.md, "Overlapping boxes after the refit")."""
-    flip: bool = True
-    """Test-time flip: run the network on the BEV image and on its mirror (velo y -> -y, the columns reversed) and
-    decode the mean of the two outputs (:func:`network_output`). Not in the paper; a road scene mirrored is still
-    a road scene, and two looks at each object steady its box. Costs a second forward pass. On the synthetic test
-    split it lifts the tcr BEV mAP of six tiny-preset models from a mean of 0.53 to 0.55 at IoU 0.5 and from 0.38 to
-    0.43 at 0.7 (docs/method.md, "Two looks are better than one"). Needs a grid symmetric in y."""
-    turns_deg: tuple[float, ...] = ()
-    """More looks: the scan turned about the velo z axis through the sensor by each of these angles (degrees), its
-    BEV image made again and the network's output read back on the scan's grid (:func:`sct_core.model.unturn_raw`),
-    each with its mirror under ``flip``; the output decoded is the mean of every look. ``(5, -5)`` costs three
-    times the passes of the flip alone; over the flip, it lifts the mean of six tiny-preset models from 0.546 to 0.565
-    at IoU 0.5 and from 0.431 to 0.451 at 0.7 (docs/method.md, "Two looks are better than one"). Not in the
-    paper."""
-
-    long_boxes: bool = True
-    """With ``refine``: a box whose cluster of points runs on past it is refitted to the whole cluster where that
-    is a vehicle longer than the largest anchor (:func:`extend_boxes`); the boxes on the same object are dropped."""
-    long_lw_m: tuple[float, float] = (13.0, 3.2)
-    """The largest (length, width) in metres of an extended box (``long_boxes``)."""
-
-    def __post_init__(self) -> None:
-        # Checked once, here, whether the settings come from the command line or from code; each message names the
-        # field and its option of `sct-core predict`.
-        for name, option in (("score_threshold", "--score-threshold"), ("nms_iou", "--nms-iou")):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
-                raise ValueError(f"{name} ({option}) must be in [0, 1], got {value}")
-        if not (math.isfinite(self.vote_radius_m) and 0.0 <= self.vote_radius_m <= 10.0):
-            raise ValueError(f"vote_radius_m (--vote-radius) must be in [0, 10] metres, got {self.vote_radius_m}")
-        if not 1 <= self.max_boxes <= 10000:
-            raise ValueError(f"max_boxes must be in [1, 10000], got {self.max_boxes}")
-        for a in self.turns_deg:
-            if not (math.isfinite(a) and 0.0 < abs(a) <= 45.0):
-                raise ValueError(f"turns_deg (--turns): each turn must be non-zero and within +-45 degrees, not {a}")
-        if not 0.0 <= self.refine_iou <= 1.0:
-            raise ValueError(f"refine_iou (--refine-iou) must be in [0, 1], got {self.refine_iou}")
-        if not 0.0 <= self.refit_nms_iou <= 1.0:
-            raise ValueError(f"refit_nms_iou (--refit-nms-iou) must be in [0, 1], got {self.refit_nms_iou}")
-        if not (len(self.long_lw_m) == 2 and all(math.isfinite(v) and v > 0.0 for v in self.long_lw_m)):
-            raise ValueError(f"long_lw_m must be a positive (length, width) in metres, got {self.long_lw_m}")
-        if not (math.isfinite(self.support_radius_m) and self.support_radius_m > 0.0):
-            raise ValueError(f"support_radius_m must be positive (metres), got {self.support_radius_m}")
 
 
 def network_output(

@@ -80,7 +80,8 @@ ANCHOR_NAMES = ("Pedestrian", "Cyclist", "Car")
 ANCHORS_CAM = ((0.45, 1.70, 0.27), (0.54, 1.90, 1.75), (1.88, 1.63, 4.58))
 
 #: Settings removed from PseudoGTConfig, with the one value each now always has (docs/experiments.md says why). A
-#: stored config (a checkpoint's, ``--set``) may still name them with that value; any other value is an error.
+#: stored config (a checkpoint's) may still name them with that value; any other value is an error
+#: (:meth:`sct_core.train.ExperimentConfig.from_json`).
 REMOVED_SETTINGS: dict[str, object] = {
     "amodal_occlusion": False,
     "amodal_anchor": "chosen",
@@ -182,25 +183,6 @@ class PseudoGTConfig:
 
     def anchors(self, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.tensor(self.anchors_cam, dtype=torch.float32, device=device)
-
-    @staticmethod
-    def migrate(d: dict, source: str) -> dict:
-        """A stored pgt section without the :data:`REMOVED_SETTINGS` it may name with their kept value.
-
-        Raises:
-            ValueError naming ``source`` and the setting when one has another value: the run used an alternative
-            this version no longer has.
-        """
-        out = dict(d)
-        for key, kept in REMOVED_SETTINGS.items():
-            if key in out:
-                value = out.pop(key)
-                if value != kept:
-                    raise ValueError(
-                        f"{source}: pgt.{key}={value!r} is no longer supported: this version always works as "
-                        f"pgt.{key}={kept!r} did (docs/experiments.md says why)"
-                    )
-        return out
 
 
 @dataclass

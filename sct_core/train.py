@@ -59,9 +59,9 @@ from sct_core.loss import (
     iou_kappa_target,
     sct_loss,
 )
-from sct_core.model import ModelConfig, SCTNet, decode, mirror_y_raw
+from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.prepare import PreparedSequence, prepare_sequence
-from sct_core.pseudo_gt import ANCHOR_NAMES, PseudoGTConfig, pseudo_gt_frame
+from sct_core.pseudo_gt import ANCHOR_NAMES, REMOVED_SETTINGS, PseudoGTConfig, pseudo_gt_frame
 from sct_core.workers import sigint_deferred
 
 TRAIN_SEQS = tuple(f"{i:04d}" for i in range(10))
@@ -94,11 +94,6 @@ class TrainConfig:
     """Steps between metrics lines."""
     grad_clip: float = 10.0
     """Gradient norm clip (0: off)."""
-    flip_y: float = 0.0
-    """Probability that a frame is seen mirrored (velo y -> -y, the BEV's columns reversed) in a step
-    (:func:`mirror_y_raw`); the pseudo-GT and the loss see the output mapped back, so nothing else changes. With
-    0.5 the tiny preset's one pass scores what the test-time flip (``DecodeConfig.flip``) gives a model trained
-    without it, and the two together add nothing (docs/method.md, runs BJ, BJ1), so it is off."""
     drop_points: float = 0.3
     """Probability that a scan point is left out of a frame's BEV input in an epoch (drawn from the seed, the epoch
     and the frame, so a resumed run draws the same): the network sees a sparser scan each time, while the
@@ -106,28 +101,6 @@ class TrainConfig:
     frames it finds 0.87 of the moving vehicles at BEV IoU 0.5 and on the test split 0.58. With 0.3, three seeds of
     it score tcr BEV 0.36-0.38 at IoU 0.5 against 0.33-0.37 with 0, and 0.5 scores 0.33 (docs/method.md, run AK).
     0 turns it off; prediction never drops points."""
-
-    shadows: int = 0
-    """Shadows of occluders cut into a frame's BEV input per epoch (drawn like ``drop_points``,
-    :func:`cast_shadows`): each drops the scan points beyond a random range (``shadow_range_m``) within a random
-    azimuth interval (``shadow_deg`` wide) ahead of the sensor, as a car or a pole nearer the sensor hides what lies
-    behind it. The pseudo-GT crops and tracks every point, so the targets of an object the network sees only in
-    part are its whole box: meant for the occluded parked vehicles the tiny preset misses. Off (0): with 3, the
-    tiny preset boxes more of them but no better at BEV IoU 0.5 and worse at 0.7 (docs/method.md, runs SA, SA1);
-    prediction never drops points."""
-    shadow_deg: tuple[float, float] = (2.0, 12.0)
-    """Range of the width (degrees of azimuth) of a shadow (``shadows``)."""
-    shadow_range_m: tuple[float, float] = (5.0, 30.0)
-    """Range of the distance from the sensor (metres, velo x-y plane) at which a shadow begins (``shadows``)."""
-
-    rotate_deg: float = 0.0
-    """Half-range (degrees) of a random rotation of a frame's scan about the velo z axis through the sensor, drawn
-    per epoch and frame like ``drop_points``: the network sees the scene turned, and ``T_cam_velo`` is turned back
-    with it (:func:`rotate_about_z`), so the tracks, the crops and the fits in the camera frame are untouched and
-    the targets come out in the turned frame. With 10 degrees the tiny preset finds more of the moving test
-    vehicles at BEV IoU 0.5 (0.64-0.75 over three seeds, 0.63-0.66 with 0), but its tcr BEV mAP spreads wider
-    and is no higher on average (0.32-0.41 at IoU 0.5, 0.12-0.21 at 0.7, against 0.36-0.38 and 0.19-0.21;
-    docs/method.md, runs AN, AO, AP), so it is off. Prediction never turns the scan."""
 
     swa: float = 0.0
     """Share of the epochs, the last ones, whose end-of-epoch weights (and BatchNorm statistics) model.pt holds the
@@ -141,18 +114,46 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.swa <= 1.0:
             raise ValueError(f"train.swa must be a share of the epochs in [0, 1] (0: off), got {self.swa}")
-        if not 0.0 <= self.rotate_deg <= 180.0:
-            raise ValueError(f"train.rotate_deg must be a half-range in [0, 180] degrees, got {self.rotate_deg}")
-        if not 0.0 <= self.flip_y <= 1.0:
-            raise ValueError(f"train.flip_y must be a probability in [0, 1], got {self.flip_y}")
         if not 0.0 <= self.drop_points < 1.0:
             raise ValueError(f"train.drop_points must be in [0, 1) (1 would leave no point), got {self.drop_points}")
-        if self.shadows < 0:
-            raise ValueError(f"train.shadows must be a count >= 0, got {self.shadows}")
-        for name, bound in (("shadow_deg", 90.0), ("shadow_range_m", math.inf)):
-            value = tuple(getattr(self, name))
-            if not (len(value) == 2 and 0.0 < value[0] <= value[1] <= bound):
-                raise ValueError(f"train.{name} must be (low, high) with 0 < low <= high <= {bound}, got {value}")
+
+
+#: Settings removed from the train and loss sections, with the one value each now always has (docs/experiments.md
+#: says why); the pseudo-GT's are :data:`sct_core.pseudo_gt.REMOVED_SETTINGS`.
+REMOVED_TRAIN_SETTINGS: dict[str, object] = {
+    "flip_y": 0.0,
+    "shadows": 0,
+    "shadow_deg": [2.0, 12.0],
+    "shadow_range_m": [5.0, 30.0],
+    "rotate_deg": 0.0,
+}
+REMOVED_LOSS_SETTINGS: dict[str, object] = {"offset_prior_on": "all"}
+
+
+def without_removed(d: object, source: str) -> object:
+    """A stored experiment config (:meth:`ExperimentConfig.to_json` form) without the settings this version removed,
+    where it names them with the value they always have now (a checkpoint saved before they went does).
+
+    Raises:
+        ValueError naming ``source`` and the setting when one holds another value: the run used an alternative
+        this version no longer has, and loading it as today's method would misreport what made the model.
+    """
+    if not isinstance(d, dict):
+        return d
+    out = dict(d)
+    removed = {"pgt": REMOVED_SETTINGS, "train": REMOVED_TRAIN_SETTINGS, "loss": REMOVED_LOSS_SETTINGS}
+    for section, table in removed.items():
+        if not isinstance(out.get(section), dict):
+            continue
+        kept = dict(out[section])
+        for key, value_now in table.items():
+            if key in kept and kept.pop(key) != value_now:
+                raise ValueError(
+                    f"{source}: {section}.{key}={d[section][key]!r} is no longer supported: this version always "
+                    f"works as {section}.{key}={value_now!r} did (docs/experiments.md says why)"
+                )
+        out[section] = kept
+    return out
 
 
 @dataclass(frozen=True)
@@ -213,8 +214,7 @@ class ExperimentConfig:
     def from_json(d: dict, source: str = "experiment config") -> ExperimentConfig:
         """The config from its :meth:`to_json` form; fields it lacks take their defaults, and every section is
         checked as its constructor checks it. ``source`` names the file or argument in the error."""
-        if isinstance(d, dict) and isinstance(d.get("pgt"), dict):
-            d = {**d, "pgt": PseudoGTConfig.migrate(d["pgt"], source)}
+        d = without_removed(d, source)
         try:
             return msgspec.convert(d, ExperimentConfig)
         except msgspec.ValidationError as exc:
@@ -342,14 +342,6 @@ class FrameDataset(Dataset):
         if self.cfg.train.drop_points > 0:
             rng = np.random.default_rng((self.cfg.train.seed, self.epoch, i))
             seen = points[rng.random(len(points)) >= self.cfg.train.drop_points]
-        if self.cfg.train.shadows > 0:
-            rng = np.random.default_rng((self.cfg.train.seed, self.epoch, i, 2))
-            tc = self.cfg.train
-            seen = cast_shadows(seen, rng, tc.shadows, tc.shadow_deg, tc.shadow_range_m)
-        if self.cfg.train.rotate_deg > 0:
-            half = np.deg2rad(self.cfg.train.rotate_deg)
-            angle = np.random.default_rng((self.cfg.train.seed, self.epoch, i, 1)).uniform(-half, half)
-            seen, T_cam_velo = rotate_about_z(seen, T_cam_velo, float(angle))
         item = {
             "bev": torch.from_numpy(encode_bev(seen, self.cfg.bev)),
             "positions": torch.from_numpy(tracks.positions),
@@ -359,68 +351,6 @@ class FrameDataset(Dataset):
             "points_t": torch.from_numpy(points_t),
         }
         return item
-
-
-SHADOW_AZIMUTH_DEG = 45.0
-"""Shadows (TrainConfig.shadows) are centred within this azimuth either side of velo x: the camera's field of
-view, where the pseudo-GT is."""
-
-
-def cast_shadows(
-    points_velo: np.ndarray,
-    rng: np.random.Generator,
-    count: int,
-    width_deg: tuple[float, float],
-    range_m: tuple[float, float],
-) -> np.ndarray:
-    """The scan without ``count`` random shadows (TrainConfig.shadows).
-
-    Each shadow is an azimuth interval about the velo z axis through the sensor, centred uniformly within
-    +-:data:`SHADOW_AZIMUTH_DEG` of velo x, ``width_deg`` wide (uniform), beginning at a distance drawn uniformly
-    from ``range_m``: the points in it farther than that (velo x-y plane) are dropped.
-
-    Args:
-        points_velo: (N, C >= 3) velo-frame points.
-        rng: the draws.
-        count: shadows.
-        width_deg: (low, high) width in degrees.
-        range_m: (low, high) distance in metres at which a shadow begins.
-
-    Returns:
-        (N', C) the points left, in their order.
-    """
-    if count <= 0 or len(points_velo) == 0:
-        return points_velo
-    centre = np.deg2rad(rng.uniform(-SHADOW_AZIMUTH_DEG, SHADOW_AZIMUTH_DEG, count))
-    half = np.deg2rad(rng.uniform(*width_deg, count)) / 2
-    start = rng.uniform(*range_m, count)
-    azimuth = np.arctan2(points_velo[:, 1], points_velo[:, 0])
-    distance = np.hypot(points_velo[:, 0], points_velo[:, 1])
-    off = np.abs((azimuth[:, None] - centre[None] + np.pi) % (2 * np.pi) - np.pi)  # (N, count)
-    hidden = ((off <= half[None]) & (distance[:, None] > start[None])).any(axis=1)
-    return points_velo[~hidden]
-
-
-def rotate_about_z(points_velo: np.ndarray, T_cam_velo: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
-    """A scan turned by ``angle`` (radians, counter-clockwise seen from above) about the velo z axis, and the
-    velo -> camera transform of the turned scan.
-
-    Args:
-        points_velo: (N, C >= 3) velo-frame points; columns past x, y, z (intensity) are kept.
-        T_cam_velo: (4, 4) velo -> rectified camera of the real scan.
-        angle: the turn.
-
-    Returns:
-        (N, C) turned points and (4, 4) ``T_cam_velo @ inv(R)``: a turned point maps to the camera coordinates its
-        real one had, so everything computed in the camera frame (tracks, crops, box fits) is unchanged, and a
-        camera box mapped with its inverse lands in the turned frame.
-    """
-    c, s = np.cos(angle), np.sin(angle)
-    R = np.eye(4)
-    R[:2, :2] = [[c, -s], [s, c]]
-    turned = points_velo.copy()
-    turned[:, :2] = points_velo[:, :2] @ R[:2, :2].T.astype(points_velo.dtype)
-    return turned, T_cam_velo @ R.T  # R is a rotation: inv(R) = R.T
 
 
 def collate(items: list[dict]) -> dict:
@@ -446,16 +376,8 @@ def training_loss(
     """One batch: forward, online pseudo-GT per frame, loss. Returns (loss, statistics)."""
     bev = batch["bev"].to(device, non_blocking=True)
     use_amp = cfg.train.amp and device.type == "cuda"
-    flip = None
-    if cfg.train.flip_y > 0:
-        if cfg.bev.y_range_m[0] != -cfg.bev.y_range_m[1]:
-            raise ValueError(f"train.flip_y needs a grid symmetric in y, got bev.y_range_m={cfg.bev.y_range_m}")
-        flip = (torch.rand(bev.shape[0], generator=generator) < cfg.train.flip_y).to(device).view(-1, 1, 1, 1)
-        bev = torch.where(flip, bev.flip(-1), bev)
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
         raw = model(bev)  # (B, 8, 152, 152)
-    if flip is not None:
-        raw = torch.where(flip, mirror_y_raw(raw.float()), raw.float())
     decoded = decode(raw.float(), model_cfg, cfg.bev)
     B = raw.shape[0]
     w = raw.shape[-1]

@@ -339,7 +339,7 @@ def test_numbers_are_checked_where_they_are_parsed(
         ("--score-threshold", "nan"),
         ("--score-threshold", "2"),
         ("--nms-iou", "5"),
-        ("--vote-radius", "-1"),
+        ("--vote-radius-m", "-1"),
         ("--refit-nms-iou", "-0.5"),
     ):
         _fails([*base, option, value], capsys, option, "must be in")

@@ -86,16 +86,16 @@ def test_predict_then_evaluate(
     )
     text = (out / f"{SYNTH_SEQ}.txt").read_text().splitlines()
     assert text and all(len(line.split()) == 18 and line.split()[1] == "-1" for line in text)
-    # --no-flip and --turns reach the decoding: each changes the boxes; a turn out of range names the setting.
+    # --no-flip and --turns-deg reach the decoding: each changes the boxes; a turn out of range names the setting.
     argv = ["predict", "--checkpoint", str(ckpt), "--root", str(synth_root), "--seq", SYNTH_SEQ]
     argv += ["--score-threshold", "0.0", "--out"]
     files = {}
-    for name, extra in (("one", ["--no-flip"]), ("turned", ["--turns", "5", "-5"])):
+    for name, extra in (("one", ["--no-flip"]), ("turned", ["--turns-deg", "5", "-5"])):
         assert run([*argv, str(tmp_path / name), *extra]) == 0
         files[name] = (tmp_path / name / f"{SYNTH_SEQ}.txt").read_text().splitlines()
     assert len({tuple(text), tuple(files["one"]), tuple(files["turned"])}) == 3
-    assert run([*argv, str(tmp_path / "bad"), "--turns", "90"]) == 2
-    assert "--turns): each turn must be non-zero" in capsys.readouterr().err
+    assert run([*argv, str(tmp_path / "bad"), "--turns-deg", "90"]) == 2
+    assert "--turns-deg): each turn must be non-zero" in capsys.readouterr().err
     metrics = tmp_path / "m.json"
     assert (
         run(
@@ -528,3 +528,19 @@ def test_the_viewer_shows_the_boxes_sct_core_predict_writes(synth_root: Path, tm
         assert shown is not None and len(shown) == len(want) > 0
         np.testing.assert_allclose(shown.boxes_cam, want.boxes_cam, atol=2e-6)
         np.testing.assert_allclose(shown.score, want.score, atol=2e-6)
+
+
+def test_predict_has_one_option_per_decode_setting_with_its_help(capsys: pytest.CaptureFixture[str]) -> None:
+    """`sct-core predict`'s decoding options are DecodeConfig's fields, named as the fields are, each with the
+    field's docstring as its help (test_predict_cli_passes_no_long_boxes: what they set reaches run_predict)."""
+    import dataclasses
+
+    from sct_core.cli import run
+
+    with pytest.raises(SystemExit):
+        run(["predict", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for f in dataclasses.fields(DecodeConfig):
+        option = "--" + f.name.replace("_", "-")
+        assert option in text, option
+    assert "Smallest confidence kept, in [0, 1]." in text and "--vote-radius " not in text

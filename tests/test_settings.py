@@ -70,7 +70,8 @@ def test_overrides_set_typed_values_at_dotted_keys() -> None:
         ("pgt.yaw_pca=sideways", "at `$.pgt.yaw_pca`"),
         ("bev.size=[608,608,3]", "at `$.bev.size`"),
         ("bev.size=[600,600]", "multiples of 32"),
-        ("train.rotate_deg=500", "train.rotate_deg must be a half-range"),
+        ("train.swa=2", "train.swa must be a share of the epochs"),
+        ("train.rotate_deg=10", "train has no setting 'rotate_deg'"),
         ('pgt.anchor_names=["Car"]', "must name each of the 3"),
         ("pgt.K=0", "at least 1"),
         # One set of anchors in two sections: changing one alone is refused, with the other's value to set.
@@ -91,7 +92,7 @@ def test_configs_round_trip_through_json_and_missing_fields_take_defaults() -> N
         again = ExperimentConfig.from_json(json.loads(json.dumps(cfg.to_json())))
         assert again == cfg and isinstance(again.pgt.anchors_cam[0], tuple)
     d = ExperimentConfig.tiny().to_json()
-    del d["train"]["rotate_deg"], d["loss"]
+    del d["train"]["drop_points"], d["loss"]
     assert ExperimentConfig.from_json(d) == ExperimentConfig.tiny()
     d["pgt"]["tau"] = "high"
     with pytest.raises(ValueError, match=r"run/config.json: .*\$\.pgt\.tau"):
@@ -295,3 +296,23 @@ def test_any_set_items_give_a_config_or_a_clear_error(items: list[str]) -> None:
         assert str(exc).startswith("--set"), exc
     else:
         assert isinstance(cfg, ExperimentConfig)
+
+
+def test_removed_train_and_loss_settings_load_only_with_the_value_they_always_have() -> None:
+    """A run config saved before train.flip_y / shadows / rotate_deg and loss.offset_prior_on were removed loads
+    when it holds their value of today's method, and is an error naming the source and the setting otherwise."""
+    from sct_core.train import REMOVED_LOSS_SETTINGS, REMOVED_TRAIN_SETTINGS
+
+    d = ExperimentConfig.tiny().to_json()
+    d["train"].update(REMOVED_TRAIN_SETTINGS)
+    d["loss"].update(REMOVED_LOSS_SETTINGS)
+    assert ExperimentConfig.from_json(d, source="old/config.json") == ExperimentConfig.tiny()
+    for section, key, value in (
+        ("train", "flip_y", 0.5),
+        ("train", "shadows", 3),
+        ("loss", "offset_prior_on", "background"),
+    ):
+        bad = json.loads(json.dumps(d))
+        bad[section][key] = value
+        with pytest.raises(ValueError, match=rf"old/config\.json: {section}\.{key}={value!r} is no longer supported"):
+            ExperimentConfig.from_json(bad, source="old/config.json")

@@ -206,36 +206,6 @@ def test_a_mirrored_output_decodes_to_the_mirrored_boxes() -> None:
     assert mirrored[0, 10, 75, 1].item() == pytest.approx(-boxes[0, 10, 76, 1].item(), abs=1e-4)
 
 
-def test_flip_y_trains_on_the_mirrored_frame_seen_through_the_mirrored_output() -> None:
-    """With flip_y = 1 the loss of a network is the loss, without flipping, of the network that mirrors its input
-    and mirrors its output back; the flip draw comes first from the step's generator."""
-    from sct_core.model import SCTNet, mirror_y_raw
-    from sct_core.train import training_loss
-
-    base = ExperimentConfig.tiny()
-    torch.manual_seed(0)
-    net = SCTNet(base.model).eval()
-
-    class Mirrored(torch.nn.Module):
-        def forward(self, bev: torch.Tensor) -> torch.Tensor:
-            return mirror_y_raw(net(bev.flip(-1)))
-
-    rng = np.random.default_rng(0)
-    pts = rng.uniform([-15, -2, 5], [15, 1.5, 35], (3000, 3)).astype(np.float32)
-    positions = torch.tensor(np.stack([pts + [0.3 * k, 0, 0] for k in range(base.pgt.K + 1)]))
-    T = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    batch = {"bev": torch.rand(1, 3, 608, 608), "positions": [positions], "T_cam_velo": [T], "points_t": [positions[0]]}
-    flip = dataclasses.replace(base, train=dataclasses.replace(base.train, flip_y=1.0))
-    with torch.no_grad():
-        a, sa = training_loss(net, batch, flip, torch.Generator().manual_seed(3), torch.device("cpu"), base.model)
-        gen = torch.Generator().manual_seed(3)
-        torch.rand(1, generator=gen)
-        b, sb = training_loss(Mirrored(), batch, base, gen, torch.device("cpu"), base.model)
-        c, _ = training_loss(net, batch, base, torch.Generator().manual_seed(3), torch.device("cpu"), base.model)
-    assert a.item() == pytest.approx(b.item(), rel=1e-5) and sa["n_pos"] == sb["n_pos"]
-    assert a.item() != pytest.approx(c.item(), rel=1e-3)
-
-
 def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pytest.MonkeyPatch) -> None:
     """loss.static_box scales the box terms of the U+ pixels pseudo_gt_frame marks ``static`` and nothing else.
     The frame here moves as a whole, so its U+ pixels are moving ones; the wrapper marks them static."""
@@ -320,41 +290,6 @@ def test_drop_points_thins_the_bev_input_per_epoch_and_nothing_else(
             TrainConfig(drop_points=bad)
 
 
-def test_shadows_drop_the_points_behind_an_occluder_in_the_bev_input_only(
-    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """train.shadows: each shadow drops the points of one azimuth interval beyond one distance, and nothing else;
-    the dataset draws them per seed, epoch and frame into the BEV input alone. Bad ranges are refused."""
-    from sct_core.train import FrameDataset, cast_shadows
-
-    # Points every degree of azimuth and every metre of distance, ahead of the sensor.
-    az, r = np.meshgrid(np.deg2rad(np.arange(-60.0, 61.0)), np.arange(1.0, 41.0), indexing="ij")
-    pts = np.stack([r * np.cos(az), r * np.sin(az), np.zeros_like(r), np.ones_like(r)], axis=-1).reshape(-1, 4)
-    kept = cast_shadows(pts, np.random.default_rng(3), 1, (10.0, 10.0), (20.0, 20.0))
-    draw = np.random.default_rng(3)
-    centre = draw.uniform(-45.0, 45.0)
-    a_deg = np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))
-    hidden = (np.abs(a_deg - centre) <= 5.0) & (np.hypot(pts[:, 0], pts[:, 1]) > 20.0)
-    assert 0 < hidden.sum() and np.array_equal(kept, pts[~hidden])
-    assert cast_shadows(pts, np.random.default_rng(0), 0, (2.0, 12.0), (5.0, 30.0)) is pts
-
-    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
-    tiny = _cfg(ExperimentConfig.tiny(), epochs=1)
-    base = dataclasses.replace(tiny, train=dataclasses.replace(tiny.train, drop_points=0.0))
-    full = FrameDataset(synth_root, base.seqs, base)[0]
-    cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, shadows=6, shadow_range_m=(2.0, 10.0)))
-    ds = FrameDataset(synth_root, cfg.seqs, cfg)
-    cut, again = ds[0], ds[0]
-    density = lambda item: float(item["bev"][2].sum())  # noqa: E731
-    assert density(cut) < density(full) and torch.equal(cut["bev"], again["bev"])
-    ds.epoch = 1
-    assert not torch.equal(ds[0]["bev"], cut["bev"])
-    assert torch.equal(cut["positions"], full["positions"]) and torch.equal(cut["points_t"], full["points_t"])
-    for bad in ({"shadows": -1}, {"shadow_deg": (5.0, 2.0)}, {"shadow_deg": (5.0,)}, {"shadow_range_m": (0.0, 10.0)}):
-        with pytest.raises(ValueError, match=next(iter(bad))):
-            TrainConfig(**bad)
-
-
 def test_stride_rotate_uses_every_frame_once_per_stride_of_epochs() -> None:
     """train.stride_rotate: each run of frame_stride epochs covers every usable frame of every sequence exactly once
     (bar the last n mod stride of each), with the same number of frames in every epoch (the cosine schedule counts
@@ -409,48 +344,6 @@ def test_prepare_caches_the_tracks_training_reads(synth_root: Path, tmp_path: Pa
     narrow = BevConfig(x_range_m=(2.5, 20.0))
     rows_narrow, _ = prepared.frame_points(0, narrow, None, prepared.tracks(0, K))
     assert 0 < len(rows_narrow) < len(prepared.tracks(0, K).candidates)
-
-
-def test_rotate_about_z_turns_the_scan_and_keeps_every_camera_coordinate() -> None:
-    """A turned point maps through the returned transform to its real camera coordinates; a camera point mapped
-    back lands turned by the angle (here a quarter turn: x -> y)."""
-    from sct_core.train import rotate_about_z
-
-    rng = np.random.default_rng(0)
-    points = np.c_[rng.uniform(-20, 20, (50, 3)), rng.uniform(0, 1, 50)].astype(np.float32)
-    T = np.eye(4)
-    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]  # velo -> camera axes, as KITTI's
-    T[:3, 3] = [0.1, -0.2, 0.3]
-    turned, T_turned = rotate_about_z(points, T, np.pi / 2)
-    np.testing.assert_allclose(turned[:, 0], -points[:, 1], atol=1e-5)
-    np.testing.assert_allclose(turned[:, 1], points[:, 0], atol=1e-5)
-    np.testing.assert_array_equal(turned[:, 2:], points[:, 2:])
-    cam = lambda M, p: p[:, :3] @ M[:3, :3].T + M[:3, 3]  # noqa: E731
-    np.testing.assert_allclose(cam(T_turned, turned), cam(T, points), atol=1e-4)
-    with pytest.raises(ValueError, match="rotate_deg"):
-        TrainConfig(rotate_deg=-1.0)
-
-
-def test_rotated_training_frame_turns_the_bev_and_nothing_the_pseudo_gt_reads(
-    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """train.rotate_deg: the BEV input and T_cam_velo change, the same way for the same epoch and frame; the tracks
-    and the frame-t points (camera frame) stay as they were."""
-    from sct_core.train import FrameDataset
-
-    monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
-    base = _cfg(ExperimentConfig.tiny(), epochs=1)
-    plain = FrameDataset(synth_root, base.seqs, base)[0]
-    cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, rotate_deg=20.0))
-    ds = FrameDataset(synth_root, cfg.seqs, cfg)
-    turned, again = ds[0], ds[0]
-    assert not torch.equal(turned["bev"], plain["bev"]) and torch.equal(turned["bev"], again["bev"])
-    assert not torch.allclose(turned["T_cam_velo"], plain["T_cam_velo"])
-    assert torch.equal(turned["positions"], plain["positions"]) and torch.equal(turned["points_t"], plain["points_t"])
-    ds.epoch = 1
-    assert not torch.allclose(ds[0]["T_cam_velo"], turned["T_cam_velo"])
-    summary = train(synth_root, tmp_path / "run", cfg, device="cpu", progress=False, max_steps=1)
-    assert summary["step"] >= 1
 
 
 ADDED_AFTER_THE_CHECKPOINT: dict[str, object] = {}
