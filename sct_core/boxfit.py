@@ -132,6 +132,26 @@ def fit_boxes(
     return FittedBoxes(centre=ctr.float(), dims=dims.float(), ry=(-phi).float(), n_points=n.long())
 
 
+def set_means(
+    positions: torch.Tensor, set_id: torch.Tensor, point: torch.Tensor, n_sets: int, frames: list[int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mean position of each set in some of the tracked frames, as :func:`fit_boxes` computes its centres
+    (``centre="mean"``), without the rest of the fit: (S, len(frames), 3) and (S,) int64 points per set; empty
+    sets get 0.
+
+    Args:
+        positions: (K+1, M, 3) tracked positions, camera frame of t.
+        set_id, point: (P,) membership pairs sorted by set.
+        n_sets: S.
+        frames: which of the K+1 frames, e.g. [0, K] for the motion of each set.
+    """
+    set_id, point = _sorted_by_set(set_id, point)
+    q = positions[frames].permute(1, 0, 2).to(torch.float32)[point]  # (P, F, 3)
+    lengths = torch.bincount(set_id, minlength=n_sets)
+    mean = _segment_sum(q, lengths) / lengths.to(torch.float32).clamp(min=1.0)[:, None, None]
+    return mean, lengths
+
+
 def motion_yaw(centre_first: torch.Tensor, centre_last: torch.Tensor) -> torch.Tensor:
     """Angle phi (S,) of the displacement ``centre_last - centre_first`` (S, 3) in the camera x-z plane, folded to
     (-pi/2, pi/2], in the convention of :func:`fit_boxes` (length axis (cos phi, 0, sin phi); KITTI ry = -phi).

@@ -69,6 +69,7 @@ from sct_core.boxfit import (
     fit_boxes,
     lshape_yaw,
     motion_yaw,
+    set_means,
 )
 from sct_core.crop import Crops, crop_band_y, crop_cylinders, nearest_cluster, point_clusters
 from sct_core.sampling import robust_confidence, sample_pixels
@@ -362,7 +363,6 @@ def static_boxes(
         taken as the width), and the members of the final crops, the points each box
         was fitted to, as (E,) pairs: object (row 0..R-1) and point (row of ``points``)).
     """
-    A = anchors.shape[0]
     lwh = anchors_lwh(anchors)[anchor_row]  # (R, 3)
     R = centres_cam.shape[0]
     centre = centres_cam
@@ -370,9 +370,10 @@ def static_boxes(
     short = torch.zeros(R, dtype=torch.bool, device=points.device)
     sid = pid = torch.zeros(0, dtype=torch.long, device=points.device)
     for _ in range(1 + cfg.recentre):
-        crops = crop_frame(points, centre, anchors, labels)
-        own = (crops.set_id % A) == anchor_row[crops.set_id // A]
-        sid, pid = crops.set_id[own] // A, crops.point[own]
+        sid, pid = crop_chosen(points, centre, anchor_row, anchors)
+        if labels is not None:
+            own = nearest_cluster(Crops(sid, pid, R), points, centre, labels)
+            sid, pid = own.set_id, own.point
         n_pts = torch.bincount(sid, minlength=R)
         phi = lshape_yaw(points, sid, pid, R)  # an edge direction, in [0, pi/2)
         seen = fit_amodal(points, sid, pid, R, phi, None).visible_dims
@@ -505,15 +506,39 @@ def static_pixels_step(
     none = torch.zeros_like(positive)
     if not cfg.static_ignore:
         return none, none, torch.zeros(P, A, dtype=torch.bool, device=positive.device)
-    # Frame t alone, every cropped point: a parked car's tracks are as noisy as the background's.
-    ctx = crop_frame(frame_points, draw.centres_cam, context_anchors(anchors, cfg), labels)
-    like = object_like(frame_points, ctx.set_id, ctx.point, ctx.n_sets, anchors_lwh(anchors), cfg).view(P, A)
+    # Frame t alone, every cropped point: a parked car's tracks are as noisy as the background's. Only U- pixels can
+    # be left out or held, so only theirs are cropped (each crop is its own: the others' do not change it).
+    neg = torch.nonzero(~positive, as_tuple=True)[0]
+    ctx = crop_frame(frame_points, draw.centres_cam[neg], context_anchors(anchors, cfg), labels)
+    like = torch.zeros(P, A, dtype=torch.bool, device=positive.device)
+    like[neg] = object_like(frame_points, ctx.set_id, ctx.point, ctx.n_sets, anchors_lwh(anchors), cfg).view(-1, A)
     ignore = ~positive & like.any(dim=1)
     held = none
     if cfg.static_confident is not None:
         held = ignore & (draw.robust.detach() > cfg.static_confident)
         ignore = ignore & ~held
     return ignore, held, like
+
+
+def crop_chosen(
+    points: torch.Tensor, centres_cam: torch.Tensor, anchor_row: torch.Tensor, anchors: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cylinder of each centre's own anchor alone (equation 1): (E,) pairs (row of ``centres_cam`` (R, 3), row of
+    ``points`` (M, 3)), sorted by row then point, as the crop of every anchor restricted to ``anchor_row`` (R,) gives
+    them, at a third of its cost."""
+    sets, pts = [], []
+    for a in range(anchors.shape[0]):
+        rows = torch.nonzero(anchor_row == a, as_tuple=True)[0]
+        if rows.numel():
+            crops = crop_cylinders(points, centres_cam[rows], anchors[a : a + 1])
+            sets.append(rows[crops.set_id])
+            pts.append(crops.point)
+    if not sets:
+        empty = torch.zeros(0, dtype=torch.long, device=points.device)
+        return empty, empty.clone()
+    set_id, point = torch.cat(sets), torch.cat(pts)
+    order = torch.argsort(set_id * (points.shape[0] + 1) + point)
+    return set_id[order], point[order]
 
 
 def refit_step(
@@ -569,28 +594,33 @@ def refit_step(
     comp = refit.completed_by.clone()
     u = torch.nonzero(pos, as_tuple=True)[0]
     all_u = torch.arange(u.numel(), device=device)
+    # The motion yaw needs each set's mean at frames t and t+K only; other settings need the whole fit.
+    means_only = cfg.target_yaw == "motion" and cfg.box_centre == "mean"
     for _ in range(cfg.recentre if u.numel() else 0):
         # Crop again around the box just fitted: a crop off the object's centre cuts it, and its box is a part of
         # the object (module docstring of boxfit.fit_amodal).
-        again = crop_cylinders(frame_pts, c0[u], anchors)
-        own = (again.set_id % A) == chosen[u][again.set_id // A]
-        sid, pid = again.set_id[own] // A, again.point[own]
+        sid, pid = crop_chosen(frame_pts, c0[u], chosen[u], anchors)
         if cfg.max_track_residual_m is not None:
             ok = consistent_members(positions, sid, pid, u.numel(), cfg.max_track_residual_m)
             sid, pid = sid[ok], pid[ok]
-        seq_boxes = fit_boxes(positions, sid, pid, u.numel(), c0[u], cfg.yaw_pca, cfg.box_centre)
+        if means_only:
+            ends, n_points = set_means(positions, sid, pid, u.numel(), [0, cfg.K])
+            phi_u = motion_yaw(ends[:, 0], ends[:, 1])
+        else:
+            seq_boxes = fit_boxes(positions, sid, pid, u.numel(), c0[u], cfg.yaw_pca, cfg.box_centre)
+            phi_u, n_points = yaw(seq_boxes, all_u), seq_boxes.n_points
         re = fit_amodal(
             frame_pts,
             sid,
             pid,
             u.numel(),
-            yaw(seq_boxes, all_u),
+            phi_u,
             completing(u),
             fit_margin=cfg.amodal_margin,
             min_seen=cfg.amodal_min_seen,
             window_y=crop_band_y(c0[u], anchors[chosen[u], 1]),
         )
-        big = seq_boxes.n_points >= cfg.min_points  # a re-crop that lost the object keeps the box before
+        big = n_points >= cfg.min_points  # a re-crop that lost the object keeps the box before
         c0[u[big]], d0[u[big]], r0[u[big]], comp[u[big]] = (
             re.centre[big],
             re.dims[big],

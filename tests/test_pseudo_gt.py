@@ -832,3 +832,29 @@ def test_stored_configs_naming_removed_settings_load_only_with_their_kept_value(
         load_model(changed, torch.device("cpu"))
     with pytest.raises(ValueError, match="has no setting 'low_draws'"):
         ExperimentConfig.tiny().with_overrides(["pgt.low_draws=near_points"])
+
+
+def test_crop_of_each_centres_own_anchor_is_the_full_crop_kept_to_it() -> None:
+    """crop_chosen gives exactly the pairs of crop_cylinders over every anchor restricted to each centre's own
+    anchor, in the same order, and set_means exactly fit_boxes' centres of those sets at the frames asked for."""
+    from sct_core.boxfit import set_means
+    from sct_core.pseudo_gt import ANCHORS_CAM, crop_chosen
+
+    g = torch.Generator().manual_seed(5)
+    pts = torch.rand(4000, 3, generator=g) * torch.tensor([30.0, 2.0, 40.0]) - torch.tensor([15.0, 0.0, 0.0])
+    centres = torch.rand(300, 3, generator=g) * torch.tensor([30.0, 2.0, 40.0]) - torch.tensor([15.0, 0.0, 0.0])
+    anchors = torch.tensor(ANCHORS_CAM)
+    row = torch.randint(0, 3, (300,), generator=g)
+    full = crop_cylinders(pts, centres, anchors)
+    own = (full.set_id % 3) == row[full.set_id // 3]
+    sid, pid = crop_chosen(pts, centres, row, anchors)
+    assert torch.equal(sid, full.set_id[own] // 3) and torch.equal(pid, full.point[own])
+    assert sid.numel() > 1000 and torch.unique(sid).numel() > 200
+    positions = torch.stack([pts + k * torch.tensor([0.5, 0.0, 0.2]) for k in range(4)])
+    mean, n = set_means(positions, sid, pid, 300, [0, 3])
+    boxes = fit_boxes(positions, sid, pid, 300, centres, "ground", "mean")
+    has = n > 0
+    assert torch.equal(n, boxes.n_points)
+    assert torch.equal(mean[has][:, 0], boxes.centre[has][:, 0]) and torch.equal(
+        mean[has][:, 1], boxes.centre[has][:, 3]
+    )
