@@ -194,25 +194,18 @@ class LossWeights:
     :attr:`sct_core.pseudo_gt.PseudoGTConfig.static_box`); the moving ones keep weight 1. Not in the paper."""
 
     offset_prior: float = 0.02
-    """Weight of the BL1 pulling the centre offsets of U- pixels to 0 (their own pillar); not in the paper, 0 turns
-    it off (module docstring). 0.1 held the offsets of the pixels near objects back as well; 0.02 trained better
-    boxes at IoU 0.7 with no collapse (docs/method.md, run X)."""
+    """Weight of the BL1 pulling the centre offsets of U- pixels to 0 (their own pillar), so pixels without a box
+    stay put (module docstring); 0: off. Not in the paper."""
 
     footprint: float = 1.0
-    """Weight of the box terms (the three BL1s) at every output pixel whose pillar centre lies inside the BEV
-    footprint of a U+ pixel's pseudo-GT box (:func:`footprint_pixels`, :func:`footprint_box_loss`), each box's
-    pixels sharing a weight of 1 between them. The paper supervises boxes at the drawn pixels only, about 12 U+
-    a frame, and every pixel on an object must learn to reach the object's centre from them: dense targets on
-    the footprint, as CenterNet and FCOS regress, teach the whole offset field. 0: the paper's loss. Not in the
-    paper; docs/method.md, runs O and P."""
+    """Weight of the box terms at every output pixel inside the BEV footprint of a U+ pixel's pseudo-GT box
+    (:func:`footprint_box_loss`; a box's pixels share a weight of 1), so every pixel on an object learns its box,
+    as CenterNet regresses. 0: the paper's loss, at the drawn pixels only."""
 
     kappa_target: KappaTarget = "iou"
-    """Confidence target of a U+ pixel: ``"iou"``, the BEV IoU of the pixel's predicted box with its pseudo-GT box
-    (:func:`iou_kappa_target`), as IoU-aware detectors train their scores (VarifocalNet, Zhang et al., CVPR 2021;
-    GFL, Li et al., NeurIPS 2020), or ``"one"``: the pseudo-GT's kappa, 1 for every U+ pixel. The crop of a pixel
-    whose box lies beside an object still catches the object, so with ``"one"`` such a pixel is trained to full
-    confidence, and decoding keeps its box; with ``"iou"`` it scores what its box is worth. Held pixels without a
-    box keep their target of 1. Not in the paper; docs/method.md, runs N and P."""
+    """Confidence target of a U+ pixel: ``"iou"``, the BEV IoU of its predicted box with its pseudo-GT box
+    (:func:`iou_kappa_target`), so a box beside an object scores what it is worth, as IoU-aware detectors train;
+    ``"one"``: 1, the paper."""
 
 
 PRED_KEYS = {"centre": 3, "dims": 3, "yaw": 0, "kappa": 0}

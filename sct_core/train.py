@@ -95,21 +95,12 @@ class TrainConfig:
     grad_clip: float = 10.0
     """Gradient norm clip (0: off)."""
     drop_points: float = 0.3
-    """Probability that a scan point is left out of a frame's BEV input in an epoch (drawn from the seed, the epoch
-    and the frame, so a resumed run draws the same): the network sees a sparser scan each time, while the
-    pseudo-GT crops and tracks every point. The tiny preset sees each frame 26 times; without it, on its training
-    frames it finds 0.87 of the moving vehicles at BEV IoU 0.5 and on the test split 0.58. With 0.3, three seeds of
-    it score tcr BEV 0.36-0.38 at IoU 0.5 against 0.33-0.37 with 0, and 0.5 scores 0.33 (docs/method.md, run AK).
-    0 turns it off; prediction never drops points."""
+    """Probability that a scan point is left out of a frame's BEV input in an epoch (drawn from the seed, epoch and
+    frame): the network sees a sparser scan each time while the pseudo-GT uses every point. 0: off."""
 
     swa: float = 0.0
-    """Share of the epochs, the last ones, whose end-of-epoch weights (and BatchNorm statistics) model.pt holds the
-    mean of (stochastic weight averaging, on the schedule's own learning rate): 0.5 averages the weights after each
-    epoch of the second half (:func:`swa_first_epoch`). checkpoint.pt keeps the mean and the weights being trained;
-    the pseudo-GT is always sampled from the network being trained, as the paper's is, so the training itself is
-    the run without it. 0: off, model.pt holds the last weights. A moving average after every step (decay 0.998,
-    tried first) kept a share of the initial BatchNorm variances far above the trained ones and scored 0.28 and
-    0.42 at BEV IoU 0.5 on two seeds (docs/method.md, runs EM0, EM1)."""
+    """Share of the epochs, the last ones, whose end-of-epoch weights (and BatchNorm statistics) model.pt averages
+    (:func:`swa_first_epoch`); the pseudo-GT is always sampled from the network being trained. 0: the last weights."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.swa <= 1.0:
