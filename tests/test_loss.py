@@ -321,35 +321,27 @@ def test_offset_prior_pulls_only_the_negatives_offsets_to_their_pillars() -> Non
     assert parts1["offset_prior"].item() == 0.0
 
 
-def test_offset_prior_on_background_leaves_the_object_like_negatives_free() -> None:
-    # pixel 0 U+; 1 a plain U- (target 0); 2 an ignored U-; 3 a held U- (target 1, no box)
+def test_offset_prior_holds_every_negative_at_its_pillar() -> None:
+    """The offset prior is the BL1 of the offsets of every U- pixel (plain, left out of the confidence loss, or
+    held), and nothing of the U+ ones: pixel 0 U+; 1 a plain U- (target 0); 2 an ignored U-; 3 a held U-."""
     positive = torch.tensor([True, False, False, False])
     ignore = torch.tensor([False, False, True, False])
     offsets = torch.tensor([[5.0, 0, 0], [0.5, 0, 0], [0, -2.0, 0], [0, 0, 1.5]])
-    grads = {}
-    for on in ("all", "background"):
-        pred = {
-            "centre": torch.zeros(4, 3),
-            "dims": torch.ones(4, 3),
-            "yaw": torch.zeros(4),
-            "kappa": torch.full((4,), 0.5),
-            "offset": offsets.clone().requires_grad_(),
-        }
-        target = {k: v.detach().clone() for k, v in pred.items() if k != "offset"}
-        target["kappa"] = torch.tensor([1.0, 0.0, 0.0, 1.0])
-        total, parts = sct_loss(
-            pred, target, positive, LossWeights(offset_prior=0.1, offset_prior_on=on), normalise="sum", ignore=ignore
-        )
-        held = [1] if on == "background" else [1, 2, 3]
-        expected = sum(float(balanced_l1_loss(offsets[i], torch.zeros(3)).sum()) for i in held)
-        assert parts["offset_prior"].item() == pytest.approx(expected, rel=1e-6)
-        total.backward()
-        grads[on] = pred["offset"].grad
-    assert torch.all(grads["background"][[0, 2, 3]] == 0) and grads["background"][1, 0] > 0
-    assert grads["all"][2, 1] < 0 and grads["all"][3, 2] > 0
-    torch.testing.assert_close(grads["all"][1], grads["background"][1])
-    with pytest.raises(ValueError, match="offset_prior_on must be 'all' or 'background'"):
-        sct_loss(pred, target, positive, LossWeights(offset_prior_on="some"))  # type: ignore[arg-type]
+    pred = {
+        "centre": torch.zeros(4, 3),
+        "dims": torch.ones(4, 3),
+        "yaw": torch.zeros(4),
+        "kappa": torch.full((4,), 0.5),
+        "offset": offsets.clone().requires_grad_(),
+    }
+    target = {k: v.detach().clone() for k, v in pred.items() if k != "offset"}
+    target["kappa"] = torch.tensor([1.0, 0.0, 0.0, 1.0])
+    total, parts = sct_loss(pred, target, positive, LossWeights(offset_prior=0.1), normalise="sum", ignore=ignore)
+    expected = sum(float(balanced_l1_loss(offsets[i], torch.zeros(3)).sum()) for i in (1, 2, 3))
+    assert parts["offset_prior"].item() == pytest.approx(expected, rel=1e-6)
+    total.backward()
+    grad = pred["offset"].grad
+    assert torch.all(grad[0] == 0) and grad[1, 0] > 0 and grad[2, 1] < 0 and grad[3, 2] > 0
 
 
 def test_ignored_negatives_are_left_out_of_the_confidence_term() -> None:
