@@ -66,16 +66,25 @@ class OutputError(ValueError):
     """An output path a command refuses to write; the message names the option and the path."""
 
 
-def atomic_write(path: str | Path, writer: Callable[[Path], None]) -> Path:
-    """``writer(tmp)`` then rename ``tmp`` over ``path`` (its folder is created); returns ``path``.
+def atomic_write(path: str | Path, writer: Callable[[Path], None], *, single_writer: bool = False) -> Path:
+    """``writer(tmp)`` then rename ``tmp`` over ``path`` (its folder is created); returns ``path``. The one way
+    every command writes a file.
 
-    A reader never sees a half-written file, and a write that fails (or Ctrl-C) leaves the earlier file whole and
-    no temporary file behind. The temporary name is the process's own (pid and a random token) and keeps the
-    suffix, since some writers pick the format by it (``.png``, ``.npz``).
+    A reader never sees a half-written file (the rename is atomic, and the data is fsynced before it), and a write
+    that fails (or Ctrl-C) leaves the earlier file whole and no temporary file behind; only a process killed
+    outright (SIGKILL, power) can leave its temporary, which nothing reads. The temporary name is the process's own
+    (pid and a random token) and keeps the suffix, since some writers pick the format by it (``.png``, ``.npz``), so
+    two processes writing the same file never rename each other's away. ``single_writer``: only one process ever
+    writes ``path`` (a training run's checkpoint, held by that run), so the temporary is ``.NAME.tmp``, always the
+    same, and a killed save's leftover (as large as a checkpoint) is overwritten by the next save instead of
+    piling up.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    if single_writer:
+        tmp = path.with_name(f".{path.name}.tmp")
+    else:
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
     try:
         writer(tmp)
         # The data reaches the disk before the rename does: a power cut cannot leave a renamed empty file.

@@ -72,6 +72,7 @@ from sct_core.boxfit import (
     set_means,
 )
 from sct_core.crop import Crops, crop_band_y, crop_cylinders, nearest_cluster, point_clusters
+from sct_core.outputs import atomic_write
 from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
 
@@ -217,11 +218,7 @@ class Trace:
     meta: dict
 
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.stem}.tmp.npz")
-        np.savez_compressed(tmp, meta=np.array(json.dumps(self.meta)), **self.arrays)
-        tmp.replace(path)
+        atomic_write(path, lambda tmp: np.savez_compressed(tmp, meta=np.array(json.dumps(self.meta)), **self.arrays))
 
     @staticmethod
     def load(path: str | Path) -> Trace:

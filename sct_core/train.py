@@ -60,6 +60,7 @@ from sct_core.loss import (
     sct_loss,
 )
 from sct_core.model import ModelConfig, SCTNet, decode
+from sct_core.outputs import atomic_write
 from sct_core.prepare import PreparedSequence, prepare_sequence
 from sct_core.pseudo_gt import ANCHOR_NAMES, REMOVED_SETTINGS, PseudoGTConfig, pseudo_gt_frame
 from sct_core.workers import sigint_deferred
@@ -449,22 +450,15 @@ def _set_rng_state(state: dict) -> None:
 
 
 def _atomic_save(obj: object, path: Path) -> None:
-    """``torch.save`` to ``.NAME.tmp`` beside ``path``, fsync, then rename over ``path``.
+    """``torch.save`` of ``obj`` at ``path`` through :func:`sct_core.outputs.atomic_write` (``.NAME.tmp``, fsync,
+    rename): a process killed at any instant, even by SIGKILL, leaves ``path`` the old file or the new one, never a
+    mix, and the next save overwrites a killed one's temporary."""
 
-    The rename is atomic, so a process killed at any instant (even SIGKILL) leaves ``path`` either the old file or
-    the new one, never a mix; at worst a stale ``.NAME.tmp`` remains, which nothing reads and the next save
-    overwrites. The fsync orders the data before the rename, so a power cut cannot leave a renamed empty file.
-    """
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
+    def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
             torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:  # Ctrl-C or a full disk mid-write: the old file stays, the partial one goes
-        tmp.unlink(missing_ok=True)
-        raise
+
+    atomic_write(path, write, single_writer=True)
 
 
 def _metrics_upto(path: Path, last_epoch: int) -> None:
@@ -484,9 +478,7 @@ def _metrics_upto(path: Path, last_epoch: int) -> None:
             continue
         if int(rec.get("epoch", -1)) <= last_epoch:
             keep.append(line)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(f"{line}\n" for line in keep))
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: tmp.write_text("".join(f"{line}\n" for line in keep)), single_writer=True)
 
 
 def save_model(path: Path, model: torch.nn.Module, model_cfg: ModelConfig, extra: dict | None = None) -> None:
@@ -595,9 +587,12 @@ def plot_curves(metrics_path: Path, out: Path) -> None:
             1,
             cv2.LINE_AA,
         )
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    cv2.imwrite(str(tmp), img)
-    os.replace(tmp, out)
+
+    def write(tmp: Path) -> None:
+        if not cv2.imwrite(str(tmp), img):
+            raise OSError(f"{out}: OpenCV could not write the curves image")
+
+    atomic_write(out, write)
 
 
 # --------------------------------------------------------------------------------------------------------- run

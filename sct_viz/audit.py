@@ -43,13 +43,14 @@ import operator
 import os
 import re
 import sqlite3
-import tempfile
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
+
+from sct_core.outputs import atomic_write
 
 APP = "sct-audit"
 SCHEMA_VERSION = 1
@@ -532,11 +533,9 @@ class AuditStore:
         if out.exists() and out.resolve() == self.path.resolve():
             raise AuditStoreError(f"refusing to export over the audit database itself ({out})")
         rows = self.actions(include_undone=include_undone)  # one SELECT: a consistent snapshot
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-        tmp = Path(tmp_name)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+
+        def write(tmp: Path) -> None:
+            with tmp.open("w", encoding="utf-8", newline="") as f:
                 if fmt == "jsonl":
                     for r in rows:
                         f.write(json.dumps(r, ensure_ascii=False) + "\n")
@@ -546,12 +545,8 @@ class AuditStore:
                     for r in rows:
                         box_json = "" if r["box_fields"] is None else json.dumps(r["box_fields"], ensure_ascii=False)
                         writer.writerow([*(r[k] for k in EXPORT_COLUMNS[:8]), int(r["undone"]), box_json])
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, out)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+
+        atomic_write(out, write)
         return len(rows)
 
 

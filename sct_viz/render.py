@@ -459,18 +459,14 @@ def write_png(path: str, image: np.ndarray) -> None:
     Encoded in memory and renamed into place, so a PNG at ``path`` is always whole: a killed render leaves the
     previous image or none, never a cut one.
     """
-    import os
-
     import cv2
 
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    from sct_core.outputs import atomic_write
+
     try:
         ok, buf = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
     except cv2.error:  # an empty or malformed array: OpenCV raises instead of returning False
         ok = False
     if not ok:
         raise OSError(f"cannot encode {path} as PNG (image of shape {image.shape}, dtype {image.dtype})")
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.path.basename(path)}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(buf.tobytes())
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: tmp.write_bytes(buf.tobytes()))

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import html
 import json
-import os
 import sqlite3
 import statistics
 import time
@@ -46,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from sct_core import data, kitti
-from sct_core.outputs import write_json_atomic
+from sct_core.outputs import atomic_write, write_json_atomic
 
 VIEWS = ("3d", "bev", "camera", "trace")
 AUDIT_COLUMNS = ("seq", "frame", "box", "action", "note", "time", "client")
@@ -478,9 +477,7 @@ def _rows_table(rows: list[dict]) -> str:
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 # --------------------------------------------------------------------------------------------------- driver

@@ -462,14 +462,21 @@ def test_unicode_notes_round_trip_exactly(shared_store: AuditStore, note: str, c
 
 
 def test_audit_imports_only_the_standard_library() -> None:
+    """The audit store needs nothing beyond the standard library: besides it, only sct_core.outputs (its atomic
+    write), which itself imports the standard library alone."""
     import ast
 
+    import sct_core.outputs
     import sct_viz.audit
 
-    tree = ast.parse(Path(sct_viz.audit.__file__).read_text())
-    names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-    names |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-    assert names - {"__future__"} <= set(sys.stdlib_module_names)
+    def imported(module: object) -> set[str]:
+        tree = ast.parse(Path(module.__file__).read_text())  # type: ignore[attr-defined]
+        names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        return names | {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+
+    stdlib = set(sys.stdlib_module_names) | {"__future__"}
+    assert {m.split(".")[0] for m in imported(sct_viz.audit) - {"sct_core.outputs"}} <= stdlib
+    assert {m.split(".")[0] for m in imported(sct_core.outputs)} <= stdlib
 
 
 def test_commands_parse_under_tyro(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

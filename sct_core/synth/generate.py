@@ -37,6 +37,7 @@ from sct_core import kitti
 from sct_core.depth import write_depth_png
 from sct_core.flow import write_flow_png
 from sct_core.geometry import box_corners_cam, boxes_cam_to_image
+from sct_core.outputs import atomic_write
 from sct_core.synth import FORMAT_VERSION
 from sct_core.synth.raycast import PrimitiveArrays, cast
 from sct_core.synth.render import (
@@ -265,11 +266,7 @@ def _record_key(cfg: SynthConfig, seq: str) -> dict:
 
 
 def _write_record(folder: Path, key: dict, res: dict) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{res['frame']:06d}.json"
-    tmp = folder / f".{path.stem}.tmp.json"
-    tmp.write_text(json.dumps({"key": key, **res}))
-    os.replace(tmp, path)
+    atomic_write(folder / f"{res['frame']:06d}.json", lambda tmp: tmp.write_text(json.dumps({"key": key, **res})))
 
 
 def _read_records(root: Path, seq: str, key: dict) -> dict[int, dict]:
@@ -507,11 +504,7 @@ def generate_sequence(
         "seconds_per_frame_mean": float(np.mean([r["seconds"] for r in results])),
         "seconds_total": time.perf_counter() - t_start,
     }
-    out = split / "synth" / f"{seq}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary))
-    os.replace(tmp, out)
+    atomic_write(split / "synth" / f"{seq}.json", lambda tmp: tmp.write_text(json.dumps(summary)))
     shutil.rmtree(partial, ignore_errors=True)  # the sequence is complete: its records are in the files now
     return summary
 
