@@ -92,7 +92,7 @@ def test_static_boxes_benchmark_scores_known_boxes() -> None:
     not turned; against that box turned a quarter: turned. A stored box the settings do not give is refused."""
     from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
 
-    from .test_pseudo_gt import rear_and_side_scene
+    from .scenes import rear_and_side_scene
 
     bench = _bench("static_boxes")
     K, positions, T_cam_velo, centres_velo = rear_and_side_scene()

@@ -1,4 +1,4 @@
-"""The pseudo-GT stages with known geometry: cropping, tracking, box fitting, scoring, sampling, the frame call."""
+"""sct_core.pseudo_gt with known geometry: the frame call and its steps, static boxes, traces, the config."""
 
 from __future__ import annotations
 
@@ -9,11 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from sct_core.boxfit import consistent_members, fit_amodal, fit_boxes, lshape_yaw, motion_yaw
-from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce, nearest_cluster, point_clusters
-from sct_core.depth import DepthLookup
+from sct_core.boxfit import fit_boxes
+from sct_core.crop import crop_cylinders, point_clusters
 from sct_core.pseudo_gt import (
-    ANCHORS_CAM,
     PseudoGTConfig,
     Trace,
     boxes_fit_to_kitti,
@@ -22,26 +20,8 @@ from sct_core.pseudo_gt import (
     pseudo_gt_frame,
     static_boxes,
 )
-from sct_core.sampling import _knn_bruteforce, knn_indices, robust_confidence, sample_pixels
-from sct_core.score import score_boxes
-from sct_core.track import track_points
 
-ANCHORS = torch.tensor(ANCHORS_CAM)
-P2 = np.array([[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791], [0.0, 0.0, 1.0, 0.002745884]])
-
-
-def box_surface_points(centre: np.ndarray, dims_lhw: np.ndarray, ry: float, n: int, rng: np.random.Generator):
-    """(n, 3) points on the surface of a camera-frame box (centre, (length, height, width), KITTI ry)."""
-    half = dims_lhw / 2
-    local = rng.uniform(-1, 1, (n, 3)) * half
-    face = rng.integers(0, 3, n)
-    sign = rng.choice([-1.0, 1.0], n)
-    local[np.arange(n), face] = sign * half[face]
-    c, s = np.cos(ry), np.sin(ry)
-    # local x runs along the length axis (cos ry, 0, -sin ry); local z along (sin ry, 0, cos ry)
-    x = local[:, 0] * c + local[:, 2] * s
-    z = -local[:, 0] * s + local[:, 2] * c
-    return np.stack([x, local[:, 1], z], axis=1) + centre
+from .scenes import box_surface_points, parked_row_scene, rear_and_side_scene
 
 
 def frame_targets(
@@ -53,322 +33,6 @@ def frame_targets(
     return pseudo_gt_frame(centres_velo, kappa, positions, T_cam_velo, cfg, **kw)
 
 
-# ------------------------------------------------------------------------------------------------------ crop
-def test_crop_grid_equals_bruteforce() -> None:
-    g = torch.Generator().manual_seed(0)
-    pts = torch.rand(3000, 3, generator=g) * torch.tensor([20.0, 3.0, 30.0]) - torch.tensor([10.0, 1.5, 0.0])
-    centres = torch.rand(40, 3, generator=g) * torch.tensor([20.0, 1.0, 30.0]) - torch.tensor([10.0, 0.5, 0.0])
-    for cell in (0.3, 0.5, 2.0):
-        fast = crop_cylinders(pts, centres, ANCHORS, cell_m=cell, max_pairs_per_chunk=5000)
-        ref = crop_cylinders_bruteforce(pts, centres, ANCHORS)
-        assert torch.equal(fast.set_id, ref.set_id) and torch.equal(fast.point, ref.point)
-    assert ref.n_sets == 120 and len(ref.set_id) > 100
-
-
-def test_crop_is_the_cylinder_of_equation_1() -> None:
-    a = ANCHORS[2]  # vehicle: half height 0.815, radius ||(1.88, 4.58)|| / 2 = 2.4755
-    r = float(torch.linalg.norm(a[[0, 2]]) / 2)
-    pts = torch.tensor([[r - 1e-3, 0.0, 0.0], [r + 1e-3, 0.0, 0.0], [0.0, 0.8, 0.0], [0.0, 0.82, 0.0], [1.0, 0.0, 1.0]])
-    crops = crop_cylinders(pts, torch.zeros(1, 3), a[None])
-    assert crops.members(0).tolist() == [0, 2, 4]
-
-
-# ---------------------------------------------------------------------------------------------------- boxfit
-def _fit(points_k: list[np.ndarray]):
-    pos = torch.tensor(np.stack(points_k), dtype=torch.float32)  # (K+1, M, 3)
-    m = pos.shape[1]
-    return fit_boxes(pos, torch.zeros(m, dtype=torch.long), torch.arange(m), 1, torch.zeros(1, 3))
-
-
-@pytest.mark.parametrize("ry", [0.0, 0.4, -1.2, 1.5])
-def test_box_fit_recovers_a_box(ry: float) -> None:
-    rng = np.random.default_rng(1)
-    centre, dims = np.array([2.0, 1.0, 15.0]), np.array([4.2, 1.5, 1.8])
-    pts = box_surface_points(centre, dims, ry, 4000, rng)
-    box = _fit([pts])
-    np.testing.assert_allclose(box.centre[0, 0].numpy(), pts.mean(axis=0), atol=1e-4)
-    np.testing.assert_allclose(box.dims[0, 0].numpy(), dims, atol=0.05)
-    err = (box.ry[0, 0].item() - ry + np.pi / 2) % np.pi - np.pi / 2  # a box has no front
-    assert abs(err) < 0.02
-
-
-def test_box_fit_degenerate_sets_are_defined() -> None:
-    pos = torch.tensor([[[1.0, 2.0, 3.0], [1.0, 2.0, 3.0], [0.0, 0.0, 5.0], [2.0, 0.0, 7.0]]])
-    # set 0: empty, set 1: one point, set 2: two identical points, set 3: a line along (1, 0, 1)
-    set_id = torch.tensor([1, 2, 2, 3, 3])
-    point = torch.tensor([0, 0, 1, 2, 3])
-    fallback = torch.tensor([[9.0, 9.0, 9.0]] * 4)
-    box = fit_boxes(pos, set_id, point, 4, fallback)
-    assert torch.isfinite(box.centre).all() and torch.isfinite(box.dims).all() and torch.isfinite(box.ry).all()
-    assert box.centre[0, 0].tolist() == [9.0, 9.0, 9.0] and box.dims[0].abs().sum() == 0
-    assert box.n_points.tolist() == [0, 1, 2, 2]
-    assert box.dims[1].abs().sum() == 0 and box.dims[2].abs().sum() == 0
-    assert box.ry[3, 0].item() == pytest.approx(-np.pi / 4, abs=1e-6)  # axis (1, 0, 1): ry = -45 degrees
-    assert box.dims[3, 0, 0].item() == pytest.approx(np.sqrt(8), abs=1e-5)
-
-
-def test_box_fit_3d_pca_agrees_for_long_objects() -> None:
-    rng = np.random.default_rng(2)
-    pts = torch.tensor(
-        box_surface_points(np.array([0.0, 1.0, 10.0]), np.array([4.5, 1.5, 1.8]), 0.3, 3000, rng), dtype=torch.float32
-    )[None]
-    m = pts.shape[1]
-    args = (pts, torch.zeros(m, dtype=torch.long), torch.arange(m), 1, torch.zeros(1, 3))
-    assert fit_boxes(*args, pca="3d").ry.item() == pytest.approx(fit_boxes(*args, pca="ground").ry.item(), abs=0.02)
-
-
-# ----------------------------------------------------------------------------------------------------- score
-def test_scores_of_a_moving_rigid_set_and_a_static_one() -> None:
-    rng = np.random.default_rng(3)
-    car = box_surface_points(np.array([0.0, 1.0, 10.0]), np.array([4.2, 1.5, 1.8]), 0.0, 500, rng)
-    wall = box_surface_points(np.array([6.0, 0.0, 10.0]), np.array([0.2, 3.0, 4.0]), 0.0, 500, rng)
-    K = 3
-    frames = [np.concatenate([car + [0.0, 0.0, 1.0 * k], wall]) for k in range(K + 1)]
-    pos = torch.tensor(np.stack(frames), dtype=torch.float32)
-    # pixel 0 x 3 anchors holds the car, pixel 1 x 3 anchors the wall (sets s * 3 + a)
-    set_id = torch.cat([torch.full((500,), a) for a in range(3)] + [torch.full((500,), 3 + a) for a in range(3)])
-    point = torch.cat([torch.arange(500)] * 3 + [torch.arange(500, 1000)] * 3)
-    boxes = fit_boxes(pos, set_id, point, 6, torch.zeros(6, 3))
-    sc = score_boxes(boxes, 3, ANCHORS.prod(dim=1))
-    assert sc.moving[0].tolist() == pytest.approx([3.0] * 3, abs=1e-4)
-    assert sc.inconsistency[0].tolist() == pytest.approx([0.0] * 3, abs=1e-4)
-    assert sc.kappa[0].tolist() == pytest.approx([1.2] * 3, abs=1e-4)
-    assert sc.positive.tolist() == [True, False] and sc.anchor.tolist() == [2, -1]  # the largest anchor wins
-    assert sc.moving[1].abs().max() < 1e-4
-
-
-def test_too_small_sets_are_not_candidates() -> None:
-    pos = torch.tensor([[[0.0, 0.0, 10.0]], [[0.0, 0.0, 11.0]], [[0.0, 0.0, 12.0]], [[0.0, 0.0, 13.0]]])
-    boxes = fit_boxes(pos, torch.tensor([0]), torch.tensor([0]), 1, torch.zeros(1, 3))
-    sc = score_boxes(boxes, 1, torch.tensor([1.0]), min_points=5)
-    assert not sc.positive[0] and sc.kappa[0, 0] == -torch.inf
-    assert score_boxes(boxes, 1, torch.tensor([1.0]), min_points=1).positive[0]
-
-
-# -------------------------------------------------------------------------------------------------- sampling
-def test_sampling_draws_half_from_each_set() -> None:
-    kappa = torch.cat([torch.full((100,), 0.5), torch.full((200,), 0.01)])
-    s = sample_pixels(kappa, 60, 0.08, torch.Generator().manual_seed(0))
-    assert s.index.numel() == 60 and int(s.high.sum()) == 30
-    assert bool((kappa[s.index[s.high]] > 0.08).all()) and bool((kappa[s.index[~s.high]] <= 0.08).all())
-    assert len(set(s.index.tolist())) == 60
-    again = sample_pixels(kappa, 60, 0.08, torch.Generator().manual_seed(0))
-    assert torch.equal(s.index, again.index)
-    untrained = sample_pixels(torch.full((300,), 0.01), 60)  # nothing above tau: all 60 from the low set
-    assert untrained.index.numel() == 60 and not untrained.high.any()
-
-
-def test_robust_confidence_is_the_mean_over_the_8_nearest() -> None:
-    # A 5 x 5 grid of unit spacing: the centre's 8 nearest are its 8 grid neighbours.
-    yy, xx = torch.meshgrid(torch.arange(5.0), torch.arange(5.0), indexing="ij")
-    centres = torch.stack([xx.ravel(), yy.ravel(), torch.zeros(25)], dim=1)
-    kappa = torch.arange(25.0, requires_grad=True)
-    r = robust_confidence(kappa, centres, torch.tensor([12]))
-    assert r.item() == pytest.approx(12.0)  # mean of 6, 7, 8, 11, 12, 13, 16, 17, 18
-    r.sum().backward()
-    assert kappa.grad is not None and int((kappa.grad > 0).sum()) == 9
-
-
-def test_grid_knn_is_exact() -> None:
-    g = torch.Generator().manual_seed(1)
-    c = torch.rand(6000, 3, generator=g) * torch.tensor([37.5, 36.0, 0.5])
-    c[:200] = c[:200] * 0.01 + 5.0  # a pile-up of centres on one object
-    fast = knn_indices(c, c, 8)
-    ref = _knn_bruteforce(c, c, 9)
-    d_fast = torch.linalg.norm(c[fast] - c[:, None], dim=-1).sort(dim=1).values
-    d_ref = torch.linalg.norm(c[ref] - c[:, None], dim=-1).sort(dim=1).values
-    torch.testing.assert_close(d_fast, d_ref, atol=0.0, rtol=0.0)
-
-
-# ----------------------------------------------------------------------------------------------------- track
-def test_tracking_a_static_wall_under_ego_motion() -> None:
-    """A fronto-parallel wall 12 m ahead, the camera drives 1 m forward per frame: exact flow and depth give
-    tracks that stay where the points are, once ego-motion is removed."""
-    w, h = 1242, 375
-    K = 2
-    K_inv = np.linalg.inv(P2[:, :3])
-    t_off = K_inv @ P2[:, 3]
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
-    flows, depths, Ts = [], [], []
-    for k in range(K):
-        dist = 12.0 - k  # wall distance from camera at frame k
-        X = (pix @ K_inv.T) * (dist + t_off[2]) - t_off  # points of the wall seen at each pixel at frame k
-        X_next = X - [0.0, 0.0, 1.0]
-        uvw = X_next @ P2[:, :3].T + P2[:, 3]
-        flow = (uvw[:, :2] / uvw[:, 2:3] - pix[:, :2]).reshape(h, w, 2).astype(np.float32)
-        flows.append((flow, np.ones((h, w), bool)))
-        depth = np.zeros((h, w), np.float32)
-        depth[::3, ::2] = dist - 1.0 + t_off[2]  # sparse, LiDAR-like rows
-        depths.append(DepthLookup.build(depth))
-        T = np.eye(4)
-        T[2, 3] = k + 1.0  # camera t+k+1 -> camera t
-        Ts.append(T)
-    pts = np.array([[0.5, 0.2, 12.0], [-2.0, -0.5, 12.0], [3.0, 1.0, 12.0]])
-    pos, valid = track_points(pts, flows, depths, Ts, P2, max_match_px=4.0)
-    assert valid.all()
-    assert np.abs(pos[:, :, 2] - 12.0).max() < 1e-4
-    assert np.abs(pos - pts[None]).max() < 0.05  # off by at most the distance to the nearest depth pixel
-    # Nothing within 4 px: the track ends.
-    empty = [DepthLookup.build(np.pad(np.ones((1, 1), np.float32) * 11, ((0, h - 1), (0, w - 1))))] * K
-    _, valid2 = track_points(pts, flows, empty, Ts, P2, max_match_px=4.0)
-    assert not valid2.any()
-    # A nearer surface's depth pixels interleaved with the wall's: the nearest pixel is often the near one and
-    # the step limit ends those tracks; matching by depth keeps every track on the wall.
-    cluttered = []
-    for k in range(K):
-        depth = depths[k].depth.copy()
-        depth[1::3, ::2] = 3.0  # rows of an occluder's edge, 1 px from the wall's rows
-        cluttered.append(DepthLookup.build(depth))
-    queries = np.array([[x, y, 12.0] for x in np.linspace(-3, 3, 7) for y in np.linspace(-1, 1, 5)])
-    _, by_image = track_points(queries, flows, cluttered, Ts, P2, max_match_px=4.0, max_step_m=3.0)
-    pos3, by_depth = track_points(queries, flows, cluttered, Ts, P2, max_match_px=4.0, match="depth")
-    assert by_depth.all() and by_image.mean() < 0.9
-    assert np.abs(pos3[:, :, 2] - 12.0).max() < 1e-4
-    with pytest.raises(ValueError, match="match"):
-        track_points(pts, flows, depths, Ts, P2, match="nearest")  # type: ignore[arg-type]
-
-
-# ------------------------------------------------------------------------------------- pseudo-GT target box
-LWH = torch.tensor([[0.45, 1.70, 0.27], [1.75, 1.90, 0.54], [4.58, 1.63, 1.88]])  # anchors as (l, h, w)
-
-
-def test_motion_yaw_follows_the_displacement_modulo_a_half_turn() -> None:
-    first = torch.zeros(4, 3)
-    last = torch.tensor([[2.0, 0.3, 0.0], [0.0, 0.0, 3.0], [-1.0, 0.0, -1.0], [-1.0, 0.0, 1.0]])
-    phi = motion_yaw(first, last)
-    torch.testing.assert_close(phi, torch.tensor([0.0, np.pi / 2, np.pi / 4, -np.pi / 4]))
-
-
-def _pairs(sizes: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
-    set_id = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes))
-    return set_id, torch.arange(int(sum(sizes)))
-
-
-def test_amodal_box_of_a_car_seen_from_behind_grows_away_from_the_sensor() -> None:
-    """The rear of a car 10 m ahead driving away (+z): a 1.8 m wide, 1.2 m tall plane of points. Its length is
-    unseen, so it is the Car anchor's 4.58 m, behind the visible face; the measured width is kept."""
-    rng = np.random.default_rng(0)
-    rear = np.c_[rng.uniform(-0.9, 0.9, 400), rng.uniform(-0.5, 0.7, 400), rng.uniform(10.0, 10.05, 400)]
-    set_id, point = _pairs([400])
-    box = fit_amodal(torch.tensor(rear, dtype=torch.float32), set_id, point, 1, torch.tensor([np.pi / 2]), LWH)
-    assert box.completed_by.tolist() == [2]
-    length, height, width = box.dims[0].tolist()
-    assert length == pytest.approx(4.58, abs=1e-4) and height == pytest.approx(1.63, abs=1e-4)
-    assert width == pytest.approx(1.8, abs=0.01)
-    x, y, z = box.centre[0].tolist()
-    assert z == pytest.approx(10.0 + 4.58 / 2, abs=0.01)  # the near face stays at z = 10
-    assert y == pytest.approx(-0.5 + 1.63 / 2, abs=0.01)  # the roof stays, the box grows downwards
-    assert abs(x) < 0.01 and box.ry[0].item() == pytest.approx(-np.pi / 2)
-    # The same face seen from the far side (sensor beyond it): the box grows towards -z instead.
-    box = fit_amodal(
-        torch.tensor(rear, dtype=torch.float32),
-        set_id,
-        point,
-        1,
-        torch.tensor([np.pi / 2]),
-        LWH,
-        torch.tensor([0.0, 0, 30]),
-    )
-    assert box.centre[0, 2].item() == pytest.approx(10.05 - 4.58 / 2, abs=0.01)
-
-
-def test_amodal_box_stands_on_the_road_when_its_crop_holds_the_bottom() -> None:
-    """The side of a 1.5 m tall car standing on the road (cam y = 1.7 at its bottom, the roof at 0.2), 10 m to the
-    right; the ground removal left its points from 0.25 m above the road. A crop band that sits 0.9 m too low
-    holds only the car's lower part: growing down from that part's top would give the band itself, 0.9 m low.
-    With the band known, the bottom in it is put 0.2 m below the lowest point and the box grows up to the
-    anchor's 1.63 m. A band cut at its lower bound keeps the old rule (the roof stays, the box grows down)."""
-    rng = np.random.default_rng(4)
-    side = np.c_[rng.uniform(10.0, 10.05, 2000), rng.uniform(0.2, 1.45, 2000), rng.uniform(8.0, 12.5, 2000)]
-    car = LWH[2:3][None]
-    phi = torch.tensor([np.pi / 2])
-    for band_top, band_bottom, want_top, want_bottom in (
-        (0.1 + 0.9, 1.73 + 0.9, 1.45 + 0.2 - 1.63, 1.45 + 0.2),  # band too low: on the road
-        (0.1, 1.73, 1.45 + 0.2 - 1.63, 1.45 + 0.2),  # a band that holds all of it
-        (-0.6, 1.0, 0.2, 0.2 + 1.63),  # band too high, cut at its lower bound: grows down from the roof
-    ):
-        keep = (side[:, 1] > band_top) & (side[:, 1] < band_bottom)
-        pts = torch.tensor(side[keep], dtype=torch.float32)
-        set_id, point = _pairs([int(keep.sum())])
-        window = torch.tensor([[band_top, band_bottom]])
-        box = fit_amodal(pts, set_id, point, 1, phi, car, window_y=window)
-        top = box.centre[0, 1].item() - box.dims[0, 1].item() / 2
-        bottom = box.centre[0, 1].item() + box.dims[0, 1].item() / 2
-        assert (top, bottom) == pytest.approx((want_top, want_bottom), abs=0.02), (band_top, band_bottom)
-        if band_top > 0.5:  # without the band the box is the band's part of the car grown down: 0.9 m low
-            plain = fit_amodal(pts, set_id, point, 1, phi, car)
-            assert plain.centre[0, 1].item() - plain.dims[0, 1].item() / 2 == pytest.approx(band_top, abs=0.02)
-
-
-def test_amodal_keeps_seen_extents_and_leaves_sets_larger_than_every_anchor() -> None:
-    rng = np.random.default_rng(1)
-    # An L-shape: the side (3.9 m) and the rear (1.7 m) of a car are seen, so nothing horizontal is completed.
-    side = np.c_[rng.uniform(-0.85, -0.8, 300), rng.uniform(-0.6, 0.8, 300), rng.uniform(10.0, 13.9, 300)]
-    back = np.c_[rng.uniform(-0.85, 0.85, 200), rng.uniform(-0.6, 0.8, 200), rng.uniform(10.0, 10.05, 200)]
-    # A 12 m wall: larger than every anchor.
-    wall = np.c_[rng.uniform(-6.0, 6.0, 300), rng.uniform(-1.0, 1.0, 300), rng.uniform(20.0, 20.1, 300)]
-    pts = torch.tensor(np.concatenate([side, back, wall]), dtype=torch.float32)
-    set_id, point = _pairs([500, 300])
-    box = fit_amodal(pts, set_id, point, 2, torch.tensor([np.pi / 2, 0.0]), LWH)
-    assert box.completed_by.tolist() == [2, -1]
-    torch.testing.assert_close(box.dims[0], torch.tensor([3.9, 1.63, 1.7]), atol=0.02, rtol=0)
-    torch.testing.assert_close(box.dims[1], box.visible_dims[1])
-    torch.testing.assert_close(box.centre[0], torch.tensor([0.0, -0.6 + 1.63 / 2, 11.95]), atol=0.02, rtol=0)
-
-
-def test_amodal_per_set_anchors_complete_a_short_side_to_the_car() -> None:
-    """1.5 m of a car's side, 10 m ahead, the rest occluded. Shared anchors complete it to the smallest that holds
-    it, the Cyclist's, and keep the 1.5 m seen (over 0.6 of 1.75 m); a per-set Car anchor grows it to 4.58 m."""
-    rng = np.random.default_rng(2)
-    side = np.c_[rng.uniform(-0.03, 0.03, 300), rng.uniform(-0.6, 0.6, 300), rng.uniform(10.0, 11.5, 300)]
-    pts = torch.tensor(side, dtype=torch.float32)
-    set_id, point = _pairs([300])
-    phi = torch.tensor([np.pi / 2])  # the length runs along +z
-    shared = fit_amodal(pts, set_id, point, 1, phi, LWH)
-    assert shared.completed_by.tolist() == [1]
-    torch.testing.assert_close(shared.dims[0, [0, 2]], torch.tensor([1.5, 0.54]), atol=0.02, rtol=0)
-    own = fit_amodal(pts, set_id, point, 1, phi, LWH[2:3][None])  # (S, 1, 3): this set's anchor only
-    assert own.completed_by.tolist() == [0]
-    torch.testing.assert_close(own.dims[0], LWH[2], atol=1e-4, rtol=0)
-    assert own.centre[0, 2].item() == pytest.approx(10.0 + 4.58 / 2, abs=0.02)  # the near end stays at z = 10
-    # A per-set anchor that cannot hold the set leaves it as measured.
-    tiny = fit_amodal(pts, set_id, point, 1, phi, LWH[0:1][None])
-    assert tiny.completed_by.tolist() == [-1]
-    torch.testing.assert_close(tiny.dims[0], tiny.visible_dims[0])
-
-
-def test_points_that_left_their_set_are_dropped() -> None:
-    """Set 0: 20 points moving 1.5 m along +z and 3 tracks that slid 6 m onto the background; set 1: five of
-    set 0's moving points with two points that moved 0.9 m and 1.2 m along x instead."""
-    K = 3
-    start = torch.zeros(25, 3)
-    end = torch.zeros(25, 3)
-    end[:20, 2] = 1.5
-    end[20:23, 2] = 6.0
-    end[23, 0], end[24, 0] = 0.9, 1.2
-    positions = torch.stack([start + (end - start) * k / K for k in range(K + 1)])
-    set_id = torch.tensor([0] * 23 + [1] * 2 + [1] * 5)
-    point = torch.cat([torch.arange(25), torch.arange(5)])  # set 1 also holds 5 of set 0's points
-    keep = consistent_members(positions, set_id, point, 2, 1.0)
-    assert keep[:20].all() and not keep[20:23].any()
-    # Set 1's first mean, (0.3, 0, 1.07), is nearer to its five z-movers (0.52 m) than to the two x-movers (1.23,
-    # 1.40 m): those two are dropped, and the second round, about (0, 0, 1.5), keeps the five.
-    assert keep[25:].all() and not keep[23:25].any()
-    assert consistent_members(positions, set_id, point, 2, 100.0).all()
-
-
-def test_amodal_empty_sets_and_no_anchors_give_the_plain_extents() -> None:
-    pts = torch.tensor([[0.0, 0.0, 5.0], [1.0, 0.5, 5.0], [0.0, 0.0, 6.0]])
-    set_id, point = torch.tensor([1, 1, 1]), torch.tensor([0, 1, 2])
-    box = fit_amodal(pts, set_id, point, 2, torch.zeros(2), None)
-    assert box.completed_by.tolist() == [-1, -1]
-    torch.testing.assert_close(box.dims, torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.5, 1.0]]))
-    torch.testing.assert_close(box.centre[1], torch.tensor([0.5, 0.25, 5.5]))
-    assert torch.isfinite(box.centre).all()
-
-
-# ---------------------------------------------------------------------------------------------- whole frame
 def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
     rng = np.random.default_rng(4)
     K = 3
@@ -565,19 +229,6 @@ def test_a_parked_car_the_network_finds_keeps_a_confidence_target_of_one() -> No
         assert target.ignore.tolist() == [not held[0], False]
 
 
-def rear_and_side_scene() -> tuple[int, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Two static cars at 15 m: one shows a 1.8 m face, the other a 4.2 m side. Returns K, the candidate points'
-    positions (K+1, M, 3) in the camera frame, T_cam_velo (4, 4) and the two crop centres (2, 3) in velo."""
-    rng = np.random.default_rng(7)
-    K = 3
-    rear = box_surface_points(np.array([3.0, 0.8, 15.0]), np.array([0.05, 1.4, 1.8]), 0.0, 400, rng)
-    side = box_surface_points(np.array([-4.0, 0.8, 15.0]), np.array([4.2, 1.4, 0.05]), np.pi / 2, 400, rng)
-    positions = torch.tensor(np.stack([np.concatenate([rear, side])] * (K + 1)), dtype=torch.float32)
-    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    centres_velo = torch.tensor([[3.0, 0.8, 15.5], [-4.0, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    return K, positions, T_cam_velo, centres_velo
-
-
 def test_held_static_cars_get_boxes_from_frame_t_unless_they_show_one_short_face() -> None:
     """static_box: one car shows a 1.8 m face (its rear, or a side cut short: frame t alone cannot tell), the other
     a 4.2 m side; both are static and held. The side gets a box of its length from frame t, grown to the Car
@@ -599,83 +250,6 @@ def test_held_static_cars_get_boxes_from_frame_t_unless_they_show_one_short_face
     without = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
     target, _ = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
     assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0] and not target.static.any()
-
-
-def test_lshape_yaw_finds_the_edges_of_an_l_where_the_principal_axis_runs_between_them() -> None:
-    """Two faces of a 4.4 x 1.8 m car turned 0.5 rad, seen from the corner between them: the principal axis of
-    the L lies between the faces, the L-shape fit on an edge (phi or phi + pi/2)."""
-    rng = np.random.default_rng(3)
-    phi = 0.5
-    e1, e2 = np.array([np.cos(phi), np.sin(phi)]), np.array([-np.sin(phi), np.cos(phi)])
-    corner = np.array([2.0, 12.0])
-    side = corner + rng.uniform(0, 4.4, (300, 1)) * e1 + rng.normal(0, 0.02, (300, 1)) * e2
-    rear = corner + rng.uniform(0, 1.8, (150, 1)) * e2 + rng.normal(0, 0.02, (150, 1)) * e1
-    xz = np.concatenate([side, rear])
-    pts = np.stack([xz[:, 0], rng.uniform(0, 1.4, len(xz)), xz[:, 1]], axis=1)
-    points = torch.tensor(pts, dtype=torch.float32)
-    members = torch.arange(len(pts))
-    got = lshape_yaw(points, torch.zeros_like(members), members, 1).item()
-    assert got == pytest.approx(phi, abs=np.deg2rad(2))
-    pca = -fit_boxes(points[None], torch.zeros_like(members), members, 1, torch.zeros(1, 3)).ry[0, 0].item()
-    assert abs(pca - phi) > np.deg2rad(8)  # the principal axis is not an edge
-    # An empty set gets 0; a second set's points do not move the first's edge.
-    two = lshape_yaw(
-        points,
-        torch.cat([torch.zeros_like(members), torch.ones(1, dtype=torch.long)]),
-        torch.cat([members, torch.tensor([0])]),
-        3,
-    )
-    assert two[0].item() == pytest.approx(got) and two[2].item() == 0.0
-
-
-# -------------------------------------------------------------------------------------------------- clusters
-def test_point_clusters_split_at_gaps_and_keep_sparse_scan_lines_together() -> None:
-    """Two cars 0.7 m apart fall into two clusters at 0.3 m voxels; scan lines 0.28 m apart (a car at 40 m) stay
-    one; points the same distance apart as the voxel never split."""
-    rng = np.random.default_rng(5)
-    a = box_surface_points(np.array([0.0, 0.8, 10.0]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 2000, rng)
-    b = box_surface_points(np.array([0.0, 0.8, 14.9]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 2000, rng)
-    labels = point_clusters(torch.tensor(np.concatenate([a, b]), dtype=torch.float32), 0.3)
-    assert len(set(labels[:2000].tolist())) == 1 and len(set(labels[2000:].tolist())) == 1
-    assert labels[0] != labels[2000]
-    rows = torch.stack(torch.meshgrid(torch.arange(0, 4, 0.05), torch.arange(0, 1.4, 0.28), indexing="ij"), -1)
-    lines = torch.cat(
-        [rows.reshape(-1, 2)[:, :1], rows.reshape(-1, 2)[:, 1:], torch.full((rows[..., 0].numel(), 1), 40.0)], 1
-    )
-    assert point_clusters(lines, 0.3).unique().numel() == 1
-    assert point_clusters(torch.zeros(0, 3), 0.3).shape == (0,)
-    with pytest.raises(ValueError, match="voxel_m"):
-        point_clusters(lines, 0.0)
-
-
-def test_nearest_cluster_drops_the_neighbour_a_crop_caught() -> None:
-    """A car anchor's cylinder about the middle car of a parked row also holds the ends of the cars before and
-    behind it; cut to the nearest cluster it holds exactly the middle car's points."""
-    rng = np.random.default_rng(6)
-    cars = [
-        box_surface_points(np.array([-4.0, 0.8, z]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 1500, rng)
-        for z in (10.0, 15.0, 20.0)
-    ]
-    pts = torch.tensor(np.concatenate(cars), dtype=torch.float32)
-    centre = torch.tensor([[-4.0, 0.8, 15.0]])
-    anchor = torch.tensor([ANCHORS_CAM[2]]) + torch.tensor([1.0, 0.0, 1.0])
-    crops = crop_cylinders(pts, centre, anchor)
-    assert (crops.point < 1500).any() and (crops.point >= 3000).any()  # both neighbours caught
-    cut = nearest_cluster(crops, pts, centre, point_clusters(pts, 0.3))
-    assert cut.point.tolist() == list(range(1500, 3000)) and cut.n_sets == crops.n_sets
-
-
-def parked_row_scene(rng: np.random.Generator) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
-    """Three parked cars in a row at the kerb, sides to the sensor, 0.8 m apart; the crop is about the middle one
-    at 15 m. Returns the points (M, 3) (camera frame; the middle car's are rows 1500-2999), T_cam_velo and the
-    crop centre (1, 3) in velo."""
-    cars = [
-        box_surface_points(np.array([-4.0, 0.8, z]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 1500, rng)
-        for z in (10.0, 15.0, 20.0)
-    ]
-    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    centre_velo = torch.tensor([[-4.0, 0.8, 15.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    return np.concatenate(cars), T_cam_velo, centre_velo
 
 
 def test_clusters_let_a_car_parked_in_a_row_pass_the_object_like_test_and_get_its_box() -> None:
@@ -797,19 +371,6 @@ def test_anchor_hold_boxes_a_moving_cyclist_as_a_cyclist_where_the_paper_picks_t
     assert chosen(cyclist, 0.9) == (1, pytest.approx(1.7, abs=0.02))
     car = np.array([4.2, 1.4, 1.8])
     assert chosen(car, 0.9)[0] == chosen(car, None)[0] == 2
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_segment_extremes_equal_a_loop_over_segments_and_zero_the_empty_ones(seed: int) -> None:
-    from sct_core.boxfit import _segment_extreme
-
-    g = torch.Generator().manual_seed(seed)
-    lengths = torch.randint(0, 4, (9,), generator=g)
-    values = torch.randn(int(lengths.sum()), 5, generator=g)
-    for reduce, fn in (("max", torch.amax), ("min", torch.amin)):
-        out = _segment_extreme(values, lengths, reduce)
-        want = torch.stack([fn(v, 0) if len(v) else torch.zeros(5) for v in torch.split(values, lengths.tolist())])
-        assert torch.equal(out, want), reduce
 
 
 def test_stored_configs_naming_removed_settings_load_only_with_their_kept_value(tmp_path: Path) -> None:

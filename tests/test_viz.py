@@ -128,7 +128,7 @@ def _held_car_trace() -> tuple[dict, kitti.Calib]:
 
     from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
 
-    from .test_pseudo_gt import parked_row_scene
+    from .scenes import parked_row_scene
 
     calib = kitti_calib()
     pts, _, _ = parked_row_scene(np.random.default_rng(9))  # camera frame

@@ -1,0 +1,67 @@
+"""sct_core.crop with known geometry: the cylinder crops of equation 1, point clusters, the nearest cluster."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce, nearest_cluster, point_clusters
+from sct_core.pseudo_gt import ANCHORS_CAM
+
+from .scenes import ANCHORS, box_surface_points
+
+
+def test_crop_grid_equals_bruteforce() -> None:
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(3000, 3, generator=g) * torch.tensor([20.0, 3.0, 30.0]) - torch.tensor([10.0, 1.5, 0.0])
+    centres = torch.rand(40, 3, generator=g) * torch.tensor([20.0, 1.0, 30.0]) - torch.tensor([10.0, 0.5, 0.0])
+    for cell in (0.3, 0.5, 2.0):
+        fast = crop_cylinders(pts, centres, ANCHORS, cell_m=cell, max_pairs_per_chunk=5000)
+        ref = crop_cylinders_bruteforce(pts, centres, ANCHORS)
+        assert torch.equal(fast.set_id, ref.set_id) and torch.equal(fast.point, ref.point)
+    assert ref.n_sets == 120 and len(ref.set_id) > 100
+
+
+def test_crop_is_the_cylinder_of_equation_1() -> None:
+    a = ANCHORS[2]  # vehicle: half height 0.815, radius ||(1.88, 4.58)|| / 2 = 2.4755
+    r = float(torch.linalg.norm(a[[0, 2]]) / 2)
+    pts = torch.tensor([[r - 1e-3, 0.0, 0.0], [r + 1e-3, 0.0, 0.0], [0.0, 0.8, 0.0], [0.0, 0.82, 0.0], [1.0, 0.0, 1.0]])
+    crops = crop_cylinders(pts, torch.zeros(1, 3), a[None])
+    assert crops.members(0).tolist() == [0, 2, 4]
+
+
+def test_point_clusters_split_at_gaps_and_keep_sparse_scan_lines_together() -> None:
+    """Two cars 0.7 m apart fall into two clusters at 0.3 m voxels; scan lines 0.28 m apart (a car at 40 m) stay
+    one; points the same distance apart as the voxel never split."""
+    rng = np.random.default_rng(5)
+    a = box_surface_points(np.array([0.0, 0.8, 10.0]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 2000, rng)
+    b = box_surface_points(np.array([0.0, 0.8, 14.9]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 2000, rng)
+    labels = point_clusters(torch.tensor(np.concatenate([a, b]), dtype=torch.float32), 0.3)
+    assert len(set(labels[:2000].tolist())) == 1 and len(set(labels[2000:].tolist())) == 1
+    assert labels[0] != labels[2000]
+    rows = torch.stack(torch.meshgrid(torch.arange(0, 4, 0.05), torch.arange(0, 1.4, 0.28), indexing="ij"), -1)
+    lines = torch.cat(
+        [rows.reshape(-1, 2)[:, :1], rows.reshape(-1, 2)[:, 1:], torch.full((rows[..., 0].numel(), 1), 40.0)], 1
+    )
+    assert point_clusters(lines, 0.3).unique().numel() == 1
+    assert point_clusters(torch.zeros(0, 3), 0.3).shape == (0,)
+    with pytest.raises(ValueError, match="voxel_m"):
+        point_clusters(lines, 0.0)
+
+
+def test_nearest_cluster_drops_the_neighbour_a_crop_caught() -> None:
+    """A car anchor's cylinder about the middle car of a parked row also holds the ends of the cars before and
+    behind it; cut to the nearest cluster it holds exactly the middle car's points."""
+    rng = np.random.default_rng(6)
+    cars = [
+        box_surface_points(np.array([-4.0, 0.8, z]), np.array([4.2, 1.4, 1.8]), np.pi / 2, 1500, rng)
+        for z in (10.0, 15.0, 20.0)
+    ]
+    pts = torch.tensor(np.concatenate(cars), dtype=torch.float32)
+    centre = torch.tensor([[-4.0, 0.8, 15.0]])
+    anchor = torch.tensor([ANCHORS_CAM[2]]) + torch.tensor([1.0, 0.0, 1.0])
+    crops = crop_cylinders(pts, centre, anchor)
+    assert (crops.point < 1500).any() and (crops.point >= 3000).any()  # both neighbours caught
+    cut = nearest_cluster(crops, pts, centre, point_clusters(pts, 0.3))
+    assert cut.point.tolist() == list(range(1500, 3000)) and cut.n_sets == crops.n_sets
