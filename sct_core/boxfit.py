@@ -19,6 +19,7 @@ zero dims and yaw 0, collinear or coincident points a defined yaw (atan2(0, 0) =
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -43,7 +44,13 @@ def _segment_sum(values: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
 
 def _segment_extreme(values: torch.Tensor, lengths: torch.Tensor, reduce: str) -> torch.Tensor:
     """Max or min of ``values`` (P, ...) over consecutive segments -> (S, ...); empty segments 0."""
-    # scatter_reduce gives the same extremes as segment_reduce (a max is exact) about eight times faster on a CPU.
+    # Both ways give the same extremes (a max is exact). Measured on a 2-core CPU (torch 2.13): for rows of a few
+    # values (a box's K+1 x 3 extents) segment_reduce is 4-7 times faster than scatter_reduce; for wide rows (the
+    # 90 angles of lshape_yaw) scatter_reduce is 1.5 times faster.
+    if math.prod(values.shape[1:]) <= 16:
+        out = torch.segment_reduce(values, reduce, lengths=lengths, axis=0, unsafe=True)
+        empty = (lengths == 0).view(-1, *([1] * (values.dim() - 1)))
+        return out.masked_fill(empty, 0.0)
     seg = torch.repeat_interleave(torch.arange(len(lengths), device=values.device), lengths)
     index = seg.view(-1, *([1] * (values.dim() - 1))).expand_as(values)
     out = torch.zeros((len(lengths), *values.shape[1:]), dtype=values.dtype, device=values.device)
