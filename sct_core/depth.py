@@ -32,6 +32,9 @@ __all__ = [
     "DEPTH_PNG_MAX_M",
     "DepthLookup",
     "backproject_pixels",
+    "decode_depth_png",
+    "depth_as_stored",
+    "encode_depth_png",
     "project_points_cam",
     "read_depth_png",
     "sparse_depth",
@@ -279,21 +282,38 @@ class DepthLookup:
         return uv_valid, depth, dist
 
 
-def write_depth_png(path: str | Path, depth: np.ndarray) -> None:
-    """Write a KITTI depth PNG: uint16 ``round(depth * 256)``, 0 = invalid.
+def encode_depth_png(depth: np.ndarray) -> np.ndarray:
+    """(H, W) depth in metres -> (H, W) uint16 KITTI depth PNG values ``round(depth * 256)``, 0 = invalid.
 
-    Pixels with depth <= 0, non-finite, or above ``DEPTH_PNG_MAX_M`` (255.996 m, the 16-bit limit) are
-    written as 0, i.e. invalid; so are positive depths below 1/512 m, which round to 0. The round trip
-    is exact to 1/512 m. The parent directory is created.
+    Pixels with depth <= 0, non-finite, or above ``DEPTH_PNG_MAX_M`` (255.996 m, the 16-bit limit) are invalid;
+    so are positive depths below 1/512 m, which round to 0.
     """
-    path = Path(path)
     depth = np.asarray(depth, np.float64)
-    if depth.ndim != 2:
-        raise ValueError(f"{path}: depth must be (H, W), got shape {depth.shape}")
     with np.errstate(invalid="ignore"):
         good = np.isfinite(depth) & (depth > 0) & (depth <= DEPTH_PNG_MAX_M)
     encoded = np.zeros(depth.shape, np.uint16)
     encoded[good] = np.rint(depth[good] * 256.0).astype(np.uint16)
+    return encoded
+
+
+def decode_depth_png(encoded: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 KITTI depth PNG values -> (H, W) float32 metres, 0 = invalid."""
+    return encoded.astype(np.float32) / np.float32(256.0)
+
+
+def depth_as_stored(depth: np.ndarray) -> np.ndarray:
+    """What a depth PNG of ``depth`` reads back as (exact to 1/512 m): the depth a cache holds, so that a value
+    computed now and one read from the cache are the same and nothing depends on which it was."""
+    return decode_depth_png(encode_depth_png(depth))
+
+
+def write_depth_png(path: str | Path, depth: np.ndarray) -> None:
+    """Write a KITTI depth PNG (:func:`encode_depth_png`); the round trip is exact to 1/512 m. The parent
+    directory is created."""
+    path = Path(path)
+    if np.ndim(depth) != 2:
+        raise ValueError(f"{path}: depth must be (H, W), got shape {np.shape(depth)}")
+    encoded = encode_depth_png(depth)
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), encoded):
         raise OSError(f"{path}: could not write the depth PNG")
@@ -324,4 +344,4 @@ def read_depth_png(path: str | Path, expected_shape: tuple[int, int] | None = No
         )
     if expected_shape is not None and encoded.shape != tuple(expected_shape):
         raise ValueError(f"{path}: expected shape {tuple(expected_shape)}, got {encoded.shape}")
-    return encoded.astype(np.float32) / np.float32(256.0)
+    return decode_depth_png(encoded)

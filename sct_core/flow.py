@@ -34,6 +34,9 @@ __all__ = [
     "ExactFlow",
     "FileFlow",
     "FlowProvider",
+    "decode_flow_png",
+    "encode_flow_png",
+    "flow_as_stored",
     "flow_endpoint_error",
     "flow_folder_stamp",
     "make_flow_provider",
@@ -61,28 +64,22 @@ FLOW_FILE_SUFFIXES = (".npy", ".png", ".flo")
 # ----------------------------------------------------------------------------------------------- file I/O
 
 
-def write_flow_png(path: str | Path, flow: np.ndarray, valid: np.ndarray | None = None) -> None:
-    """Write a KITTI flow PNG.
+def encode_flow_png(flow: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 2) float ``(du, dv)`` in pixels (and (H, W) bool ``valid``, None: valid where finite) -> (H, W, 3)
+    uint16 KITTI flow PNG values in OpenCV's BGR order: B = valid, G = v, R = u.
 
-    Args:
-        path: output file (parent directories are created).
-        flow: (H, W, 2) float ``(du, dv)`` in pixels.
-        valid: (H, W) bool, or None for "valid where finite".
-
-    Each component is stored as ``round(f * 64 + 2^15)`` (a step of 1/64 px, range [-512, 511.98] px);
-    pixels that are invalid, non-finite or outside that range are written with B = 0 (invalid) and
-    R = G = 0.
+    Each component is stored as ``round(f * 64 + 2^15)`` (a step of 1/64 px, range [-512, 511.98] px); pixels
+    that are invalid, non-finite or outside that range get B = 0 (invalid) and R = G = 0.
     """
-    path = Path(path)
     flow = np.asarray(flow)
     if flow.ndim != 3 or flow.shape[2] != 2:
-        raise ValueError(f"{path}: flow must be (H, W, 2), got shape {flow.shape}")
+        raise ValueError(f"flow must be (H, W, 2), got shape {flow.shape}")
     if valid is None:
         good = np.ones(flow.shape[:2], bool)
     else:
         good = np.asarray(valid, bool).copy()
         if good.shape != flow.shape[:2]:
-            raise ValueError(f"{path}: valid must be {flow.shape[:2]}, got shape {good.shape}")
+            raise ValueError(f"valid must be {flow.shape[:2]}, got shape {good.shape}")
     # float32 flow stays float32 (4x faster than float64 here); rounding f * 64 before adding the offset
     # keeps every step exact.
     encoded = flow.astype(np.result_type(flow.dtype, np.float32)) * _PNG_SCALE  # (H, W, 2)
@@ -96,6 +93,40 @@ def write_flow_png(path: str | Path, flow: np.ndarray, valid: np.ndarray | None 
     bgr[..., 0] = good  # B = valid
     bgr[..., 1] = encoded[..., 1]  # G = v
     bgr[..., 2] = encoded[..., 0]  # R = u
+    return bgr
+
+
+def decode_flow_png(bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) uint16 KITTI flow PNG values (BGR) -> flow (H, W, 2) float32 (0 at invalid pixels), valid (H, W)."""
+    valid = bgr[..., 0] > 0
+    flow = np.empty((*bgr.shape[:2], 2), np.float32)
+    flow[..., 0] = bgr[..., 2]  # R = u
+    flow[..., 1] = bgr[..., 1]  # G = v
+    flow -= np.float32(_PNG_OFFSET)
+    flow /= np.float32(_PNG_SCALE)
+    flow[~valid] = 0.0
+    return flow, valid
+
+
+def flow_as_stored(flow: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """What a flow PNG of ``flow`` reads back as (1/64 px steps): the flow a cache holds, so that flow computed now
+    and flow read from the cache are the same."""
+    return decode_flow_png(encode_flow_png(flow, valid))
+
+
+def write_flow_png(path: str | Path, flow: np.ndarray, valid: np.ndarray | None = None) -> None:
+    """Write a KITTI flow PNG (:func:`encode_flow_png`; parent directories are created).
+
+    Args:
+        path: output file.
+        flow: (H, W, 2) float ``(du, dv)`` in pixels.
+        valid: (H, W) bool, or None for "valid where finite".
+    """
+    path = Path(path)
+    try:
+        bgr = encode_flow_png(flow, valid)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), bgr):
         raise OSError(f"{path}: could not write the flow PNG")
@@ -118,14 +149,7 @@ def read_flow_png(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"{path}: not a readable image")
     if bgr.dtype != np.uint16 or bgr.ndim != 3 or bgr.shape[2] != 3:
         raise ValueError(f"{path}: a KITTI flow PNG is 16-bit with 3 channels, got {bgr.dtype} with shape {bgr.shape}")
-    valid = bgr[..., 0] > 0
-    flow = np.empty((*bgr.shape[:2], 2), np.float32)
-    flow[..., 0] = bgr[..., 2]  # R = u
-    flow[..., 1] = bgr[..., 1]  # G = v
-    flow -= np.float32(_PNG_OFFSET)
-    flow /= np.float32(_PNG_SCALE)
-    flow[~valid] = 0.0
-    return flow, valid
+    return decode_flow_png(bgr)
 
 
 def _finite_flow(flow: np.ndarray, path: Path) -> tuple[np.ndarray, np.ndarray]:

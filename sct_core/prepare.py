@@ -53,13 +53,14 @@ import numpy as np
 
 from sct_core import kitti
 from sct_core.bev import BevConfig
-from sct_core.depth import DepthLookup, read_depth_png, sparse_depth, write_depth_png
+from sct_core.depth import DepthLookup, depth_as_stored, read_depth_png, sparse_depth, write_depth_png
 from sct_core.flow import (
     FLO_MAGIC,
     FLOW_FILE_SUFFIXES,
     ExactFlow,
     FileFlow,
     FlowProvider,
+    flow_as_stored,
     flow_folder_stamp,
     make_flow_provider,
     read_flow_png,
@@ -191,11 +192,13 @@ class PreparedSequence:
         return sparse_depth(scan.points[:, :3], calib.T_cam_velo, calib.P2, self.image_size), scan.n_dropped
 
     def compute_depth(self, t: int) -> np.ndarray:
-        """(H, W) float32 sparse depth D^(t) from scan t: nearest return per pixel, 0 elsewhere.
+        """(H, W) float32 sparse depth D^(t) from scan t: nearest return per pixel, 0 elsewhere, as the cache
+        stores it (:func:`sct_core.depth.depth_as_stored`, 1/256 m steps): the tracks are the same whether the depth
+        was cached when they were computed or not.
 
         Scan rows holding NaN / inf were dropped by the reader (``Scan.n_dropped``); an empty scan gives D = 0.
         """
-        return self._depth_and_dropped(t)[0]
+        return depth_as_stored(self._depth_and_dropped(t)[0])
 
     def is_cached(self, path: Path) -> bool:
         """Whether the cache file ``path`` (a depth or flow PNG, a tracks ``.npz``, ``poses.npy``) is there and
@@ -263,8 +266,10 @@ class PreparedSequence:
         """Phi^(t): (H, W, 2) float32 flow from image t to t+1 and (H, W) bool valid mask; a cached file that does
         not decode as a flow PNG of the images' size is recomputed and rewritten."""
         path = self.flow_path(t)
-        if path is None or not path.is_file():
+        if path is None:  # flow read where it is (exact synthetic, a user's folder): never cached
             return self.provider.flow(t)
+        if not path.is_file():  # a computed flow not cached yet: as the cache would hold it
+            return flow_as_stored(*self.provider.flow(t))
         w, h = self.image_size
         try:
             flow, valid = read_flow_png(path)
@@ -272,7 +277,7 @@ class PreparedSequence:
                 return flow, valid
         except ValueError:
             pass  # damaged: recomputed below from the images
-        flow, valid = self.provider.flow(t)
+        flow, valid = flow_as_stored(*self.provider.flow(t))
         _rewrite(path, lambda tmp: write_flow_png(tmp, flow, valid))
         return flow, valid
 

@@ -359,3 +359,21 @@ def test_flow_folder_stamp_follows_the_files_and_the_path(tmp_path: Path) -> Non
     rewritten = flow_folder_stamp(a)
     write_flow_png(a / "000002.png", flow)
     assert flow_folder_stamp(a) not in (stamp, touched, rewritten)
+
+
+def test_tracks_are_the_same_whether_depth_and_flow_were_cached_or_not(synth_root: Path, tmp_path: Path) -> None:
+    """The cache stores depth in 1/256 m and flow in 1/64 px steps; values computed for a frame not cached yet are
+    given in the same steps, so the tracks of a frame do not depend on whether prepare ran before."""
+    seq = _sequence(synth_root)
+    fresh = PreparedSequence(seq, tmp_path / "fresh", "dis:ultrafast")
+    before = fresh.compute_tracks(0, 3)
+    assert not (tmp_path / "fresh").exists()  # nothing was cached by computing
+    prepare_sequence(seq, tmp_path / "cached", "dis:ultrafast", progress=False, K=None)
+    cached = PreparedSequence(seq, tmp_path / "cached", "dis:ultrafast")
+    assert cached.depth_path(1).is_file() and cached.flow_path(1).is_file()
+    np.testing.assert_array_equal(fresh.depth(1), cached.depth(1))
+    np.testing.assert_array_equal(fresh.flow(1)[0], cached.flow(1)[0])
+    after = cached.compute_tracks(0, 3)
+    np.testing.assert_array_equal(before.point_index, after.point_index)
+    np.testing.assert_array_equal(before.positions, after.positions)
+    np.testing.assert_array_equal(before.valid, after.valid)
