@@ -41,12 +41,41 @@ class Crops:
         return self.point[self.set_id == s]
 
 
+@dataclass(frozen=True)
+class PointGrid:
+    """Points binned on a uniform grid over the camera x-z plane, each cell's points one contiguous run of
+    ``order``: what :func:`crop_cylinders` searches. Built once per point set (:meth:`build`) when it is cropped
+    many times (a frame's crops, re-crops and static crops), so that each crop costs only its candidates."""
+
+    points: torch.Tensor  # (N, 3) float32, the points binned
+    cell_m: float
+    origin: torch.Tensor  # (2,) x, z of cell (0, 0)
+    n_cx: int
+    n_cz: int
+    order: torch.Tensor  # (N,) point rows sorted by cell
+    starts: torch.Tensor  # (n_cx * n_cz + 1,) first row of ``order`` of each cell
+
+    @staticmethod
+    def build(points_cam: torch.Tensor, cell_m: float = 0.5) -> PointGrid:
+        """The grid of ``points_cam`` (N >= 1, 3), camera frame, with cells of ``cell_m`` metres."""
+        pts = points_cam.to(torch.float32)
+        origin = pts[:, [0, 2]].min(dim=0).values - 1.0
+        cells = torch.floor((pts[:, [0, 2]] - origin) / cell_m).long()
+        n_cz = int(cells[:, 1].max()) + 3
+        n_cx = int(cells[:, 0].max()) + 3
+        key = cells[:, 0] * n_cz + cells[:, 1]
+        order = torch.argsort(key)
+        starts = torch.searchsorted(key[order], torch.arange(n_cx * n_cz + 1, device=pts.device))
+        return PointGrid(pts, cell_m, origin, n_cx, n_cz, order, starts)
+
+
 def crop_cylinders(
     points_cam: torch.Tensor,
     centres_cam: torch.Tensor,
     anchors: torch.Tensor,
     cell_m: float = 0.5,
     max_pairs_per_chunk: int = 4_000_000,
+    grid: PointGrid | None = None,
 ) -> Crops:
     """All (set, point) memberships of equation 1.
 
@@ -56,39 +85,37 @@ def crop_cylinders(
         anchors: (A, 3) anchor sizes (a_x, a_y, a_z) in metres, camera axes.
         cell_m: grid cell of the candidate search (any positive value gives the same result).
         max_pairs_per_chunk: bound on the candidate pairs materialised at once (memory).
+        grid: :meth:`PointGrid.build` of ``points_cam``, when the caller crops the same points again (its
+            ``cell_m`` is used); None: built here over the points within the centres' height band.
 
     Returns:
-        :class:`Crops` with set ids ``s * A + a``.
+        :class:`Crops` with set ids ``s * A + a``, sorted by set and then point: the same whichever grid found them.
     """
     device = points_cam.device
     n_sets = centres_cam.shape[0] * anchors.shape[0]
     empty = torch.zeros(0, dtype=torch.long, device=device)
     if points_cam.shape[0] == 0 or n_sets == 0:
         return Crops(empty, empty.clone(), n_sets)
-    pts = points_cam.to(torch.float32)
     cen = centres_cam.to(torch.float32)
     anc = anchors.to(device=device, dtype=torch.float32)
     half_h = anc[:, 1] / 2
     radius = torch.linalg.norm(anc[:, [0, 2]], dim=1) / 2
 
-    # Points above or below every cylinder's height band can never be members (facades, tree crowns): drop them
-    # before the search. ``keep`` maps the remaining rows back to the caller's indices.
-    band_lo = cen[:, 1].min() - half_h.max()
-    band_hi = cen[:, 1].max() + half_h.max()
-    keep = torch.nonzero((pts[:, 1] > band_lo) & (pts[:, 1] < band_hi), as_tuple=True)[0]
-    if keep.numel() == 0:
-        return Crops(empty, empty.clone(), n_sets)
-    pts = pts[keep]
-
-    # Points sorted by grid cell over (x, z): each cell's points are one contiguous run.
-    origin = pts[:, [0, 2]].min(dim=0).values - 1.0
-    cells = torch.floor((pts[:, [0, 2]] - origin) / cell_m).long()
-    n_cz = int(cells[:, 1].max()) + 3
-    n_cx = int(cells[:, 0].max()) + 3
-    key = cells[:, 0] * n_cz + cells[:, 1]
-    order = torch.argsort(key)
-    key_sorted = key[order]
-    starts = torch.searchsorted(key_sorted, torch.arange(n_cx * n_cz + 1, device=device))
+    keep: torch.Tensor | None = None
+    if grid is None:
+        # Points above or below every cylinder's height band can never be members (facades, tree crowns): drop them
+        # before the search. ``keep`` maps the remaining rows back to the caller's indices.
+        pts = points_cam.to(torch.float32)
+        band_lo = cen[:, 1].min() - half_h.max()
+        band_hi = cen[:, 1].max() + half_h.max()
+        keep = torch.nonzero((pts[:, 1] > band_lo) & (pts[:, 1] < band_hi), as_tuple=True)[0]
+        if keep.numel() == 0:
+            return Crops(empty, empty.clone(), n_sets)
+        grid = PointGrid.build(pts[keep], cell_m)
+    elif grid.points.shape != points_cam.shape:
+        raise ValueError(f"grid holds {tuple(grid.points.shape)} points, the crop is of {tuple(points_cam.shape)}")
+    pts, cell_m = grid.points, grid.cell_m
+    origin, n_cx, n_cz, order, starts = grid.origin, grid.n_cx, grid.n_cz, grid.order, grid.starts
 
     # One table of cell offsets for all anchors, relative to the cell holding the centre: anchor a's block holds the
     # cells within radius_a of some point of that cell (a disc of cells, not its bounding square: ~20 % fewer
@@ -135,7 +162,9 @@ def crop_cylinders(
     if not set_chunks:
         return Crops(empty, empty.clone(), n_sets)
     set_id = torch.cat(set_chunks)
-    point = keep[torch.cat(point_chunks)]
+    point = torch.cat(point_chunks)
+    if keep is not None:
+        point = keep[point]
     perm = torch.argsort(set_id * (points_cam.shape[0] + 1) + point)  # by set, then point: deterministic order
     return Crops(set_id[perm], point[perm], n_sets)
 

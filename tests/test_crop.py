@@ -65,3 +65,23 @@ def test_nearest_cluster_drops_the_neighbour_a_crop_caught() -> None:
     assert (crops.point < 1500).any() and (crops.point >= 3000).any()  # both neighbours caught
     cut = nearest_cluster(crops, pts, centre, point_clusters(pts, 0.3))
     assert cut.point.tolist() == list(range(1500, 3000)) and cut.n_sets == crops.n_sets
+
+
+def test_a_grid_built_once_crops_exactly_what_each_crop_finds_alone() -> None:
+    """PointGrid.build of a frame's points, passed to crop_cylinders, gives the same pairs in the same order as the
+    crop that bins the points itself (over its centres' height band only), for many centres and for a few; a
+    grid of other points is refused."""
+    from sct_core.crop import PointGrid
+
+    g = torch.Generator().manual_seed(2)
+    pts = torch.rand(5000, 3, generator=g) * torch.tensor([40.0, 6.0, 40.0]) - torch.tensor([20.0, 3.0, 0.0])
+    anchors = torch.tensor([[0.45, 1.70, 0.27], [0.54, 1.90, 1.75], [1.88, 1.63, 4.58]])
+    grid = PointGrid.build(pts)
+    for n in (7, 400):
+        centres = torch.rand(n, 3, generator=g) * torch.tensor([40.0, 2.0, 40.0]) - torch.tensor([20.0, 0.0, 0.0])
+        alone = crop_cylinders(pts, centres, anchors)
+        shared = crop_cylinders(pts, centres, anchors, grid=grid)
+        assert alone.set_id.numel() > 0
+        assert torch.equal(alone.set_id, shared.set_id) and torch.equal(alone.point, shared.point)
+    with pytest.raises(ValueError, match="grid holds"):
+        crop_cylinders(pts[:10], centres, anchors, grid=grid)
