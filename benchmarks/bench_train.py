@@ -4,6 +4,10 @@ is its compute (``seconds`` in metrics.jsonl) and its wait for the batch (``data
 
     .venv/bin/python benchmarks/bench_train.py [--steps 6] [--device cpu|cuda] [--presets tiny,kitti]
         [--pgt cluster_m=None --pgt recentre=0]   (PseudoGTConfig fields set for every preset)
+        [--against OLD_CHECKOUT] [--rounds 2]
+
+``--against`` runs this benchmark and the older checkout's own copy of it (a clone at another commit), turn
+about, ``--rounds`` times each, and prints the ratio of their median seconds per step for each preset.
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ import argparse
 import ast
 import dataclasses
 import json
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -37,6 +43,38 @@ def pgt_overrides(items: list[str]) -> dict:
     return out
 
 
+def _steps_seconds(checkout: Path, argv: list[str]) -> dict[str, float]:
+    """Seconds per step of each preset, from ``checkout``'s own benchmarks/bench_train.py run with ``argv``."""
+    script = checkout / "benchmarks" / "bench_train.py"
+    out = subprocess.run([sys.executable, str(script), *argv], cwd=checkout, check=True, capture_output=True, text=True)
+    recs = [json.loads(line) for line in out.stdout.splitlines() if line.startswith('{"bench": "train"')]
+    return {r["case"]: float(r["seconds_per_step"]) for r in recs}
+
+
+def compare(old: Path, argv: list[str], rounds: int) -> None:
+    """This checkout's benchmark against ``old``'s, turn about (the machine's load falls on both alike)."""
+    here = Path(__file__).resolve().parents[1]
+    got: dict[str, dict[str, list[float]]] = {"new": {}, "old": {}}
+    for _ in range(rounds):
+        for name, checkout in (("new", here), ("old", old)):
+            for case, sec in _steps_seconds(checkout, argv).items():
+                got[name].setdefault(case, []).append(sec)
+    for case in got["new"]:
+        new_s = sorted(got["new"][case])[len(got["new"][case]) // 2]
+        old_s = sorted(got["old"][case])[len(got["old"][case]) // 2]
+        emit(
+            {
+                "bench": "train_against",
+                "case": case,
+                "seconds_per_step": new_s,
+                "against_seconds": old_s,
+                "against": str(old),
+                "ratio": round(old_s / new_s, 2),
+            }
+        )
+        print(f"train {case}: {new_s:.3f} s a step here, {old_s:.3f} s in {old} ({old_s / new_s:.2f}x faster)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=6)
@@ -44,7 +82,14 @@ def main() -> None:
     parser.add_argument("--presets", default="tiny,kitti")
     parser.add_argument("--batch", type=int, default=0, help="batch size (0: the preset's)")
     parser.add_argument("--pgt", action="append", default=[], help="PseudoGTConfig FIELD=VALUE (repeatable)")
+    parser.add_argument("--against", type=Path, default=None, help="an older checkout to compare with, turn about")
+    parser.add_argument("--rounds", type=int, default=2, help="runs of each checkout with --against")
     args = parser.parse_args()
+    if args.against is not None:
+        argv = ["--steps", str(args.steps), "--device", args.device, "--presets", args.presets]
+        argv += ["--batch", str(args.batch), *(x for item in args.pgt for x in ("--pgt", item))]
+        compare(args.against.resolve(), argv, args.rounds)
+        return
     pgt = pgt_overrides(args.pgt)
     emit_machine()
     root = ensure_sequences(resolve_root(None), ["0010"]).path
