@@ -19,6 +19,7 @@ killed run) never sees a half-written file and an earlier file stays whole until
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import uuid
@@ -98,6 +99,15 @@ def atomic_write(path: str | Path, writer: Callable[[Path], None], *, single_wri
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def file_sha256(path: str | Path) -> str:
+    """The sha256 of a file, hex (read in 1 MiB pieces): what a record names an input by (a checkpoint)."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        while chunk := fh.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def write_json_atomic(path: str | Path, data: Mapping | list) -> Path:

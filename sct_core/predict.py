@@ -16,7 +16,6 @@ results file (label_02 layout plus score), the input of ``sct-core evaluate``.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 from pathlib import Path
@@ -42,7 +41,7 @@ from sct_core.geometry import (
     transform_points,
 )
 from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_of_looks, mirror_y_raw, unturn_raw
-from sct_core.outputs import atomic_write, check_output, write_json_atomic
+from sct_core.outputs import atomic_write, check_output, file_sha256, write_json_atomic
 from sct_core.pseudo_gt import PseudoGTConfig, anchors_lwh, boxes_fit_to_velo, static_boxes
 from sct_core.track import candidate_points
 
@@ -541,12 +540,3 @@ def _is_own_prediction(folder: Path, path: Path) -> bool:
     if records is None:
         return False
     return path.name == PREDICT_RECORD or path.stem in records
-
-
-def file_sha256(path: str | Path) -> str:
-    """The sha256 of a file, hex (read in 1 MiB pieces)."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as fh:
-        while chunk := fh.read(1 << 20):
-            digest.update(chunk)
-    return digest.hexdigest()

@@ -42,7 +42,7 @@ from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.geometry import bev_iou_cam, boxes_cam_to_image, boxes_cam_to_velo, points_in_boxes_velo
 from sct_core.model import ModelConfig, SCTNet, decode
-from sct_core.outputs import atomic_write, check_output
+from sct_core.outputs import atomic_write, check_output, file_sha256
 from sct_core.prepare import PreparedSequence
 from sct_core.pseudo_gt import PseudoGTConfig, Trace, pgt_scores, pseudo_gt_frame
 from sct_core.workers import sigint_deferred
@@ -287,6 +287,10 @@ def run_pseudo_gt(
         "n_frames": len(usable),
         "frames_skipped": skipped,
         "model": model_origin,
+        "checkpoint": None if checkpoint is None else str(checkpoint),
+        "checkpoint_sha256": None if checkpoint is None else file_sha256(checkpoint),
+        "root": str(root),
+        "split": split,
         "flow": prepared.flow_spec,
         "K": cfg.K,
         "device": str(dev),

@@ -14,7 +14,8 @@ fitted boxes, and the static crop of a held pixel). Inputs beside the KITTI root
 
 Outputs under ``OUT``:
 
-    render.json                 the record that OUT is a report folder, written first (what, when)
+    render.json                 the record that OUT is a report folder, written first: what made it (the
+                                checkpoint and its sha256, the inputs, the settings) and when
     frames/NNNNNN_3d.png        chase view          frames/NNNNNN_bev.png      top-down view of the BEV volume
     frames/NNNNNN_camera.png    image_02 + boxes    frames/NNNNNN_trace.png    close-up of the selected pixel
     pr_curves.png               pooled BEV precision-recall curves (with predictions and labels)
@@ -45,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from sct_core import data, kitti
-from sct_core.outputs import atomic_write, write_json_atomic
+from sct_core.outputs import atomic_write, file_sha256, write_json_atomic
 
 VIEWS = ("3d", "bev", "camera", "trace")
 AUDIT_COLUMNS = ("seq", "frame", "box", "action", "note", "time", "client")
@@ -546,7 +547,20 @@ def run_render(
     # First: the record that this folder is a report, so that a rerun after Ctrl-C may replace what this run wrote.
     write_json_atomic(
         out / RENDER_RECORD,
-        {"command": "sct-viz render", "seq": name, "frames_spec": f"{a}:{b}:{step}", "started": time.time()},
+        {
+            "command": "sct-viz render",
+            "seq": name,
+            "frames_spec": f"{a}:{b}:{step}",
+            "started": time.time(),
+            "root": str(root),
+            "split": split,
+            "checkpoint": None if checkpoint is None else str(checkpoint),
+            "checkpoint_sha256": None if checkpoint is None else file_sha256(checkpoint),
+            "predictions": None if predictions is None else str(predictions),
+            "traces": None if traces is None else str(traces),
+            "iou_threshold": iou_threshold,
+            "size": [width, height],
+        },
     )
     (out / "frames").mkdir(exist_ok=True)
 

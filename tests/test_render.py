@@ -258,6 +258,13 @@ def test_run_render_writes_the_report(synth_root: Path, tmp_path: Path, monkeypa
     env = {"SCT_CACHE": str(cache)}  # keep the user's prepared-data cache untouched
     summary = _report({"root": str(synth_root), "seq": SYNTH_SEQ, "frames": [0, 2, 1], "out": str(out)}, env)
     assert summary["seq"] == SYNTH_SEQ and summary["frames"] == [0, 1]
+    # render.json says what made the report: no checkpoint (an untrained model), the root, the settings.
+    record = json.loads((out / "render.json").read_text())
+    assert record["command"] == "sct-viz render" and record["checkpoint"] is None and record["root"] == str(synth_root)
+    assert record["checkpoint_sha256"] is None and record["size"] == [480, 270] and record["iou_threshold"] == 0.5
+    # sct-core pseudo-gt's summary.json, for the traces the report generated, likewise.
+    pgt = json.loads((out / "pseudo_gt" / "summary.json").read_text())
+    assert pgt["checkpoint"] is None and pgt["root"] == str(synth_root) and pgt["split"] == "training"
     for t in (0, 1):
         for view in ("3d", "bev", "trace"):
             assert _read_png(out / "frames" / f"{t:06d}_{view}.png").shape == (270, 480, 3)

@@ -250,6 +250,9 @@ def test_the_viewer_and_the_pseudo_gt_job_take_the_run_settings(synth_root: Path
     assert src.last_trace_frame == seq.num_frames - 2 - 1
     summary = run_pseudo_gt(synth_root, SYNTH_SEQ, tmp_path / "pg", cache, None, ckpt, progress=False)
     assert summary["K"] == 2 and summary["config"]["n_samples"] == 7
+    from sct_core.outputs import file_sha256
+
+    assert summary["checkpoint"] == str(ckpt) and summary["checkpoint_sha256"] == file_sha256(ckpt)
     # The views outline the grid the model reads.
     from sct_viz.scene import frame_scene
 
