@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+import sct_core.pseudo_gt as pg
 from sct_core.boxfit import fit_boxes
 from sct_core.crop import crop_cylinders, point_clusters
 from sct_core.pseudo_gt import (
+    ANCHORS_CAM,
     PseudoGTConfig,
     Trace,
     boxes_fit_to_kitti,
@@ -419,3 +421,96 @@ def test_crop_of_each_centres_own_anchor_is_the_full_crop_kept_to_it() -> None:
     assert torch.equal(mean[has][:, 0], boxes.centre[has][:, 0]) and torch.equal(
         mean[has][:, 1], boxes.centre[has][:, 3]
     )
+
+
+def _draw(centres_cam: torch.Tensor, robust: float) -> pg._Draw:
+    """A draw of the given crop centres (camera frame), each with robust confidence ``robust``."""
+    n = centres_cam.shape[0]
+    return pg._Draw(torch.arange(n), torch.ones(n, dtype=torch.bool), torch.full((n,), robust), centres_cam)
+
+
+def test_static_pixels_step_leaves_out_or_holds_object_like_negatives_and_nothing_else() -> None:
+    """The extension step alone: two static cars (a 1.8 m rear, a 4.2 m side) and a wall as long as a row of cars,
+    all U-. The cars are object-like: left out of the confidence loss below static_confident, held above it; the
+    wall is neither; a U+ pixel is never left out; static_ignore off leaves every pixel in."""
+    rng = np.random.default_rng(7)
+    K, positions, _, _ = rear_and_side_scene()
+    wall = torch.tensor(
+        box_surface_points(np.array([-7.0, -0.5, 30.0]), np.array([8.0, 4.0, 0.3]), np.pi / 2, 800, rng)
+    )
+    points = torch.cat([positions[0], wall.float()])
+    centres = torch.tensor([[3.0, 0.8, 15.5], [-4.0, 0.8, 15.0], [-7.0, -0.5, 30.0]])
+    cfg, anchors = PseudoGTConfig(K=K), torch.tensor(ANCHORS_CAM)
+    labels = point_clusters(points, cfg.cluster_m)
+    none = torch.zeros(3, dtype=torch.bool)
+    ignore, held, like = pg.static_pixels_step(points, labels, _draw(centres, 0.1), none, anchors, cfg)
+    assert like.any(dim=1).tolist() == [True, True, False] and bool(like[:2, 2].all())  # the Car anchor holds both
+    assert ignore.tolist() == [True, True, False] and not held.any()
+    ignore, held, _ = pg.static_pixels_step(points, labels, _draw(centres, 0.6), none, anchors, cfg)
+    assert held.tolist() == [True, True, False] and not ignore.any()
+    positive = torch.tensor([True, False, False])
+    ignore, held, _ = pg.static_pixels_step(points, labels, _draw(centres, 0.1), positive, anchors, cfg)
+    assert ignore.tolist() == [False, True, False]
+    off = dataclasses.replace(cfg, static_ignore=False)
+    ignore, held, like = pg.static_pixels_step(points, labels, _draw(centres, 0.6), none, anchors, off)
+    assert not ignore.any() and not held.any() and not like.any()
+
+
+def test_refit_step_turns_a_rear_seen_car_along_its_motion_and_completes_it_to_the_car_anchor() -> None:
+    """The extension step alone: a car driving away, seen from behind (its 1.8 m rear), moving 0.8 m a frame along
+    camera z. The paper's fit (principal axis of the rear) runs across the car; the refit takes the yaw of the
+    motion and grows the 0.05 m deep rear to the Car anchor's length away from the sensor, keeping the width it
+    saw (1.8 m, more than 0.6 of the anchor's). With both extensions off the target is the paper's box of frame t."""
+    rng = np.random.default_rng(4)
+    K = 3
+    rear = box_surface_points(np.array([0.5, 0.9, 12.0]), np.array([0.05, 1.4, 1.8]), np.pi / 2, 500, rng)
+    positions = torch.tensor(np.stack([rear + [0.0, 0.0, 0.8 * k] for k in range(K + 1)]), dtype=torch.float32)
+    centres = torch.tensor([[0.5, 0.9, 13.5]])
+    cfg, anchors = PseudoGTConfig(K=K), torch.tensor(ANCHORS_CAM)
+    draw = _draw(centres, 0.5)
+    tracked = pg.crop_and_track_step(positions, centres, anchors, cfg)
+    scores = pg.score_step(tracked, anchors, cfg)
+    assert scores.positive.tolist() == [True] and scores.anchor.tolist() == [2]
+    centre, dims, ry, completed_by = pg.refit_step(positions, draw, tracked, scores, anchors, cfg)
+    assert completed_by.tolist() == [2]
+    assert dims[0, 0].item() == pytest.approx(4.58, abs=0.02) and dims[0, 2].item() == pytest.approx(1.8, abs=0.02)
+    assert abs(np.cos(ry[0].item())) < 0.05  # KITTI ry: length along (cos ry, -sin ry) in (x, z), here along z
+    rear_z = float(positions[0, :, 2].min())
+    assert centre[0, 2].item() == pytest.approx(rear_z + 4.58 / 2, abs=0.05)  # grown away from the sensor
+    paper = dataclasses.replace(cfg, target_yaw="pca", amodal=False)
+    centre, dims, ry, completed_by = pg.refit_step(positions, draw, tracked, scores, anchors, paper)
+    row = 2  # set 0 * A + chosen anchor
+    assert completed_by.tolist() == [-1] and torch.equal(dims[0], tracked.boxes.dims[row, 0])
+
+
+def test_static_targets_step_boxes_held_pixels_from_frame_t_unless_one_short_face() -> None:
+    """The extension step alone, on the held rear and side of rear_and_side_scene: the side becomes U+ with a
+    static box of its length and the Car anchor; the rear, one short face, stays held with no box."""
+    K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
+    centres = centres_velo @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
+    cfg, anchors = PseudoGTConfig(K=K), torch.tensor(ANCHORS_CAM)
+    points = positions[0]
+    labels = point_clusters(points, cfg.cluster_m)
+    draw = _draw(centres, 0.6)
+    none = torch.zeros(2, dtype=torch.bool)
+    _, held, like = pg.static_pixels_step(points, labels, draw, none, anchors, cfg)
+    empty = torch.zeros(0, dtype=torch.long)
+    targets = pg._Targets(
+        positive=none.clone(),
+        ignore=none.clone(),
+        held=held,
+        anchor=torch.full((2,), -1),
+        centre=torch.zeros(2, 3),
+        dims=torch.zeros(2, 3),
+        ry=torch.zeros(2),
+        completed_by=torch.full((2,), -1),
+        static=none.clone(),
+        short_face=none.clone(),
+        static_row=empty,
+        static_point=empty,
+    )
+    pg.static_targets_step(points, labels, draw, targets, like, anchors, cfg)
+    assert targets.positive.tolist() == [False, True] and targets.static.tolist() == [False, True]
+    assert targets.short_face.tolist() == [True, False] and targets.anchor.tolist() == [-1, 2]
+    assert targets.dims[1, 0].item() == pytest.approx(4.2, abs=0.02) and targets.completed_by.tolist() == [-1, 2]
+    assert set(targets.static_row.tolist()) == {0, 1}  # both crops kept, the skipped one's too
