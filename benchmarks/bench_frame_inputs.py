@@ -15,9 +15,10 @@ import tempfile
 from _common import emit, emit_machine, timeit
 
 from sct_core import kitti
+from sct_core.config import ExperimentConfig
 from sct_core.data import cache_dir, ensure_sequences, resolve_root
 from sct_core.prepare import prepare_sequence
-from sct_core.train import ExperimentConfig, FrameDataset
+from sct_core.train import FrameDataset
 
 
 def main() -> None:

@@ -21,9 +21,9 @@ from _common import REPO, emit, emit_machine, timeit
 
 from sct_core import kitti
 from sct_core.bev import BevConfig
+from sct_core.checkpoint import load_model
 from sct_core.data import ensure_sequences, resolve_root
 from sct_core.predict import DecodeConfig, predict_frame
-from sct_core.train import load_model
 
 
 def main() -> None:

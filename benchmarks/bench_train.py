@@ -24,9 +24,10 @@ from pathlib import Path
 import torch
 from _common import emit, emit_machine
 
+from sct_core.config import PRESETS
 from sct_core.data import ensure_sequences, resolve_root
 from sct_core.pseudo_gt import PseudoGTConfig
-from sct_core.train import PRESETS, train
+from sct_core.train import train
 
 
 def pgt_overrides(items: list[str]) -> dict:

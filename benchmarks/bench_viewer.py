@@ -23,12 +23,12 @@ import torch
 from _common import emit, emit_machine
 
 from sct_core import kitti
+from sct_core.checkpoint import save_model
 from sct_core.data import cache_dir, ensure_sequences, resolve_root
 from sct_core.model import ModelConfig, SCTNet
 from sct_core.predict import DecodeConfig, run_predict
 from sct_core.prepare import PreparedSequence
 from sct_core.pseudo_gt_job import run_pseudo_gt
-from sct_core.train import save_model
 from sct_viz import DEFAULT_CHECKPOINT
 from sct_viz.app import App
 from sct_viz.browser import launch

@@ -560,12 +560,12 @@ def _prepared_sources(root: Path, seq_name: str, work: Path, last_frame: int) ->
     frames 0..last_frame, written into ``work`` unless already there."""
     import torch
 
+    from sct_core.checkpoint import save_model
     from sct_core.data import cache_dir
     from sct_core.model import ModelConfig, SCTNet
     from sct_core.predict import DecodeConfig, run_predict
     from sct_core.prepare import PreparedSequence
     from sct_core.pseudo_gt_job import run_pseudo_gt
-    from sct_core.train import save_model
 
     seq = kitti.KittiTracking(root).sequence(seq_name)
     work.mkdir(parents=True, exist_ok=True)

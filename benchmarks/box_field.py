@@ -31,11 +31,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sct_core import kitti  # noqa: E402
 from sct_core.bev import BevConfig, encode_bev  # noqa: E402
+from sct_core.checkpoint import load_model  # noqa: E402
 from sct_core.data import resolve_root  # noqa: E402
 from sct_core.geometry import bev_iou_velo, boxes_cam_to_velo, points_in_boxes_velo, se3_inverse  # noqa: E402
 from sct_core.model import boxes_velo_from, decode  # noqa: E402
 from sct_core.pseudo_gt_job import gt_speeds  # noqa: E402
-from sct_core.train import load_model  # noqa: E402
 
 BINS_M = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
 MOVING_MPS = 0.5

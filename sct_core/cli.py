@@ -393,8 +393,10 @@ def train(
     """
     import dataclasses
 
+    from sct_core.checkpoint import run_settings
+    from sct_core.config import PRESETS
     from sct_core.synth.generate import parse_seqs
-    from sct_core.train import PRESETS, is_run_folder, run_settings
+    from sct_core.train import is_run_folder
     from sct_core.train import train as run_train
 
     # Checked as given: 0 is a value, not "the preset's" (which leaving the option out means).

@@ -398,7 +398,7 @@ def labels_from_output(
 
     ``points_cam``: (M, 3) the scan's candidate points, rectified camera frame (:func:`sct_core.track
     .candidate_points`), which ``cfg.refine`` fits the boxes to; required then. ``pgt``: the settings (anchors)
-    of that fit, the model's training run's (:func:`sct_core.train.checkpoint_settings`); default the paper's.
+    of that fit, the model's training run's (:func:`sct_core.checkpoint.checkpoint_settings`); default the paper's.
     """
     boxes_velo, scores = decode_boxes(raw, model_cfg, bev_cfg, cfg)
     if len(boxes_velo) == 0:
@@ -456,7 +456,7 @@ def run_predict(
     (one ``predict.json`` lists) unless ``force``. The sequence is the unit of work: SSSS.txt is written whole
     (temporary file, rename) after the last frame, so an existing file is never left half-rewritten. The BEV grid
     and the refit's settings are those the checkpoint was trained with
-    (:func:`sct_core.train.checkpoint_settings`). Ctrl-C raises KeyboardInterrupt with a one-line message saying
+    (:func:`sct_core.checkpoint.checkpoint_settings`). Ctrl-C raises KeyboardInterrupt with a one-line message saying
     nothing of this sequence was written.
 
     The record (:func:`prediction_record`): the checkpoint's path and sha256, every decode setting, the data and
@@ -464,7 +464,7 @@ def run_predict(
     """
     from tqdm import tqdm
 
-    from sct_core.train import checkpoint_settings, load_model
+    from sct_core.checkpoint import checkpoint_settings, load_model
 
     out = Path(out)
     check_output(

@@ -83,7 +83,7 @@ ANCHORS_CAM = ((0.45, 1.70, 0.27), (0.54, 1.90, 1.75), (1.88, 1.63, 4.58))
 
 #: Settings removed from PseudoGTConfig, with the one value each now always has (docs/experiments.md says why). A
 #: stored config (a checkpoint's) may still name them with that value; any other value is an error
-#: (:meth:`sct_core.train.ExperimentConfig.from_json`).
+#: (:meth:`sct_core.config.ExperimentConfig.from_json`).
 REMOVED_SETTINGS: dict[str, object] = {
     "amodal_occlusion": False,
     "amodal_anchor": "chosen",

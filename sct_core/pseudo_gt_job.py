@@ -48,7 +48,7 @@ from sct_core.pseudo_gt import PseudoGTConfig, Trace, pgt_scores, pseudo_gt_fram
 from sct_core.workers import sigint_deferred
 
 if TYPE_CHECKING:
-    from sct_core.train import ExperimentConfig
+    from sct_core.config import ExperimentConfig
 
 CLASS_OF_TYPE = {
     "Car": "Vehicle",
@@ -64,10 +64,11 @@ MOVING_MPS = 0.5
 
 def load_model(checkpoint: Path | None, device: torch.device) -> tuple[SCTNet, str, ExperimentConfig]:
     """The model whose B~ drives sampling, what it is, and the settings of its run: a trained checkpoint with the
-    settings it was trained with (:func:`sct_core.train.checkpoint_settings`: its BEV grid, its pseudo-GT), or an
+    settings it was trained with (:func:`sct_core.checkpoint.checkpoint_settings`: its BEV grid, its pseudo-GT), or an
     untrained tiny model (seeded) with the defaults."""
-    from sct_core.train import ExperimentConfig, checkpoint_settings
-    from sct_core.train import load_model as load_checkpoint
+    from sct_core.checkpoint import checkpoint_settings
+    from sct_core.checkpoint import load_model as load_checkpoint
+    from sct_core.config import ExperimentConfig
 
     if checkpoint is None:
         torch.manual_seed(0)

@@ -38,21 +38,23 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgspec
 import numpy as np
 import torch
 from torch.optim.swa_utils import AveragedModel
 from torch.utils.data import DataLoader, Dataset
 
 from sct_core import kitti
-from sct_core.bev import BevConfig, encode_bev
+from sct_core.bev import encode_bev
+from sct_core.checkpoint import (
+    _atomic_save,
+    _read_checkpoint,
+    save_model,
+)
+from sct_core.config import ExperimentConfig, TrainConfig
 from sct_core.data import cache_dir
 from sct_core.loss import (
-    LossWeights,
     footprint_box_loss,
     footprint_pixels,
     gather_pixels,
@@ -62,209 +64,10 @@ from sct_core.loss import (
 from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.outputs import atomic_write
 from sct_core.prepare import PreparedSequence, prepare_sequence
-from sct_core.pseudo_gt import ANCHOR_NAMES, REMOVED_SETTINGS, PseudoGTConfig, pseudo_gt_frame
+from sct_core.pseudo_gt import pseudo_gt_frame
 from sct_core.workers import sigint_deferred
 
-TRAIN_SEQS = tuple(f"{i:04d}" for i in range(10))
 
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation settings."""
-
-    epochs: int = 300
-    """Epochs (the paper: 300)."""
-    lr: float = 1e-3
-    """Initial Adam learning rate, annealed to 0 by a cosine over all steps."""
-    batch_size: int = 4
-    """Frames per step (per process under torchrun)."""
-    frame_stride: int = 1
-    """Use every n-th frame of each sequence (1: all)."""
-    stride_rotate: bool = False
-    """Start the stride one frame later in each epoch: epoch e takes the frames t = e (mod ``frame_stride``) of each
-    sequence, ``floor((frames - K) / frame_stride)`` of them (one for a sequence shorter than the stride), so every
-    epoch has as many steps and each run of ``frame_stride`` epochs sees every frame once. False: frames 0, n, 2n,
-    ... in every epoch."""
-    seed: int = 0
-    """Seed of model initialisation, data order and pseudo-GT draws."""
-    amp: bool = True
-    """bfloat16 autocast of the network on CUDA (ignored on CPU)."""
-    num_workers: int = 0
-    """Data-loading worker processes."""
-    log_every: int = 10
-    """Steps between metrics lines."""
-    grad_clip: float = 10.0
-    """Gradient norm clip (0: off)."""
-    drop_points: float = 0.3
-    """Probability that a scan point is left out of a frame's BEV input in an epoch (drawn from the seed, epoch and
-    frame): the network sees a sparser scan each time while the pseudo-GT uses every point. 0: off."""
-
-    swa: float = 0.0
-    """Share of the epochs, the last ones, whose end-of-epoch weights (and BatchNorm statistics) model.pt averages
-    (:func:`swa_first_epoch`); the pseudo-GT is always sampled from the network being trained. 0: the last weights."""
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.swa <= 1.0:
-            raise ValueError(f"train.swa must be a share of the epochs in [0, 1] (0: off), got {self.swa}")
-        if not 0.0 <= self.drop_points < 1.0:
-            raise ValueError(f"train.drop_points must be in [0, 1) (1 would leave no point), got {self.drop_points}")
-
-
-#: Settings removed from the train and loss sections, with the one value each now always has (docs/experiments.md
-#: says why); the pseudo-GT's are :data:`sct_core.pseudo_gt.REMOVED_SETTINGS`.
-REMOVED_TRAIN_SETTINGS: dict[str, object] = {
-    "flip_y": 0.0,
-    "shadows": 0,
-    "shadow_deg": [2.0, 12.0],
-    "shadow_range_m": [5.0, 30.0],
-    "rotate_deg": 0.0,
-}
-REMOVED_LOSS_SETTINGS: dict[str, object] = {"offset_prior_on": "all"}
-
-
-def without_removed(d: object, source: str) -> object:
-    """A stored experiment config (:meth:`ExperimentConfig.to_json` form) without the settings this version removed,
-    where it names them with the value they always have now (a checkpoint saved before they went does).
-
-    Raises:
-        ValueError naming ``source`` and the setting when one holds another value: the run used an alternative
-        this version no longer has, and loading it as today's method would misreport what made the model.
-    """
-    if not isinstance(d, dict):
-        return d
-    out = dict(d)
-    removed = {"pgt": REMOVED_SETTINGS, "train": REMOVED_TRAIN_SETTINGS, "loss": REMOVED_LOSS_SETTINGS}
-    for section, table in removed.items():
-        if not isinstance(out.get(section), dict):
-            continue
-        kept = dict(out[section])
-        for key, value_now in table.items():
-            if key in kept and kept.pop(key) != value_now:
-                raise ValueError(
-                    f"{source}: {section}.{key}={d[section][key]!r} is no longer supported: this version always "
-                    f"works as {section}.{key}={value_now!r} did (docs/experiments.md says why)"
-                )
-        out[section] = kept
-    return out
-
-
-@dataclass(frozen=True)
-class ExperimentConfig:
-    """Everything a training run depends on; written to ``RUN/config.json``."""
-
-    name: str = "kitti"
-    seqs: tuple[str, ...] = TRAIN_SEQS
-    flow: str | None = None
-    """Flow spec for the tracks (None: exact flow where the generator wrote it, else DIS)."""
-    train: TrainConfig = field(default_factory=TrainConfig)
-    model: ModelConfig = field(default_factory=ModelConfig.kitti)
-    pgt: PseudoGTConfig = field(default_factory=PseudoGTConfig)
-    bev: BevConfig = field(default_factory=BevConfig)
-    loss: LossWeights = field(default_factory=LossWeights)
-
-    def __post_init__(self) -> None:
-        if self.bev.stride != self.model.stride or any(n % 32 for n in self.bev.size):
-            raise ValueError(
-                f"bev.size {list(self.bev.size)} must be multiples of 32 (the ResNet's stride) and bev.stride "
-                f"{self.bev.stride} must equal model.stride {self.model.stride}"
-            )
-        # The two sections describe one set of anchors: the pseudo-GT crops and completes with pgt.anchors_cam
-        # (a_x, a_y, a_z) = (width, height, length), the model takes its reference size and box types from
-        # model.anchor_dims_lwh; a run that changed one alone would train with a half-changed prior.
-        want = tuple((round(a_z, 6), round(a_x, 6), round(a_y, 6)) for a_x, a_y, a_z in self.pgt.anchors_cam)
-        have = tuple(tuple(round(v, 6) for v in a) for a in self.model.anchor_dims_lwh)
-        if want != have:
-            lwh = json.dumps([list(a) for a in want]).replace(" ", "")
-            raise ValueError(
-                f"pgt.anchors_cam {json.dumps([list(a) for a in self.pgt.anchors_cam])} and model.anchor_dims_lwh "
-                f"{json.dumps([list(a) for a in have])} must be the same anchors, (l, w, h) = (a_z, a_x, a_y): "
-                f"set model.anchor_dims_lwh={lwh}"
-            )
-
-    @staticmethod
-    def kitti() -> ExperimentConfig:
-        """The paper's settings: ResNet-18 width, 300 epochs."""
-        return ExperimentConfig()
-
-    @staticmethod
-    def tiny() -> ExperimentConfig:
-        """A narrow network (0.76 M parameters) and a short schedule for a CPU: 26 epochs of every sixth frame of
-        0000-0009, a new sixth in each epoch (2392 steps of 2 frames on the embedded data; 25-40 minutes on one or
-        two threads), model.pt the mean of the weights after each epoch of the second half (``train.swa``); the
-        checkpoint shipped in ``assets/`` is this preset's with ``train.seed=1`` (assets/README.md)."""
-        return ExperimentConfig(
-            name="tiny",
-            train=TrainConfig(epochs=26, batch_size=2, frame_stride=6, stride_rotate=True, log_every=5, swa=0.5),
-            model=ModelConfig.tiny(),
-        )
-
-    def to_json(self) -> dict:
-        """The config as JSON types (lists for tuples), as config.json and a checkpoint's ``experiment`` hold it."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
-
-    @staticmethod
-    def from_json(d: dict, source: str = "experiment config") -> ExperimentConfig:
-        """The config from its :meth:`to_json` form; fields it lacks take their defaults, and every section is
-        checked as its constructor checks it. ``source`` names the file or argument in the error."""
-        d = without_removed(d, source)
-        try:
-            return msgspec.convert(d, ExperimentConfig)
-        except msgspec.ValidationError as exc:
-            raise ValueError(f"{source}: {exc}") from None
-
-    def with_overrides(self, items: Sequence[str]) -> ExperimentConfig:
-        """This config with ``KEY=VALUE`` items applied (``sct-core train --set``).
-
-        KEY is a dotted path (``pgt.K``, ``train.lr``, ``flow``); VALUE is read as JSON (numbers, true / false,
-        null, lists: ``pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]``), else as a plain
-        string (``pgt.yaw_pca=3d``). Unknown keys, whole sections and values of the wrong type are errors that
-        name the item.
-        """
-        d = self.to_json()
-        for item in items:
-            key, sep, text = item.partition("=")
-            path = key.strip().split(".")
-            if not sep or not all(path):
-                raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. pgt.K=5")
-            node = d
-            for depth, name in enumerate(path):
-                where = ".".join(path[:depth]) or "the experiment config"
-                if not isinstance(node, dict) or name not in node:
-                    known = ", ".join(sorted(node)) if isinstance(node, dict) else "none (not a section)"
-                    raise ValueError(f"--set {item!r}: {where} has no setting {name!r} (it has: {known})")
-                if depth < len(path) - 1:
-                    node = node[name]
-            if isinstance(node[path[-1]], dict):
-                raise ValueError(
-                    f"--set {item!r}: {key} is a section; set one of its fields ({', '.join(node[path[-1]])})"
-                )
-            try:
-                node[path[-1]] = json.loads(text)
-            except json.JSONDecodeError:
-                node[path[-1]] = text
-        return ExperimentConfig.from_json(d, source=f"--set {' '.join(items)}")
-
-    def differences(self, other: ExperimentConfig) -> list[str]:
-        """``key: mine vs other`` for every leaf setting that differs (dotted keys)."""
-
-        def leaves(d: dict, prefix: str = "") -> dict[str, object]:
-            out: dict[str, object] = {}
-            for k, v in d.items():
-                out.update(leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-            return out
-
-        a, b = leaves(self.to_json()), leaves(other.to_json())
-        return [
-            f"{k}: {json.dumps(a.get(k))} vs {json.dumps(b.get(k))}"
-            for k in sorted(a.keys() | b.keys())
-            if a.get(k) != b.get(k)
-        ]
-
-
-PRESETS = {"kitti": ExperimentConfig.kitti, "tiny": ExperimentConfig.tiny}
-
-
-# -------------------------------------------------------------------------------------------------------- data
 def epoch_frames(n_usable: dict[str, int], stride: int, rotate: bool, epoch: int) -> list[tuple[str, int]]:
     """The (seq, t) training frames of one epoch.
 
@@ -449,18 +252,6 @@ def _set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _atomic_save(obj: object, path: Path) -> None:
-    """``torch.save`` of ``obj`` at ``path`` through :func:`sct_core.outputs.atomic_write` (``.NAME.tmp``, fsync,
-    rename): a process killed at any instant, even by SIGKILL, leaves ``path`` the old file or the new one, never a
-    mix, and the next save overwrites a killed one's temporary."""
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-
-    atomic_write(path, write, single_writer=True)
-
-
 def _metrics_upto(path: Path, last_epoch: int) -> None:
     """Keep only the metrics lines of epochs ``<= last_epoch`` (atomically), for ``--resume``.
 
@@ -481,68 +272,6 @@ def _metrics_upto(path: Path, last_epoch: int) -> None:
     atomic_write(path, lambda tmp: tmp.write_text("".join(f"{line}\n" for line in keep)), single_writer=True)
 
 
-def save_model(path: Path, model: torch.nn.Module, model_cfg: ModelConfig, extra: dict | None = None) -> None:
-    """The weights with the model config (loadable with ``weights_only=True``)."""
-    _atomic_save({"model": model.state_dict(), "model_config": dataclasses.asdict(model_cfg), **(extra or {})}, path)
-
-
-def model_config_from(d: dict, source: str = "model config") -> ModelConfig:
-    """ModelConfig from its asdict() form (tuples come back from JSON/torch as lists); ValueError naming
-    ``source`` for an entry that is not a dict, an unknown key or a value the config refuses."""
-    if not isinstance(d, dict):
-        raise ValueError(f"{source}: model_config is a {type(d).__name__}, not a dict of settings")
-    known = {f.name for f in dataclasses.fields(ModelConfig)}
-    if unknown := sorted(set(d) - known):
-        raise ValueError(
-            f"{source}: model_config has unknown setting(s) {', '.join(map(str, unknown))}; it was not written by "
-            f"this version of sct-core train (known: {', '.join(sorted(known))})"
-        )
-    d = dict(d)
-    try:
-        if "anchor_dims_lwh" in d:
-            d["anchor_dims_lwh"] = tuple(tuple(float(x) for x in a) for a in d["anchor_dims_lwh"])
-        return ModelConfig(**d)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{source}: bad model_config ({exc})") from None
-
-
-def _read_checkpoint(path: Path) -> dict:
-    """A checkpoint's entries, loaded with ``weights_only=True``; a corrupt or foreign file is a ValueError."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # a corrupt or foreign file: say which
-        # torch's message suggests loading with weights_only=False, which would run whatever code the file holds:
-        # never pass that advice on. The exception's class says enough of what went wrong.
-        raise ValueError(
-            f"{path}: not a loadable sct checkpoint ({exc.__class__.__name__}; sct loads only plain tensors and "
-            "settings, never code: a file written by sct-core train reads)"
-        ) from None
-    if not isinstance(state, dict) or "model" not in state or "model_config" not in state:
-        raise ValueError(f"{path}: not an sct checkpoint (needs 'model' and 'model_config' entries)")
-    return state
-
-
-def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[SCTNet, dict]:
-    """A model saved by :func:`save_model` or a training checkpoint; loaded with ``weights_only=True``."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    state = _read_checkpoint(path)
-    model = SCTNet(model_config_from(state["model_config"], str(path)))
-    weights = state["model"]
-    if not isinstance(weights, dict):
-        raise ValueError(f"{path}: its 'model' entry is a {type(weights).__name__}, not the network's weights")
-    try:
-        model.load_state_dict(weights)
-    except RuntimeError as exc:  # missing / unexpected keys, or a tensor of another shape: another network
-        first = " ".join(str(exc).split())[:300]
-        raise ValueError(
-            f"{path}: its weights are not those of the network its model_config describes ({first})"
-        ) from None
-    return model.to(device).eval(), state
-
-
-# ------------------------------------------------------------------------------------------------------ curves
 def plot_curves(metrics_path: Path, out: Path) -> None:
     """Draw loss and |U+| per logged step into a PNG (OpenCV: sct_core stays free of plotting libraries)."""
     import cv2
@@ -883,31 +612,6 @@ def check_resume_settings(cfg: ExperimentConfig, state: dict, path: Path) -> Non
             "Resume with the run's settings (`sct-core train --out RUN --resume` alone takes them from the run), or "
             "start a new run in another --out"
         )
-
-
-def run_settings(path: Path) -> ExperimentConfig:
-    """The settings of the run whose checkpoint is ``path`` (its ``experiment`` entry), for ``--resume``."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--resume: no checkpoint at {path}")
-    state = _read_checkpoint(path)
-    if "experiment" not in state:
-        raise ValueError(f"{path}: holds no experiment config to resume with; pass --preset and the run's options")
-    return ExperimentConfig.from_json(state["experiment"], source=str(path))
-
-
-def checkpoint_settings(state: dict, source: str = "checkpoint") -> ExperimentConfig:
-    """The settings a loaded checkpoint (:func:`load_model`'s state) was trained with: its ``experiment`` entry,
-    or for a bare model file the defaults about its model config. Prediction and the viewer take the BEV grid and
-    the pseudo-GT settings (the box refit's anchors) from here, so that a model trained with other settings is
-    read as it was trained."""
-    model_cfg = model_config_from(state["model_config"], source)
-    if "experiment" not in state:  # the pseudo-GT's anchors are the model's, on camera axes (w, h, l)
-        anchors = tuple((w, h, l) for l, w, h in model_cfg.anchor_dims_lwh)
-        names = ANCHOR_NAMES if len(anchors) == len(ANCHOR_NAMES) else tuple(f"Anchor{i}" for i in range(len(anchors)))
-        pgt = PseudoGTConfig(anchors_cam=anchors, anchor_names=names)
-        return ExperimentConfig(model=model_cfg, pgt=pgt)
-    return dataclasses.replace(ExperimentConfig.from_json(state["experiment"], source=source), model=model_cfg)
 
 
 def _repair_model_file(path: Path, model: torch.nn.Module, cfg: ExperimentConfig, epoch: int) -> None:

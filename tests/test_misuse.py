@@ -317,7 +317,7 @@ def test_a_frame_without_a_scan_is_skipped_and_said_by_every_command(
     assert "in 5 frames; skipped 1 frame (1) without a scan" in out
     frames = set(kitti.read_labels(tmp_path / "pred" / f"{SYNTH_SEQ}.txt").frame.tolist())
     assert 1 not in frames
-    from sct_core.train import ExperimentConfig
+    from sct_core.config import ExperimentConfig
 
     dataset = FrameDataset(root, (SYNTH_SEQ,), ExperimentConfig.tiny())
     assert dataset.skipped == {SYNTH_SEQ: [0, 1]} and {t for _, t in dataset.items} <= {2}

@@ -55,9 +55,9 @@ def test_anchor_types_by_nearest_size() -> None:
 def test_predict_then_evaluate(
     synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    from sct_core.checkpoint import save_model
     from sct_core.cli import run
     from sct_core.model import SCTNet
-    from sct_core.train import save_model
 
     torch.manual_seed(0)
     model = SCTNet(ModelConfig.tiny())
@@ -430,9 +430,9 @@ def test_the_looks_decode_their_mean_and_the_flip_mirrors_exactly(synth_root: Pa
     where the flip alone puts it."""
     from sct_core import kitti
     from sct_core.bev import encode_bev
+    from sct_core.checkpoint import load_model
     from sct_core.model import decode, mean_of_looks, mirror_y_raw, unturn_raw
     from sct_core.predict import network_output
-    from sct_core.train import load_model
 
     net, _ = load_model(Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt")
     bev_cfg = BevConfig()

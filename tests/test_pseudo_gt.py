@@ -379,9 +379,9 @@ def test_stored_configs_naming_removed_settings_load_only_with_their_kept_value(
     """A checkpoint's run config may name a setting this version removed: with the value it always has now it
     loads (the shipped checkpoint's config names all of them); with another it is an error naming the file and
     the setting, and ``--set`` of a removed setting names it as unknown."""
+    from sct_core.config import ExperimentConfig
     from sct_core.pseudo_gt import REMOVED_SETTINGS
     from sct_core.pseudo_gt_job import load_model
-    from sct_core.train import ExperimentConfig
 
     asset = Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt"
     state = torch.load(asset, map_location="cpu", weights_only=True)

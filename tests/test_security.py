@@ -388,8 +388,8 @@ class _RunsShell:
 
 
 def test_a_pickle_that_runs_code_is_refused_by_load_model(tmp_path: Path) -> None:
+    from sct_core.checkpoint import load_model
     from sct_core.model import ModelConfig
-    from sct_core.train import load_model
 
     marker = tmp_path / "MARKER"
     evil = tmp_path / "evil.pt"

@@ -14,9 +14,11 @@ from hypothesis import strategies as st
 
 from sct_core import kitti
 from sct_core.bev import BevConfig
+from sct_core.checkpoint import checkpoint_settings, load_model, save_model
+from sct_core.config import ExperimentConfig
 from sct_core.model import ModelConfig, SCTNet
 from sct_core.predict import DecodeConfig, run_predict
-from sct_core.train import ExperimentConfig, checkpoint_settings, load_model, save_model, train
+from sct_core.train import train
 
 from .conftest import SYNTH_SEQ
 from .test_train import shipped_command_overrides
@@ -116,7 +118,7 @@ def test_a_bare_model_file_reads_with_its_own_anchors(tmp_path: Path) -> None:
     assert run.pgt.anchor_names == ("Anchor0", "Anchor1")
     assert run.bev == BevConfig()
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    from sct_core.train import run_settings
+    from sct_core.checkpoint import run_settings
 
     with pytest.raises(ValueError, match="junk.pt: not a loadable sct checkpoint"):
         run_settings(tmp_path / "junk.pt")
@@ -304,7 +306,7 @@ def test_any_set_items_give_a_config_or_a_clear_error(items: list[str]) -> None:
 def test_removed_train_and_loss_settings_load_only_with_the_value_they_always_have() -> None:
     """A run config saved before train.flip_y / shadows / rotate_deg and loss.offset_prior_on were removed loads
     when it holds their value of today's method, and is an error naming the source and the setting otherwise."""
-    from sct_core.train import REMOVED_LOSS_SETTINGS, REMOVED_TRAIN_SETTINGS
+    from sct_core.config import REMOVED_LOSS_SETTINGS, REMOVED_TRAIN_SETTINGS
 
     d = ExperimentConfig.tiny().to_json()
     d["train"].update(REMOVED_TRAIN_SETTINGS)

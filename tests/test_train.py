@@ -13,8 +13,10 @@ import pytest
 import torch
 
 from sct_core import kitti
+from sct_core.checkpoint import load_model
+from sct_core.config import ExperimentConfig, TrainConfig
 from sct_core.model import CHANNELS
-from sct_core.train import ExperimentConfig, TrainConfig, load_model, train
+from sct_core.train import train
 
 from .conftest import SYNTH_FRAMES, SYNTH_SEQ
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from sct_core.checkpoint import _atomic_save
 from sct_core.synth.generate import SynthConfig, generate
-from sct_core.train import _atomic_save
 
 from .conftest import SYNTH_SEQ
 
@@ -168,7 +168,7 @@ SAVER = """
 import sys, time
 from pathlib import Path
 import torch
-import sct_core.train as train
+import sct_core.checkpoint as train
 
 target, slow_after = Path(sys.argv[1]), int(sys.argv[2])
 real_save = torch.save
