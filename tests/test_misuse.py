@@ -25,31 +25,14 @@ from sct_core.model import ModelConfig, SCTNet
 from sct_core.train import FrameDataset
 
 from .conftest import SYNTH_FRAMES, SYNTH_SEQ
+from .misuse import fails, snapshot
 
 ASSET = Path(__file__).resolve().parents[1] / "assets" / "sct_tiny.pt"
 
 
-def _snapshot(folder: Path) -> dict[str, str]:
-    """Relative path -> sha256 of every file under ``folder``."""
-    return {
-        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(folder.rglob("*"))
-        if p.is_file()
-    }
-
-
 def _fails(argv: list[str], capsys: pytest.CaptureFixture[str], *named: str) -> str:
-    """Run ``sct-core argv``: exit status 2, one line on stderr holding every string of ``named``, no traceback."""
-    capsys.readouterr()  # what earlier commands printed
-    status = run(argv)
-    err = capsys.readouterr().err
-    assert status == 2, err
-    assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("sct-core: error: "), err
-    for text in named:
-        assert text in lines[0], (text, lines[0])
-    return lines[0]
+    """``sct-core argv`` refused: :func:`tests.misuse.fails`."""
+    return fails(run, "sct-core", argv, capsys, *named)
 
 
 @pytest.fixture
@@ -70,22 +53,22 @@ def real_like(root: Path) -> Path:
 def test_synth_never_writes_into_a_data_set_it_did_not_make(
     real_like: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    before = _snapshot(real_like)
+    before = snapshot(real_like)
     _fails(["synth", "--out", str(real_like), "--seqs", "0000", "--frames", "2"], capsys, "--out", str(real_like))
     _fails(["synth", "--out", str(real_like), "--seqs", SYNTH_SEQ, "--frames", "2", "--force"], capsys, "--out")
-    assert _snapshot(real_like) == before
+    assert snapshot(real_like) == before
     # Into the modality folder of a data set, neither.
     _fails(["synth", "--out", str(real_like / "training" / "velodyne"), "--frames", "2"], capsys, "velodyne")
-    assert _snapshot(real_like) == before
+    assert snapshot(real_like) == before
 
 
 def test_synth_refuses_the_real_raw_run(
     kitti_samples: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     real = Path(shutil.copytree(kitti_samples / "raw_run", tmp_path / "raw_run"))
-    before = _snapshot(real)
+    before = snapshot(real)
     _fails(["synth", "--out", str(real), "--seqs", "0000", "--frames", "20"], capsys, str(real), "did not write")
-    assert _snapshot(real) == before and not (real / "training" / "oxts").exists()
+    assert snapshot(real) == before and not (real / "training" / "oxts").exists()
 
 
 def test_synth_writes_into_its_own_root_and_a_new_one(
@@ -100,11 +83,11 @@ def test_synth_writes_into_its_own_root_and_a_new_one(
 
 def test_predict_never_writes_into_the_labels(root: Path, capsys: pytest.CaptureFixture[str]) -> None:
     labels = root / "training" / "label_02"
-    before = _snapshot(root)
+    before = snapshot(root)
     argv = ["predict", "--checkpoint", str(ASSET), "--root", str(root), "--seq", SYNTH_SEQ, "--out", str(labels)]
     _fails(argv, capsys, "--out", "label_02")
     _fails([*argv, "--force"], capsys, "--out", "label_02")
-    assert _snapshot(root) == before
+    assert snapshot(root) == before
 
 
 def test_predict_replaces_its_own_results_and_nothing_else(
@@ -142,12 +125,12 @@ def test_evaluate_never_writes_over_its_predictions_or_a_folder(
     root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     pred = _predictions(root, tmp_path / "pred")
-    before = _snapshot(pred)
+    before = snapshot(pred)
     base = ["evaluate", "--root", str(root), "--seqs", SYNTH_SEQ, "--predictions", str(pred)]
     _fails([*base, "--out", str(pred / f"{SYNTH_SEQ}.txt")], capsys, "--out", "--predictions")
     _fails([*base, "--out", str(pred / f"{SYNTH_SEQ}.txt"), "--force"], capsys, "--out")
     _fails([*base, "--out", str(tmp_path)], capsys, "--out", "is a folder")
-    assert _snapshot(pred) == before
+    assert snapshot(pred) == before
     notes = tmp_path / "notes.json"
     notes.write_text('{"mine": 1}\n')
     _fails([*base, "--out", str(notes)], capsys, "--force", str(notes))

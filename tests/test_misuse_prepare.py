@@ -34,6 +34,7 @@ from sct_core.track import Tracks
 from sct_core.workers import die_with_parent
 
 from .conftest import SYNTH_FRAMES, SYNTH_SEQ
+from .misuse import fails
 
 K = 3  # prepare's default (the pseudo-GT's K): with SYNTH_FRAMES = 4 frames, frame 0 alone has tracks
 
@@ -53,16 +54,8 @@ def _prepare(root: Path, capsys: pytest.CaptureFixture[str], *options: str) -> d
 
 
 def _fails(argv: list[str], capsys: pytest.CaptureFixture[str], *named: str) -> str:
-    """Run ``sct-core argv``: exit status 2, one line on stderr holding every string of ``named``, no traceback."""
-    capsys.readouterr()
-    status = run(argv)
-    err = capsys.readouterr().err
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert status == 2 and "Traceback" not in err, err
-    assert len(lines) == 1 and lines[0].startswith("sct-core: error: "), err
-    for text in named:
-        assert text in lines[0], (text, lines[0])
-    return lines[0]
+    """``sct-core argv`` refused: :func:`tests.misuse.fails`."""
+    return fails(run, "sct-core", argv, capsys, *named)
 
 
 def _flow_folder(folder: Path, flows: list[np.ndarray]) -> Path:

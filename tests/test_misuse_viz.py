@@ -8,7 +8,6 @@ tests/test_audit.py's; binding and hostile browsers tests/test_security.py's.
 from __future__ import annotations
 
 import gc
-import hashlib
 import json
 import os
 import shutil
@@ -27,32 +26,15 @@ from sct_viz.audit import AuditStore, is_export
 from sct_viz.cli import run
 
 from .conftest import SYNTH_SEQ
+from .misuse import fails, snapshot
 
 REPO = Path(__file__).resolve().parents[1]
 CLI = "import sys; from sct_viz.cli import run; sys.exit(run(sys.argv[1:]))"  # sct-viz in a fresh interpreter
 
 
-def _snapshot(folder: Path) -> dict[str, str]:
-    """Relative path -> sha256 of every file under ``folder``."""
-    return {
-        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(folder.rglob("*"))
-        if p.is_file()
-    }
-
-
 def _fails(argv: list[str], capsys: pytest.CaptureFixture[str], *named: str) -> str:
-    """Run ``sct-viz argv``: exit status 2, one line on stderr holding every string of ``named``, no traceback."""
-    capsys.readouterr()  # what earlier commands printed
-    status = run(argv)
-    err = capsys.readouterr().err
-    assert status == 2, err
-    assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("sct-viz: error: "), err
-    for text in named:
-        assert text in lines[0], (text, lines[0])
-    return lines[0]
+    """``sct-viz argv`` refused: :func:`tests.misuse.fails`."""
+    return fails(run, "sct-viz", argv, capsys, *named)
 
 
 def _free_port() -> int:
@@ -139,11 +121,11 @@ def test_serve_refuses_an_audit_database_it_cannot_write(
     AuditStore(db).close()
     port = _free_port()
     base = ["serve", "--seq", SYNTH_SEQ, "--root", str(synth_root), "--port", str(port)]
-    before = _snapshot(folder)
+    before = snapshot(folder)
     with _read_only(folder):
         _fails([*base, "--audit-db", str(db)], capsys, "--audit-db", str(db), "read-only")
         _fails([*base, "--audit-db", str(folder / "new.db")], capsys, "--audit-db", str(folder / "new.db"))
-    assert _snapshot(folder) == before and sorted(os.listdir(folder)) == ["audit.db"]
+    assert snapshot(folder) == before and sorted(os.listdir(folder)) == ["audit.db"]
     assert _nothing_listens(port)
     blocker = tmp_path / "a_file"
     blocker.write_text("keep\n")
@@ -253,11 +235,11 @@ def test_missing_or_empty_input_folders_are_named(
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "0011.txt").write_text("")  # another sequence's results
-    before = _snapshot(root)
+    before = snapshot(root)
     for option in ("--predictions", "--traces"):
         _fails([*base, option, "/no/such/dir"], capsys, option, "/no/such/dir", "no such folder")
         _fails([*base, option, str(empty)], capsys, option, str(empty), SYNTH_SEQ)
-    assert _snapshot(root) == before and not out.exists()
+    assert snapshot(root) == before and not out.exists()
     assert os.listdir(empty) == ["0011.txt"]
 
 
@@ -356,10 +338,10 @@ def test_render_never_writes_into_a_file_or_the_labels(
     _fails([*base, "--out", str(file)], capsys, "--out", str(file), "is a file")
     assert file.read_text() == "keep\n"
     labels = root / "training" / "label_02"
-    before = _snapshot(root)
+    before = snapshot(root)
     _fails([*base, "--out", str(labels)], capsys, "--out", "label_02", "data set")
     _fails([*base, "--out", str(labels), "--force"], capsys, "--out", "label_02")
-    assert _snapshot(root) == before
+    assert snapshot(root) == before
 
 
 def test_render_asks_for_force_over_foreign_files_and_lists_skipped_frames(
@@ -376,9 +358,9 @@ def test_render_asks_for_force_over_foreign_files_and_lists_skipped_frames(
     (out / "todo.txt").write_text("mine\n")
     argv = ["render", "--seq", SYNTH_SEQ, "--root", str(root), "--out", str(out), "--frames", "0:2"]
     argv += ["--width", "64", "--height", "64"]
-    mine, inputs = _snapshot(out), _snapshot(root)
+    mine, inputs = snapshot(out), snapshot(root)
     _fails(argv, capsys, "--out", str(out / "index.html"), "--force")
-    assert _snapshot(out) == mine
+    assert snapshot(out) == mine
     proc = subprocess.run(
         [sys.executable, "-c", CLI, *argv, "--force"],
         capture_output=True,
@@ -393,7 +375,7 @@ def test_render_asks_for_force_over_foreign_files_and_lists_skipped_frames(
     assert summary["frames"] == [0] and summary["frames_skipped"] == [1]
     assert "no pseudo-GT for frame(s) 0: a scan of the 3 frames after them is missing" in summary["notes"]["report"]
     assert "my page" not in (out / "index.html").read_text() and (out / "todo.txt").read_text() == "mine\n"
-    assert _snapshot(root) == inputs
+    assert snapshot(root) == inputs
 
 
 # ------------------------------------------------------------------------------------------------ audit export
