@@ -30,6 +30,7 @@ __all__ = [
     "MODALITY_FOLDERS",
     "OutputError",
     "atomic_write",
+    "file_sha256",
     "write_json_atomic",
     "data_set_folder",
     "check_output",

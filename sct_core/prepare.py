@@ -361,8 +361,8 @@ class PreparedSequence:
         """Valid tracks of frame t (from the cache when prepared, computed otherwise); a cached file that does not
         load as tracks over K frames is recomputed and rewritten."""
         path = self.tracks_path(t, K)
-        damaged = path.is_file()
-        if damaged:
+        on_disk = path.is_file()
+        if on_disk:
             try:
                 tracks = Tracks.load(str(path))
                 if tracks.K == K:
@@ -370,7 +370,7 @@ class PreparedSequence:
             except ValueError:
                 pass  # damaged: recomputed below
         tr = self.compute_tracks(t, K)
-        if damaged:
+        if on_disk:  # there but damaged: rewritten
             _rewrite(path, lambda tmp: tr.save(str(tmp)))
         keep = tr.valid
         return Tracks(tr.point_index[keep], tr.positions[:, keep], np.ones(int(keep.sum()), bool), tr.candidates)

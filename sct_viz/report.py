@@ -79,22 +79,11 @@ def check_numbers(iou_threshold: float, width: int, height: int) -> None:
 def check_inputs(name: str, predictions: Path | None, traces: Path | None) -> None:
     """FileNotFoundError naming the option when a given --predictions or --traces holds nothing of sequence
     ``name``: a report without the layer asked for would pass for one with it."""
-    if predictions is not None:
-        path = Path(predictions)
-        if path.is_file():
-            if path.name != f"{name}.txt":
-                raise FileNotFoundError(
-                    f"--predictions {path} is not named {name}.txt: pass the folder holding {name}.txt"
-                )
-        elif not path.is_dir():
-            raise FileNotFoundError(f"--predictions {path}: no such folder")
-        elif not ((path / f"{name}.txt").is_file() or (path / name).is_dir()):
-            raise FileNotFoundError(
-                f"--predictions {path} has neither {name}.txt nor {name}/NNNNNN.txt: no predictions of sequence {name}"
-            )
-    if traces is not None:
-        from sct_viz.sources import traces_folder
+    from sct_viz.sources import predictions_file, traces_folder
 
+    if predictions is not None:
+        predictions_file(predictions, name, per_frame=True)
+    if traces is not None:
         traces_folder(traces, name)
 
 

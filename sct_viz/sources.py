@@ -62,9 +62,10 @@ class CachedSequence:
         return getattr(self._seq, name)
 
 
-def predictions_file(predictions: Path, name: str) -> Path:
-    """The results file ``SSSS.txt`` of sequence ``name`` that ``--predictions`` names (the folder holding it, or
-    the file itself); FileNotFoundError naming the option when there is none."""
+def predictions_file(predictions: Path, name: str, per_frame: bool = False) -> Path:
+    """The results of sequence ``name`` that ``--predictions`` names: ``SSSS.txt`` in the folder given, or that file
+    itself; with ``per_frame``, also a folder ``SSSS/`` of per-frame files (``NNNNNN.txt``), which is returned.
+    FileNotFoundError naming the option when there is none."""
     path = Path(predictions)
     if path.is_file():
         if path.name != f"{name}.txt":
@@ -74,9 +75,12 @@ def predictions_file(predictions: Path, name: str) -> Path:
         return path
     if not path.is_dir():
         raise FileNotFoundError(f"--predictions {path}: no such folder")
-    if not (path / f"{name}.txt").is_file():
-        raise FileNotFoundError(f"--predictions {path} has no {name}.txt: no predictions of sequence {name} there")
-    return path / f"{name}.txt"
+    if (path / f"{name}.txt").is_file():
+        return path / f"{name}.txt"
+    if per_frame and (path / name).is_dir():
+        return path / name
+    also = f" nor {name}/NNNNNN.txt" if per_frame else ""
+    raise FileNotFoundError(f"--predictions {path} has no {name}.txt{also}: no predictions of sequence {name} there")
 
 
 def traces_folder(traces: Path, name: str) -> Path:
