@@ -616,13 +616,20 @@ def refit_step(
     )
     c0, d0, r0 = refit.centre.clone(), refit.dims.clone(), refit.ry.clone()
     comp = refit.completed_by.clone()
-    u = torch.nonzero(pos, as_tuple=True)[0]
-    all_u = torch.arange(u.numel(), device=device)
     # The motion yaw needs each set's mean at frames t and t+K only; other settings need the whole fit.
     means_only = cfg.target_yaw == "motion" and cfg.box_centre == "mean"
-    for _ in range(cfg.recentre if u.numel() else 0):
-        # Crop again around the box just fitted: a crop off the object's centre cuts it, and its box is a part of
-        # the object (module docstring of boxfit.fit_amodal).
+    # Each pass re-crops about the box just fitted: a crop off the object's centre cuts it, and its box is a part of
+    # the object (module docstring of boxfit.fit_amodal). A box is a function of its crop's centre and anchor alone,
+    # so a row whose centre did not move in a pass has reached its box, and rows sharing a centre and an anchor
+    # (pixels on one object converge to one box) share one crop: each pass crops the moved, distinct rows only.
+    rows = torch.nonzero(pos, as_tuple=True)[0]
+    for _ in range(cfg.recentre):
+        if rows.numel() == 0:
+            break
+        key = torch.cat([c0[rows], chosen[rows, None].to(c0.dtype)], dim=1)
+        _, inverse = torch.unique(key, dim=0, return_inverse=True)
+        first = torch.full((int(inverse.max()) + 1,), rows.numel(), dtype=torch.long, device=device)
+        u = rows[first.scatter_reduce(0, inverse, torch.arange(rows.numel(), device=device), reduce="amin")]
         sid, pid = crop_chosen(frame_pts, c0[u], chosen[u], anchors, grid)
         if cfg.max_track_residual_m is not None:
             ok = consistent_members(positions, sid, pid, u.numel(), cfg.max_track_residual_m)
@@ -632,7 +639,7 @@ def refit_step(
             phi_u = motion_yaw(ends[:, 0], ends[:, 1])
         else:
             seq_boxes = fit_boxes(positions, sid, pid, u.numel(), c0[u], cfg.yaw_pca, cfg.box_centre)
-            phi_u, n_points = yaw(seq_boxes, all_u), seq_boxes.n_points
+            phi_u, n_points = yaw(seq_boxes, torch.arange(u.numel(), device=device)), seq_boxes.n_points
         re = fit_amodal(
             frame_pts,
             sid,
@@ -644,13 +651,16 @@ def refit_step(
             min_seen=cfg.amodal_min_seen,
             window_y=crop_band_y(c0[u], anchors[chosen[u], 1]),
         )
-        big = n_points >= cfg.min_points  # a re-crop that lost the object keeps the box before
-        c0[u[big]], d0[u[big]], r0[u[big]], comp[u[big]] = (
-            re.centre[big],
-            re.dims[big],
-            re.ry[big],
-            re.completed_by[big],
+        big = (n_points >= cfg.min_points)[inverse]  # a re-crop that lost the object keeps the box before
+        moved = big & (re.centre[inverse] != c0[rows]).any(dim=1)
+        done = rows[big]
+        c0[done], d0[done], r0[done], comp[done] = (
+            re.centre[inverse[big]],
+            re.dims[inverse[big]],
+            re.ry[inverse[big]],
+            re.completed_by[inverse[big]],
         )
+        rows = rows[moved]
     completed_by = torch.where((comp >= 0) & pos, chosen, -1)
     return c0, d0, r0, completed_by
 
