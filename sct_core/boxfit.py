@@ -92,16 +92,16 @@ def fit_boxes(
     dev = positions.device
     # (P, K+1, 3); float32 is enough: moments are taken about each set's mean (two passes), never raw squares.
     set_id, point = _sorted_by_set(set_id, point)
-    q = positions.permute(1, 0, 2).to(torch.float32)[point]  # contiguous (P, K+1, 3), one gather
+    q = positions.permute(1, 0, 2).to(torch.float32).contiguous().index_select(0, point)  # (P, K+1, 3), one gather
     lengths = torch.bincount(set_id, minlength=n_sets)  # (S,)
     n = lengths.to(torch.float32)
     n_safe = n.clamp(min=1.0)[:, None, None]
     mean = _segment_sum(q, lengths) / n_safe  # (S, K+1, 3)
-    d = q - torch.repeat_interleave(mean, lengths, dim=0)  # pairs are sorted by set
+    d = q - torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0])  # pairs are sorted by set
     if pca == "ground":
-        sxx = _segment_sum(d[..., 0] * d[..., 0], lengths)
-        szz = _segment_sum(d[..., 2] * d[..., 2], lengths)
-        sxz = _segment_sum(d[..., 0] * d[..., 2], lengths)
+        # The three second moments in one reduction (each column is summed on its own, in the same order).
+        dx, dz = d[..., 0], d[..., 2]
+        sxx, szz, sxz = _segment_sum(torch.stack([dx * dx, dz * dz, dx * dz], dim=-1), lengths).unbind(-1)
         # Angle of the first principal axis in the x-z plane; atan2(0, 0) = 0 for degenerate sets.
         phi = 0.5 * torch.atan2(2.0 * sxz, sxx - szz)
     elif pca == "3d":
@@ -119,8 +119,9 @@ def fit_boxes(
         raise ValueError(f"pca must be 'ground' or '3d', got {pca!r}")
     # Keep yaw in (-pi/2, pi/2]: a box is the same under a half turn.
     phi = torch.where(phi <= -torch.pi / 2, phi + torch.pi, phi)
-    c, s = torch.cos(phi)[set_id], torch.sin(phi)[set_id]  # (P, K+1)
     # Rotate by -r about y: the principal axis maps onto +x.
+    c = torch.repeat_interleave(torch.cos(phi), lengths, dim=0, output_size=q.shape[0])  # (P, K+1)
+    s = torch.repeat_interleave(torch.sin(phi), lengths, dim=0, output_size=q.shape[0])
     local = torch.stack([c * d[..., 0] + s * d[..., 2], d[..., 1], -s * d[..., 0] + c * d[..., 2]], dim=-1)
     hi = _segment_extreme(local, lengths, "max")
     lo = _segment_extreme(local, lengths, "min")

@@ -54,6 +54,7 @@ class PointGrid:
     n_cz: int
     order: torch.Tensor  # (N,) point rows sorted by cell
     starts: torch.Tensor  # (n_cx * n_cz + 1,) first row of ``order`` of each cell
+    sorted_points: torch.Tensor  # (N, 3) ``points[order]``: a cell's candidates are read as one contiguous run
 
     @staticmethod
     def build(points_cam: torch.Tensor, cell_m: float = 0.5) -> PointGrid:
@@ -66,7 +67,7 @@ class PointGrid:
         key = cells[:, 0] * n_cz + cells[:, 1]
         order = torch.argsort(key)
         starts = torch.searchsorted(key[order], torch.arange(n_cx * n_cz + 1, device=pts.device))
-        return PointGrid(pts, cell_m, origin, n_cx, n_cz, order, starts)
+        return PointGrid(pts, cell_m, origin, n_cx, n_cz, order, starts, pts.index_select(0, order))
 
 
 def crop_cylinders(
@@ -114,7 +115,7 @@ def crop_cylinders(
         grid = PointGrid.build(pts[keep], cell_m)
     elif grid.points.shape != points_cam.shape:
         raise ValueError(f"grid holds {tuple(grid.points.shape)} points, the crop is of {tuple(points_cam.shape)}")
-    pts, cell_m = grid.points, grid.cell_m
+    cell_m, sorted_pts = grid.cell_m, grid.sorted_points
     origin, n_cx, n_cz, order, starts = grid.origin, grid.n_cx, grid.n_cz, grid.order, grid.starts
 
     # One table of cell offsets for all anchors, relative to the cell holding the centre: anchor a's block holds the
@@ -123,50 +124,57 @@ def crop_cylinders(
     blocks, owners = [], []
     for a in range(anc.shape[0]):  # builds the small offset table only; no per-pixel work
         m = int(np.ceil(float(radius[a]) / cell_m))
-        grid = torch.arange(-m, m + 1, device=device)
-        ij = torch.stack(torch.meshgrid(grid, grid, indexing="ij"), dim=-1).reshape(-1, 2)
+        steps = torch.arange(-m, m + 1, device=device)
+        ij = torch.stack(torch.meshgrid(steps, steps, indexing="ij"), dim=-1).reshape(-1, 2)
         gap = (ij.abs() - 1).clamp(min=0).float() * cell_m  # distance between the centre's cell and cell ij
         ij = ij[(gap**2).sum(dim=1) <= float(radius[a]) ** 2]
         blocks.append(ij)
         owners.append(torch.full((ij.shape[0],), a, device=device, dtype=torch.long))
     off, off_anchor = torch.cat(blocks), torch.cat(owners)  # (T, 2), (T,)
+    off_cell = off[:, 0] * n_cz + off[:, 1]  # (T,) the offsets as steps of the flat cell id
     radius2 = radius**2
+    one_anchor = anc.shape[0] == 1  # thresholds are then scalars, not gathered per candidate
     n_rows = off.shape[0]
     set_chunks, point_chunks = [], []
     s_per_chunk = max(1, max_pairs_per_chunk // max(1, n_rows * 8))
     centre_cell = torch.floor((cen[:, [0, 2]] - origin) / cell_m).long()  # (S, 2)
     for s0 in range(0, cen.shape[0], s_per_chunk):  # memory bound on the candidates, not a loop over pixels
         s_idx = torch.arange(s0, min(s0 + s_per_chunk, cen.shape[0]), device=device)
-        base = centre_cell[s_idx, None, :]
-        cxz = base + off[None]  # (s, T, 2)
-        ok = (cxz[..., 0] >= 0) & (cxz[..., 0] < n_cx) & (cxz[..., 1] >= 0) & (cxz[..., 1] < n_cz)
-        cell_id = torch.where(ok, cxz[..., 0] * n_cz + cxz[..., 1], torch.zeros_like(cxz[..., 0]))
-        lo = starts[cell_id]
-        cnt = torch.where(ok, starts[cell_id + 1] - lo, torch.zeros_like(lo))
-        flat_cnt = cnt.reshape(-1)
+        base = centre_cell[s0 : s0 + s_idx.numel()]
+        cx = base[:, None, 0] + off[None, :, 0]  # (s, T)
+        cz = base[:, None, 1] + off[None, :, 1]
+        ok = (cx >= 0) & (cx < n_cx) & (cz >= 0) & (cz < n_cz)
+        cell_id = ((base[:, 0] * n_cz + base[:, 1])[:, None] + off_cell[None, :]).masked_fill_(~ok, 0).reshape(-1)
+        lo = starts.index_select(0, cell_id)
+        flat_cnt = (starts.index_select(0, cell_id + 1) - lo).masked_fill_(~ok.reshape(-1), 0)
         total = int(flat_cnt.sum())
         if total == 0:
             continue
-        # Per (centre, row) values, expanded to that row's candidates.
+        # Per (centre, row) values, expanded to that row's candidates: the set id s * A + a, and the candidate's row
+        # of ``sorted_pts`` as a running index shifted by its run's start.
         set_row = (s_idx[:, None] * anc.shape[0] + off_anchor[None, :]).reshape(-1)
-        owner = torch.repeat_interleave(set_row, flat_cnt)  # set id s * A + a of each candidate
-        # Position of each candidate within its cell's run: a running index minus the run's start offset.
-        run_start = torch.cumsum(flat_cnt, 0) - flat_cnt
-        within = torch.arange(total, device=device) - torch.repeat_interleave(run_start, flat_cnt)
-        cand = order[torch.repeat_interleave(lo.reshape(-1), flat_cnt) + within]
-        anchor = owner % anc.shape[0]
-        d = pts[cand] - cen[owner // anc.shape[0]]
-        inside = (d[:, 1].abs() < half_h[anchor]) & (d[:, 0] ** 2 + d[:, 2] ** 2 < radius2[anchor])
-        set_chunks.append(owner[inside])
-        point_chunks.append(cand[inside])
+        owner = torch.repeat_interleave(set_row, flat_cnt, output_size=total)
+        shift = lo - (torch.cumsum(flat_cnt, 0) - flat_cnt)
+        cand = torch.arange(total, device=device) + torch.repeat_interleave(shift, flat_cnt, output_size=total)
+        d = sorted_pts.index_select(0, cand) - cen.index_select(0, owner // anc.shape[0] if not one_anchor else owner)
+        if one_anchor:
+            inside = (d[:, 1].abs() < half_h[0]) & (d[:, 0].square() + d[:, 2].square() < radius2[0])
+        else:
+            anchor = owner % anc.shape[0]
+            inside = (d[:, 1].abs() < half_h.index_select(0, anchor)) & (
+                d[:, 0].square() + d[:, 2].square() < radius2.index_select(0, anchor)
+            )
+        hit = torch.nonzero(inside, as_tuple=True)[0]
+        set_chunks.append(owner.index_select(0, hit))
+        point_chunks.append(order.index_select(0, cand.index_select(0, hit)))
     if not set_chunks:
         return Crops(empty, empty.clone(), n_sets)
     set_id = torch.cat(set_chunks)
     point = torch.cat(point_chunks)
     if keep is not None:
-        point = keep[point]
+        point = keep.index_select(0, point)
     perm = torch.argsort(set_id * (points_cam.shape[0] + 1) + point)  # by set, then point: deterministic order
-    return Crops(set_id[perm], point[perm], n_sets)
+    return Crops(set_id.index_select(0, perm), point.index_select(0, perm), n_sets)
 
 
 def crop_band_y(centres_cam: torch.Tensor, heights: torch.Tensor) -> torch.Tensor:
@@ -229,15 +237,18 @@ def nearest_cluster(crops: Crops, points_cam: torch.Tensor, centres_cam: torch.T
     if crops.set_id.numel() == 0:
         return crops
     A = crops.n_sets // max(1, centres_cam.shape[0])
-    d = points_cam[crops.point][:, [0, 2]].float() - centres_cam[crops.set_id // A][:, [0, 2]].float()
-    dist = (d**2).sum(dim=1)
+    # index_select on the x-z columns taken first: a third of the data of gathering whole points (hot in the dense
+    # mode, millions of pairs).
+    xz = points_cam[:, [0, 2]].float().index_select(0, crops.point)
+    d = xz - centres_cam[:, [0, 2]].float().index_select(0, crops.set_id // A)
+    dist = d.pow_(2).sum(dim=1)
     nearest = torch.full((crops.n_sets,), float("inf"), device=dist.device).scatter_reduce(
         0, crops.set_id, dist, reduce="amin"
     )
-    lab = labels[crops.point]
+    lab = labels.index_select(0, crops.point)
     # The nearest member's label (the largest among ties, so that the choice does not depend on the order).
     own = torch.full((crops.n_sets,), -1, dtype=torch.long, device=dist.device).scatter_reduce(
-        0, crops.set_id, torch.where(dist == nearest[crops.set_id], lab, -1), reduce="amax"
+        0, crops.set_id, torch.where(dist == nearest.index_select(0, crops.set_id), lab, -1), reduce="amax"
     )
-    keep = lab == own[crops.set_id]
-    return Crops(crops.set_id[keep], crops.point[keep], crops.n_sets)
+    keep = torch.nonzero(lab == own.index_select(0, crops.set_id), as_tuple=True)[0]
+    return Crops(crops.set_id.index_select(0, keep), crops.point.index_select(0, keep), crops.n_sets)
