@@ -366,42 +366,91 @@ def static_boxes(
         taken as the width), and the members of the final crops, the points each box
         was fitted to, as (E,) pairs: object (row 0..R-1) and point (row of ``points``)).
     """
-    lwh = anchors_lwh(anchors)[anchor_row]  # (R, 3)
-    R = centres_cam.shape[0]
-    centre = centres_cam
-    box, n_pts = None, torch.zeros(R, dtype=torch.long, device=points.device)
-    short = torch.zeros(R, dtype=torch.bool, device=points.device)
-    sid = pid = torch.zeros(0, dtype=torch.long, device=points.device)
-    for _ in range(1 + cfg.recentre):
-        sid, pid = crop_chosen(points, centre, anchor_row, anchors, grid)
+    lwh_all = anchors_lwh(anchors)
+    R, device = centres_cam.shape[0], points.device
+
+    def crop(centre: torch.Tensor, rows_anchor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sid, pid = crop_chosen(points, centre, rows_anchor, anchors, grid)
         if labels is not None:
-            own = nearest_cluster(Crops(sid, pid, R), points, centre, labels)
+            own = nearest_cluster(Crops(sid, pid, centre.shape[0]), points, centre, labels)
             sid, pid = own.set_id, own.point
-        n_pts = torch.bincount(sid, minlength=R)
-        phi = lshape_yaw(points, sid, pid, R)  # an edge direction, in [0, pi/2)
-        seen = fit_amodal(points, sid, pid, R, phi, None).visible_dims
+        return sid, pid
+
+    # Per row: the centre its last crop was made about, and what that crop gave. A box is a function of its crop's
+    # centre and anchor alone, so each pass crops only the rows whose centre moved in the pass before, once per
+    # distinct centre and anchor (held pixels on one parked car converge to one box).
+    crop_centre = centres_cam.clone()
+    centre = centres_cam.clone()
+    n_pts = torch.zeros(R, dtype=torch.long, device=device)
+    short = torch.zeros(R, dtype=torch.bool, device=device)
+    out = {k: torch.zeros(R, 3, device=device) for k in ("centre", "dims", "visible_dims")}
+    out["ry"] = torch.zeros(R, device=device)
+    out["completed_by"] = torch.full((R,), -1, dtype=torch.long, device=device)
+    rows = torch.arange(R, device=device)
+    for _ in range(1 + cfg.recentre):
+        if rows.numel() == 0:
+            break
+        u, inverse = _distinct_rows(centre, anchor_row, rows)
+        a_u, c_u = anchor_row[u], centre[u]
+        lwh = lwh_all[a_u]  # (U, 3)
+        U = u.numel()
+        sid, pid = crop(c_u, a_u)
+        n_u = torch.bincount(sid, minlength=U)
+        phi = lshape_yaw(points, sid, pid, U)  # an edge direction, in [0, pi/2)
+        seen = fit_amodal(points, sid, pid, U, phi, None).visible_dims
         # The longer visible side is the length, unless it is no longer than the anchor's width: then the crop shows
         # one short face, taken as the width here and flagged ``short`` (the caller gives such a pixel no box).
         first = seen[:, 0] >= seen[:, 2]  # the longer visible side runs along phi
         longer = torch.where(first, seen[:, 0], seen[:, 2])
-        short = longer <= lwh[:, 2] * cfg.amodal_margin
-        along = first != short
+        short_u = longer <= lwh[:, 2] * cfg.amodal_margin
+        along = first != short_u
         phi = torch.where(along, phi, phi + torch.pi / 2)
         phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
         box = fit_amodal(
             points,
             sid,
             pid,
-            R,
+            U,
             phi,
             lwh[:, None, :],
             fit_margin=cfg.amodal_margin,
             min_seen=cfg.amodal_min_seen,
-            window_y=crop_band_y(centre, anchors[anchor_row, 1]),
+            window_y=crop_band_y(c_u, anchors[a_u, 1]),
         )
-        centre = torch.where((n_pts >= cfg.min_points)[:, None], box.centre, centre)
-    assert box is not None
-    return box, n_pts, short, sid, pid
+        crop_centre[rows] = c_u[inverse]
+        n_pts[rows], short[rows] = n_u[inverse], short_u[inverse]
+        for k in out:
+            out[k][rows] = getattr(box, k)[inverse]
+        moved_to = torch.where((n_u >= cfg.min_points)[:, None], box.centre, c_u)[inverse]
+        moved = (moved_to != centre[rows]).any(dim=1)
+        centre[rows] = moved_to
+        rows = rows[moved]
+    # The members of each row's last crop (the points its box was fitted to), cropped again once per distinct crop.
+    u, inverse = _distinct_rows(crop_centre, anchor_row, torch.arange(R, device=device))
+    sid, pid = crop(crop_centre[u], anchor_row[u])
+    sid, pid = _expand_members(sid, pid, inverse)
+    return AmodalBoxes(**out), n_pts, short, sid, pid
+
+
+def _distinct_rows(centre: torch.Tensor, anchor: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The distinct (centre, anchor) pairs among ``rows`` (R,) of ``centre`` (N, 3) and ``anchor`` (N,): (U,) the
+    first row of each, and (R,) which of them each of ``rows`` is."""
+    key = torch.cat([centre[rows], anchor[rows, None].to(centre.dtype)], dim=1)
+    _, inverse = torch.unique(key, dim=0, return_inverse=True)
+    first = torch.full((int(inverse.max()) + 1 if rows.numel() else 0,), rows.numel(), device=rows.device)
+    first = first.scatter_reduce(0, inverse, torch.arange(rows.numel(), device=rows.device), reduce="amin")
+    return rows[first], inverse
+
+
+def _expand_members(sid: torch.Tensor, pid: torch.Tensor, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Membership pairs (E,) of U crops, sorted by crop, as pairs of R rows each holding crop ``inverse`` (R,) of
+    them: (E',) row and point, sorted by row then point."""
+    lengths = torch.bincount(sid, minlength=int(inverse.max()) + 1 if inverse.numel() else 0)
+    row_len = lengths[inverse]
+    total = int(row_len.sum())
+    row = torch.repeat_interleave(torch.arange(inverse.numel(), device=sid.device), row_len, output_size=total)
+    shift = (torch.cumsum(lengths, 0) - lengths)[inverse] - (torch.cumsum(row_len, 0) - row_len)
+    return row, pid[torch.arange(total, device=sid.device) + torch.repeat_interleave(shift, row_len, output_size=total)]
 
 
 @dataclass(frozen=True)
@@ -529,8 +578,8 @@ def static_pixels_step(
 
 
 _CROP_EACH_ANCHOR_FROM = 512
-"""Centres from which :func:`crop_chosen` crops anchor by anchor (measured on a 2-core CPU: below, one crop of
-every anchor is faster)."""
+"""Centres from which :func:`crop_chosen` crops anchor by anchor over a shared grid (measured on a 2-core CPU:
+below, one crop of every anchor is faster). Without a shared grid it always crops anchor by anchor."""
 
 
 def crop_chosen(
@@ -542,10 +591,10 @@ def crop_chosen(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The cylinder of each centre's own anchor alone (equation 1): (E,) pairs (row of ``centres_cam`` (R, 3), row of
     ``points`` (M, 3)), sorted by row then point, as the crop of every anchor restricted to ``anchor_row`` (R,) gives
-    them. Many centres (the dense mode) are cropped anchor by anchor, at a third of the cost; a few (the sampled
-    mode) in one crop of every anchor, whose fixed cost (the grid over the points) is the larger part."""
+    them. Many centres (the dense mode) are cropped anchor by anchor, at a third of the cost; a few over a shared
+    ``grid`` (the sampled mode) in one crop of every anchor, whose fixed cost is then the larger part."""
     A = anchors.shape[0]
-    if centres_cam.shape[0] <= _CROP_EACH_ANCHOR_FROM:
+    if grid is not None and centres_cam.shape[0] <= _CROP_EACH_ANCHOR_FROM:
         crops = crop_cylinders(points, centres_cam, anchors, grid=grid)
         own = (crops.set_id % A) == anchor_row[crops.set_id // A]
         return crops.set_id[own] // A, crops.point[own]
@@ -626,10 +675,7 @@ def refit_step(
     for _ in range(cfg.recentre):
         if rows.numel() == 0:
             break
-        key = torch.cat([c0[rows], chosen[rows, None].to(c0.dtype)], dim=1)
-        _, inverse = torch.unique(key, dim=0, return_inverse=True)
-        first = torch.full((int(inverse.max()) + 1,), rows.numel(), dtype=torch.long, device=device)
-        u = rows[first.scatter_reduce(0, inverse, torch.arange(rows.numel(), device=device), reduce="amin")]
+        u, inverse = _distinct_rows(c0, chosen, rows)
         sid, pid = crop_chosen(frame_pts, c0[u], chosen[u], anchors, grid)
         if cfg.max_track_residual_m is not None:
             ok = consistent_members(positions, sid, pid, u.numel(), cfg.max_track_residual_m)

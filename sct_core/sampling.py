@@ -11,6 +11,7 @@ Batched torch, any device; the generator makes the draw reproducible.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import torch
@@ -81,8 +82,9 @@ def knn_indices(
 
     Centres are binned on a ``cell_m`` grid over their first two coordinates; each query compares itself with the
     centres of its 3 x 3 cells only, which is exact whenever its (k+1)-th distance found is at most ``cell_m`` (no
-    centre outside those cells can be nearer). The few queries where that does not hold fall back to a full
-    search. This keeps the dense mode (23,104 queries against 23,104 centres) at tens of milliseconds.
+    centre outside those cells can be nearer). The queries where that does not hold search again with cells twice
+    as large. This keeps the dense mode (23,104 queries against 23,104 centres) at tens of milliseconds, whether
+    the centres are spread evenly (an untrained model) or piled onto the objects (a trained one).
 
     Args:
         queries: (Q, 3) box centres of the drawn pixels.
@@ -110,25 +112,39 @@ def knn_indices(
     total = cum[:, -1]
     result = torch.empty((q.shape[0], kk), dtype=torch.long, device=dev)
     exact = torch.zeros(q.shape[0], dtype=torch.bool, device=dev)
-    cmax = max(int(total.max()), 1)
-    if cmax * 8 > c.shape[0]:  # centres pile up in a few cells: the full search is cheaper
-        return _knn_bruteforce(q, c, kk)
-    step = max(1, max_candidates // cmax)
-    for q0 in range(0, q.shape[0], step):
-        sl = slice(q0, min(q0 + step, q.shape[0]))
-        j = torch.arange(cmax, device=dev)[None, :].expand(cum[sl].shape[0], cmax).contiguous()
-        run = torch.searchsorted(cum[sl], j, right=True).clamp(max=8)  # which of the 9 cells slot j falls in
-        before = torch.gather(torch.nn.functional.pad(cum[sl], (1, 0))[:, :-1], 1, run)
-        cand = order[(torch.gather(lo[sl], 1, run) + j - before).clamp(max=c.shape[0] - 1)]
-        dist = torch.linalg.norm(c[cand] - q[sl, None, :], dim=-1)
-        dist = torch.where(j < total[sl, None], dist, torch.full_like(dist, torch.inf))
+    # Queries in order of their candidate count, in chunks whose counts differ at most twofold (each row is padded
+    # to its chunk's largest) and of at most ``max_candidates`` slots: a trained model piles its centres onto the
+    # objects, and a crowded cell must not pad every query to its size.
+    by_count = torch.argsort(total)
+    counts = total[by_count]
+    octave = torch.floor(torch.log2(counts.clamp(min=1).to(torch.float32))).long()
+    edges = [0, *(torch.nonzero(octave[1:] != octave[:-1], as_tuple=True)[0] + 1).tolist(), q.shape[0]]
+    chunks = []
+    for a, b in itertools.pairwise(edges):
+        cmax = max(int(counts[b - 1]), 1)
+        step = max(1, max_candidates // cmax)
+        chunks += [(by_count[q0 : min(q0 + step, b)], cmax) for q0 in range(a, b, step)]
+    for rows, cmax in chunks:
+        j = torch.arange(cmax, device=dev)[None, :].expand(rows.numel(), cmax).contiguous()
+        run = torch.searchsorted(cum[rows], j, right=True).clamp(max=8)  # which of the 9 cells slot j falls in
+        before = torch.gather(torch.nn.functional.pad(cum[rows], (1, 0))[:, :-1], 1, run)
+        cand = order[(torch.gather(lo[rows], 1, run) + j - before).clamp(max=c.shape[0] - 1)]
+        dist = torch.linalg.norm(c[cand] - q[rows, None, :], dim=-1)
+        dist = torch.where(j < total[rows, None], dist, torch.full_like(dist, torch.inf))
         top = torch.topk(dist, min(kk, cmax), dim=1, largest=False)
         if top.indices.shape[1] == kk:
-            result[sl] = torch.gather(cand, 1, top.indices)
-            exact[sl] = top.values[:, -1] <= cell_m
+            result[rows] = torch.gather(cand, 1, top.indices)
+            exact[rows] = top.values[:, -1] <= cell_m
     rest = torch.nonzero(~exact, as_tuple=True)[0]
     if rest.numel():
-        result[rest] = _knn_bruteforce(q[rest], c, kk)
+        # Queries whose neighbours lie farther than a cell (sparse regions) search again with cells twice as large,
+        # until the cells span the centres (then every centre is a candidate: the full search).
+        span = float((c[:, :2].max(0).values - c[:, :2].min(0).values).max())
+        result[rest] = (
+            knn_indices(q[rest], c, k, 2 * cell_m, max_candidates)
+            if 2 * cell_m < span
+            else _knn_bruteforce(q[rest], c, kk)
+        )
     return result
 
 

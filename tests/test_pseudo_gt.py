@@ -514,3 +514,24 @@ def test_static_targets_step_boxes_held_pixels_from_frame_t_unless_one_short_fac
     assert targets.short_face.tolist() == [True, False] and targets.anchor.tolist() == [-1, 2]
     assert targets.dims[1, 0].item() == pytest.approx(4.2, abs=0.02) and targets.completed_by.tolist() == [-1, 2]
     assert set(targets.static_row.tolist()) == {0, 1}  # both crops kept, the skipped one's too
+
+
+def test_static_boxes_of_rows_sharing_a_centre_are_those_of_one_row_alone() -> None:
+    """Each recentring crops once per distinct centre and anchor: three rows on one car's crop centre (two equal,
+    one 1 m off the car's middle, so it moves before it settles) and a row on the neighbouring car get the boxes and
+    members that each gets cropped on its own."""
+    pts, _, _ = parked_row_scene(np.random.default_rng(9))
+    fp = torch.tensor(pts, dtype=torch.float32)
+    cfg = PseudoGTConfig()
+    labels = point_clusters(fp, cfg.cluster_m)
+    anchors = cfg.anchors()
+    centres = torch.tensor([[-4.0, 0.8, 15.0], [-4.0, 0.8, 15.0], [-4.0, 0.8, 16.0], [-4.0, 0.8, 9.0]])
+    rows = torch.tensor([2, 2, 2, 2])
+    box, n_pts, short, sid, pid = static_boxes(fp, centres, rows, anchors, cfg, labels)
+    for r in range(4):
+        one, n_one, short_one, _, pid_one = static_boxes(fp, centres[r : r + 1], rows[:1], anchors, cfg, labels)
+        for k in ("centre", "dims", "ry", "visible_dims", "completed_by"):
+            assert torch.equal(getattr(box, k)[r], getattr(one, k)[0]), k
+        assert n_pts[r] == n_one[0] and short[r] == short_one[0] and n_one[0] > 0
+        assert torch.equal(pid[sid == r], pid_one)
+    assert torch.equal(box.centre[0], box.centre[1]) and not torch.equal(box.centre[0], box.centre[3])

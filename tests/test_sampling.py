@@ -40,3 +40,18 @@ def test_grid_knn_is_exact() -> None:
     d_fast = torch.linalg.norm(c[fast] - c[:, None], dim=-1).sort(dim=1).values
     d_ref = torch.linalg.norm(c[ref] - c[:, None], dim=-1).sort(dim=1).values
     torch.testing.assert_close(d_fast, d_ref, atol=0.0, rtol=0.0)
+
+
+def test_grid_knn_is_exact_where_centres_pile_up_and_where_they_are_sparse() -> None:
+    """A trained model's box image: most centres piled onto a few objects, the rest spread more than a cell apart
+    (the search widens its cells there), as many queries as centres (the dense mode)."""
+    g = torch.Generator().manual_seed(2)
+    piles = [torch.randn(800, 3, generator=g) * 0.2 + torch.tensor([8.0 * i, 3.0, -0.7]) for i in range(1, 5)]
+    sparse = torch.rand(3000, 3, generator=g) * torch.tensor([40.0, 36.0, 0.3]) - torch.tensor([0.0, 18.0, 0.9])
+    c = torch.cat([*piles, sparse])
+    fast = knn_indices(c, c, 8)
+    ref = _knn_bruteforce(c, c, 9)
+    d_fast = torch.linalg.norm(c[fast] - c[:, None], dim=-1).sort(dim=1).values
+    d_ref = torch.linalg.norm(c[ref] - c[:, None], dim=-1).sort(dim=1).values
+    assert float(d_ref[:, -1].max()) > 1.0  # some queries need wider cells than the first
+    torch.testing.assert_close(d_fast, d_ref, atol=0.0, rtol=0.0)
