@@ -64,6 +64,10 @@ def sample_pixels(
     return Sample(index=index, high=high)
 
 
+BRUTE_PAIRS = 4_000_000
+"""Query x centre pairs up to which :func:`knn_indices` compares every pair (the sampled mode's 60 queries)."""
+
+
 def _knn_bruteforce(queries: torch.Tensor, centres: torch.Tensor, kk: int, chunk: int = 2048) -> torch.Tensor:
     out = []
     for q0 in range(0, queries.shape[0], chunk):
@@ -91,7 +95,7 @@ def knn_indices(
         centres: (M, 3) all box centres of B~.
     """
     kk = min(k + 1, centres.shape[0])
-    if queries.shape[0] == 0 or queries.shape[0] * centres.shape[0] <= 4_000_000:
+    if queries.shape[0] == 0 or queries.shape[0] * centres.shape[0] <= BRUTE_PAIRS:
         return _knn_bruteforce(queries, centres, kk)
     q = queries.float()
     c = centres.float()
