@@ -9,10 +9,11 @@ from pathlib import Path
 
 import torch
 
+from sct_core.anchors import cam_from_model_lwh, names_for
 from sct_core.config import ExperimentConfig
 from sct_core.model import ModelConfig, SCTNet
 from sct_core.outputs import atomic_write
-from sct_core.pseudo_gt import ANCHOR_NAMES, PseudoGTConfig
+from sct_core.pseudo_gt import PseudoGTConfig
 
 
 def _atomic_save(obj: object, path: Path) -> None:
@@ -107,8 +108,7 @@ def checkpoint_settings(state: dict, source: str = "checkpoint") -> ExperimentCo
     read as it was trained."""
     model_cfg = model_config_from(state["model_config"], source)
     if "experiment" not in state:  # the pseudo-GT's anchors are the model's, on camera axes (w, h, l)
-        anchors = tuple((w, h, l) for l, w, h in model_cfg.anchor_dims_lwh)
-        names = ANCHOR_NAMES if len(anchors) == len(ANCHOR_NAMES) else tuple(f"Anchor{i}" for i in range(len(anchors)))
-        pgt = PseudoGTConfig(anchors_cam=anchors, anchor_names=names)
+        anchors = cam_from_model_lwh(model_cfg.anchor_dims_lwh)
+        pgt = PseudoGTConfig(anchors_cam=anchors, anchor_names=names_for(len(anchors)))
         return ExperimentConfig(model=model_cfg, pgt=pgt)
     return dataclasses.replace(ExperimentConfig.from_json(state["experiment"], source=source), model=model_cfg)

@@ -147,11 +147,11 @@ def synth(
         force: regenerate sequences that are already complete (only ever the generator's own: a folder holding
             data it did not write is refused, with or without --force).
     """
-    from sct_core.synth.generate import SynthConfig, generate, parse_seqs
+    from sct_core.synth.generate import SynthConfig, generate
 
     if workers < 0:
         raise ValueError(f"--workers must be 0 (every CPU core) or more, got {workers}")
-    names = parse_seqs(seqs)
+    names = kitti.seq_names(seqs)
     cfg = SynthConfig(seed=seed, frames=frames, workers=workers)
     for name in names:
         cfg.n_frames(name)  # validates --frames before anything is written
@@ -341,9 +341,8 @@ def evaluate(
         force: replace an existing --out that is not a metrics file.
     """
     from sct_core.evaluate import GT_TYPES, IGNORED_TYPES, EvalConfig, markdown_table, run_evaluate
-    from sct_core.synth.generate import parse_seqs
 
-    names = parse_seqs(seqs)
+    names = kitti.seq_names(seqs)
     data_root = ensure_sequences(resolve_root(root), names)
     cfg = EvalConfig(pred_region=pred_region)
     metrics = run_evaluate(data_root.path, names, predictions, format, protocol, out, cfg, split, force=force)
@@ -395,7 +394,6 @@ def train(
 
     from sct_core.checkpoint import run_settings
     from sct_core.config import PRESETS
-    from sct_core.synth.generate import parse_seqs
     from sct_core.train import is_run_folder
     from sct_core.train import train as run_train
 
@@ -413,7 +411,7 @@ def train(
         command="sct-core train",
     )
     cfg = run_settings(Path(out) / "checkpoint.pt") if resume and preset is None else PRESETS[preset or "kitti"]()
-    names = tuple(parse_seqs(seqs)) if seqs else cfg.seqs
+    names = tuple(kitti.seq_names(seqs)) if seqs else cfg.seqs
     t = cfg.train
     t = dataclasses.replace(
         t,

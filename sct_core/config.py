@@ -12,14 +12,14 @@ from dataclasses import dataclass, field
 
 import msgspec
 
+from sct_core.anchors import model_lwh
 from sct_core.bev import BevConfig
+from sct_core.kitti import TRAIN_SEQS
 from sct_core.loss import (
     LossWeights,
 )
 from sct_core.model import ModelConfig
 from sct_core.pseudo_gt import REMOVED_SETTINGS, PseudoGTConfig
-
-TRAIN_SEQS = tuple(f"{i:04d}" for i in range(10))
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,7 @@ class ExperimentConfig:
         # The two sections describe one set of anchors: the pseudo-GT crops and completes with pgt.anchors_cam
         # (a_x, a_y, a_z) = (width, height, length), the model takes its reference size and box types from
         # model.anchor_dims_lwh; a run that changed one alone would train with a half-changed prior.
-        want = tuple((round(a_z, 6), round(a_x, 6), round(a_y, 6)) for a_x, a_y, a_z in self.pgt.anchors_cam)
+        want = tuple(tuple(round(v, 6) for v in a) for a in model_lwh(self.pgt.anchors_cam))
         have = tuple(tuple(round(v, 6) for v in a) for a in self.model.anchor_dims_lwh)
         if want != have:
             lwh = json.dumps([list(a) for a in want]).replace(" ", "")

@@ -912,6 +912,10 @@ IMAGE_SIZE = (1242, 375)
 """(W, H) of KITTI's image_02, for a sequence without images."""
 
 
+TRAIN_SEQS: tuple[str, ...] = tuple(f"{i:04d}" for i in range(10))
+"""The paper's training sequences of KITTI tracking, 0000-0009 (0010 and 0011 are its test split)."""
+
+
 def seq_name(seq: str | int, option: str = "sequence") -> str:
     """A sequence number as KITTI names it: 0, '0', '10', '0010' -> '0000', '0000', '0010', '0010'.
 
@@ -921,6 +925,28 @@ def seq_name(seq: str | int, option: str = "sequence") -> str:
     if not (text.isascii() and text.isdigit() and int(text) <= 9999):
         raise ValueError(f"{option} must be a sequence number in 0000-9999 such as 0010, got {seq!r}")
     return f"{int(text):04d}"
+
+
+def seq_names(spec: str, option: str = "--seqs") -> list[str]:
+    """A list of sequences as KITTI names them: '0000-0011', '0010,0011', '3' or a mix ('0000-0002,0010') ->
+    sorted 4-digit names, each once. ValueError naming ``option`` for anything else."""
+    bad = f"{option} {spec!r}: use e.g. 0000-0011, 0010,0011 or 3 (sequences 0000-9999)"
+    out: set[str] = set()
+    for part in (p.strip() for p in spec.split(",")):
+        if not part:
+            continue
+        lo, dash, hi = part.partition("-")
+        try:
+            a = int(seq_name(lo, option))
+            b = int(seq_name(hi, option)) if dash else a
+        except ValueError:
+            raise ValueError(bad) from None
+        if b < a:
+            raise ValueError(bad)
+        out.update(f"{i:04d}" for i in range(a, b + 1))
+    if not out:
+        raise ValueError(bad)
+    return sorted(out)
 
 
 def _frame_numbers(folder: Path, ext: str) -> list[int]:

@@ -49,6 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from sct_core.anchors import ANCHORS_CAM, model_lwh
 from sct_core.bev import DEFAULT_BEV_CONFIG, BevConfig, pillar_centres, velo_to_bev_pixel
 from sct_core.geometry import rot_z
 
@@ -76,13 +77,8 @@ CHANNELS: dict[str, slice] = {
 DIMS_LOG_CLAMP = 8.0
 """``|raw dims|`` is clamped to this before ``exp`` (factor e^8 ~ 3000 either way): dims stay finite and > 0."""
 
-PAPER_ANCHORS_LWH: tuple[tuple[float, float, float], ...] = (
-    (0.27, 0.45, 1.70),  # pedestrian: paper a_p = (a_x, a_y, a_z) = (0.45, 1.70, 0.27) (width, height, length)
-    (1.75, 0.54, 1.90),  # cyclist:    paper a_c = (0.54, 1.90, 1.75)
-    (4.58, 1.88, 1.63),  # vehicle:    paper a_v = (1.88, 1.63, 4.58)
-)
-"""The paper's three anchors (Overview footnote) as velo-frame (l, w, h) in metres. The paper lists them on camera
-axes (a_x, a_y, a_z) = (width, height, length), camera x right, y down, z forward."""
+PAPER_ANCHORS_LWH: tuple[tuple[float, float, float], ...] = model_lwh(ANCHORS_CAM)
+"""The paper's three anchors (:mod:`sct_core.anchors`) as velo-frame (l, w, h) = (a_z, a_x, a_y) in metres."""
 
 
 @dataclass(frozen=True)

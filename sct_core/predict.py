@@ -25,6 +25,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from sct_core import kitti
+from sct_core.anchors import fit_lhw
 from sct_core.bev import BevConfig, encode_bev
 from sct_core.boxfit import fit_amodal, lshape_yaw
 from sct_core.crop import point_clusters
@@ -42,7 +43,7 @@ from sct_core.geometry import (
 )
 from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_of_looks, mirror_y_raw, unturn_raw
 from sct_core.outputs import atomic_write, check_output, file_sha256, write_json_atomic
-from sct_core.pseudo_gt import PseudoGTConfig, anchors_lwh, boxes_fit_to_velo, static_boxes
+from sct_core.pseudo_gt import PseudoGTConfig, boxes_fit_to_velo, static_boxes
 from sct_core.track import candidate_points
 
 ANCHOR_TYPES = ("Pedestrian", "Cyclist", "Car")
@@ -221,7 +222,7 @@ def refine_boxes(
     if len(boxes) == 0 or len(points_cam) == 0:
         return boxes.copy(), refined
     anchors = pgt.anchors()
-    lwh = anchors_lwh(anchors)[:, [0, 2, 1]].double().numpy()  # (A, 3) as velo (l, w, h)
+    lwh = fit_lhw(anchors)[:, [0, 2, 1]].double().numpy()  # (A, 3) as velo (l, w, h)
     row = np.argmin(np.linalg.norm(boxes[:, None, 3:6] - lwh[None], axis=2), axis=1)
     T = torch.as_tensor(T_cam_velo, dtype=torch.float32)
     pts = torch.as_tensor(points_cam, dtype=torch.float32)
@@ -314,7 +315,7 @@ def extend_boxes(
     phi = torch.where(first, phi, phi + torch.pi / 2)
     length = torch.maximum(seen[:, 0], seen[:, 2])
     width = torch.minimum(seen[:, 0], seen[:, 2])
-    a = anchors_lwh(pgt.anchors())[-1]  # the largest anchor: (length, height, width)
+    a = fit_lhw(pgt.anchors())[-1]  # the largest anchor: (length, height, width)
     ok = (length > a[0] * pgt.amodal_margin) & (length <= max_lw_m[0]) & (width <= max_lw_m[1])
     want = torch.stack([length, a[1].expand_as(length), torch.maximum(width, a[2])], dim=-1)
     box = fit_amodal(tp, sid, pid, C, phi, want[:, None, :] * 1.001, min_seen=pgt.amodal_min_seen)

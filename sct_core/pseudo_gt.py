@@ -61,6 +61,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from sct_core.anchors import ANCHOR_NAMES, ANCHORS_CAM, fit_lhw
 from sct_core.boxfit import (
     AmodalBoxes,
     FittedBoxes,
@@ -75,11 +76,6 @@ from sct_core.crop import Crops, PointGrid, crop_band_y, crop_cylinders, nearest
 from sct_core.outputs import atomic_write
 from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
-
-ANCHOR_NAMES = ("Pedestrian", "Cyclist", "Car")
-#: The paper's anchors (a_x, a_y, a_z) in metres, rectified camera axes (width, height, length for ry = 0 is
-#: rotated: a_z runs forward), in the order of ANCHOR_NAMES.
-ANCHORS_CAM = ((0.45, 1.70, 0.27), (0.54, 1.90, 1.75), (1.88, 1.63, 4.58))
 
 #: Settings removed from PseudoGTConfig, with the one value each now always has (docs/experiments.md says why). A
 #: stored config (a checkpoint's) may still name them with that value; any other value is an error
@@ -109,7 +105,7 @@ class PseudoGTConfig:
     knn: int = 8
     """Neighbours averaged into the robust confidence."""
     anchors_cam: tuple[tuple[float, float, float], ...] = ANCHORS_CAM
-    """Anchor sizes (a_x, a_y, a_z), camera axes."""
+    """Anchor sizes (a_x, a_y, a_z), camera axes (:mod:`sct_core.anchors`)."""
     anchor_names: tuple[str, ...] = ANCHOR_NAMES
     """KITTI type written for a pseudo-GT box of each anchor."""
     K: int = 3
@@ -266,11 +262,6 @@ def boxes_fit_to_velo(
     return torch.cat([centre, torch.stack([length, width, height, yaw], dim=-1)], dim=-1)
 
 
-def anchors_lwh(anchors_cam: torch.Tensor) -> torch.Tensor:
-    """(A, 3) anchors (a_x, a_y, a_z), camera axes -> (A, 3) (length, height, width), length the longer side."""
-    return torch.stack([anchors_cam[:, [0, 2]].amax(1), anchors_cam[:, 1], anchors_cam[:, [0, 2]].amin(1)], dim=-1)
-
-
 def context_anchors(anchors_cam: torch.Tensor, cfg: PseudoGTConfig) -> torch.Tensor:
     """(A, 3) crop sizes (camera axes) of the object-like test: each anchor widened by ``cfg.static_context_m``
     at both ends of its horizontal sides and its height scaled by ``cfg.static_context_height``."""
@@ -317,7 +308,7 @@ def object_like(
         set_id, point: (E,) membership pairs of the context crops, sets s * A + a (anchor a of crop s), as
             :func:`crop_cylinders` gives.
         n_sets: S = P * A.
-        lwh: (A, 3) anchors (length, height, width) (:func:`anchors_lwh`).
+        lwh: (A, 3) anchors (length, height, width) (:func:`sct_core.anchors.fit_lhw`).
         cfg: the stage's settings.
     """
     A = lwh.shape[0]
@@ -366,7 +357,7 @@ def static_boxes(
         taken as the width), and the members of the final crops, the points each box
         was fitted to, as (E,) pairs: object (row 0..R-1) and point (row of ``points``)).
     """
-    lwh_all = anchors_lwh(anchors)
+    lwh_all = fit_lhw(anchors)
     R, device = centres_cam.shape[0], points.device
 
     def crop(centre: torch.Tensor, rows_anchor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -568,7 +559,7 @@ def static_pixels_step(
     neg = torch.nonzero(~positive, as_tuple=True)[0]
     ctx = crop_frame(frame_points, draw.centres_cam[neg], context_anchors(anchors, cfg), labels, grid)
     like = torch.zeros(P, A, dtype=torch.bool, device=positive.device)
-    like[neg] = object_like(frame_points, ctx.set_id, ctx.point, ctx.n_sets, anchors_lwh(anchors), cfg).view(-1, A)
+    like[neg] = object_like(frame_points, ctx.set_id, ctx.point, ctx.n_sets, fit_lhw(anchors), cfg).view(-1, A)
     ignore = ~positive & like.any(dim=1)
     held = none
     if cfg.static_confident is not None:
@@ -638,7 +629,7 @@ def refit_step(
     completed_by = torch.full((P,), -1, dtype=torch.long, device=device)
     if not (cfg.target_yaw == "motion" or cfg.amodal):
         return boxes.centre[set_of, 0], boxes.dims[set_of, 0], boxes.ry[set_of, 0], completed_by
-    lwh = anchors_lwh(anchors)
+    lwh = fit_lhw(anchors)
     frame_pts = positions[0]
 
     def yaw(fitted: FittedBoxes, rows: torch.Tensor) -> torch.Tensor:
@@ -728,7 +719,7 @@ def static_targets_step(
     if not (cfg.static_box and bool(held.any())):
         return
     h = torch.nonzero(held, as_tuple=True)[0]
-    vol = anchors_lwh(anchors).prod(dim=1)
+    vol = fit_lhw(anchors).prod(dim=1)
     # The largest anchor the crop looks like, as the paper picks the largest of several surviving anchors.
     a_h = torch.argmax(torch.where(like[h], vol, -1.0), dim=1)
     box, n_pts, short, sid, pid = static_boxes(frame_points, draw.centres_cam[h], a_h, anchors, cfg, labels, grid)

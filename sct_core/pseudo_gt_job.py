@@ -40,6 +40,7 @@ import torch
 
 from sct_core import kitti
 from sct_core.bev import BevConfig, encode_bev
+from sct_core.evaluate import CLASS_GROUPS
 from sct_core.geometry import bev_iou_cam, boxes_cam_to_image, boxes_cam_to_velo, points_in_boxes_velo
 from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.outputs import atomic_write, check_output, file_sha256
@@ -50,15 +51,8 @@ from sct_core.workers import sigint_deferred
 if TYPE_CHECKING:
     from sct_core.config import ExperimentConfig
 
-CLASS_OF_TYPE = {
-    "Car": "Vehicle",
-    "Van": "Vehicle",
-    "Truck": "Vehicle",
-    "Tram": "Vehicle",
-    "Pedestrian": "Pedestrian",
-    "Person_sitting": "Pedestrian",
-    "Cyclist": "Cyclist",
-}
+CLASS_OF_TYPE: dict[str, str] = {t: group for group, types in CLASS_GROUPS.items() for t in types}
+"""The class (evaluate.CLASS_GROUPS) of each mobile label type."""
 MOVING_MPS = 0.5
 
 

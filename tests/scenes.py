@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from sct_core.pseudo_gt import ANCHORS_CAM
+from sct_core.anchors import ANCHORS_CAM
 
 ANCHORS = torch.tensor(ANCHORS_CAM)
 

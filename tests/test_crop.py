@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from sct_core.anchors import ANCHORS_CAM
 from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce, nearest_cluster, point_clusters
-from sct_core.pseudo_gt import ANCHORS_CAM
 
 from .scenes import ANCHORS, box_surface_points
 

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 import sct_core.pseudo_gt as pg
+from sct_core.anchors import ANCHORS_CAM
 from sct_core.boxfit import fit_boxes
 from sct_core.crop import crop_cylinders, point_clusters
 from sct_core.pseudo_gt import (
-    ANCHORS_CAM,
     PseudoGTConfig,
     Trace,
     boxes_fit_to_kitti,
@@ -401,7 +401,7 @@ def test_crop_of_each_centres_own_anchor_is_the_full_crop_kept_to_it() -> None:
     """crop_chosen gives exactly the pairs of crop_cylinders over every anchor restricted to each centre's own
     anchor, in the same order, and set_means exactly fit_boxes' centres of those sets at the frames asked for."""
     from sct_core.boxfit import set_means
-    from sct_core.pseudo_gt import ANCHORS_CAM, crop_chosen
+    from sct_core.pseudo_gt import crop_chosen
 
     g = torch.Generator().manual_seed(5)
     pts = torch.rand(4000, 3, generator=g) * torch.tensor([30.0, 2.0, 40.0]) - torch.tensor([15.0, 0.0, 0.0])

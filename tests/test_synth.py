@@ -13,8 +13,9 @@ from sct_core import kitti
 from sct_core.depth import read_depth_png
 from sct_core.flow import read_flow_png
 from sct_core.geometry import bev_intersection_area_pairs, boxes_cam_to_velo, points_in_boxes_velo
+from sct_core.kitti import seq_names
 from sct_core.synth import FORMAT_VERSION
-from sct_core.synth.generate import KITTI_TRACKING_FRAMES, SynthConfig, generate, is_complete, parse_seqs
+from sct_core.synth.generate import KITTI_TRACKING_FRAMES, SynthConfig, generate, is_complete
 from sct_core.synth.render import IMAGE_W, CameraLayout, LidarLayout, Rig, lidar_beams_deg, render_frame
 from sct_core.synth.scene import EGO_FRONT_M, EGO_HALF_WIDTH_M, EGO_REAR_M, make_scene
 
@@ -264,11 +265,10 @@ def test_sequence_lengths_follow_kitti() -> None:
 def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="--frames"):
         SynthConfig(frames=1).n_frames("0000")
-    with pytest.raises(ValueError, match="bad sequence list"):
-        parse_seqs("ten")
-    with pytest.raises(ValueError, match="bad sequence list"):
-        parse_seqs("0011-0010")
-    assert parse_seqs("0000-0002,0010") == ["0000", "0001", "0002", "0010"]
+    for bad in ("ten", "0011-0010", "0000-10000", "", " , ", "3-"):
+        with pytest.raises(ValueError, match=r"^--seqs '.*': use e\.g\. 0000-0011"):
+            seq_names(bad)
+    assert seq_names("0000-0002,0010, 1") == ["0000", "0001", "0002", "0010"]
 
 
 def test_synthetic_scans_look_like_real_kitti(seq: kitti.TrackingSequence, kitti_samples: Path) -> None:

@@ -70,7 +70,7 @@ KITTI_TRACKING_FRAMES = {
     "0010": 294,
     "0011": 373,
 }
-TRAIN_SEQS = [f"{i:04d}" for i in range(10)]
+TRAIN_SEQS = kitti.TRAIN_SEQS
 TEST_SEQS = ["0010", "0011"]
 
 
@@ -108,29 +108,6 @@ class SynthConfig:
         base = KITTI_TRACKING_FRAMES.get(seq, 300)
         scale = self.length_scale if seq in TRAIN_SEQS else self.eval_length_scale
         return max(self.min_frames, int(round(base * scale)))
-
-
-def parse_seqs(spec: str) -> list[str]:
-    """'0000-0011', '0010,0011', '3' or a mix ('0000-0002,0010') -> sorted 4-digit names."""
-    out: set[int] = set()
-    for part in spec.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            if "-" in part:
-                lo, hi = part.split("-", 1)
-                a, b = int(lo), int(hi)
-                if b < a:
-                    raise ValueError
-                out.update(range(a, b + 1))
-            else:
-                out.add(int(part))
-        except ValueError:
-            raise ValueError(f"bad sequence list {spec!r}: use e.g. 0000-0011, 0010,0011 or 3") from None
-    if not out or min(out) < 0 or max(out) > 9999:
-        raise ValueError(f"bad sequence list {spec!r}: sequences are 0000-9999")
-    return [f"{i:04d}" for i in sorted(out)]
 
 
 def is_complete(root: Path, seq: str) -> bool:
