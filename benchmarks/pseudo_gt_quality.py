@@ -22,22 +22,26 @@ from _common import emit, emit_machine
 from sct_core import kitti
 from sct_core.bev import BevConfig, pillar_centres
 from sct_core.data import cache_dir, ensure_sequences, resolve_root
+from sct_core.evaluate import CLASS_GROUPS
 from sct_core.geometry import bev_iou_cam
 from sct_core.prepare import PreparedSequence
-from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
+from sct_core.pseudo_gt import FitConfig, PseudoGTConfig, RefitConfig, pseudo_gt_frame
 from sct_core.pseudo_gt_job import MOVING_MPS, gt_speeds
 
-CLASSES = {"Vehicle": ("Car", "Van", "Truck"), "Pedestrian": ("Pedestrian",), "Cyclist": ("Cyclist",)}
+CLASSES = CLASS_GROUPS
 BASE = PseudoGTConfig()
+PAPER_FIT = FitConfig(box_centre="mean", max_track_residual_m=None)
 VARIANTS = {
     "paper: PCA yaw, mean centre": dataclasses.replace(
-        BASE, target_yaw="pca", amodal=False, box_centre="mean", max_track_residual_m=None
+        BASE, refit=RefitConfig(target_yaw="pca", amodal=False), fit=PAPER_FIT
     ),
     "PCA yaw, extents centre": dataclasses.replace(
-        BASE, target_yaw="pca", amodal=False, box_centre="extent", max_track_residual_m=None
+        BASE,
+        refit=RefitConfig(target_yaw="pca", amodal=False),
+        fit=FitConfig(box_centre="extent", max_track_residual_m=None),
     ),
-    "motion yaw, extents centre": dataclasses.replace(BASE, amodal=False, max_track_residual_m=None),
-    "motion yaw, amodal, every tracked point": dataclasses.replace(BASE, max_track_residual_m=None),
+    "motion yaw, extents centre": dataclasses.replace(BASE, refit=RefitConfig(amodal=False), fit=PAPER_FIT),
+    "motion yaw, amodal, every tracked point": dataclasses.replace(BASE, fit=PAPER_FIT),
     "motion yaw, amodal, consistent points (default)": BASE,
 }
 

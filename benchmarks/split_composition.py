@@ -33,8 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sct_core import kitti  # noqa: E402
 from sct_core.data import resolve_root  # noqa: E402
 from sct_core.evaluate import EvalConfig, evaluate_frames, filter_gt  # noqa: E402
+from sct_core.kitti import seq_names  # noqa: E402
 from sct_core.pseudo_gt_job import CLASS_OF_TYPE  # noqa: E402
-from sct_core.synth.generate import parse_seqs  # noqa: E402
 
 CLASSES = ("Vehicle", "Pedestrian", "Cyclist")
 SUBSETS = {
@@ -99,7 +99,7 @@ def main() -> None:
         training = resolve_root(args.root).path / "training"
         args.labels = args.labels or training / "label_02"
         args.calib = args.calib or training / "calib"
-    print(json.dumps(composition(args.labels, args.calib, parse_seqs(args.seqs))))
+    print(json.dumps(composition(args.labels, args.calib, seq_names(args.seqs))))
 
 
 if __name__ == "__main__":

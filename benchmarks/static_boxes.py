@@ -31,6 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sct_core import kitti  # noqa: E402
+from sct_core.config import ExperimentConfig  # noqa: E402
 from sct_core.crop import point_clusters  # noqa: E402
 from sct_core.data import resolve_root  # noqa: E402
 from sct_core.geometry import bev_iou_cam  # noqa: E402
@@ -41,15 +42,8 @@ TURNED_RAD = 1.2
 
 
 def _config(trace: Trace) -> PseudoGTConfig:
-    """The stage's settings as the trace stores them (lists back to tuples)."""
-    stored = trace.meta["config"]
-    fields = PseudoGTConfig.__dataclass_fields__
-    kw = {
-        k: tuple(map(tuple, v)) if k == "anchors_cam" else tuple(v) if isinstance(v, list) else v
-        for k, v in stored.items()
-        if k in fields
-    }
-    return PseudoGTConfig(**kw)
+    """The stage's settings as the trace stores them (flat or by step, as ExperimentConfig reads a stored config)."""
+    return ExperimentConfig.from_json({"pgt": trace.meta["config"]}, source="trace meta").pgt
 
 
 def frame_rows(trace: Trace, gt: kitti.Labels) -> list[dict]:
@@ -71,7 +65,7 @@ def frame_rows(trace: Trace, gt: kitti.Labels) -> list[dict]:
         torch.from_numpy(a["chosen_anchor"][r]).long(),
         torch.from_numpy(a["anchors_cam"]).float(),
         cfg,
-        point_clusters(points, cfg.cluster_m) if cfg.cluster_m is not None else None,
+        point_clusters(points, cfg.static.cluster_m) if cfg.static.cluster_m is not None else None,
     )
     stored = a["pgt_boxes_cam"][boxed]
     if not np.allclose(boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy(), stored, atol=1e-3):

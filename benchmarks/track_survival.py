@@ -22,9 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sct_core import kitti  # noqa: E402
 from sct_core.data import cache_dir, ensure_sequences, resolve_root  # noqa: E402
+from sct_core.kitti import seq_names  # noqa: E402
 from sct_core.prepare import PreparedSequence  # noqa: E402
 from sct_core.pseudo_gt_job import CLASS_OF_TYPE, gt_by_frame  # noqa: E402
-from sct_core.synth.generate import parse_seqs  # noqa: E402
 
 GROUPS = ("moving_rear", "moving_front", "parked")
 
@@ -83,7 +83,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.every < 1:
         ap.error(f"--every must be at least 1, got {a.every}")
-    seqs = list(parse_seqs(a.seqs))
+    seqs = list(seq_names(a.seqs))
     root = ensure_sequences(resolve_root(a.root), seqs).path
     ds = kitti.KittiTracking(root, "training")
     for s in seqs:

@@ -56,7 +56,7 @@ PgtSetArg = Annotated[
         name="set",
         metavar="pgt.FIELD=VALUE",
         help="pseudo-GT settings to change from the checkpoint's run's (the paper's without one), JSON-valued, "
-        "e.g. --set pgt.n_samples=120 pgt.K=5",
+        "e.g. --set pgt.sample.n_samples=120 pgt.K=5",
     ),
     tyro.conf.UseAppendAction,
 ]

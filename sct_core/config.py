@@ -19,7 +19,7 @@ from sct_core.loss import (
     LossWeights,
 )
 from sct_core.model import ModelConfig
-from sct_core.pseudo_gt import REMOVED_SETTINGS, PseudoGTConfig
+from sct_core.pseudo_gt import MOVED_SETTINGS, REMOVED_SETTINGS, PseudoGTConfig, nested_settings
 
 
 @dataclass(frozen=True)
@@ -99,6 +99,11 @@ def without_removed(d: object, source: str) -> object:
                     f"works as {section}.{key}={value_now!r} did (docs/experiments.md says why)"
                 )
         out[section] = kept
+    if isinstance(out.get("pgt"), dict):  # a flat pseudo-GT section, as configs were stored before its steps had theirs
+        try:
+            out["pgt"] = nested_settings(out["pgt"])
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from None
     return out
 
 
@@ -171,7 +176,7 @@ class ExperimentConfig:
 
         KEY is a dotted path (``pgt.K``, ``train.lr``, ``flow``); VALUE is read as JSON (numbers, true / false,
         null, lists: ``pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]``), else as a plain
-        string (``pgt.yaw_pca=3d``). Unknown keys, whole sections and values of the wrong type are errors that
+        string (``pgt.fit.yaw_pca=3d``). Unknown keys, whole sections and values of the wrong type are errors that
         name the item.
         """
         d = self.to_json()
@@ -180,6 +185,9 @@ class ExperimentConfig:
             path = key.strip().split(".")
             if not sep or not all(path):
                 raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. pgt.K=5")
+            if len(path) == 2 and path[0] == "pgt" and path[1] in MOVED_SETTINGS:
+                section, name = MOVED_SETTINGS[path[1]]
+                raise ValueError(f"--set {item!r}: {key} is pgt.{section}.{name} (the pseudo-GT's {section} step)")
             node = d
             for depth, name in enumerate(path):
                 where = ".".join(path[:depth]) or "the experiment config"

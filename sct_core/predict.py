@@ -196,8 +196,8 @@ def refine_boxes(
     """Boxes refitted to the scan, as :func:`sct_core.pseudo_gt.static_boxes` fits a static object of frame t.
 
     Each box is cropped by the cylinder of the anchor nearest its size about its centre (cut to the nearest
-    cluster of points, re-centred ``pgt.recentre`` times), its yaw taken from the crop's edges, and completed to
-    that anchor. A crop that shows one face no longer than the anchor's width (a car's rear, or a side cut short)
+    cluster of points, re-centred ``pgt.complete.recentre`` times), its yaw taken from the crop's edges, and completed
+    to that anchor. A crop that shows one face no longer than the anchor's width (a car's rear, or a side cut short)
     is kept as the network predicted it, as are crops with fewer than ``pgt.min_points`` points and fits whose BEV
     IoU with the network's box is below ``min_iou``. The network regresses a box from one pillar's view of the
     scene; the fit sees every point of the object, which places a car's faces to a few centimetres.
@@ -210,7 +210,7 @@ def refine_boxes(
         min_iou: smallest BEV IoU of a refitted box with the network's.
         pgt: the fit's settings (anchors, cluster_m, recentre, amodal_margin, min_points); default
             ``PseudoGTConfig()``.
-        labels: (M,) cluster of each point (:func:`sct_core.crop.point_clusters` with ``pgt.cluster_m``) where
+        labels: (M,) cluster of each point (:func:`sct_core.crop.point_clusters` with ``pgt.static.cluster_m``) where
             the caller has them; computed here otherwise.
 
     Returns:
@@ -227,12 +227,12 @@ def refine_boxes(
     T = torch.as_tensor(T_cam_velo, dtype=torch.float32)
     pts = torch.as_tensor(points_cam, dtype=torch.float32)
     centres = torch.from_numpy(boxes[:, :3]).float() @ T[:3, :3].T + T[:3, 3]
-    if pgt.cluster_m is None:
+    if pgt.static.cluster_m is None:
         clusters = None
     elif labels is not None:
         clusters = torch.as_tensor(labels, dtype=torch.long)
     else:
-        clusters = point_clusters(pts, pgt.cluster_m)
+        clusters = point_clusters(pts, pgt.static.cluster_m)
     box, n_pts, short, _, _ = static_boxes(pts, centres, torch.from_numpy(row), anchors, pgt, clusters)
     fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.linalg.inv(T)).double().numpy()
     ok = ((box.completed_by >= 0) & (n_pts >= pgt.min_points) & ~short).numpy()
@@ -252,12 +252,12 @@ def extend_boxes(
     labels: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boxes of objects longer than every anchor: a box whose cluster of points runs on past it is refitted to
-    the whole cluster, if that is longer than the largest anchor (times ``pgt.amodal_margin``) and no longer or
+    the whole cluster, if that is longer than the largest anchor (times ``pgt.complete.margin``) and no longer or
     wider than ``max_lw_m``; the boxes that lie mostly inside such a box are dropped.
 
     The cylinder of the largest anchor (the paper's car) holds 5 m of a 10 m truck or a bus, which the network
     then boxes as a car at one end, or as two. The connected cluster (:func:`sct_core.crop.point_clusters`,
-    ``pgt.cluster_m``) is the whole vehicle: the ground is not among the candidate points, and 0.6 m of empty
+    ``pgt.static.cluster_m``) is the whole vehicle: the ground is not among the candidate points, and 0.6 m of empty
     space separates two objects.
 
     Args:
@@ -276,12 +276,12 @@ def extend_boxes(
     boxes = np.asarray(boxes_velo, dtype=np.float64).reshape(-1, 7).copy()
     n = len(boxes)
     extended, keep = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
-    if n == 0 or len(points_cam) < pgt.min_points or pgt.cluster_m is None:
+    if n == 0 or len(points_cam) < pgt.min_points or pgt.static.cluster_m is None:
         return boxes, extended, keep
     T_velo_cam = np.linalg.inv(np.asarray(T_cam_velo, dtype=np.float64))
     pts = np.asarray(points_cam, dtype=np.float64)
     if labels is None:
-        labels = point_clusters(torch.as_tensor(pts, dtype=torch.float32), pgt.cluster_m).numpy()
+        labels = point_clusters(torch.as_tensor(pts, dtype=torch.float32), pgt.static.cluster_m).numpy()
     labels = np.asarray(labels, dtype=np.int64)
     inside = points_in_boxes_velo(transform_points(T_velo_cam, pts), boxes)  # (N, M)
     total = np.bincount(labels)
@@ -316,9 +316,9 @@ def extend_boxes(
     length = torch.maximum(seen[:, 0], seen[:, 2])
     width = torch.minimum(seen[:, 0], seen[:, 2])
     a = fit_lhw(pgt.anchors())[-1]  # the largest anchor: (length, height, width)
-    ok = (length > a[0] * pgt.amodal_margin) & (length <= max_lw_m[0]) & (width <= max_lw_m[1])
+    ok = (length > a[0] * pgt.complete.margin) & (length <= max_lw_m[0]) & (width <= max_lw_m[1])
     want = torch.stack([length, a[1].expand_as(length), torch.maximum(width, a[2])], dim=-1)
-    box = fit_amodal(tp, sid, pid, C, phi, want[:, None, :] * 1.001, min_seen=pgt.amodal_min_seen)
+    box = fit_amodal(tp, sid, pid, C, phi, want[:, None, :] * 1.001, min_seen=pgt.complete.min_seen)
     fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.from_numpy(T_velo_cam).float()).double()
     fit, ok = fit.numpy()[of_row], ok.numpy()[of_row]  # (len(rows), ...) per box
     # The box it replaces must lie on the refitted one (its centre inside it), or the cluster is another's.
@@ -372,8 +372,8 @@ def boxes_on_the_scan(
     """
     pgt = pgt if pgt is not None else PseudoGTConfig()
     labels = None
-    if pgt.cluster_m is not None:  # computed once for the refit and the extension, as the refit computed them
-        labels = point_clusters(torch.as_tensor(points_cam, dtype=torch.float32), pgt.cluster_m).numpy()
+    if pgt.static.cluster_m is not None:  # computed once for the refit and the extension, as the refit computed them
+        labels = point_clusters(torch.as_tensor(points_cam, dtype=torch.float32), pgt.static.cluster_m).numpy()
     boxes_velo, _ = refine_boxes(boxes_velo, points_cam, T_cam_velo, cfg.refine_iou, pgt, labels)
     if cfg.long_boxes:
         boxes_velo, _, keep = extend_boxes(boxes_velo, points_cam, T_cam_velo, cfg.long_lw_m, pgt, labels)

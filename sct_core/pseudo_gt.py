@@ -27,23 +27,23 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
     point_index (M,) int64       scan row of each candidate point
     positions (K+1, M, 3) float32   tracked point positions Q^(t~>k), camera frame of t
     member_set (E,), member_point (E,) int32   cropped sets: set s * A + a holds positions[:, member_point]
-    member_consistent (E,) bool  the member moved with its set (PseudoGTConfig.max_track_residual_m); boxes are
+    member_consistent (E,) bool  the member moved with its set (PseudoGTConfig.fit.max_track_residual_m); boxes are
                                  fitted to these only
     box_centre (P, A, K+1, 3), box_dims (P, A, K+1, 3) (length, height, width), box_ry (P, A, K+1), n_points (P, A)
     moving (P, A), inconsistency (P, A), kappa (P, A) (-inf: not a candidate)
     chosen_anchor (P,) int64 (-1: U-), positive (P,) bool (U+)
-    ignored (P,) bool            pixels left out of the confidence loss (PseudoGTConfig.static_ignore)
+    ignored (P,) bool            pixels left out of the confidence loss (PseudoGTConfig.static.ignore)
     held (P,) bool               object-like static pixels with a confidence target of 1
-                                 (PseudoGTConfig.static_confident); the positive ones have a box from frame t
-                                 (PseudoGTConfig.static_box)
+                                 (PseudoGTConfig.static.confident); the positive ones have a box from frame t
+                                 (PseudoGTConfig.static.box)
     short_face (P,) bool         held pixels whose crop showed one face no longer than the anchor's width: no box
-    completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.amodal)
+    completed_by (P,) int64 anchor the pseudo-GT box was completed to (-1: none; PseudoGTConfig.refit.amodal)
     pgt_pixel (U,) rows of P in U+, pgt_boxes_cam (U, 7) KITTI x,y,z,h,w,l,ry, pgt_boxes_velo (U, 7)
     frame_points (M', 3) float32 every candidate point of frame t (``points_t``), camera frame of t: what the
                                  object-like test and the static boxes saw
     static_member_row (E',), static_member_point (E',) int32   the final crop of each held pixel's static box
                                  (:func:`static_boxes`): row of P, row of frame_points; empty when no pixel is
-                                 held or PseudoGTConfig.static_box is off
+                                 held or PseudoGTConfig.static.box is off
     meta: JSON string (seq, frame, mode, K, config)
 
 Older traces lack ``frame_points``, ``static_member_row`` and ``static_member_point`` (and some ``ignored``,
@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -93,10 +93,54 @@ REMOVED_SETTINGS: dict[str, object] = {
 }
 
 
+MOVED_SETTINGS: dict[str, tuple[str, str]] = {
+    "tau": ("sample", "tau"),
+    "n_samples": ("sample", "n_samples"),
+    "knn": ("sample", "knn"),
+    "box_centre": ("fit", "box_centre"),
+    "yaw_pca": ("fit", "yaw_pca"),
+    "max_track_residual_m": ("fit", "max_track_residual_m"),
+    "lambda_moving": ("score", "lambda_moving"),
+    "lambda_inconsistency": ("score", "lambda_inconsistency"),
+    "eta": ("score", "eta"),
+    "anchor_hold": ("score", "anchor_hold"),
+    "amodal_margin": ("complete", "margin"),
+    "amodal_min_seen": ("complete", "min_seen"),
+    "recentre": ("complete", "recentre"),
+    "target_yaw": ("refit", "target_yaw"),
+    "amodal": ("refit", "amodal"),
+    "static_ignore": ("static", "ignore"),
+    "static_confident": ("static", "confident"),
+    "static_box": ("static", "box"),
+    "cluster_m": ("static", "cluster_m"),
+    "static_min_side": ("static", "min_side"),
+    "static_min_height": ("static", "min_height"),
+    "static_context_m": ("static", "context_m"),
+    "static_context_height": ("static", "context_height"),
+}
+"""Settings that a flat PseudoGTConfig held at its top level and that now sit in a step's section: flat name ->
+(section, name). A stored config (a checkpoint's, a trace's) in the flat form is read through it
+(:func:`nested_settings`)."""
+
+
+def nested_settings(d: dict) -> dict:
+    """A stored pseudo-GT config (JSON form) with every flat setting of :data:`MOVED_SETTINGS` moved into its
+    section; a config already nested passes unchanged. ValueError when one setting is given both ways."""
+    out = {k: v for k, v in d.items() if k not in MOVED_SETTINGS}
+    for flat, (section, name) in MOVED_SETTINGS.items():
+        if flat not in d:
+            continue
+        part = dict(out.get(section) or {})
+        if name in part:
+            raise ValueError(f"pgt.{flat} and pgt.{section}.{name} are one setting, given twice")
+        part[name] = d[flat]
+        out[section] = part
+    return out
+
+
 @dataclass(frozen=True)
-class PseudoGTConfig:
-    """The pseudo-GT stage. The paper's settings come first; the rest configure the extensions beyond it
-    (docs/method.md), each of which can be switched back to the paper's behaviour."""
+class SampleConfig:
+    """Step 1, sampling (the paper's "Sampling")."""
 
     tau: float = 0.08
     """Confidence threshold splitting B~ into the high and the low set."""
@@ -104,65 +148,130 @@ class PseudoGTConfig:
     """N: pixels drawn per frame, N/2 from each set."""
     knn: int = 8
     """Neighbours averaged into the robust confidence."""
-    anchors_cam: tuple[tuple[float, float, float], ...] = ANCHORS_CAM
-    """Anchor sizes (a_x, a_y, a_z), camera axes (:mod:`sct_core.anchors`)."""
-    anchor_names: tuple[str, ...] = ANCHOR_NAMES
-    """KITTI type written for a pseudo-GT box of each anchor."""
-    K: int = 3
-    """Frames tracked forward (the paper's figure shows k = 0..3)."""
+
+    def __post_init__(self) -> None:
+        if self.n_samples < 1 or self.knn < 1:
+            raise ValueError(f"pgt.sample.n_samples and pgt.sample.knn must be at least 1, got {self}")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Step 2, the box fitted to each cropped set in each tracked frame (the paper's "Box Fitting")."""
+
+    box_centre: Literal["mean", "extent"] = "mean"
+    """Centre of the scored boxes: mean of the points (the paper) or middle of the extents."""
+    yaw_pca: Literal["ground", "3d"] = "ground"
+    """Extension: principal axis in the ground plane, so a pedestrian gets its footprint's yaw; "3d": the paper's
+    text."""
+    max_track_residual_m: float | None = 1.0
+    """Extension: drop the points of a set whose displacement over the K frames is this far from the set's mean; a
+    track that slid onto the background stretches the boxes (:func:`sct_core.boxfit.consistent_members`). None:
+    the paper."""
+
+    def __post_init__(self) -> None:
+        if self.max_track_residual_m is not None and not self.max_track_residual_m > 0:
+            raise ValueError(f"pgt.fit.max_track_residual_m must be positive (m) or None, got {self}")
+
+
+@dataclass(frozen=True)
+class ScoreConfig:
+    """Step 3, scoring and selection (equations 3-5)."""
+
     lambda_moving: float = 0.4
     """lambda_1 of equation 5."""
     lambda_inconsistency: float = 0.15
     """lambda_2 of equation 5."""
     eta: float = 0.08
     """Anchors whose kappa is below this are discarded."""
-    min_points: int = 5
-    """Smallest cropped set that can become a pseudo-GT box."""
-    max_track_residual_m: float | None = 1.0
-    """Drop the points of a set whose displacement over the K frames is this far from the set's mean: a track that
-    slid onto the background stretches the boxes (:func:`sct_core.boxfit.consistent_members`). None: the paper."""
-    yaw_pca: Literal["ground", "3d"] = "ground"
-    """Principal axis in the ground plane, so a pedestrian gets its footprint's yaw; "3d": the paper's text."""
-    box_centre: Literal["mean", "extent"] = "mean"
-    """Centre of the scored boxes: mean of the points (the paper) or middle of the extents."""
     anchor_hold: float | None = 0.9
-    """Of a pixel's passing anchors, the smallest whose set holds this share of the largest one's points: a Car
-    cylinder about a cyclist holds only the cyclist (:func:`sct_core.score.score_boxes`). None: the largest, the
-    paper."""
+    """Extension: of a pixel's passing anchors, the smallest whose set holds this share of the largest one's points
+    (a Car cylinder about a cyclist holds only the cyclist; :func:`sct_core.score.score_boxes`). None: the largest,
+    the paper."""
+
+
+@dataclass(frozen=True)
+class CompletionConfig:
+    """Extension, shared by the target refit and the static targets: a box completed to its anchor's size where a
+    side was not seen (:func:`sct_core.boxfit.fit_amodal`), re-cropped about itself."""
+
+    margin: float = 1.25
+    """How far (factor) visible extents may exceed an anchor's and still be completed by it (or, for the
+    object-like test, still look like it)."""
+    min_seen: float = 0.6
+    """A visible length or width under this share of the anchor's counts as unseen and is grown to the anchor's."""
+    recentre: int = 3
+    """Times a box is fitted again to a crop centred on the box before: a crop off the object's centre cuts it. 0:
+    the box of the pixel's own crop."""
+
+    def __post_init__(self) -> None:
+        if self.recentre < 0 or not self.margin > 0 or not 0 <= self.min_seen <= 1:
+            raise ValueError(f"pgt.complete needs recentre >= 0, margin > 0 and min_seen in [0, 1], got {self}")
+
+
+@dataclass(frozen=True)
+class RefitConfig:
+    """Extension, target refit (:func:`refit_step`): the box target of a U+ pixel fitted again at frame t."""
+
     target_yaw: Literal["motion", "pca"] = "motion"
     """Yaw of a U+ target: the direction the set moved over the K frames; a car's rear gives a principal axis along
     its width. "pca": the paper's fit."""
     amodal: bool = True
     """Complete a U+ target to its chosen anchor's size where a side was not seen, growing it away from the sensor
-    (:func:`sct_core.boxfit.fit_amodal`). False: the extents of the visible points, the paper."""
-    amodal_margin: float = 1.25
-    """How far (factor) visible extents may exceed an anchor's and still be completed by it."""
-    amodal_min_seen: float = 0.6
-    """A visible length or width under this share of the anchor's counts as unseen and is grown to the anchor's."""
-    recentre: int = 3
-    """Times a target box is fitted again to a crop centred on the box before: a crop off the object's centre cuts
-    it. 0: the box of the pixel's own crop."""
-    static_ignore: bool = True
-    """Leave out of the confidence loss the U- pixels whose crop at frame t looks like an object (:func:`object_like`):
-    a parked car does not move, yet it is what the detector must find. False: every U- is pulled to 0, the paper."""
-    static_confident: float | None = 0.3
+    (:class:`CompletionConfig`). False: the extents of the visible points, the paper."""
+
+
+@dataclass(frozen=True)
+class StaticConfig:
+    """Extension, static pixels and static targets (:func:`static_pixels_step`, :func:`static_targets_step`): a
+    parked car does not move, yet it is what the detector must find."""
+
+    ignore: bool = True
+    """Leave out of the confidence loss the U- pixels whose crop at frame t looks like an object (:func:`object_like`).
+    False: every U- is pulled to 0, the paper."""
+    confident: float | None = 0.3
     """Of those object-like U- pixels, hold the ones with a robust confidence above this at a target of 1: what the
     network already finds stays found. None: all are left out."""
-    static_box: bool = True
+    box: bool = True
     """Give the held pixels a box target from frame t alone (:func:`static_boxes`), so parked cars' boxes are
     supervised too; a crop showing one short face gets none (a rear and a cut side look alike)."""
     cluster_m: float | None = 0.3
     """Voxel side (m) of the point clusters that the object-like test and the static boxes cut their crops to, so a
     car parked in a row drops its neighbours (:func:`sct_core.crop.nearest_cluster`). None: whole cylinders."""
-    static_min_side: float = 0.6
+    min_side: float = 0.6
     """Smallest longer horizontal side of an object-like crop, as a share of the anchor's width."""
-    static_min_height: float = 0.5
+    min_height: float = 0.5
     """Smallest visible height of an object-like crop, as a share of the anchor's."""
-    static_context_m: float = 0.5
+    context_m: float = 0.5
     """The object-like test's crop is this much wider at both ends of each side, so a larger structure is seen to
     go on."""
-    static_context_height: float = 2.0
+    context_height: float = 2.0
     """... and this many times taller, so a wall shows more height than any anchor."""
+
+    def __post_init__(self) -> None:
+        if self.cluster_m is not None and not self.cluster_m > 0:
+            raise ValueError(f"pgt.static.cluster_m must be a positive voxel side (m) or None, got {self.cluster_m}")
+
+
+@dataclass(frozen=True)
+class PseudoGTConfig:
+    """The pseudo-GT stage: the settings every step shares, then one section per step in the paper's order
+    (sample, fit, score), then the extensions beyond the paper (complete, refit, static; docs/method.md), each of
+    which can be switched back to the paper's behaviour."""
+
+    anchors_cam: tuple[tuple[float, float, float], ...] = ANCHORS_CAM
+    """Anchor sizes (a_x, a_y, a_z), camera axes (:mod:`sct_core.anchors`)."""
+    anchor_names: tuple[str, ...] = ANCHOR_NAMES
+    """KITTI type written for a pseudo-GT box of each anchor."""
+    K: int = 3
+    """Frames tracked forward (the paper's figure shows k = 0..3)."""
+    min_points: int = 5
+    """Smallest cropped set that can become a pseudo-GT box."""
+    sample: SampleConfig = field(default_factory=SampleConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
+    score: ScoreConfig = field(default_factory=ScoreConfig)
+    complete: CompletionConfig = field(default_factory=CompletionConfig)
+    refit: RefitConfig = field(default_factory=RefitConfig)
+    static: StaticConfig = field(default_factory=StaticConfig)
 
     def __post_init__(self) -> None:
         if not self.anchors_cam or any(len(a) != 3 or min(a) <= 0 for a in self.anchors_cam):
@@ -172,12 +281,8 @@ class PseudoGTConfig:
                 f"pgt.anchor_names {list(self.anchor_names)} must name each of the {len(self.anchors_cam)} "
                 "pgt.anchors_cam"
             )
-        if self.K < 1 or self.n_samples < 1:
-            raise ValueError(f"pgt.K and pgt.n_samples must be at least 1, got {self.K} and {self.n_samples}")
-        if self.cluster_m is not None and not self.cluster_m > 0:
-            raise ValueError(f"pgt.cluster_m must be a positive voxel side (m) or None, got {self.cluster_m}")
-        if self.recentre < 0:
-            raise ValueError(f"pgt.recentre must be 0 or more, got {self.recentre}")
+        if self.K < 1 or self.min_points < 1:
+            raise ValueError(f"pgt.K and pgt.min_points must be at least 1, got {self.K} and {self.min_points}")
 
     def anchors(self, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.tensor(self.anchors_cam, dtype=torch.float32, device=device)
@@ -188,10 +293,10 @@ class PseudoGT:
     """Training targets at the P drawn pixels (velo frame, the model's output space).
 
     ``pixel_index`` (P,), ``positive`` (P,) U+, ``ignore`` (P,) pixels left out of the confidence loss (object-like
-    static U-: PseudoGTConfig.static_ignore); for
+    static U-: PseudoGTConfig.static.ignore); for
     U+ rows: ``centre_velo`` (P, 3), ``dims_lwh`` (P, 3), ``yaw_velo`` (P,) in [-pi/2, pi/2); ``kappa`` (P,)
     confidence target (1 for U+, 0 for U-); ``static`` (P,) the U+ pixels whose box comes from frame t alone
-    (PseudoGTConfig.static_box).
+    (PseudoGTConfig.static.box).
     """
 
     pixel_index: torch.Tensor
@@ -263,11 +368,11 @@ def boxes_fit_to_velo(
 
 
 def context_anchors(anchors_cam: torch.Tensor, cfg: PseudoGTConfig) -> torch.Tensor:
-    """(A, 3) crop sizes (camera axes) of the object-like test: each anchor widened by ``cfg.static_context_m``
-    at both ends of its horizontal sides and its height scaled by ``cfg.static_context_height``."""
+    """(A, 3) crop sizes (camera axes) of the object-like test: each anchor widened by ``cfg.static.context_m``
+    at both ends of its horizontal sides and its height scaled by ``cfg.static.context_height``."""
     ctx = anchors_cam.clone()
-    ctx[:, [0, 2]] += 2.0 * cfg.static_context_m
-    ctx[:, 1] *= cfg.static_context_height
+    ctx[:, [0, 2]] += 2.0 * cfg.static.context_m
+    ctx[:, 1] *= cfg.static.context_height
     return ctx
 
 
@@ -280,7 +385,7 @@ def crop_frame(
 ) -> Crops:
     """Cylinders of equation 1 about ``centres_cam`` (S, 3) over frame t's ``points`` (M, 3) (camera frame of t),
     each cut down to the cluster of its member nearest its centre when ``labels`` (M,) (crop.point_clusters) is
-    given (PseudoGTConfig.cluster_m)."""
+    given (PseudoGTConfig.static.cluster_m)."""
     crops = crop_cylinders(points, centres_cam, anchors, grid=grid)
     return crops if labels is None else nearest_cluster(crops, points, centres_cam, labels)
 
@@ -297,9 +402,9 @@ def object_like(
 
     The sets are context crops (:func:`context_anchors`: wider and taller than the anchor). The box fitted to a
     set's points at frame t (principal axis in the ground plane) must hold at least ``cfg.min_points`` points;
-    its longer and shorter horizontal sides and its height must be at most ``cfg.amodal_margin`` times the
-    anchor's length, width and height; its longer side at least ``cfg.static_min_side`` times the anchor's width
-    (a car seen from behind shows its width only) and its height at least ``cfg.static_min_height`` times the
+    its longer and shorter horizontal sides and its height must be at most ``cfg.complete.margin`` times the
+    anchor's length, width and height; its longer side at least ``cfg.static.min_side`` times the anchor's width
+    (a car seen from behind shows its width only) and its height at least ``cfg.static.min_height`` times the
     anchor's. A wall, a tree or a pole goes on past the context crop, taller or wider than the anchor, and is not
     object-like; nor is a handful of clutter points.
 
@@ -312,18 +417,18 @@ def object_like(
         cfg: the stage's settings.
     """
     A = lwh.shape[0]
-    fit = fit_boxes(points[None], set_id, point, n_sets, points.new_zeros(n_sets, 3), cfg.yaw_pca, "extent")
+    fit = fit_boxes(points[None], set_id, point, n_sets, points.new_zeros(n_sets, 3), cfg.fit.yaw_pca, "extent")
     d = fit.dims[:, 0]  # (S, 3) length, height, width
     # Longer and shorter horizontal side: the principal axis is the one of most variance, not of most extent.
     dims = torch.stack([d[:, [0, 2]].amax(1), d[:, 1], d[:, [0, 2]].amin(1)], dim=-1)
     a = lwh.to(points.device, torch.float32).repeat(n_sets // A, 1)
-    part = (fit.n_points >= cfg.min_points) & (dims <= a * cfg.amodal_margin).all(dim=1)
-    return part & (dims[:, 0] >= cfg.static_min_side * a[:, 2]) & (dims[:, 1] >= cfg.static_min_height * a[:, 1])
+    part = (fit.n_points >= cfg.min_points) & (dims <= a * cfg.complete.margin).all(dim=1)
+    return part & (dims[:, 0] >= cfg.static.min_side * a[:, 2]) & (dims[:, 1] >= cfg.static.min_height * a[:, 1])
 
 
 def pgt_scores(arrays: dict) -> np.ndarray:
     """(U,) score of each pseudo-GT box of a trace's arrays (rows ``pgt_pixel``): the kappa of equation 5 of its
-    chosen anchor, 0 for a static box (PseudoGTConfig.static_box), which passed no motion test."""
+    chosen anchor, 0 for a static box (PseudoGTConfig.static.box), which passed no motion test."""
     rows = arrays["pgt_pixel"]
     kappa = arrays["kappa"][rows, arrays["chosen_anchor"][rows]]
     static = arrays["held"][rows] if "held" in arrays else np.zeros(len(rows), bool)
@@ -339,8 +444,8 @@ def static_boxes(
     labels: torch.Tensor | None = None,
     grid: PointGrid | None = None,
 ) -> tuple[AmodalBoxes, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Boxes of R static objects from frame t alone (PseudoGTConfig.static_box): L-shape yaw, the longer visible
-    side as the length, completed to the anchor and re-cropped ``cfg.recentre`` times.
+    """Boxes of R static objects from frame t alone (PseudoGTConfig.static.box): L-shape yaw, the longer visible
+    side as the length, completed to the anchor and re-cropped ``cfg.complete.recentre`` times.
 
     Args:
         points: (M, 3) candidate points, camera frame of t.
@@ -348,7 +453,7 @@ def static_boxes(
         anchor_row: (R,) anchor of each object (row of ``anchors``).
         anchors: (A, 3) anchors (a_x, a_y, a_z), camera axes.
         cfg: the stage's settings.
-        labels: (M,) cluster of each point (PseudoGTConfig.cluster_m), or None: every point of each crop.
+        labels: (M,) cluster of each point (PseudoGTConfig.static.cluster_m), or None: every point of each crop.
         grid: :class:`sct_core.crop.PointGrid` of ``points``, or None (built per crop).
 
     Returns:
@@ -378,7 +483,7 @@ def static_boxes(
     out["ry"] = torch.zeros(R, device=device)
     out["completed_by"] = torch.full((R,), -1, dtype=torch.long, device=device)
     rows = torch.arange(R, device=device)
-    for _ in range(1 + cfg.recentre):
+    for _ in range(1 + cfg.complete.recentre):
         if rows.numel() == 0:
             break
         u, inverse = _distinct_rows(centre, anchor_row, rows)
@@ -393,7 +498,7 @@ def static_boxes(
         # one short face, taken as the width here and flagged ``short`` (the caller gives such a pixel no box).
         first = seen[:, 0] >= seen[:, 2]  # the longer visible side runs along phi
         longer = torch.where(first, seen[:, 0], seen[:, 2])
-        short_u = longer <= lwh[:, 2] * cfg.amodal_margin
+        short_u = longer <= lwh[:, 2] * cfg.complete.margin
         along = first != short_u
         phi = torch.where(along, phi, phi + torch.pi / 2)
         phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
@@ -404,8 +509,8 @@ def static_boxes(
             U,
             phi,
             lwh[:, None, :],
-            fit_margin=cfg.amodal_margin,
-            min_seen=cfg.amodal_min_seen,
+            fit_margin=cfg.complete.margin,
+            min_seen=cfg.complete.min_seen,
             window_y=crop_band_y(c_u, anchors[a_u, 1]),
         )
         crop_centre[rows] = c_u[inverse]
@@ -493,10 +598,10 @@ def sample_step(
     generator: torch.Generator | None,
 ) -> _Draw:
     """Sampling (paper: "Sampling"): N/2 pixels above and below tau (every pixel when ``dense``), and the
-    robust confidence of each, the mean of its ``cfg.knn`` nearest predicted centres."""
-    sample = sample_pixels(kappa, kappa.numel() if dense else cfg.n_samples, cfg.tau, generator)
+    robust confidence of each, the mean of its ``cfg.sample.knn`` nearest predicted centres."""
+    sample = sample_pixels(kappa, kappa.numel() if dense else cfg.sample.n_samples, cfg.sample.tau, generator)
     idx = sample.index
-    robust = robust_confidence(kappa, centres_velo, idx, cfg.knn)
+    robust = robust_confidence(kappa, centres_velo, idx, cfg.sample.knn)
     centres_cam = _transform(T_cam_velo, centres_velo[idx].detach().float())
     return _Draw(idx, sample.high, robust, centres_cam)
 
@@ -509,16 +614,24 @@ def crop_and_track_step(
     grid: PointGrid | None = None,
 ) -> _Tracked:
     """Cropping and tracking (equation 1 and "Box Fitting"): one cylinder per anchor about each centre over the
-    tracked points of frame t, the members whose track moved with the set (``cfg.max_track_residual_m``), and a
+    tracked points of frame t, the members whose track moved with the set (``cfg.fit.max_track_residual_m``), and a
     box fitted to them in each of the K+1 frames."""
     crops = crop_cylinders(positions[0], centres_cam, anchors, grid=grid)
     consistent = torch.ones_like(crops.set_id, dtype=torch.bool)
-    if cfg.max_track_residual_m is not None:
-        consistent = consistent_members(positions, crops.set_id, crops.point, crops.n_sets, cfg.max_track_residual_m)
+    if cfg.fit.max_track_residual_m is not None:
+        consistent = consistent_members(
+            positions, crops.set_id, crops.point, crops.n_sets, cfg.fit.max_track_residual_m
+        )
     set_id, point = crops.set_id[consistent], crops.point[consistent]
     A = anchors.shape[0]
     boxes = fit_boxes(
-        positions, set_id, point, crops.n_sets, centres_cam.repeat_interleave(A, dim=0), cfg.yaw_pca, cfg.box_centre
+        positions,
+        set_id,
+        point,
+        crops.n_sets,
+        centres_cam.repeat_interleave(A, dim=0),
+        cfg.fit.yaw_pca,
+        cfg.fit.box_centre,
     )
     return _Tracked(crops, consistent, set_id, point, boxes)
 
@@ -530,11 +643,11 @@ def score_step(tracked: _Tracked, anchors: torch.Tensor, cfg: PseudoGTConfig) ->
         tracked.boxes,
         anchors.shape[0],
         anchors.prod(dim=1),
-        cfg.lambda_moving,
-        cfg.lambda_inconsistency,
-        cfg.eta,
+        cfg.score.lambda_moving,
+        cfg.score.lambda_inconsistency,
+        cfg.score.eta,
         cfg.min_points,
-        cfg.anchor_hold,
+        cfg.score.anchor_hold,
     )
 
 
@@ -547,12 +660,12 @@ def static_pixels_step(
     cfg: PseudoGTConfig,
     grid: PointGrid | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Extension, static pixels (``cfg.static_ignore``, ``cfg.static_confident``): the U- pixels whose context crop
+    """Extension, static pixels (``cfg.static.ignore``, ``cfg.static.confident``): the U- pixels whose context crop
     of frame t looks like an object are left out of the confidence loss, or held at 1 when the network already
     finds them. Returns ``(ignore, held, like)``, (P,), (P,) and (P, A) bool."""
     P, A = positive.shape[0], anchors.shape[0]
     none = torch.zeros_like(positive)
-    if not cfg.static_ignore:
+    if not cfg.static.ignore:
         return none, none, torch.zeros(P, A, dtype=torch.bool, device=positive.device)
     # Frame t alone, every cropped point: a parked car's tracks are as noisy as the background's. Only U- pixels can
     # be left out or held, so only theirs are cropped (each crop is its own: the others' do not change it).
@@ -562,8 +675,8 @@ def static_pixels_step(
     like[neg] = object_like(frame_points, ctx.set_id, ctx.point, ctx.n_sets, fit_lhw(anchors), cfg).view(-1, A)
     ignore = ~positive & like.any(dim=1)
     held = none
-    if cfg.static_confident is not None:
-        held = ignore & (draw.robust.detach() > cfg.static_confident)
+    if cfg.static.confident is not None:
+        held = ignore & (draw.robust.detach() > cfg.static.confident)
         ignore = ignore & ~held
     return ignore, held, like
 
@@ -613,9 +726,9 @@ def refit_step(
     cfg: PseudoGTConfig,
     grid: PointGrid | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Extension, target refit (``cfg.target_yaw``, ``cfg.amodal``, ``cfg.recentre``): the scores judge the sets as
-    the paper fits them; the box target of a chosen set is fitted again at frame t with the yaw of its motion,
-    completed to its anchor's size, and re-cropped about the box ``cfg.recentre`` times.
+    """Extension, target refit (``cfg.refit``, ``cfg.complete``): the scores judge the sets as the paper fits them;
+    the box target of a chosen set is fitted again at frame t with the yaw of its motion, completed to its anchor's
+    size, and re-cropped about the box ``cfg.complete.recentre`` times.
 
     Returns:
         ``(centre, dims, ry, completed_by)`` of every pixel (P rows; the U+ rows are the targets); without either
@@ -627,7 +740,7 @@ def refit_step(
     chosen = scores.anchor.clamp(min=0)
     set_of = torch.arange(P, device=device) * A + chosen
     completed_by = torch.full((P,), -1, dtype=torch.long, device=device)
-    if not (cfg.target_yaw == "motion" or cfg.amodal):
+    if not (cfg.refit.target_yaw == "motion" or cfg.refit.amodal):
         return boxes.centre[set_of, 0], boxes.dims[set_of, 0], boxes.ry[set_of, 0], completed_by
     lwh = fit_lhw(anchors)
     frame_pts = positions[0]
@@ -635,12 +748,12 @@ def refit_step(
     def yaw(fitted: FittedBoxes, rows: torch.Tensor) -> torch.Tensor:
         return (
             motion_yaw(fitted.centre[rows, 0], fitted.centre[rows, -1])
-            if cfg.target_yaw == "motion"
+            if cfg.refit.target_yaw == "motion"
             else -fitted.ry[rows, 0]
         )
 
     def completing(rows: torch.Tensor) -> torch.Tensor | None:  # (R, 1, 3): each row's chosen anchor
-        return lwh[chosen[rows]][:, None, :] if cfg.amodal else None
+        return lwh[chosen[rows]][:, None, :] if cfg.refit.amodal else None
 
     keep = (tracked.set_id % A) == chosen[tracked.set_id // A]
     refit = fit_amodal(
@@ -650,32 +763,32 @@ def refit_step(
         P,
         yaw(boxes, set_of),
         completing(torch.arange(P, device=device)),
-        fit_margin=cfg.amodal_margin,
-        min_seen=cfg.amodal_min_seen,
+        fit_margin=cfg.complete.margin,
+        min_seen=cfg.complete.min_seen,
         window_y=crop_band_y(draw.centres_cam, anchors[chosen, 1]),
     )
     c0, d0, r0 = refit.centre.clone(), refit.dims.clone(), refit.ry.clone()
     comp = refit.completed_by.clone()
     # The motion yaw needs each set's mean at frames t and t+K only; other settings need the whole fit.
-    means_only = cfg.target_yaw == "motion" and cfg.box_centre == "mean"
+    means_only = cfg.refit.target_yaw == "motion" and cfg.fit.box_centre == "mean"
     # Each pass re-crops about the box just fitted: a crop off the object's centre cuts it, and its box is a part of
     # the object (module docstring of boxfit.fit_amodal). A box is a function of its crop's centre and anchor alone,
     # so a row whose centre did not move in a pass has reached its box, and rows sharing a centre and an anchor
     # (pixels on one object converge to one box) share one crop: each pass crops the moved, distinct rows only.
     rows = torch.nonzero(pos, as_tuple=True)[0]
-    for _ in range(cfg.recentre):
+    for _ in range(cfg.complete.recentre):
         if rows.numel() == 0:
             break
         u, inverse = _distinct_rows(c0, chosen, rows)
         sid, pid = crop_chosen(frame_pts, c0[u], chosen[u], anchors, grid)
-        if cfg.max_track_residual_m is not None:
-            ok = consistent_members(positions, sid, pid, u.numel(), cfg.max_track_residual_m)
+        if cfg.fit.max_track_residual_m is not None:
+            ok = consistent_members(positions, sid, pid, u.numel(), cfg.fit.max_track_residual_m)
             sid, pid = sid[ok], pid[ok]
         if means_only:
             ends, n_points = set_means(positions, sid, pid, u.numel(), [0, cfg.K])
             phi_u = motion_yaw(ends[:, 0], ends[:, 1])
         else:
-            seq_boxes = fit_boxes(positions, sid, pid, u.numel(), c0[u], cfg.yaw_pca, cfg.box_centre)
+            seq_boxes = fit_boxes(positions, sid, pid, u.numel(), c0[u], cfg.fit.yaw_pca, cfg.fit.box_centre)
             phi_u, n_points = yaw(seq_boxes, torch.arange(u.numel(), device=device)), seq_boxes.n_points
         re = fit_amodal(
             frame_pts,
@@ -684,8 +797,8 @@ def refit_step(
             u.numel(),
             phi_u,
             completing(u),
-            fit_margin=cfg.amodal_margin,
-            min_seen=cfg.amodal_min_seen,
+            fit_margin=cfg.complete.margin,
+            min_seen=cfg.complete.min_seen,
             window_y=crop_band_y(c0[u], anchors[chosen[u], 1]),
         )
         big = (n_points >= cfg.min_points)[inverse]  # a re-crop that lost the object keeps the box before
@@ -712,11 +825,11 @@ def static_targets_step(
     cfg: PseudoGTConfig,
     grid: PointGrid | None = None,
 ) -> None:
-    """Extension, static targets (``cfg.static_box``): each held pixel gets the box of frame t's points of the
+    """Extension, static targets (``cfg.static.box``): each held pixel gets the box of frame t's points of the
     largest anchor its crop looks like (:func:`static_boxes`) and becomes U+ with that anchor; a crop showing one
     short face gets no box (it stays held). Updates ``targets`` in place."""
     held = targets.held
-    if not (cfg.static_box and bool(held.any())):
+    if not (cfg.static.box and bool(held.any())):
         return
     h = torch.nonzero(held, as_tuple=True)[0]
     vol = fit_lhw(anchors).prod(dim=1)
@@ -769,7 +882,7 @@ def pseudo_gt_frame(
     if positions.shape[0] != cfg.K + 1:
         raise ValueError(f"positions hold {positions.shape[0] - 1} tracked frames, the config says K = {cfg.K}")
     frame_points = points_t.to(device=device, dtype=torch.float32)
-    labels = point_clusters(frame_points, cfg.cluster_m) if cfg.cluster_m is not None else None
+    labels = point_clusters(frame_points, cfg.static.cluster_m) if cfg.static.cluster_m is not None else None
     T_cam_velo = T_cam_velo.to(device=device, dtype=torch.float32)
     T_velo_cam = torch.linalg.inv(T_cam_velo)
     anchors = cfg.anchors(device)

@@ -90,13 +90,13 @@ def test_static_boxes_benchmark_scores_known_boxes() -> None:
     """benchmarks/static_boxes.py on a frame whose answer is known: of two held static cars, the one showing a
     4.2 m side is boxed from frame t (the other shows one short face: no box). Against its own box as GT: IoU 1,
     not turned; against that box turned a quarter: turned. A stored box the settings do not give is refused."""
-    from sct_core.pseudo_gt import PseudoGTConfig, pseudo_gt_frame
+    from sct_core.pseudo_gt import PseudoGTConfig, StaticConfig, pseudo_gt_frame
 
     from .scenes import rear_and_side_scene
 
     bench = _bench("static_boxes")
     K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
-    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
+    cfg = PseudoGTConfig(K=K, static=StaticConfig(confident=0.3, box=True))
     _, trace = pseudo_gt_frame(
         centres_velo,
         torch.full((2,), 0.6),

@@ -14,7 +14,11 @@ from sct_core.anchors import ANCHORS_CAM
 from sct_core.boxfit import fit_boxes
 from sct_core.crop import crop_cylinders, point_clusters
 from sct_core.pseudo_gt import (
+    CompletionConfig,
     PseudoGTConfig,
+    RefitConfig,
+    ScoreConfig,
+    StaticConfig,
     Trace,
     boxes_fit_to_kitti,
     boxes_fit_to_velo,
@@ -57,7 +61,7 @@ def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
     np.testing.assert_allclose(trace.arrays["pgt_boxes_cam"][0, 3:6], [1.63, 1.8, 4.2], atol=0.02)  # h, w, l
     np.testing.assert_allclose(target.dims_lwh[0].numpy(), [4.2, 1.8, 1.63], atol=0.02)
     # With amodal_min_seen = 1 every box is at least its anchor's size: the anchor's 4.58 x 1.88 m.
-    grown = PseudoGTConfig(K=K, amodal_min_seen=1.0)
+    grown = PseudoGTConfig(K=K, complete=CompletionConfig(min_seen=1.0))
     _, trace1 = frame_targets(centres_velo, kappa, positions, T_cam_velo, grown, dense=True)
     np.testing.assert_allclose(trace1.arrays["pgt_boxes_cam"][0, 3:6], [1.63, 1.88, 4.58], atol=0.02)
     assert abs(float(target.yaw_velo[0]) + np.pi / 2) < 0.03 or abs(float(target.yaw_velo[0]) - np.pi / 2) < 0.03
@@ -155,7 +159,7 @@ def test_a_short_stretch_of_a_moving_car_is_completed_to_the_chosen_anchor() -> 
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centre_velo = torch.tensor([[0.0, 0.7, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     kappa = torch.tensor([0.5])
-    cfg = PseudoGTConfig(K=K, anchor_hold=None)
+    cfg = PseudoGTConfig(K=K, score=ScoreConfig(anchor_hold=None))
     chosen, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)
     assert chosen.positive.tolist() == [True] and chosen.anchor.tolist() == [2]
     assert trace.arrays["completed_by"].tolist() == [2]
@@ -177,9 +181,9 @@ def test_recentred_crops_recover_a_car_the_first_crop_cut() -> None:
     centre_velo = torch.tensor([[1.8, 0.9, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     kappa = torch.tensor([0.5])
     # Extents seen at 60% of the anchor's are kept as measured, so that the lengths show what each crop held.
-    cfg0 = PseudoGTConfig(K=K, recentre=0, amodal_min_seen=0.6)
+    cfg0 = PseudoGTConfig(K=K, complete=CompletionConfig(recentre=0, min_seen=0.6))
     first, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg0, dense=True)
-    cfg3 = PseudoGTConfig(K=K, recentre=3, amodal_min_seen=0.6)
+    cfg3 = PseudoGTConfig(K=K, complete=CompletionConfig(recentre=3, min_seen=0.6))
     final, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg3, dense=True)
     assert first.positive.tolist() == final.positive.tolist() == [True]
     assert first.dims_lwh[0, 0].item() == pytest.approx(4.2 - 1.42, abs=0.1)
@@ -208,7 +212,7 @@ def test_a_parked_car_is_left_out_of_the_confidence_loss_a_wall_and_a_pole_are_n
     assert not target.positive.any()
     assert target.ignore.tolist() == [True, False, False, False]
     assert trace.arrays["ignored"].tolist() == [True, False, False, False]
-    off = PseudoGTConfig(K=K, static_ignore=False)
+    off = PseudoGTConfig(K=K, static=StaticConfig(ignore=False))
     target, _ = frame_targets(centres_velo, kappa, positions, T_cam_velo, off, dense=True)
     assert not target.ignore.any()
 
@@ -222,7 +226,7 @@ def test_a_parked_car_the_network_finds_keeps_a_confidence_target_of_one() -> No
     positions = torch.tensor(np.stack([np.concatenate([parked, wall])] * (K + 1)), dtype=torch.float32)
     T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     centres_velo = torch.tensor([[3.0, 0.8, 15.0], [-7.0, -0.5, 14.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
+    cfg = PseudoGTConfig(K=K, static=StaticConfig(confident=0.3, box=False))
     for kappa, held in ((0.6, [True, False]), (0.1, [False, False])):
         target, _ = frame_targets(centres_velo, torch.full((2,), kappa), positions, T_cam_velo, cfg, dense=True)
         assert not target.positive.any()
@@ -236,7 +240,7 @@ def test_held_static_cars_get_boxes_from_frame_t_unless_they_show_one_short_face
     a 4.2 m side; both are static and held. The side gets a box of its length from frame t, grown to the Car
     anchor's width away from the sensor; the short face gets none and stays held at 1."""
     K, positions, T_cam_velo, centres_velo = rear_and_side_scene()
-    cfg = PseudoGTConfig(K=K, static_confident=0.3, static_box=True)
+    cfg = PseudoGTConfig(K=K, static=StaticConfig(confident=0.3, box=True))
     target, trace = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, cfg, dense=True)
     assert target.positive.tolist() == [False, True] and target.static.tolist() == [False, True]
     assert target.anchor.tolist()[1] == 2
@@ -249,7 +253,7 @@ def test_held_static_cars_get_boxes_from_frame_t_unless_they_show_one_short_face
     # The side lies along z at x = -4: the box beside it, away from the sensor.
     assert box[2] == pytest.approx(15.0, abs=0.05) and abs(np.cos(box[6])) < 0.05
     assert box[0] == pytest.approx(-4.0 - 1.88 / 2, abs=0.05)
-    without = PseudoGTConfig(K=K, static_confident=0.3, static_box=False)
+    without = PseudoGTConfig(K=K, static=StaticConfig(confident=0.3, box=False))
     target, _ = frame_targets(centres_velo, torch.full((2,), 0.6), positions, T_cam_velo, without, dense=True)
     assert not target.positive.any() and target.kappa.tolist() == [1.0, 1.0] and not target.static.any()
 
@@ -262,7 +266,7 @@ def test_clusters_let_a_car_parked_in_a_row_pass_the_object_like_test_and_get_it
     pts, T_cam_velo, centre_velo = parked_row_scene(np.random.default_rng(8))
     positions = torch.tensor(np.stack([pts] * (K + 1)), dtype=torch.float32)
     kappa = torch.tensor([0.6])
-    plain = PseudoGTConfig(K=K, cluster_m=None)
+    plain = PseudoGTConfig(K=K, static=StaticConfig(cluster_m=None))
     target, _ = frame_targets(centre_velo, kappa, positions, T_cam_velo, plain, dense=True)
     assert target.positive.tolist() == [False] and target.kappa.tolist() == [0.0] and not target.ignore.any()
     clustered = PseudoGTConfig(K=K)  # cluster_m = 0.3, the default
@@ -273,7 +277,14 @@ def test_clusters_let_a_car_parked_in_a_row_pass_the_object_like_test_and_get_it
     assert box[2] == pytest.approx(15.0, abs=0.1) and box[5] == pytest.approx(4.2, abs=0.05)
     assert abs(np.cos(box[6])) < 0.05  # along z, the row's direction
     with pytest.raises(ValueError, match="cluster_m"):
-        frame_targets(centre_velo, kappa, positions, T_cam_velo, PseudoGTConfig(K=K, cluster_m=0.0), dense=True)
+        frame_targets(
+            centre_velo,
+            kappa,
+            positions,
+            T_cam_velo,
+            PseudoGTConfig(K=K, static=StaticConfig(cluster_m=0.0)),
+            dense=True,
+        )
 
 
 def test_static_boxes_use_every_point_of_frame_t_a_parked_car_whose_tracks_were_mostly_lost() -> None:
@@ -286,7 +297,7 @@ def test_static_boxes_use_every_point_of_frame_t_a_parked_car_whose_tracks_were_
     kept = middle[np.abs(middle[:, 2] - 15.0) < 0.75]
     positions = torch.tensor(np.stack([kept] * (K + 1)), dtype=torch.float32)
     kappa = torch.tensor([0.6])
-    cfg = PseudoGTConfig(K=K)  # cluster_m=0.3: the default
+    cfg = PseudoGTConfig(K=K)  # static.cluster_m=0.3: the default
     tracked, trace = frame_targets(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True)  # points_t: tracked
     assert trace.arrays["held"].tolist() == [True] and trace.arrays["short_face"].tolist() == [True]
     assert tracked.positive.tolist() == [False]
@@ -308,7 +319,7 @@ def test_the_trace_keeps_the_points_and_the_final_crop_each_static_box_was_fitte
     centre_velo = torch.tensor([[10.0, 0.8, 30.0], [-4.0, 0.8, 16.5]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
     middle = pts[1500:3000]
     positions = torch.tensor(np.stack([middle[np.abs(middle[:, 2] - 15.0) < 0.75]] * (K + 1)), dtype=torch.float32)
-    cfg = PseudoGTConfig(K=K)  # cluster_m=0.3, static_box: the defaults
+    cfg = PseudoGTConfig(K=K)  # static.cluster_m=0.3, static.box: the defaults
     points_t = torch.tensor(pts, dtype=torch.float32)
     kappa = torch.tensor([0.6, 0.6])
     target, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=points_t)
@@ -325,12 +336,17 @@ def test_the_trace_keeps_the_points_and_the_final_crop_each_static_box_was_fitte
     fp = torch.from_numpy(a["frame_points"])
     held = np.nonzero(a["held"])[0]
     args = (torch.from_numpy(a["centre_cam"][held]), torch.tensor([2]), torch.from_numpy(a["anchors_cam"]))
-    box, n_pts, _, sid, pid = static_boxes(fp, *args, cfg, point_clusters(fp, cfg.cluster_m))
+    box, n_pts, _, sid, pid = static_boxes(fp, *args, cfg, point_clusters(fp, cfg.static.cluster_m))
     np.testing.assert_array_equal(held[sid.numpy()], a["static_member_row"])
     np.testing.assert_array_equal(pid.numpy(), a["static_member_point"])
     assert n_pts.tolist() == [1500]
     np.testing.assert_allclose(boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy(), a["pgt_boxes_cam"], atol=1e-5)
-    first = static_boxes(fp, *args, dataclasses.replace(cfg, recentre=0), point_clusters(fp, cfg.cluster_m))
+    first = static_boxes(
+        fp,
+        *args,
+        dataclasses.replace(cfg, complete=CompletionConfig(recentre=0)),
+        point_clusters(fp, cfg.static.cluster_m),
+    )
     assert 0 < first[1].item() < 1500
     # The stored member points alone give the same box.
     members = fp[a["static_member_point"]]
@@ -343,7 +359,10 @@ def test_the_trace_keeps_the_points_and_the_final_crop_each_static_box_was_fitte
     np.testing.assert_array_equal(trace.arrays["frame_points"], positions[0].numpy())
     assert len(trace.arrays["static_member_point"]) > 0 and set(trace.arrays["static_member_row"].tolist()) == {1}
     # No static box, or no held pixel: no members, and the arrays keep their dtype.
-    for off in (dataclasses.replace(cfg, static_box=False), dataclasses.replace(cfg, static_confident=None)):
+    for off in (
+        dataclasses.replace(cfg, static=StaticConfig(box=False)),
+        dataclasses.replace(cfg, static=StaticConfig(confident=None)),
+    ):
         _, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, off, dense=True, points_t=points_t)
         assert trace is not None and trace.arrays["frame_points"].shape == (len(pts), 3)
         for key in ("static_member_row", "static_member_point"):
@@ -363,7 +382,7 @@ def test_anchor_hold_boxes_a_moving_cyclist_as_a_cyclist_where_the_paper_picks_t
         pts = box_surface_points(np.array([2.0, 0.8, 12.0]), dims_lhw, 0.0, 1500, rng)
         positions = torch.tensor(np.stack([pts + [0.8 * k, 0.0, 0.0] for k in range(K + 1)]), dtype=torch.float32)
         centre_velo = torch.tensor([[2.0, 0.8, 12.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
-        cfg = PseudoGTConfig(K=K, anchor_hold=hold)
+        cfg = PseudoGTConfig(K=K, score=ScoreConfig(anchor_hold=hold))
         target, trace = frame_targets(centre_velo, torch.tensor([0.5]), positions, T_cam_velo, cfg, dense=True)
         assert target.positive.tolist() == [True]
         return int(target.anchor[0]), float(trace.arrays["pgt_boxes_cam"][0, 5])
@@ -441,7 +460,7 @@ def test_static_pixels_step_leaves_out_or_holds_object_like_negatives_and_nothin
     points = torch.cat([positions[0], wall.float()])
     centres = torch.tensor([[3.0, 0.8, 15.5], [-4.0, 0.8, 15.0], [-7.0, -0.5, 30.0]])
     cfg, anchors = PseudoGTConfig(K=K), torch.tensor(ANCHORS_CAM)
-    labels = point_clusters(points, cfg.cluster_m)
+    labels = point_clusters(points, cfg.static.cluster_m)
     none = torch.zeros(3, dtype=torch.bool)
     ignore, held, like = pg.static_pixels_step(points, labels, _draw(centres, 0.1), none, anchors, cfg)
     assert like.any(dim=1).tolist() == [True, True, False] and bool(like[:2, 2].all())  # the Car anchor holds both
@@ -451,7 +470,7 @@ def test_static_pixels_step_leaves_out_or_holds_object_like_negatives_and_nothin
     positive = torch.tensor([True, False, False])
     ignore, held, _ = pg.static_pixels_step(points, labels, _draw(centres, 0.1), positive, anchors, cfg)
     assert ignore.tolist() == [False, True, False]
-    off = dataclasses.replace(cfg, static_ignore=False)
+    off = dataclasses.replace(cfg, static=StaticConfig(ignore=False))
     ignore, held, like = pg.static_pixels_step(points, labels, _draw(centres, 0.6), none, anchors, off)
     assert not ignore.any() and not held.any() and not like.any()
 
@@ -477,7 +496,7 @@ def test_refit_step_turns_a_rear_seen_car_along_its_motion_and_completes_it_to_t
     assert abs(np.cos(ry[0].item())) < 0.05  # KITTI ry: length along (cos ry, -sin ry) in (x, z), here along z
     rear_z = float(positions[0, :, 2].min())
     assert centre[0, 2].item() == pytest.approx(rear_z + 4.58 / 2, abs=0.05)  # grown away from the sensor
-    paper = dataclasses.replace(cfg, target_yaw="pca", amodal=False)
+    paper = dataclasses.replace(cfg, refit=RefitConfig(target_yaw="pca", amodal=False))
     centre, dims, ry, completed_by = pg.refit_step(positions, draw, tracked, scores, anchors, paper)
     row = 2  # set 0 * A + chosen anchor
     assert completed_by.tolist() == [-1] and torch.equal(dims[0], tracked.boxes.dims[row, 0])
@@ -490,7 +509,7 @@ def test_static_targets_step_boxes_held_pixels_from_frame_t_unless_one_short_fac
     centres = centres_velo @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
     cfg, anchors = PseudoGTConfig(K=K), torch.tensor(ANCHORS_CAM)
     points = positions[0]
-    labels = point_clusters(points, cfg.cluster_m)
+    labels = point_clusters(points, cfg.static.cluster_m)
     draw = _draw(centres, 0.6)
     none = torch.zeros(2, dtype=torch.bool)
     _, held, like = pg.static_pixels_step(points, labels, draw, none, anchors, cfg)
@@ -523,7 +542,7 @@ def test_static_boxes_of_rows_sharing_a_centre_are_those_of_one_row_alone() -> N
     pts, _, _ = parked_row_scene(np.random.default_rng(9))
     fp = torch.tensor(pts, dtype=torch.float32)
     cfg = PseudoGTConfig()
-    labels = point_clusters(fp, cfg.cluster_m)
+    labels = point_clusters(fp, cfg.static.cluster_m)
     anchors = cfg.anchors()
     centres = torch.tensor([[-4.0, 0.8, 15.0], [-4.0, 0.8, 15.0], [-4.0, 0.8, 16.0], [-4.0, 0.8, 9.0]])
     rows = torch.tensor([2, 2, 2, 2])

@@ -33,16 +33,16 @@ def test_overrides_set_typed_values_at_dotted_keys() -> None:
             "pgt.K=5",
             "train.lr=5e-4",
             "train.grad_clip=2",  # an int where a float is due
-            "pgt.yaw_pca=3d",  # not JSON: a plain string
-            "pgt.max_track_residual_m=null",
+            "pgt.fit.yaw_pca=3d",  # not JSON: a plain string
+            "pgt.fit.max_track_residual_m=null",
             "flow=dis",
             "pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]",
             "model.anchor_dims_lwh=[[0.84,0.66,1.76],[1.75,0.54,1.9],[4.58,1.88,1.63]]",
         ]
     )
-    assert cfg.pgt.K == 5 and cfg.train.lr == 5e-4 and cfg.pgt.yaw_pca == "3d" and cfg.flow == "dis"
+    assert cfg.pgt.K == 5 and cfg.train.lr == 5e-4 and cfg.pgt.fit.yaw_pca == "3d" and cfg.flow == "dis"
     assert cfg.train.grad_clip == 2.0 and isinstance(cfg.train.grad_clip, float)
-    assert cfg.pgt.max_track_residual_m is None
+    assert cfg.pgt.fit.max_track_residual_m is None
     assert cfg.pgt.anchors_cam == ((0.66, 1.76, 0.84), (0.54, 1.9, 1.75), (1.88, 1.63, 4.58))
     assert cfg.model.anchor_dims_lwh == ((0.84, 0.66, 1.76), (1.75, 0.54, 1.9), (4.58, 1.88, 1.63))
     assert cfg.model.width == base.model.width and cfg.bev == base.bev  # nothing else moved
@@ -51,8 +51,8 @@ def test_overrides_set_typed_values_at_dotted_keys() -> None:
         "model.anchor_dims_lwh",
         "pgt.K",
         "pgt.anchors_cam",
-        "pgt.max_track_residual_m",
-        "pgt.yaw_pca",
+        "pgt.fit.max_track_residual_m",
+        "pgt.fit.yaw_pca",
         "train.grad_clip",
         "train.lr",
     ]
@@ -69,7 +69,7 @@ def test_overrides_set_typed_values_at_dotted_keys() -> None:
         ("pgt.K.x=3", "pgt.K has no setting 'x'"),
         ("pgt=3", "pgt is a section"),
         ("pgt.K=three", "at `$.pgt.K`"),
-        ("pgt.yaw_pca=sideways", "at `$.pgt.yaw_pca`"),
+        ("pgt.fit.yaw_pca=sideways", "at `$.pgt.fit.yaw_pca`"),
         ("bev.size=[608,608,3]", "at `$.bev.size`"),
         ("bev.size=[600,600]", "multiples of 32"),
         ("train.swa=2", "train.swa must be a share of the epochs"),
@@ -96,8 +96,8 @@ def test_configs_round_trip_through_json_and_missing_fields_take_defaults() -> N
     d = ExperimentConfig.tiny().to_json()
     del d["train"]["drop_points"], d["loss"]
     assert ExperimentConfig.from_json(d) == ExperimentConfig.tiny()
-    d["pgt"]["tau"] = "high"
-    with pytest.raises(ValueError, match=r"run/config.json: .*\$\.pgt\.tau"):
+    d["pgt"]["sample"]["tau"] = "high"
+    with pytest.raises(ValueError, match=r"run/config.json: .*\$\.pgt\.sample\.tau"):
         ExperimentConfig.from_json(d, source="run/config.json")
 
 
@@ -153,9 +153,9 @@ def test_resume_refuses_other_settings_and_touches_nothing(
     assert run([*argv, "--set", "pgt.K=5"]) == 2
     assert "pgt.K: 3 vs 5" in capsys.readouterr().err
     # --set given twice: both groups count (a later occurrence must not drop an earlier one).
-    assert run([*argv, "--set", "pgt.K=5", "--set", "pgt.n_samples=7"]) == 2
+    assert run([*argv, "--set", "pgt.K=5", "--set", "pgt.sample.n_samples=7"]) == 2
     err = capsys.readouterr().err.replace("\n", " ")
-    assert "pgt.K: 3 vs 5" in err and "pgt.n_samples:" in err and "vs 7" in err
+    assert "pgt.K: 3 vs 5" in err and "pgt.sample.n_samples:" in err and "vs 7" in err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     # --resume alone takes the run's settings (its one epoch is done: nothing left to train), and so does a
     # change that no number depends on.
@@ -171,11 +171,13 @@ def test_train_command_applies_set(synth_root: Path, tmp_path: Path, monkeypatch
     out = tmp_path / "run"
     argv = ["train", "--out", str(out), "--root", str(synth_root), "--device", "cpu", "--preset", "tiny"]
     argv += ["--seqs", SYNTH_SEQ, "--epochs", "1", "--batch-size", "4"]
-    assert run([*argv, "--set", "train.frame_stride=2", "pgt.n_samples=5", "--set", "pgt.n_samples=20"]) == 0
+    assert (
+        run([*argv, "--set", "train.frame_stride=2", "pgt.sample.n_samples=5", "--set", "pgt.sample.n_samples=20"]) == 0
+    )
     saved = json.loads((out / "config.json").read_text())
-    assert saved["train"]["frame_stride"] == 2 and saved["pgt"]["n_samples"] == 20
+    assert saved["train"]["frame_stride"] == 2 and saved["pgt"]["sample"]["n_samples"] == 20
     _, state = load_model(out / "model.pt")
-    assert checkpoint_settings(state).pgt.n_samples == 20
+    assert checkpoint_settings(state).pgt.sample.n_samples == 20
     assert run([*argv[:-6], "--out", str(tmp_path / "other"), "--set", "pgt.n_sample=20"]) == 2
 
 
@@ -242,7 +244,7 @@ def test_the_viewer_and_the_pseudo_gt_job_take_the_run_settings(synth_root: Path
     from sct_viz.sources import Sources
 
     model, _ = load_model(ASSET)
-    run = ExperimentConfig.tiny().with_overrides(["pgt.K=2", "pgt.n_samples=7"])
+    run = ExperimentConfig.tiny().with_overrides(["pgt.K=2", "pgt.sample.n_samples=7"])
     ckpt = tmp_path / "k2.pt"
     save_model(ckpt, model, model.cfg, {"experiment": run.to_json()})
     seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
@@ -251,7 +253,7 @@ def test_the_viewer_and_the_pseudo_gt_job_take_the_run_settings(synth_root: Path
     assert src.pgt_cfg == run.pgt and src.bev_cfg == run.bev
     assert src.last_trace_frame == seq.num_frames - 2 - 1
     summary = run_pseudo_gt(synth_root, SYNTH_SEQ, tmp_path / "pg", cache, None, ckpt, progress=False)
-    assert summary["K"] == 2 and summary["config"]["n_samples"] == 7
+    assert summary["K"] == 2 and summary["config"]["sample"]["n_samples"] == 7
     from sct_core.outputs import file_sha256
 
     assert summary["checkpoint"] == str(ckpt) and summary["checkpoint_sha256"] == file_sha256(ckpt)
@@ -272,9 +274,9 @@ def test_the_pseudo_gt_command_takes_pgt_settings(
     from sct_core.cli import run
 
     argv = ["pseudo-gt", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--out", str(tmp_path / "pg")]
-    assert run([*argv, "--checkpoint", str(ASSET), "--set", "pgt.n_samples=5", "pgt.K=2"]) == 0
+    assert run([*argv, "--checkpoint", str(ASSET), "--set", "pgt.sample.n_samples=5", "pgt.K=2"]) == 0
     summary = json.loads((tmp_path / "pg" / "summary.json").read_text())
-    assert summary["config"]["n_samples"] == 5 and summary["K"] == 2 and summary["model"] == str(ASSET)
+    assert summary["config"]["sample"]["n_samples"] == 5 and summary["K"] == 2 and summary["model"] == str(ASSET)
     capsys.readouterr()
     assert run([*argv, "--set", "train.lr=1"]) == 2
     assert "pgt.* settings only" in capsys.readouterr().err
@@ -321,3 +323,23 @@ def test_removed_train_and_loss_settings_load_only_with_the_value_they_always_ha
         bad[section][key] = value
         with pytest.raises(ValueError, match=rf"old/config\.json: {section}\.{key}={value!r} is no longer supported"):
             ExperimentConfig.from_json(bad, source="old/config.json")
+
+
+def test_a_flat_pseudo_gt_section_loads_into_the_steps_sections() -> None:
+    """A config stored before the pseudo-GT's steps had sections of their own (the shipped checkpoint's) loads with
+    each setting in its step's section; a flat name in --set says where the setting is now; one setting given both
+    ways is an error naming it."""
+    flat = {"tau": 0.1, "recentre": 2, "cluster_m": None, "amodal_margin": 1.5, "K": 4}
+    cfg = ExperimentConfig.from_json({"pgt": flat}, source="old.json").pgt
+    assert (cfg.sample.tau, cfg.complete.recentre, cfg.static.cluster_m, cfg.complete.margin, cfg.K) == (
+        0.1,
+        2,
+        None,
+        1.5,
+        4,
+    )
+    assert cfg.sample.n_samples == 60 and cfg.static.box  # the rest: defaults
+    with pytest.raises(ValueError, match=r"--set 'pgt.tau=0.2': pgt.tau is pgt.sample.tau"):
+        ExperimentConfig().with_overrides(["pgt.tau=0.2"])
+    with pytest.raises(ValueError, match=r"^old.json: pgt.tau and pgt.sample.tau are one setting, given twice"):
+        ExperimentConfig.from_json({"pgt": {"tau": 0.1, "sample": {"tau": 0.2}}}, source="old.json")

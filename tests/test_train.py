@@ -14,7 +14,7 @@ import torch
 
 from sct_core import kitti
 from sct_core.checkpoint import load_model
-from sct_core.config import ExperimentConfig, TrainConfig
+from sct_core.config import ExperimentConfig, TrainConfig, without_removed
 from sct_core.model import CHANNELS
 from sct_core.train import train
 
@@ -141,7 +141,7 @@ def test_foreign_checkpoint_is_refused(tmp_path: Path) -> None:
 def test_presets_follow_the_paper() -> None:
     k = ExperimentConfig.kitti()
     assert k.train.epochs == 300 and k.train.lr == 1e-3 and k.seqs == tuple(f"{i:04d}" for i in range(10))
-    assert k.pgt.tau == 0.08 and k.pgt.n_samples == 60 and k.pgt.eta == 0.08
+    assert k.pgt.sample.tau == 0.08 and k.pgt.sample.n_samples == 60 and k.pgt.score.eta == 0.08
     assert isinstance(ExperimentConfig.tiny().train, TrainConfig)
 
 
@@ -378,20 +378,26 @@ def test_the_shipped_checkpoint_is_the_documented_command_with_todays_defaults()
     stored = torch.load(path, map_location="cpu", weights_only=True)["experiment"]
     overrides = shipped_command_overrides(repo / "assets" / "README.md")
     want = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig.tiny().with_overrides(overrides))))
-    stored = json.loads(json.dumps(stored))
+    # Read as every stored config is read: settings removed since with the value they always have now dropped,
+    # the flat pseudo-GT section of older configs moved into its steps' sections.
+    stored = without_removed(json.loads(json.dumps(stored)), str(path))
     # Settings added after the checkpoint was trained: absent from its config, and today's default must be the
     # value that does what the code did before they existed.
     for key, before in ADDED_AFTER_THE_CHECKPOINT.items():
-        sec, k = key.split(".")
-        stored.setdefault(sec, {}).setdefault(k, before)
-    diff = {
-        f"{sec}.{k}": (stored.get(sec, {}).get(k), v)
-        for sec, fields in want.items()
-        if isinstance(fields, dict)
-        for k, v in fields.items()
-        if stored.get(sec, {}).get(k) != v
-    }
-    diff.update({k: (stored.get(k), v) for k, v in want.items() if not isinstance(v, dict) and stored.get(k) != v})
+        *sections, k = key.split(".")
+        node = stored
+        for sec in sections:
+            node = node.setdefault(sec, {})
+        node.setdefault(k, before)
+
+    def leaves(d: dict, prefix: str = "") -> dict[str, object]:
+        out: dict[str, object] = {}
+        for k, v in d.items():
+            out.update(leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
+    have, now = leaves(stored), leaves(want)
+    diff = {k: (have.get(k), v) for k, v in now.items() if have.get(k) != v}
     assert diff == {}, f"assets/sct_tiny.pt was trained with other settings than {overrides} (stored, now): {diff}"
 
 
