@@ -160,6 +160,37 @@ def synth(
     print(f"wrote {len(done)} sequence(s) to {out}" + (f"; already complete: {', '.join(skipped)}" if skipped else ""))
 
 
+def import_raw(drive: Path, out: Path, seq: str = "0000", calib_dir: Path | None = None) -> None:
+    """Lay a KITTI raw-data drive (or a folder of drives) out as tracking sequences, for every other command.
+
+    Links, nothing copied: OUT/training/velodyne/SSSS/NNNNNN.bin and image_02/SSSS/NNNNNN.png point at the drive's
+    velodyne_points/data/ and image_02/data/ files; calib/SSSS.txt is the date's calibration in tracking keys, and
+    oxts/SSSS.txt the drive's OxTS rows (the poses come from them as for KITTI tracking; without OxTS, add
+    poses/SSSS.txt). Raw drives carry no labels: the viewer and reports then show no GT comparison.
+
+    Args:
+        drive: a drive folder DATE_drive_NNNN_sync (holding velodyne_points/data/), or a folder of drives (a date
+            folder), laid out in name order as sequences --seq, --seq + 1, ...
+        out: the tracking root to write: a new or empty folder, or one import-raw made (a sequence already there is
+            replaced); never inside a data set.
+        seq: the first sequence number, e.g. 0000.
+        calib_dir: folder holding calib_cam_to_cam.txt, calib_velo_to_cam.txt and calib_imu_to_velo.txt; default:
+            the drive folder, else its date folder.
+    """
+    from sct_core.layouts import import_raw as run_import
+
+    done = run_import(drive, out, seq, calib_dir)
+    for d in done:
+        print(
+            f"imported {d.drive} as sequence {d.seq} of {out}: {d.scans} scans, {d.images} images, "
+            f"{d.oxts} OxTS rows (links to the drive's files)"
+        )
+        for note in d.notes:
+            print(f"  note: {note}")
+    seqs = " ".join(d.seq for d in done)
+    print(f"next: for s in {seqs}; do sct-core prepare --root {out} --seq $s --flow dis; done")
+
+
 def prepare(
     seq: str,
     root: RootArg = None,
@@ -491,6 +522,7 @@ def predict(
 COMMANDS = {
     "info": info,
     "synth": synth,
+    "import-raw": import_raw,
     "prepare": prepare,
     "pseudo-gt": pseudo_gt,
     "train": train,

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sct_core import kitti
+from sct_core.layouts import check_tracking_root
 from sct_core.synth import FORMAT_VERSION
 
 
@@ -57,7 +58,9 @@ class DataRoot:
 
 
 def resolve_root(root: Path | str | None) -> DataRoot:
-    """Apply the resolution order above; a given root must exist (the error says which setting named it)."""
+    """Apply the resolution order above; a given root must exist and hold the KITTI tracking layout (the error says
+    which setting named it, what the folder holds and what is expected: :func:`sct_core.layouts.check_tracking_root`).
+    """
     if root is not None:
         path, origin = Path(root).expanduser(), "--root"
     elif os.environ.get("SCT_KITTI_ROOT"):
@@ -66,6 +69,9 @@ def resolve_root(root: Path | str | None) -> DataRoot:
         return DataRoot(default_synthetic_root(), synthetic=True, origin="default")
     if not path.is_dir():
         raise FileNotFoundError(f"KITTI root {path} (from {origin}) is not a directory")
+    # An object-benchmark folder, a raw-data drive, ROOT/training for ROOT, an empty or unrelated folder: one line
+    # saying what it is and what is expected, here, rather than "no sequence" (or an empty listing) later.
+    check_tracking_root(path, origin)
     synthetic = (path / "training" / "synth").is_dir()
     return DataRoot(path, synthetic=synthetic, origin=origin)
 

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
-KITTI_SAMPLES = Path(__file__).resolve().parents[1].parent / "shared/data/kitti_samples"
+# Beside the repository (../shared/data/kitti_samples), or where $SCT_KITTI_SAMPLES says (a checkout elsewhere).
+KITTI_SAMPLES = Path(
+    os.environ.get("SCT_KITTI_SAMPLES") or Path(__file__).resolve().parents[1].parent / "shared/data/kitti_samples"
+)
 
 
 @pytest.fixture
