@@ -273,7 +273,8 @@ def pseudo_gt(
 
     Without a checkpoint the box centres come from an untrained model (offset 0 from the pillar centres), as at the
     start of training. The settings are the checkpoint's run's (the paper's without one); --set pgt.FIELD=VALUE
-    changes them. With GT present, summary.json holds the pseudo-GT precision and the recall of moving objects.
+    changes them. With GT present, summary.json holds the pseudo-GT precision and the recall of moving objects;
+    without a label file (a drive of one's own), null for both.
     Resumable: traces already in --out made with the same settings are reused (the draws of frame t are seeded by t).
     A frame whose scans t..t+K are not all there is skipped, and the skipped frames are printed.
 
@@ -318,7 +319,9 @@ def pseudo_gt(
     if skipped := summary["frames_skipped"]:
         print(f"  skipped {_frames_text(skipped)} without scans at t..t+{summary['K']} to track")
     q = summary.get("quality")
-    if q:
+    if q and q.get("precision") is None:
+        print(f"  {q.get('note', 'no labels: no precision or recall')}")
+    elif q:
 
         def fmt(d: dict) -> str:
             return ", ".join(f"{k} {'-' if v is None else f'{v:.2f}'}" for k, v in d.items())

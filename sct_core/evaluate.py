@@ -681,6 +681,18 @@ def evaluate_sequences(
     names = [seq_name(s) for s in seqs]
     if not names:
         raise ValueError("no sequences to evaluate")
+    # Every missing label file named at once: an unlabelled sequence (a drive of one's own) has nothing to compare
+    # with, and finding that out one sequence per run would be slow.
+    unlabelled = [
+        split_dir / "label_02" / f"{n}.txt" for n in names if not (split_dir / "label_02" / f"{n}.txt").is_file()
+    ]
+    if unlabelled:
+        which = ", ".join(p.stem for p in unlabelled)
+        raise FileNotFoundError(
+            f"no labels to evaluate against for sequence(s) {which}: missing {', '.join(map(str, unlabelled))}; "
+            "evaluation needs KITTI label_02 files (an unlabelled sequence can be looked at with sct-viz serve or "
+            "render, which show its boxes without a GT comparison)"
+        )
     gt_parts, pred_parts, gt_frames, pred_frames, frame_seq = [], [], [], [], []
     P2s: list[np.ndarray] = []
     sizes: list[tuple[int, int]] = []

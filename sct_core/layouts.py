@@ -139,7 +139,10 @@ def detect_layout(path: str | Path) -> Layout:
             return Layout("split", path, f"the {path.name}/ folder of a KITTI tracking root", root=path.parent)
     if path.name in TRACKING_FOLDERS and _is_tracking_split(path.parent):
         return Layout(
-            "modality", path, f"the {path.parent.name}/{path.name}/ folder of a KITTI tracking root", root=path.parents[1]
+            "modality",
+            path,
+            f"the {path.parent.name}/{path.name}/ folder of a KITTI tracking root",
+            root=path.parents[1],
         )
     if is_raw_drive(path):
         n = _count(path / "velodyne_points" / "data", ".bin")
@@ -164,7 +167,9 @@ def suggested_out(layout: Layout) -> Path:
 
 def import_command(layout: Layout) -> str:
     """The exact ``sct-core import-raw`` command that lays out the drive(s) of ``layout``."""
-    return f"sct-core import-raw --drive {shlex.quote(str(layout.path))} --out {shlex.quote(str(suggested_out(layout)))}"
+    return (
+        f"sct-core import-raw --drive {shlex.quote(str(layout.path))} --out {shlex.quote(str(suggested_out(layout)))}"
+    )
 
 
 def layout_message(layout: Layout, option: str = "--root") -> str:
@@ -180,7 +185,9 @@ def layout_message(layout: Layout, option: str = "--root") -> str:
         )
     if layout.kind in ("raw_drive", "raw_drives"):
         out = shlex.quote(str(suggested_out(layout)))
-        what = "it as a tracking sequence" if layout.kind == "raw_drive" else "them as tracking sequences 0000, 0001, ..."
+        what = (
+            "it as a tracking sequence" if layout.kind == "raw_drive" else "them as tracking sequences 0000, 0001, ..."
+        )
         return (
             f"{where} holds {layout.found}; sct reads the KITTI tracking layout: lay {what} out with "
             f"`{import_command(layout)}`, then pass --root {out}"
@@ -343,7 +350,9 @@ def import_raw(
     # --out: a new folder, an empty one, or one import-raw made; never inside a data set or a drive.
     if out.exists() and not out.is_dir():
         raise LayoutError(f"--out {out} is a file; give a new folder to lay the tracking sequences out in")
-    if (folder := data_set_folder(out)) is not None or any(d.resolve() in (out.resolve(), *out.resolve().parents) for d in drives):
+    if (folder := data_set_folder(out)) is not None or any(
+        d.resolve() in (out.resolve(), *out.resolve().parents) for d in drives
+    ):
         raise LayoutError(f"--out {out} lies in a data set ({folder or drive}); give a new folder outside it")
     if out.is_dir() and _visible(out) and not is_import_folder(out):
         raise LayoutError(

@@ -303,7 +303,15 @@ def run_pseudo_gt(
         "anchors_chosen": dict(zip(cfg.anchor_names, anchors_chosen.tolist(), strict=True)),
         "config": settings["config"],  # the pseudo-GT settings (the checkpoint's run's unless given)
     }
-    if seq.has_labels:
+    if not seq.has_labels:
+        # Nothing to compare with: null, not 0 (a precision of 0 would say every box is wrong).
+        summary["quality"] = {
+            "labels": None,
+            "precision": None,
+            "recall_moving": None,
+            "note": f"no labels: {seq.label_path} is missing, so there is no precision or recall",
+        }
+    else:
         gt = gt_by_frame(seq, usable)
         summary["quality"] = pseudo_gt_quality(seq, labels, usable, gt=gt)
         summary["quality"]["ignored"] = ignore_quality(seq, negatives, gt=gt)

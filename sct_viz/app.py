@@ -150,6 +150,40 @@ class ViewState:
     dirty: bool = True
 
 
+def no_labels_text(label_path: Path) -> str:
+    """The GT panel of a sequence without labels (markdown): why there is no comparison, and what the colours
+    mean instead."""
+    return (
+        f"**This sequence has no labels** (`{label_path}` is missing): there is nothing to compare with, so no IoU "
+        "comparison and no mAP. No box is a true or a false positive: predictions are drawn in their class colour, "
+        "brighter for a higher score, pseudo-GT in a paler one. Audit actions still record (*Missing GT here* on a "
+        "box starts a label)."
+    )
+
+
+def count_lines(c: dict, frame: int, st: ViewState) -> list[str]:
+    """The per-frame counts of the GT panel (markdown lines); without labels, no TP, FP or missed count."""
+    if c.get("labelled", True):
+        lines = [f"frame **{frame}** · {c['points']:,} points · GT {c['gt']} ({c['gt_evaluated']} evaluated)"]
+    else:
+        lines = [f"frame **{frame}** · {c['points']:,} points · no labels"]
+    if "pred" in c:
+        if c.get("pred_tp") is None:
+            lines.append(f"predictions {c['pred']} (score ≥ {st.score_min:.2f}; not compared: no labels)")
+        else:
+            lines.append(
+                f"predictions {c['pred']}: TP {c['pred_tp']}, FP {c['pred'] - c['pred_tp']}, "
+                f"missed GT {c['missed']} @ {st.iou_mode.upper()} IoU {st.iou_threshold:.2f}"
+            )
+    if "pgt" in c:
+        compared = f": TP {c['pgt_tp']}, FP {c['pgt'] - c['pgt_tp']}" if c.get("pgt_tp") is not None else ""
+        lines.append(
+            f"pseudo-GT {c['pgt']}{compared}; sampled {c['sampled']}, U+ {c['positive']}, ignored {c['ignored']}, "
+            f"static held {c.get('held', 0)}"
+        )
+    return lines
+
+
 class Session:
     """One browser tab: its GUI handles, its state and what it currently shows."""
 
@@ -179,20 +213,31 @@ class Session:
         gui = self.client.gui  # type: ignore[attr-defined]
         src = self.app.sources
         frames = src.frames
-        gui.add_markdown(f"**sct** · sequence `{src.seq.name}` · {len(frames)} frames · model: {src.model_origin}")
+        labelled = src.seq.has_labels
+        gui.add_markdown(
+            f"**sct** · sequence `{src.seq.name}` · {len(frames)} frames · model: {src.model_origin}"
+            + ("" if labelled else " · **no labels**")
+        )
         with gui.add_folder("Frames"):
             self.slider = gui.add_slider("Frame", min=frames[0], max=frames[-1], step=1, initial_value=frames[0])
             nav = gui.add_button_group("Step", ["◀ Prev", "Next ▶"])
             self.play = gui.add_checkbox("Play", False)
             fps = gui.add_slider("Speed (frames/s)", min=1, max=10, step=1, initial_value=5)
-            jump = gui.add_button_group("Next frame with", ["miss", "false alarm", "flag"])
+            # Without labels nothing is a miss or a false alarm: those two are disabled, the flag search is not.
+            self.jump_gt = gui.add_button_group(
+                "Next frame with",
+                ["miss", "false alarm"],
+                disabled=not labelled,
+                hint=None if labelled else "no labels: nothing is a miss or a false alarm",
+            )
+            jump_flag = gui.add_button("Next flagged frame")
         with gui.add_folder("Layers"):
             toggles = {
-                k: gui.add_checkbox(label, True)
+                k: gui.add_checkbox(label, True, disabled=k == "gt" and not labelled)
                 for k, label in (
                     ("points", "LiDAR points"),
                     ("grid", "BEV grid bounds"),
-                    ("gt", "KITTI GT"),
+                    ("gt", "KITTI GT" if labelled else "KITTI GT (no labels)"),
                     ("pred", "Predictions"),
                     ("pgt", "Pseudo-GT"),
                     ("markers", "Sampled pixels"),
@@ -200,12 +245,18 @@ class Session:
             }
             colour = gui.add_dropdown("Colour points by", ["height", "intensity", "tracked"], initial_value="height")
             score = gui.add_slider("Prediction score ≥", min=0.0, max=1.0, step=0.01, initial_value=0.1)
+        iou = mode = None
         with gui.add_folder("GT comparison"):
-            iou = gui.add_slider("IoU threshold", min=0.1, max=0.9, step=0.05, initial_value=0.5)
-            mode = gui.add_dropdown("IoU in", ["bev", "2d"], initial_value="bev")
+            if labelled:
+                iou = gui.add_slider("IoU threshold", min=0.1, max=0.9, step=0.05, initial_value=0.5)
+                mode = gui.add_dropdown("IoU in", ["bev", "2d"], initial_value="bev")
+            else:
+                # An IoU threshold with nothing to compare with would only suggest a comparison that is not made.
+                self.no_labels_md = gui.add_markdown(no_labels_text(src.seq.label_path))
             self.counts_md = gui.add_markdown("")
-            with gui.add_folder("Sequence mAP (predictions)", expand_by_default=False):
-                gui.add_markdown(src.metrics_table())
+            if labelled:
+                with gui.add_folder("Sequence mAP (predictions)", expand_by_default=False):
+                    gui.add_markdown(src.metrics_table())
         with gui.add_folder("Sampled pixel"):
             self.pixel_dd = gui.add_dropdown("Pixel (by kappa)", ["-"], initial_value="-")
             anchor_boxes = [gui.add_checkbox(f"Anchor: {n}", True) for n in src.pgt_cfg.anchor_names]
@@ -259,13 +310,15 @@ class Session:
         )
         self.play.on_update(lambda _e: set_(playing=bool(self.play.value)))
         fps.on_update(lambda _e: set_(fps=bounded(fps)))
-        jump.on_click(lambda e: self.jump(str(e.target.value)))
+        self.jump_gt.on_click(lambda e: self.jump(str(e.target.value)))
+        jump_flag.on_click(lambda _e: self.jump("flag"))
         for key, box in toggles.items():
             box.on_update(lambda _e, k=key, b=box: (self.state.show.__setitem__(k, bool(b.value)), set_()))
         on_choice(colour, lambda v: set_(colour_by=v))
         score.on_update(lambda _e: set_(score_min=bounded(score)))
-        iou.on_update(lambda _e: set_(iou_threshold=bounded(iou)))
-        on_choice(mode, lambda v: set_(iou_mode=v))
+        if iou is not None and mode is not None:
+            iou.on_update(lambda _e: set_(iou_threshold=bounded(iou)))
+            on_choice(mode, lambda v: set_(iou_mode=v))
         on_choice(self.pixel_dd, self.select_pixel_option)
         for i, box in enumerate(anchor_boxes):
             box.on_update(lambda _e, i=i, b=box: (self.state.anchors.__setitem__(i, bool(b.value)), set_()))
@@ -305,6 +358,9 @@ class Session:
         if what not in ("miss", "false alarm", "flag"):  # the label of a button of the group, sent by the browser
             return
         src = self.app.sources
+        if what != "flag" and not src.seq.has_labels:  # the buttons are disabled; a browser may send it anyway
+            self.status.content = f"no labels ({src.seq.label_path} is missing): no frame has a {what}"
+            return
         later = [f for f in src.frames if f > self.state.frame]
         if what == "flag":
             flagged = {a["frame"] for a in self.app.audit.actions(seq=src.seq.name)} if self.app.audit else set()
@@ -521,24 +577,14 @@ class Session:
             if st.show["inputs"]:
                 bev, conf = src.input_images(st.frame)
                 self.bev_img.image, self.conf_img.image = bev, conf
-            c = fs.counts
-            lines = [f"frame **{fs.frame}** · {c['points']:,} points · GT {c['gt']} ({c['gt_evaluated']} evaluated)"]
-            if "pred" in c:
-                lines.append(
-                    f"predictions {c['pred']}: TP {c['pred_tp']}, FP {c['pred'] - c['pred_tp']}, "
-                    f"missed GT {c['missed']} @ {st.iou_mode.upper()} IoU {st.iou_threshold:.2f}"
-                )
-            if "pgt" in c:
-                lines.append(
-                    f"pseudo-GT {c['pgt']}: TP {c['pgt_tp']}, FP {c['pgt'] - c['pgt_tp']}; "
-                    f"sampled {c['sampled']}, U+ {c['positive']}, ignored {c['ignored']}, "
-                    f"static held {c.get('held', 0)}"
-                )
+            self.counts_md.content = "  \n".join(count_lines(fs.counts, fs.frame, st))
+            extra = []
             if trace is None:
-                lines.append("_no trace for this frame (no K frames after it)_")
+                extra.append("_no trace for this frame (no K frames after it)_")
             if flags:
-                lines.append(f"flags: {sum(len(v) for v in flags.values())} on {len(flags)} boxes")
-            self.counts_md.content = "  \n".join(lines)
+                extra.append(f"flags: {sum(len(v) for v in flags.values())} on {len(flags)} boxes")
+            if extra:
+                self.counts_md.content += "  \n" + "  \n".join(extra)
             self.status.content = "  \n".join(fs.notes)
             options = ["-"] + [
                 f"{i} {fs_id}"

@@ -41,6 +41,7 @@ from sct_viz.scene import (
     Boxes,
     FrameScene,
     PixelDetail,
+    class_score_colours,
     trace_markers,
 )
 
@@ -352,7 +353,16 @@ class SceneRenderer:
         items: list[tuple[str, tuple[int, int, int]]] = []
         if len(fs.gt):
             items.append(("GT (by class)", TYPE_COLOURS["Car"]))
-        if len(fs.pred) or len(fs.pgt):
+        if (len(fs.pred) or len(fs.pgt)) and not fs.counts.get("labelled", True):
+            # Nothing to compare with: the boxes carry their class and score, not TP / FP (scene.class_score_colours).
+            car, score = np.array(["Car", "Car"]), np.array([1.0, 0.0])
+            hi, lo = (tuple(int(v) for v in c) for c in class_score_colours(car, score))
+            items += [("no labels: class, score 1", hi), ("score 0", lo)]
+            if len(fs.pgt):
+                items.append(
+                    ("pseudo-GT (paler)", tuple(int(v) for v in class_score_colours(car[:1], score[:1], True)[0]))
+                )
+        elif len(fs.pred) or len(fs.pgt):
             items += [("TP (pred thick, pseudo-GT thin)", TP_COLOUR), ("FP", FP_COLOUR)]
         if len(fs.missed):
             items.append(("missed GT", FN_COLOUR))

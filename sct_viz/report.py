@@ -21,7 +21,11 @@ Outputs under ``OUT``:
     pr_curves.png               pooled BEV precision-recall curves (with predictions and labels)
     index.html                  the page: images, per-frame counts, metrics table, PR curves, audit flags
     summary.json                seq, frames, frames_skipped (requested, without a scan), images, counts per frame,
+                                labels (the label file, or null), totals (counts summed, precision, recall),
                                 metrics, seconds_per_view (median)
+
+A sequence without labels (a drive of one's own) gets no mAP table and no PR curves, and the page says why; its
+boxes are coloured by class and score, and every GT-dependent count and ratio in summary.json is null, not 0.
 
 ``sct-viz render`` checks ``OUT`` before any work (:func:`sct_core.outputs.check_output`): never inside a data
 set's modality folders, never one of its inputs, and an existing file there is replaced only when ``OUT`` is a
@@ -369,18 +373,27 @@ def markdown_to_html(md: str) -> str:
 
 
 def _count_rows(counts: dict) -> list[tuple[str, str]]:
-    """(label, value) of the per-frame counts shown in the page."""
+    """(label, value) of the per-frame counts shown in the page; without labels, no TP, FP or missed row."""
+    labelled = counts.get("labelled", True)
     rows = [
         ("points", str(counts.get("points", "-"))),
-        ("GT (evaluated)", f"{counts.get('gt', 0)} ({counts.get('gt_evaluated', 0)})"),
+        ("GT (evaluated)", f"{counts.get('gt', 0)} ({counts.get('gt_evaluated', 0)})" if labelled else "no labels"),
     ]
     if "pred" in counts:
-        tp = counts.get("pred_tp", 0)
-        rows += [("predictions TP / FP", f"{tp} / {counts['pred'] - tp}"), ("missed GT", str(counts.get("missed", 0)))]
+        if labelled:
+            tp = counts.get("pred_tp", 0)
+            rows += [
+                ("predictions TP / FP", f"{tp} / {counts['pred'] - tp}"),
+                ("missed GT", str(counts.get("missed", 0))),
+            ]
+        else:
+            rows.append(("predictions (not compared: no labels)", str(counts["pred"])))
     if "pgt" in counts:
         tp = counts.get("pgt_tp", 0)
         rows += [
-            ("pseudo-GT TP / FP", f"{tp} / {counts['pgt'] - tp}"),
+            ("pseudo-GT TP / FP", f"{tp} / {counts['pgt'] - tp}")
+            if labelled
+            else ("pseudo-GT (not compared: no labels)", str(counts["pgt"])),
             ("|U+| (of sampled)", f"{counts.get('positive', 0)} ({counts.get('sampled', 0)})"),
             ("ignored (object-like static, or no anchor holds it)", str(counts.get("ignored", 0))),
         ]
@@ -631,7 +644,9 @@ def run_render(
             plot_pr_curves(metrics, out / "pr_curves.png")
             pr_png = "pr_curves.png"
         else:
-            metrics_html = f"<p>no labels ({html.escape(str(sequence.label_path))}): no metrics</p>"
+            metrics_html = f"<p>{html.escape(no_labels_note(sequence.label_path))}</p>"
+    elif not sequence.has_labels:
+        metrics_html = f"<p>{html.escape(no_labels_note(sequence.label_path))}</p>"
     _write_html(out / "index.html", name, root, records, metrics_html, pr_png, audit, notes)
 
     all_views = [s for v in view_seconds.values() for s in v]
@@ -644,6 +659,8 @@ def run_render(
         "images": [str(out / p) for r in records for p in r["images"].values()],
         "counts": {str(r["frame"]): r["counts"] for r in records},
         "notes": {"report": notes, **{str(r["frame"]): r["notes"] for r in records if r["notes"]}},
+        "labels": str(sequence.label_path) if sequence.has_labels else None,
+        "totals": totals(records, sequence.has_labels),
         "metrics": metrics,
         "predictions": str(pred_dir) if pred_dir is not None else None,
         "traces": {str(t): str(p) for t, p in trace_paths.items()},
@@ -657,6 +674,40 @@ def run_render(
     }
     _write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, allow_nan=False, default=_json_default))
     return summary
+
+
+def no_labels_note(label_path: Path) -> str:
+    """Why a report of a sequence without labels has no mAP table."""
+    return (
+        f"no labels: {label_path} is missing, so there is nothing to compare the boxes with: no mAP table, no PR "
+        "curves, and no box is counted a true or false positive (boxes are coloured by class and score)"
+    )
+
+
+def totals(records: list[dict], labelled: bool) -> dict:
+    """The rendered frames' counts summed, with the predictions' and pseudo-GT's precision and the predictions'
+    recall at the report's IoU threshold; every GT-dependent value None without labels (0 would read as "all
+    wrong")."""
+    counts = [r["counts"] for r in records]
+
+    def total(key: str) -> int | None:
+        if not labelled:
+            return None
+        have = [c[key] for c in counts if c.get(key) is not None]
+        return int(sum(have)) if have else None  # None: no frame has the layer (no predictions, say)
+
+    out: dict = {k: total(k) for k in ("gt", "gt_evaluated", "pred_tp", "missed", "pgt_tp")}
+    out["pred"] = sum(c.get("pred", 0) for c in counts) if any("pred" in c for c in counts) else None
+    out["pgt"] = sum(c.get("pgt", 0) for c in counts) if any("pgt" in c for c in counts) else None
+
+    def ratio(num: int | None, den: int | None) -> float | None:
+        return None if num is None or not den else round(num / den, 4)
+
+    found = None if out["gt_evaluated"] is None or out["missed"] is None else out["gt_evaluated"] - out["missed"]
+    out["precision"] = ratio(out["pred_tp"], out["pred"]) if out["pred"] is not None else None
+    out["recall"] = ratio(found, out["gt_evaluated"]) if out["pred"] is not None else None
+    out["pgt_precision"] = ratio(out["pgt_tp"], out["pgt"]) if out["pgt"] is not None else None
+    return out
 
 
 def _json_default(value: object) -> object:

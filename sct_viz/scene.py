@@ -10,6 +10,11 @@ browser and a PNG report cannot disagree about where a box is or which colour it
 Comparison with GT follows the evaluation protocol (:mod:`sct_core.evaluate`): greedy matching by score at an IoU
 threshold (BEV or 2D) against the GT kept by the evaluation's region filter; matched boxes are true positives
 (green), the others false positives (red), unmatched GT is missed (highlighted).
+
+A sequence without a label file (a drive of one's own) has nothing to compare with: no box is a true or a false
+positive and nothing is missed. Its boxes are coloured by class and score (:func:`class_score_colours`:
+predictions in the class colour, brighter for a higher score; pseudo-GT in a paler one), and every GT-dependent
+count is None, not 0.
 """
 
 from __future__ import annotations
@@ -189,6 +194,18 @@ def intensity_colours(intensity: np.ndarray) -> np.ndarray:
     return np.stack([v, v, v], axis=1)
 
 
+def class_score_colours(types: np.ndarray, scores: np.ndarray, pale: bool = False) -> np.ndarray:
+    """(N, 3) uint8 box colours by class and score, for boxes with no GT to be compared with: the class colour of
+    :data:`TYPE_COLOURS`, at 40 % brightness for score 0 up to full for score 1 (NaN: full); ``pale`` (pseudo-GT)
+    mixes it half with white, so that the two layers stay apart where they overlap."""
+    base = np.array([TYPE_COLOURS.get(str(t), (255, 255, 255)) for t in types], np.float64).reshape(-1, 3)
+    s = np.clip(np.nan_to_num(np.asarray(scores, np.float64), nan=1.0), 0.0, 1.0)
+    colours = base * (0.4 + 0.6 * s)[:, None]
+    if pale:
+        colours = 0.5 * colours + 0.5 * 255.0
+    return np.round(colours).astype(np.uint8)
+
+
 def k_colours(K: int) -> list[tuple[int, int, int]]:
     """One colour per tracked frame k = 0..K (dark to bright), for the tracked point sets."""
     return [tuple(int(c) for c in _ramp(np.array([0.15 + 0.8 * k / max(K, 1)]))[0]) for k in range(K + 1)]
@@ -269,16 +286,25 @@ def match_to_gt(
 
 def _compare(
     labels: kitti.Labels,
-    gt_eval: kitti.Labels,
+    gt_eval: kitti.Labels | None,
     calib: kitti.Calib,
     layer: Layer,
     threshold: float,
     mode: Literal["bev", "2d"],
     score_min: float,
 ) -> tuple[Boxes, np.ndarray]:
+    """The layer's boxes above ``score_min``, coloured as matched against ``gt_eval`` (TP green, FP red), and which
+    GT rows were matched; with ``gt_eval`` None (no labels), coloured by class and score and nothing matched."""
     keep = ~labels.dontcare & (np.nan_to_num(labels.score, nan=1.0) >= score_min)
     lab = labels.select(keep)
     scores = np.nan_to_num(lab.score, nan=1.0)
+    if gt_eval is None:
+        colours = class_score_colours(lab.type, lab.score, pale=layer == "pgt")
+        boxes = boxes_from_labels(lab, calib, layer, colours)
+        boxes.ids = [f"{layer}:{int(r)}" for r in np.nonzero(keep)[0]]
+        for f, r in zip(boxes.fields, np.nonzero(keep)[0], strict=True):
+            f["row"] = int(r)
+        return boxes, np.zeros(0, bool)
     tp, best, matched = match_to_gt(lab.boxes_cam, scores, gt_eval, calib.P2, threshold, mode)
     colours = np.array([TP_COLOUR if t else FP_COLOUR for t in tp], np.uint8).reshape(-1, 3)
     extra = [{"match": "TP" if t else "FP", f"iou_{mode}": round(float(b), 4)} for t, b in zip(tp, best, strict=True)]
@@ -468,13 +494,17 @@ def frame_scene(
     scan = seq.velodyne(frame)
     pts = scan.points[:, :3].astype(np.float32)
     calib = seq.calib
-    if seq.has_labels:
+    labelled = seq.has_labels
+    if labelled:
         labels = seq.labels.at_frame(frame)
     else:
         labels = kitti.Labels.empty()
-        notes.append(f"no labels: {seq.label_path} is missing, GT layer off")
+        notes.append(
+            f"no labels: {seq.label_path} is missing, GT layer off; nothing to compare with, so no box is a true or "
+            "false positive: boxes are coloured by class and score"
+        )
     gt = gt_boxes(labels, calib)
-    gt_eval = filter_gt(labels, EvalConfig())
+    gt_eval = filter_gt(labels, EvalConfig()) if labelled else None
     if colour_by == "intensity":
         colours = intensity_colours(scan.points[:, 3])
     else:
@@ -482,16 +512,24 @@ def frame_scene(
     if colour_by == "tracked" and trace_arrays is not None:
         colours = (colours * 0.35).astype(np.uint8)
         colours[trace_arrays["point_index"]] = (255, 255, 255)
-    counts: dict = {"points": int(len(pts)), "gt": len(gt), "gt_evaluated": len(gt_eval)}
+    # GT-dependent counts are None without labels: 0 would claim that nothing was found or missed.
+    counts: dict = {
+        "points": int(len(pts)),
+        "labelled": labelled,
+        "gt": len(gt) if labelled else None,
+        "gt_evaluated": len(gt_eval) if gt_eval is not None else None,
+    }
     pred = Boxes.empty()
-    missed_mask = np.zeros(len(gt_eval), bool)
+    missed_mask = np.zeros(len(gt_eval) if gt_eval is not None else 0, bool)
     if predictions is not None:
         pred, matched = _compare(
             predictions.at_frame(frame), gt_eval, calib, "pred", iou_threshold, iou_mode, score_min
         )
         missed_mask = ~matched
         counts.update(
-            pred=len(pred), pred_tp=sum(f["match"] == "TP" for f in pred.fields), missed=int(missed_mask.sum())
+            pred=len(pred),
+            pred_tp=sum(f["match"] == "TP" for f in pred.fields) if labelled else None,
+            missed=int(missed_mask.sum()) if labelled else None,
         )
     pgt = Boxes.empty()
     markers = np.zeros((0, 3), np.float32)
@@ -502,7 +540,7 @@ def frame_scene(
         pgt, _ = _compare(pgt_labels(trace_arrays, frame), gt_eval, calib, "pgt", iou_threshold, iou_mode, -np.inf)
         counts.update(
             pgt=len(pgt),
-            pgt_tp=sum(f["match"] == "TP" for f in pgt.fields),
+            pgt_tp=sum(f["match"] == "TP" for f in pgt.fields) if labelled else None,
             sampled=int(len(trace_arrays["pixel_index"])),
             positive=int(trace_arrays["positive"].sum()),
             ignored=int(trace_arrays["ignored"].sum()) if "ignored" in trace_arrays else 0,

@@ -258,10 +258,10 @@ class Sources:
 
     def metrics_table(self) -> str:
         """The sequence's mAP table (markdown) for the loaded predictions, or a note why there is none."""
+        if not self.seq.has_labels:  # first: with no labels, no predictions would give a table
+            return f"_no labels ({self.seq.label_path} is missing): nothing to compare with, no mAP table_"
         if self.predictions is None:
             return "_no predictions loaded: start with --predictions DIR or --checkpoint C for the mAP table_"
-        if not self.seq.has_labels:
-            return "_no labels: no mAP table_"
 
         def make() -> str:
             gt = {(self.seq.name, f): self.seq.labels.at_frame(f) for f in range(self.seq.num_frames - 1)}

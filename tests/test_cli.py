@@ -104,10 +104,17 @@ def test_root_resolution_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     default = resolve_root(None)
     assert default.origin == "default" and default.path == tmp_path / "data" / f"kitti_synth_v{FORMAT_VERSION}"
     env_root = tmp_path / "kitti"
-    env_root.mkdir()
+    (env_root / "training" / "velodyne").mkdir(parents=True)  # a tracking root, with no sequence yet
     monkeypatch.setenv("SCT_KITTI_ROOT", str(env_root))
     assert resolve_root(None).path == env_root and resolve_root(None).origin == "SCT_KITTI_ROOT"
-    assert resolve_root(tmp_path).origin == "--root"
+    assert resolve_root(env_root).origin == "--root"
+    # A folder of another layout is refused naming the setting that gave it (here: none of KITTI's).
+    with pytest.raises(ValueError, match="^--root .* holds no KITTI data"):
+        resolve_root(tmp_path)
+    (tmp_path / "empty").mkdir()
+    monkeypatch.setenv("SCT_KITTI_ROOT", str(tmp_path / "empty"))
+    with pytest.raises(ValueError, match="^SCT_KITTI_ROOT .* is an empty folder"):
+        resolve_root(None)
 
 
 def test_help_for_every_command() -> None:

@@ -42,10 +42,18 @@ def write_raw_calib(folder: Path, calib: kitti.Calib) -> None:
             _row(f"P_rect_0{i}", calib.P[f"P{i}"]),
         ]
     (folder / "calib_cam_to_cam.txt").write_text("\n".join(cam) + "\n")
-    velo = ["calib_time: 15-Mar-2012 11:37:16", _row("R", calib.Tr_velo_cam[:3, :3]), _row("T", calib.Tr_velo_cam[:3, 3])]
+    velo = [
+        "calib_time: 15-Mar-2012 11:37:16",
+        _row("R", calib.Tr_velo_cam[:3, :3]),
+        _row("T", calib.Tr_velo_cam[:3, 3]),
+    ]
     velo += ["delta_f: 0.000000e+00 0.000000e+00", "delta_c: 0.000000e+00 0.000000e+00"]
     (folder / "calib_velo_to_cam.txt").write_text("\n".join(velo) + "\n")
-    imu = ["calib_time: 25-May-2012 16:47:16", _row("R", calib.Tr_imu_velo[:3, :3]), _row("T", calib.Tr_imu_velo[:3, 3])]
+    imu = [
+        "calib_time: 25-May-2012 16:47:16",
+        _row("R", calib.Tr_imu_velo[:3, :3]),
+        _row("T", calib.Tr_imu_velo[:3, 3]),
+    ]
     (folder / "calib_imu_to_velo.txt").write_text("\n".join(imu) + "\n")
 
 
@@ -101,7 +109,12 @@ def test_each_layout_is_told_apart(kitti_samples: Path, raw_date: Path, tmp_path
     ],
 )
 def test_info_says_what_a_root_holds_and_what_it_expects(
-    where: str, named: list[str], kitti_samples: Path, raw_date: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    where: str,
+    named: list[str],
+    kitti_samples: Path,
+    raw_date: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     (tmp_path / "empty").mkdir()
     (tmp_path / "unknown").mkdir()
@@ -136,7 +149,17 @@ def test_every_command_given_an_object_folder_refuses_it(
         (
             core_run,
             "sct-core",
-            ["predict", "--root", root, "--seq", "0", "--checkpoint", "assets/sct_tiny.pt", "--out", str(tmp_path / "p")],
+            [
+                "predict",
+                "--root",
+                root,
+                "--seq",
+                "0",
+                "--checkpoint",
+                "assets/sct_tiny.pt",
+                "--out",
+                str(tmp_path / "p"),
+            ],
         ),
         (
             core_run,
@@ -155,7 +178,11 @@ def test_every_command_given_an_object_folder_refuses_it(
 
 # ------------------------------------------------------------------------------------------ import-raw
 def test_the_printed_import_command_lays_the_drive_out_with_its_poses(
-    kitti_samples: Path, raw_date: Path, tmp_path: Path, monkeypatch, capsys  # noqa: ANN001
+    kitti_samples: Path,
+    raw_date: Path,
+    tmp_path: Path,
+    monkeypatch,
+    capsys,  # noqa: ANN001
 ) -> None:
     """The exact command `info` prints for a drive, run as printed, gives a tracking sequence whose scans are the
     drive's (links), whose calibration is the date's, and whose poses (from the OxTS) are raw_run's to 1 mm."""
@@ -198,7 +225,10 @@ def test_a_date_folder_becomes_one_sequence_per_drive(raw_date: Path, tmp_path: 
     for t in range(4):
         os.symlink(os.readlink(first / f"{t:010d}.bin"), second / "velodyne_points" / "data" / f"{t:010d}.bin")
     done = import_raw(raw_date, tmp_path / "out", seq="0003")
-    assert [(d.drive.name, d.seq, d.scans, d.oxts) for d in done] == [(DRIVE, "0003", 12, 12), (second.name, "0004", 4, 0)]
+    assert [(d.drive.name, d.seq, d.scans, d.oxts) for d in done] == [
+        (DRIVE, "0003", 12, 12),
+        (second.name, "0004", 4, 0),
+    ]
     assert "poses/0004.txt" in done[1].notes[0] and "no images" in done[1].notes[1]
     assert kitti.KittiTracking(tmp_path / "out").sequences() == ["0003", "0004"]
 
@@ -218,10 +248,22 @@ def test_import_raw_refusals_name_the_argument_and_keep_what_is_there(
     (theirs / "training" / "calib").mkdir(parents=True)
     (theirs / "training" / "calib" / "0000.txt").write_text("P0: 1\n")
     before = snapshot(theirs)
-    fails(core_run, "sct-core", ["import-raw", "--drive", drive, "--out", str(theirs)], capsys, f"--out {theirs}", "not made by")
+    fails(
+        core_run,
+        "sct-core",
+        ["import-raw", "--drive", drive, "--out", str(theirs)],
+        capsys,
+        f"--out {theirs}",
+        "not made by",
+    )
     assert snapshot(theirs) == before
     fails(
-        core_run, "sct-core", ["import-raw", "--drive", str(tmp_path), "--out", str(tmp_path / "o")], capsys, "--drive", "no KITTI raw-data drive"
+        core_run,
+        "sct-core",
+        ["import-raw", "--drive", str(tmp_path), "--out", str(tmp_path / "o")],
+        capsys,
+        "--drive",
+        "no KITTI raw-data drive",
     )
     fails(
         core_run,
@@ -233,7 +275,19 @@ def test_import_raw_refusals_name_the_argument_and_keep_what_is_there(
     )
     (raw_date / "calib_velo_to_cam.txt").write_text("calib_time: 15-Mar-2012 11:37:16\nR: 1 0 0 0 1 0 0 0 1\n")
     fails(
-        core_run, "sct-core", ["import-raw", "--drive", drive, "--out", str(tmp_path / "o")], capsys, "calib_velo_to_cam.txt", "T:"
+        core_run,
+        "sct-core",
+        ["import-raw", "--drive", drive, "--out", str(tmp_path / "o")],
+        capsys,
+        "calib_velo_to_cam.txt",
+        "T:",
     )
-    fails(core_run, "sct-core", ["import-raw", "--drive", drive, "--out", str(raw_date / DRIVE / "x")], capsys, "--out", "data set")
+    fails(
+        core_run,
+        "sct-core",
+        ["import-raw", "--drive", drive, "--out", str(raw_date / DRIVE / "x")],
+        capsys,
+        "--out",
+        "data set",
+    )
     assert not (tmp_path / "o").exists()
