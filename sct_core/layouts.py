@@ -367,6 +367,11 @@ def import_raw(
             raise LayoutError(f"--drive {d}: no scans in {d / 'velodyne_points' / 'data'} (NNNNNNNNNN.bin)")
         if max(scans) > 999_999:
             raise LayoutError(f"--drive {d}: frame {max(scans)} does not fit the tracking layout's 6-digit names")
+        for sub in ("velodyne", "image_02"):  # an earlier import's sequence holds links alone: replaced freely
+            if (folder := out / "training" / sub / name).is_dir() and any(not p.is_symlink() for p in folder.iterdir()):
+                raise LayoutError(
+                    f"--out {out}: {folder} holds files that are not import-raw's links; pass another --seq"
+                )
         calib = read_raw_calib(find_raw_calib(d, Path(calib_dir) if calib_dir is not None else None))
         images = _raw_frames(d / "image_02" / "data", ".png")
         oxts_files = _raw_frames(d / "oxts" / "data", ".txt")
@@ -403,9 +408,8 @@ def import_raw(
         for sub, files in (("velodyne", scans), ("image_02", images)):
             folder = split / sub / name
             folder.mkdir(parents=True, exist_ok=True)
-            for old in folder.iterdir():  # an earlier import of this sequence: links only (checked), replaced
-                if old.is_symlink():
-                    old.unlink()
+            for old in folder.iterdir():  # an earlier import of this sequence: links only (checked above)
+                old.unlink()
             for t, src in files.items():
                 os.symlink(src.resolve(), folder / f"{t:06d}{src.suffix}")
         atomic_write(split / "calib" / f"{name}.txt", lambda tmp, c=calib: kitti.write_calib(tmp, c))

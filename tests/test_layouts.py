@@ -257,6 +257,20 @@ def test_import_raw_refusals_name_the_argument_and_keep_what_is_there(
         "not made by",
     )
     assert snapshot(theirs) == before
+    # An import-raw folder whose sequence folder holds a file of someone else's: refused, the file kept.
+    mine = tmp_path / "mine"
+    import_raw(raw_date / DRIVE, mine)
+    stranger = mine / "training" / "velodyne" / "0000" / "999999.bin"
+    stranger.write_bytes(b"\0" * 16)
+    fails(
+        core_run,
+        "sct-core",
+        ["import-raw", "--drive", drive, "--out", str(mine)],
+        capsys,
+        "velodyne/0000",
+        "not import-raw's links",
+    )
+    assert stranger.read_bytes() == b"\0" * 16 and (mine / "training" / "velodyne" / "0000" / "000000.bin").is_symlink()
     fails(
         core_run,
         "sct-core",
