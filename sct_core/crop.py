@@ -77,6 +77,7 @@ def crop_cylinders(
     cell_m: float = 0.5,
     max_pairs_per_chunk: int = 4_000_000,
     grid: PointGrid | None = None,
+    by_point: bool = True,
 ) -> Crops:
     """All (set, point) memberships of equation 1.
 
@@ -88,9 +89,12 @@ def crop_cylinders(
         max_pairs_per_chunk: bound on the candidate pairs materialised at once (memory).
         grid: :meth:`PointGrid.build` of ``points_cam``, when the caller crops the same points again (its
             ``cell_m`` is used); None: built here over the points within the centres' height band.
+        by_point: sort each set's members by point, so that they come in the same order whichever grid found
+            them; False leaves them in the grid's cell order and saves a sort of every pair, for callers that the
+            order of a set's members changes by float rounding at most.
 
     Returns:
-        :class:`Crops` with set ids ``s * A + a``, sorted by set and then point: the same whichever grid found them.
+        :class:`Crops` with set ids ``s * A + a``, sorted by set (and then point with ``by_point``).
     """
     device = points_cam.device
     n_sets = centres_cam.shape[0] * anchors.shape[0]
@@ -173,6 +177,8 @@ def crop_cylinders(
     point = torch.cat(point_chunks)
     if keep is not None:
         point = keep.index_select(0, point)
+    if not by_point:  # the candidates come centre by centre, anchor by anchor: already sorted by set
+        return Crops(set_id, point, n_sets)
     perm = torch.argsort(set_id * (points_cam.shape[0] + 1) + point)  # by set, then point: deterministic order
     return Crops(set_id.index_select(0, perm), point.index_select(0, perm), n_sets)
 

@@ -385,8 +385,10 @@ def crop_frame(
 ) -> Crops:
     """Cylinders of equation 1 about ``centres_cam`` (S, 3) over frame t's ``points`` (M, 3) (camera frame of t),
     each cut down to the cluster of its member nearest its centre when ``labels`` (M,) (crop.point_clusters) is
-    given (PseudoGTConfig.static.cluster_m)."""
-    crops = crop_cylinders(points, centres_cam, anchors, grid=grid)
+    given (PseudoGTConfig.static.cluster_m). A set's members come in the grid's order, not sorted by point: the
+    object-like test thresholds one fit of each set, which that order changes by rounding alone, and the sort of
+    the dense mode's millions of context pairs is a tenth of its time."""
+    crops = crop_cylinders(points, centres_cam, anchors, grid=grid, by_point=False)
     return crops if labels is None else nearest_cluster(crops, points, centres_cam, labels)
 
 

@@ -85,3 +85,17 @@ def test_a_grid_built_once_crops_exactly_what_each_crop_finds_alone() -> None:
         assert torch.equal(alone.set_id, shared.set_id) and torch.equal(alone.point, shared.point)
     with pytest.raises(ValueError, match="grid holds"):
         crop_cylinders(pts[:10], centres, anchors, grid=grid)
+
+
+def test_crops_left_in_grid_order_hold_the_same_members_sorted_by_set() -> None:
+    """``by_point=False``: the same (set, point) pairs, grouped by set in increasing order, only each set's members
+    in the grid's order (which differs from the points' order somewhere in a crop of many cells)."""
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(4000, 3, generator=g) * torch.tensor([30.0, 2.0, 30.0]) - torch.tensor([15.0, 1.0, 0.0])
+    cen = torch.rand(300, 3, generator=g) * torch.tensor([30.0, 0.5, 30.0]) - torch.tensor([15.0, 0.25, 0.0])
+    sorted_crops = crop_cylinders(pts, cen, ANCHORS)
+    loose = crop_cylinders(pts, cen, ANCHORS, by_point=False)
+    assert bool((loose.set_id[1:] >= loose.set_id[:-1]).all())
+    assert not torch.equal(loose.point, sorted_crops.point)
+    key = lambda c: torch.sort(c.set_id * (len(pts) + 1) + c.point).values  # noqa: E731
+    assert torch.equal(key(loose), key(sorted_crops))
