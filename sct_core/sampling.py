@@ -64,8 +64,9 @@ def sample_pixels(
     return Sample(index=index, high=high)
 
 
-BRUTE_PAIRS = 4_000_000
-"""Query x centre pairs up to which :func:`knn_indices` compares every pair (the sampled mode's 60 queries)."""
+BRUTE_PAIRS = 200_000
+"""Query x centre pairs up to which :func:`knn_indices` compares every pair: above, the grid is faster (the
+sampled mode's 60 queries of 23,104 centres: 3 ms against 10, 2-core CPU)."""
 
 
 def _knn_bruteforce(queries: torch.Tensor, centres: torch.Tensor, kk: int, chunk: int = 2048) -> torch.Tensor:
