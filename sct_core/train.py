@@ -171,8 +171,12 @@ def training_loss(
     """One batch: forward, online pseudo-GT per frame, loss. Returns (loss, statistics)."""
     bev = batch["bev"].to(device, non_blocking=True)
     use_amp = cfg.train.amp and device.type == "cuda"
+    sync = torch.cuda.synchronize if device.type == "cuda" else lambda _dev: None  # CUDA runs ahead of the host
+    t_forward = time.perf_counter()
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
         raw = model(bev)  # (B, 8, 152, 152)
+    sync(device)
+    forward_seconds, pgt_seconds = time.perf_counter() - t_forward, 0.0
     decoded = decode(raw.float(), model_cfg, cfg.bev)
     B = raw.shape[0]
     w = raw.shape[-1]
@@ -181,6 +185,7 @@ def training_loss(
     n_pos = n_neg = 0
     anchors = torch.zeros(len(cfg.pgt.anchor_names), dtype=torch.long)
     for b in range(B):
+        t_pgt = time.perf_counter()
         target, _ = pseudo_gt_frame(
             decoded["centre_velo"][b].reshape(-1, 3).detach(),
             decoded["kappa"][b].reshape(-1),
@@ -191,6 +196,8 @@ def training_loss(
             with_trace=False,
             points_t=batch["points_t"][b].to(device),
         )
+        sync(device)
+        pgt_seconds += time.perf_counter() - t_pgt
         idx = target.pixel_index
         rows, cols = idx // w, idx % w
         pred = gather_pixels(raw.float(), decoded, torch.full_like(idx, b), rows, cols)
@@ -233,6 +240,8 @@ def training_loss(
         n_pos=n_pos,
         n_neg=n_neg,
         anchors=dict(zip(cfg.pgt.anchor_names, anchors.tolist(), strict=True)),
+        forward_seconds=forward_seconds,
+        pgt_seconds=pgt_seconds,
     )
     return total, stats
 
@@ -543,6 +552,7 @@ def _train_epoch(
             t0 = time.perf_counter()
             gen = torch.Generator(device="cpu").manual_seed(cfg.train.seed * 7919 + step * 31 + rank)
             loss, stats = training_loss(net, batch, cfg, gen, dev, cfg.model)
+            t_backward = time.perf_counter()
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.train.grad_clip > 0:
@@ -560,13 +570,17 @@ def _train_epoch(
                 anchors="/".join(str(v) for v in stats["anchors"].values()),
             )
             if rank == 0 and (step % cfg.train.log_every == 0 or n_batches == 1):
+                if dev.type == "cuda":
+                    torch.cuda.synchronize(dev)  # a logged step's time holds its queued backward and update
+                t_end = time.perf_counter()
                 rec = {
                     "kind": "step",
                     "epoch": epoch,
                     "step": step,
                     "lr": scheduler.get_last_lr()[0],
-                    "seconds": time.perf_counter() - t0,
+                    "seconds": t_end - t0,
                     "data_seconds": t0 - t_ready,
+                    "backward_seconds": t_end - t_backward,
                     **stats,
                 }
                 with metrics.open("a") as f:

@@ -21,7 +21,8 @@ from .conftest import SYNTH_SEQ
 
 LONG_FRAMES = 15  # tiny preset (every 6th frame, a new sixth each epoch), K = 3: 12 usable frames, 2 of them in each
 # epoch (0 and 6, then 1 and 7): 2 steps per epoch at batch size 1
-TIMING_KEYS = {"seconds", "data_seconds"}  # the only fields allowed to differ between two runs
+# The only fields allowed to differ between two runs:
+TIMING_KEYS = {"seconds", "data_seconds", "forward_seconds", "pgt_seconds", "backward_seconds"}
 
 
 @pytest.fixture(scope="session")
