@@ -355,7 +355,8 @@ def train(
     rank, world, local_rank = _dist_info()
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(f"cuda:{local_rank}" if device == "cuda" and world > 1 else device)
+    # With its index: torch.cuda.set_device refuses a bare "cuda" (a single-GPU run failed there at once).
+    dev = torch.device("cuda", local_rank) if device == "cuda" else torch.device(device)
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     if world > 1:
