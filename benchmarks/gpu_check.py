@@ -204,7 +204,7 @@ class Check:
     def _limit(self) -> float:
         return max(1.0, min(self.args.case_budget, self.deadline - time.monotonic()))
 
-    def run(self, name: str, cmd: list[str], **kw) -> subprocess.CompletedProcess | None:
+    def run(self, name: str, cmd: list[str], **kw) -> subprocess.Popen | None:
         """Run one command, its output into the log; None (and the case marked failed) on error or timeout."""
         if time.monotonic() > self.deadline - 5:
             self.fail(name, "skipped: the total time budget is spent")
@@ -212,12 +212,13 @@ class Check:
         self.log.write(f"\n===== {name}: {' '.join(cmd)}\n")
         self.log.flush()
         t0 = time.perf_counter()
+        limit = self._limit()
+        proc = subprocess.Popen(cmd, env=self.env, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT, **kw)
         try:
-            proc = subprocess.run(
-                cmd, env=self.env, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT, timeout=self._limit(), **kw
-            )
+            proc.wait(timeout=limit)
         except subprocess.TimeoutExpired:
-            self.fail(name, f"timed out after {self._limit():.0f} s")
+            _kill_tree(proc)  # torchrun's workers too, which would hold the GPU
+            self.fail(name, f"timed out after {limit:.0f} s")
             return None
         self.log.write(f"===== {name}: exit {proc.returncode} in {time.perf_counter() - t0:.1f} s\n")
         self.log.flush()
@@ -242,7 +243,7 @@ class Check:
         self.log.write(f"===== {name}: FAILED: {why}\n")
         self.log.flush()
 
-    def sct(self, name: str, *argv: str) -> subprocess.CompletedProcess | None:
+    def sct(self, name: str, *argv: str) -> subprocess.Popen | None:
         return self.run(name, [sys.executable, "-m", "sct_core", *argv])
 
     def torchrun(self, *argv: str) -> list[str]:
@@ -292,6 +293,19 @@ def train_figures(res: dict, batch: int, n_usable: int) -> dict:
         if key in res:
             fig[key] = res[key]
     return fig
+
+
+def _logged_rows(metrics: Path) -> dict | None:
+    """The step rows a train case logged before it stopped, as :func:`child_train` returns them; None if none."""
+    rows = []
+    if metrics.is_file():
+        for line in metrics.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # the line it was writing
+                pass
+    rows = [r for r in rows if r.get("kind") == "step"]
+    return {"rows": rows, "wall_seconds": None, "amp": None} if rows else None
 
 
 def make_data(check: Check, args: argparse.Namespace) -> tuple[Path, list[str]] | None:
@@ -401,7 +415,11 @@ def _run_cases(check: Check, args: argparse.Namespace, presets: dict, kitti_fram
         name = f"train_b{batch}"
         spec = {**common, "device": args.device, "batch": batch, "steps": steps, "epochs": epochs}
         got = check.child(name, "train", {**spec, "run": str(check.work / name)})
-        if got is not None:
+        if got is None:  # timed out or failed: the figures of the steps it logged, beside its error
+            got = _logged_rows(check.work / name / "metrics.jsonl")
+            if got is not None:
+                res["cases"][name].update(train_figures(got, batch, n_usable))
+        else:
             res["cases"][name] = train_figures(got, batch, n_usable)
             if mult == 1:
                 ckpt = check.work / name / "model.pt"

@@ -11,15 +11,16 @@
 # Every other option is passed on to gpu_check.py (--help lists them).
 #
 # Run from the repository root; nothing is installed: PYTHONPATH is set to the root. What sct_core imports beyond
-# what the CUDA image holds (torch, numpy, scipy, opencv-python-headless, tqdm, typing-extensions are there) travels
+# what the CUDA image holds (torch, numpy, scipy, opencv-python-headless and tqdm are there) travels
 # as wheels in .whl/ and is unpacked into /tmp/site when .whl/ exists. Once, on the machine that starts the run, in
 # the repository root:
 #   echo /.whl/ >> .git/info/exclude
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
 #     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
 #     --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d .whl \
-#     tyro==1.0.17 docstring-parser==0.18.0 typeguard==4.7.0 msgspec==0.23.0
-# and the device call names .whl in its carry list:
+#     tyro==1.0.17 docstring-parser==0.18.0 typeguard==4.7.0 msgspec==0.23.0 typing-extensions==4.16.0
+# (0.5 MB; tyro wants typing-extensions >= 4.14, newer than the image may hold) and the device call names .whl in
+# its carry list; it needs no other path:
 #   run(command="bash benchmarks/gpu_check.sh --device cuda", carry=[".whl"], timeout_s=600)
 set -o pipefail
 cd "$(dirname "$0")/.." || exit 2

@@ -68,3 +68,15 @@ def test_gpu_check_runs_every_case_on_the_cpu(synth_root: Path, tmp_path: Path) 
     assert cases["predict"]["cli_ok"] and cases["predict"]["cli_frames"] == 2
     assert cases["predict"]["seconds_per_frame"] > 0
     assert res["projection"]["hours_one_card"] == pytest.approx(8 * res["projection"]["hours_eight_cards"])
+
+
+def test_a_case_over_its_budget_is_stopped_with_what_it_started(tmp_path: Path) -> None:
+    """One hung case costs its budget alone: it and the processes it started are killed, the case is marked."""
+    module = _gpu_check_module()
+    args = module.parse_args(["--device", "cpu", "--case-budget", "1", "--out", str(tmp_path)])
+    check = module.Check(args, tmp_path, tmp_path)
+    script = "import subprocess, sys, time; subprocess.Popen(['sleep', '60'], start_new_session=True); time.sleep(60)"
+    assert check.run("hung", [sys.executable, "-c", script]) is None
+    check.log.close()
+    assert check.results["cases"]["hung"]["error"].startswith("timed out after 1 s")
+    assert "FAILED: timed out" in (tmp_path / "gpu_check.log").read_text()
