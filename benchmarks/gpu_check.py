@@ -312,14 +312,14 @@ def make_data(check: Check, args: argparse.Namespace) -> tuple[Path, list[str]] 
     """The data set: ``--data`` as it is, else ``--synth-seqs`` of ``--frames`` frames generated into the work dir;
     then every sequence's tracks cached (the trainer would do it before its first step, untimed, anyway)."""
     from sct_core import kitti
-    from sct_core.synth.generate import parse_seqs
+    from sct_core.kitti import seq_names
 
     if args.data is not None:
         root = Path(args.data).resolve()
-        seqs = parse_seqs(args.seqs) if args.seqs else kitti.KittiTracking(root).sequences()
+        seqs = seq_names(args.seqs) if args.seqs else kitti.KittiTracking(root).sequences()
     else:
         root = check.work / "data"
-        seqs = parse_seqs(args.synth_seqs)
+        seqs = seq_names(args.synth_seqs)
         t0 = time.perf_counter()
         synth = ["synth", "--out", str(root), "--seqs", ",".join(seqs), "--frames", str(args.frames), "--workers", "0"]
         if check.sct("synth", *synth) is None:
