@@ -97,11 +97,17 @@ def fit_boxes(
     n = lengths.to(torch.float32)
     n_safe = n.clamp(min=1.0)[:, None, None]
     mean = _segment_sum(q, lengths) / n_safe  # (S, K+1, 3)
-    d = q - torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0])  # pairs are sorted by set
+    # In place, and into preallocated outputs below: the same arithmetic with fewer passes over (P, K+1, 3).
+    d = q.sub_(torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0]))  # pairs are sorted by set
     if pca == "ground":
         # The three second moments in one reduction (each column is summed on its own, in the same order).
         dx, dz = d[..., 0], d[..., 2]
-        sxx, szz, sxz = _segment_sum(torch.stack([dx * dx, dz * dz, dx * dz], dim=-1), lengths).unbind(-1)
+        moments = torch.empty_like(d)
+        torch.mul(dx, dx, out=moments[..., 0])
+        torch.mul(dz, dz, out=moments[..., 1])
+        torch.mul(dx, dz, out=moments[..., 2])
+        sxx, szz, sxz = _segment_sum(moments, lengths).unbind(-1)
+        del moments
         # Angle of the first principal axis in the x-z plane; atan2(0, 0) = 0 for degenerate sets.
         phi = 0.5 * torch.atan2(2.0 * sxz, sxx - szz)
     elif pca == "3d":
@@ -122,7 +128,10 @@ def fit_boxes(
     # Rotate by -r about y: the principal axis maps onto +x.
     c = torch.repeat_interleave(torch.cos(phi), lengths, dim=0, output_size=q.shape[0])  # (P, K+1)
     s = torch.repeat_interleave(torch.sin(phi), lengths, dim=0, output_size=q.shape[0])
-    local = torch.stack([c * d[..., 0] + s * d[..., 2], d[..., 1], -s * d[..., 0] + c * d[..., 2]], dim=-1)
+    local = torch.empty_like(d)  # (c dx + s dz, dy, c dz - s dx)
+    torch.mul(c, d[..., 0], out=local[..., 0]).add_(s * d[..., 2])
+    local[..., 1] = d[..., 1]
+    torch.mul(c, d[..., 2], out=local[..., 2]).sub_(s * d[..., 0])
     hi = _segment_extreme(local, lengths, "max")
     lo = _segment_extreme(local, lengths, "min")
     dims = hi - lo
@@ -284,14 +293,17 @@ def fit_amodal(
     """
     dev = points.device
     set_id, point = _sorted_by_set(set_id, point)
-    q = points.to(torch.float32)[point]  # (P, 3)
+    q = points.to(torch.float32).index_select(0, point)  # (P, 3)
     lengths = torch.bincount(set_id, minlength=n_sets)
     n_safe = lengths.clamp(min=1).to(torch.float32)[:, None]
     mean = _segment_sum(q, lengths) / n_safe  # (S, 3)
-    d = q - torch.repeat_interleave(mean, lengths, dim=0)
+    d = q.sub_(torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0]))
     c, s = torch.cos(phi), torch.sin(phi)
-    cp, sp = c[set_id], s[set_id]
-    local = torch.stack([cp * d[:, 0] + sp * d[:, 2], d[:, 1], -sp * d[:, 0] + cp * d[:, 2]], dim=-1)
+    cp, sp = c.index_select(0, set_id), s.index_select(0, set_id)
+    local = torch.empty_like(d)  # (c dx + s dz, dy, c dz - s dx), as in fit_boxes
+    torch.mul(cp, d[:, 0], out=local[:, 0]).add_(sp * d[:, 2])
+    local[:, 1] = d[:, 1]
+    torch.mul(cp, d[:, 2], out=local[:, 2]).sub_(sp * d[:, 0])
     hi = _segment_extreme(local, lengths, "max")  # (S, 3) in the box frame, about the mean
     lo = _segment_extreme(local, lengths, "min")
     visible = hi - lo
