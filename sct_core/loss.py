@@ -191,7 +191,7 @@ class LossWeights:
     static_box: float = 1.0
     """Weight of the three box terms at the U+ pixels whose box comes from frame t alone, and of those boxes'
     footprint terms (``box_weight`` of :func:`sct_loss` and :func:`footprint_box_loss`;
-    :attr:`sct_core.pseudo_gt.PseudoGTConfig.static_box`); the moving ones keep weight 1. Not in the paper."""
+    :attr:`sct_core.pseudo_gt.PseudoGTConfig.static.box`); the moving ones keep weight 1. Not in the paper."""
 
     offset_prior: float = 0.02
     """Weight of the BL1 pulling the centre offsets of U- pixels to 0 (their own pillar), so pixels without a box
@@ -250,7 +250,7 @@ def sct_loss(
         weights: term weights (default all 1).
         normalise: ``"sum"`` (the paper) or ``"mean_per_pixel"`` (every term divided by ``max(P, 1)``).
         ignore: (P,) bool, ``U-`` pixels whose confidence is not supervised
-            (:attr:`sct_core.pseudo_gt.PseudoGTConfig.static_ignore`); ignored where ``positive``. None: none.
+            (:attr:`sct_core.pseudo_gt.PseudoGTConfig.static.ignore`); ignored where ``positive``. None: none.
         box_weight: (P,) float, a factor on each U+ pixel's box terms (read where ``positive``; for instance
             :attr:`LossWeights.static_box` at static boxes). None: 1 everywhere.
         kappa_loss: ``"squared"`` ``(kappa~ - kappa)^2`` (default) or ``"abs"`` ``|kappa~ - kappa|``.

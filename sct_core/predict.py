@@ -208,7 +208,7 @@ def refine_boxes(
             rectified camera frame.
         T_cam_velo: (4, 4) velo -> rectified camera.
         min_iou: smallest BEV IoU of a refitted box with the network's.
-        pgt: the fit's settings (anchors, cluster_m, recentre, amodal_margin, min_points); default
+        pgt: the fit's settings (anchors, static.cluster_m, complete.recentre and margin, min_points); default
             ``PseudoGTConfig()``.
         labels: (M,) cluster of each point (:func:`sct_core.crop.point_clusters` with ``pgt.static.cluster_m``) where
             the caller has them; computed here otherwise.
@@ -265,7 +265,7 @@ def extend_boxes(
         points_cam: (M, 3) candidate points of the scan (ground left out), rectified camera frame.
         T_cam_velo: (4, 4) velo -> rectified camera.
         max_lw_m: (length, width) in metres that a refitted box may not exceed.
-        pgt: the settings of the fit (anchors, cluster_m, amodal_margin, amodal_min_seen, min_points).
+        pgt: the settings of the fit (anchors, static.cluster_m, complete.margin and min_seen, min_points).
         labels: (M,) cluster of each point (as :func:`refine_boxes`), or None: computed here.
 
     Returns:

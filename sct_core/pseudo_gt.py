@@ -460,7 +460,7 @@ def static_boxes(
 
     Returns:
         (:class:`sct_core.boxfit.AmodalBoxes` of R rows, (R,) points in each final crop, (R,) bool: the longer
-        visible side of the final crop is no longer than the anchor's width times amodal_margin (one short face,
+        visible side of the final crop is no longer than the anchor's width times ``cfg.complete.margin`` (one short face,
         taken as the width), and the members of the final crops, the points each box
         was fitted to, as (E,) pairs: object (row 0..R-1) and point (row of ``points``)).
     """
@@ -579,7 +579,7 @@ class _Targets:
 
     positive: torch.Tensor  # (P,) bool U+
     ignore: torch.Tensor  # (P,) bool left out of the confidence loss
-    held: torch.Tensor  # (P,) bool confidence target 1 without motion (static_confident)
+    held: torch.Tensor  # (P,) bool confidence target 1 without motion (static.confident)
     anchor: torch.Tensor  # (P,) chosen anchor (-1: U-)
     centre: torch.Tensor  # (P, 3) box target, camera frame of t
     dims: torch.Tensor  # (P, 3) length, height, width

@@ -14,7 +14,7 @@ Outputs under ``--out``:
                                 pseudo-GT settings (config), and with GT:
                                 precision of U+ boxes (BEV IoU >= 0.5 with a GT box) and recall of GT objects moving
                                 faster than 0.5 m/s, per class and overall; the precision of the static boxes
-                                alone (PseudoGTConfig.static_box) where there are any
+                                alone (PseudoGTConfig.static.box) where there are any
 
 Resumable: the draws of frame t are seeded by t (as in the viewer, :mod:`sct_viz.sources`), so a frame's trace
 does not depend on the frames before it. A trace written atomically per frame is the finished work: a rerun with
@@ -216,7 +216,7 @@ def run_pseudo_gt(
     T_cam_velo = torch.tensor(calib.T_cam_velo, dtype=torch.float32, device=dev)
     (out / "traces" / seq_name).mkdir(parents=True, exist_ok=True)
     rows: list[kitti.Labels] = []
-    static_rows: list[kitti.Labels] = []  # the static boxes among rows (PseudoGTConfig.static_box)
+    static_rows: list[kitti.Labels] = []  # the static boxes among rows (PseudoGTConfig.static.box)
     times: list[float] = []
     n_pos = n_neg = n_ign = n_held = 0
     negatives: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame -> U- centres (velo), ignored
@@ -373,7 +373,7 @@ def ignore_quality(
     negatives: dict[int, tuple[np.ndarray, np.ndarray]],
     gt: dict[int, FrameGT] | None = None,
 ) -> dict:
-    """Where the U- pixels left out of the confidence loss (PseudoGTConfig.static_ignore) lie, against GT.
+    """Where the U- pixels left out of the confidence loss (PseudoGTConfig.static.ignore) lie, against GT.
 
     Args:
         seq: a sequence with labels.

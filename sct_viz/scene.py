@@ -134,11 +134,11 @@ class PixelDetail:
     table: list[dict]  # per anchor: name, n_points, moving, inconsistency, kappa, chosen
     positive: bool
     chosen_anchor: int
-    ignored: bool = False  # left out of the confidence loss (PseudoGTConfig.static_ignore)
-    held: bool = False  # object-like, static and found: confidence target 1 (PseudoGTConfig.static_confident)
+    ignored: bool = False  # left out of the confidence loss (PseudoGTConfig.static.ignore)
+    held: bool = False  # object-like, static and found: confidence target 1 (PseudoGTConfig.static.confident)
     short_face: bool = False  # held, and its crop showed one face no longer than the anchor's width
     # (n, 3) velo: frame t's points in the held pixel's final static crop, what its static box was fitted to
-    # (PseudoGTConfig.static_box; kept when the box was skipped); empty when not held or in older traces.
+    # (PseudoGTConfig.static.box; kept when the box was skipped); empty when not held or in older traces.
     static_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @property
