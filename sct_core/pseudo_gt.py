@@ -460,9 +460,9 @@ def static_boxes(
 
     Returns:
         (:class:`sct_core.boxfit.AmodalBoxes` of R rows, (R,) points in each final crop, (R,) bool: the longer
-        visible side of the final crop is no longer than the anchor's width times ``cfg.complete.margin`` (one short face,
-        taken as the width), and the members of the final crops, the points each box
-        was fitted to, as (E,) pairs: object (row 0..R-1) and point (row of ``points``)).
+        visible side of the final crop is no longer than the anchor's width times ``cfg.complete.margin`` (one
+        short face, taken as the width), and the members of the final crops, the points each box was fitted to, as
+        (E,) pairs: object (row 0..R-1) and point (row of ``points``)).
     """
     lwh_all = fit_lhw(anchors)
     R, device = centres_cam.shape[0], points.device
