@@ -45,7 +45,8 @@ SetArg = Annotated[
         name="set",
         metavar="KEY=VALUE",
         help="settings of the run's config (config.json) to change, dotted and JSON-valued, e.g. --set pgt.K=5 "
-        "train.lr=5e-4 'pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]'",
+        "train.lr=5e-4 'pgt.anchors_cam=[[0.66,1.76,0.84],[0.54,1.9,1.75],[1.88,1.63,4.58]]' (a setting with an "
+        "option of its own above is set by that option)",
     ),
     tyro.conf.UseAppendAction,
 ]
@@ -65,6 +66,26 @@ PgtSetArg = Annotated[
 def _set_items(groups: tuple[tuple[str, ...], ...]) -> tuple[str, ...]:
     """The ``KEY=VALUE`` items of every ``--set`` occurrence, in the order given (a later one wins on a key)."""
     return tuple(item for group in groups for item in group)
+
+
+TRAIN_FLAGS: dict[str, str] = {
+    "train.epochs": "--epochs",
+    "train.batch_size": "--batch-size",
+    "train.num_workers": "--workers",
+    "seqs": "--seqs",
+    "flow": "--flow",
+}
+"""Settings of a run that ``sct-core train`` takes as options of their own: one route each, so --set refuses them."""
+
+
+def _train_set_items(groups: tuple[tuple[str, ...], ...]) -> tuple[str, ...]:
+    """The ``--set`` items of ``sct-core train``; ValueError naming the option for a setting that has one."""
+    items = _set_items(groups)
+    for item in items:
+        key = item.partition("=")[0].strip()
+        if key in TRAIN_FLAGS:
+            raise ValueError(f"--set {item!r}: {key} is set by {TRAIN_FLAGS[key]}")
+    return items
 
 
 def info(
@@ -435,6 +456,7 @@ def train(
     for option, value, least in (("--epochs", epochs, 1), ("--batch-size", batch_size, 1), ("--workers", workers, 0)):
         if value is not None and value < least:
             raise ValueError(f"{option} must be at least {least}, got {value}")
+    items = _train_set_items(overrides)
     check_output(
         out,
         "--out",
@@ -453,7 +475,7 @@ def train(
         batch_size=t.batch_size if batch_size is None else batch_size,
         num_workers=t.num_workers if workers is None else workers,
     )
-    cfg = dataclasses.replace(cfg, seqs=names, train=t, flow=flow or cfg.flow).with_overrides(_set_items(overrides))
+    cfg = dataclasses.replace(cfg, seqs=names, train=t, flow=flow or cfg.flow).with_overrides(items)
     data_root = ensure_sequences(resolve_root(root), list(names))
     summary = run_train(data_root.path, out, cfg, resume=resume, device=device)
     if summary:

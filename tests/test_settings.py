@@ -343,3 +343,27 @@ def test_a_flat_pseudo_gt_section_loads_into_the_steps_sections() -> None:
         ExperimentConfig().with_overrides(["pgt.tau=0.2"])
     with pytest.raises(ValueError, match=r"^old.json: pgt.tau and pgt.sample.tau are one setting, given twice"):
         ExperimentConfig.from_json({"pgt": {"tau": 0.1, "sample": {"tau": 0.2}}}, source="old.json")
+
+
+@pytest.mark.parametrize(
+    ("item", "flag"),
+    [
+        ("train.epochs=2", "--epochs"),
+        ("train.batch_size=4", "--batch-size"),
+        ("train.num_workers=1", "--workers"),
+        ('seqs=["0010"]', "--seqs"),
+        ("flow=dis", "--flow"),
+    ],
+)
+def test_train_takes_each_setting_by_one_route(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], item: str, flag: str
+) -> None:
+    """A setting that sct-core train has an option for is refused in --set, with the option named, before anything
+    is read or written."""
+    from sct_core.cli import run
+
+    out = tmp_path / "run"
+    assert run(["train", "--out", str(out), "--preset", "tiny", "--set", item]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"sct-core: error: --set {item!r}: {item.partition('=')[0]} is set by {flag}"]
+    assert not out.exists()
