@@ -3,10 +3,8 @@ moves the server's frame, audit buttons write rows, and two tabs keep their own 
 
 from __future__ import annotations
 
-import socket
 import tempfile
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,23 +14,9 @@ from sct_core import kitti
 from sct_viz.browser import CHROMIUM, launch
 
 from .conftest import SYNTH_SEQ
+from .net import free_port, wait_for
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Chromium is not installed (scripts/setup.sh)")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait(cond, timeout: float = 30.0) -> None:  # noqa: ANN001
-    end = time.time() + timeout
-    while time.time() < end:
-        if cond():
-            return
-        time.sleep(0.1)
-    raise AssertionError("timed out waiting for the app")
 
 
 @pytest.fixture
@@ -42,7 +26,7 @@ def app(synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> It
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
     seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
     audit = tmp_path / "audit.db"
-    a = App(seq, port=_free_port(), audit_db=audit if _audit_available() else None)
+    a = App(seq, port=free_port(), audit_db=audit if _audit_available() else None)
     stop = threading.Event()
     thread = threading.Thread(target=a.run, args=(stop,), daemon=True)
     thread.start()
@@ -101,9 +85,9 @@ def test_app_in_a_browser(app, browser) -> None:  # noqa: ANN001
         " return gl ? (ext ? gl.getParameter(ext.UNMASKED_RENDERER_WEBGL) : 'webgl2') : null; }"
     )
     assert renderer, "no WebGL2 in this browser"
-    _wait(lambda: len(app.sessions) == 1)
+    wait_for(lambda: len(app.sessions) == 1)
     session = next(iter(app.sessions.values()))
-    _wait(lambda: session.shown is not None and session.shown.frame == 0)
+    wait_for(lambda: session.shown is not None and session.shown.frame == 0)
     assert len(session.shown.points_velo) > 50_000
     # WebGL draws the scan: the rendered canvas is not blank where the points are.
     client = session.client
@@ -115,7 +99,7 @@ def test_app_in_a_browser(app, browser) -> None:  # noqa: ANN001
     slider = page.locator('[role="slider"]').first
     slider.focus()
     page.keyboard.press("ArrowRight")
-    _wait(lambda: session.shown is not None and session.shown.frame == 1)
+    wait_for(lambda: session.shown is not None and session.shown.frame == 1)
     assert session.last_update_s is not None
 
 
@@ -123,23 +107,23 @@ def test_two_tabs_keep_their_own_frame(app, browser) -> None:  # noqa: ANN001
     a, b = browser.new_page(), browser.new_page()
     a.goto(app.url)
     b.goto(app.url)
-    _wait(lambda: len(app.sessions) == 2)
+    wait_for(lambda: len(app.sessions) == 2)
     sa, sb = list(app.sessions.values())
-    _wait(lambda: sa.shown is not None and sb.shown is not None)
+    wait_for(lambda: sa.shown is not None and sb.shown is not None)
     slider = a.locator('[role="slider"]').first
     slider.focus()
     a.keyboard.press("ArrowRight")
     a.keyboard.press("ArrowRight")
-    _wait(lambda: {sa.shown.frame, sb.shown.frame} == {0, 2})
+    wait_for(lambda: {sa.shown.frame, sb.shown.frame} == {0, 2})
 
 
 @pytest.mark.skipif(not _audit_available(), reason="audit store not available")
 def test_flag_button_writes_the_audit_row(app, browser) -> None:  # noqa: ANN001
     page = browser.new_page()
     page.goto(app.url)
-    _wait(lambda: len(app.sessions) == 1)
+    wait_for(lambda: len(app.sessions) == 1)
     session = next(iter(app.sessions.values()))
-    _wait(lambda: session.shown is not None and len(session.shown.gt) > 0)
+    wait_for(lambda: session.shown is not None and len(session.shown.gt) > 0)
     box = session.shown.gt.ids[0]
     # A click whose ray passes through the box centre selects the box.
     centre = session.shown.gt.corners[0].mean(axis=0)
@@ -149,7 +133,7 @@ def test_flag_button_writes_the_audit_row(app, browser) -> None:  # noqa: ANN001
     button = page.get_by_role("button", name="Wrong box")
     button.wait_for(state="visible", timeout=20_000)
     button.click()
-    _wait(lambda: len(app.audit.actions(seq=SYNTH_SEQ)) == 1)
+    wait_for(lambda: len(app.audit.actions(seq=SYNTH_SEQ)) == 1)
     row = app.audit.actions(seq=SYNTH_SEQ)[0]
     assert row["box"] == box and row["action"] == "flag_wrong_box" and row["frame"] == 0
     assert row["client"] == f"tab-{session.client.client_id}"
@@ -159,7 +143,7 @@ def test_flag_button_writes_the_audit_row(app, browser) -> None:  # noqa: ANN001
     for _ in range(3):
         page.get_by_role("button", name="Undo my last action").click()
         try:
-            _wait(undone, timeout=20.0)
+            wait_for(undone, timeout=20.0)
             break
         except AssertionError:
             continue

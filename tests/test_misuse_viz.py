@@ -27,6 +27,7 @@ from sct_viz.cli import run
 
 from .conftest import SYNTH_SEQ
 from .misuse import fails, snapshot
+from .net import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 CLI = "import sys; from sct_viz.cli import run; sys.exit(run(sys.argv[1:]))"  # sct-viz in a fresh interpreter
@@ -35,12 +36,6 @@ CLI = "import sys; from sct_viz.cli import run; sys.exit(run(sys.argv[1:]))"  # 
 def _fails(argv: list[str], capsys: pytest.CaptureFixture[str], *named: str) -> str:
     """``sct-viz argv`` refused: :func:`tests.misuse.fails`."""
     return fails(run, "sct-viz", argv, capsys, *named)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _nothing_listens(port: int) -> bool:
@@ -119,7 +114,7 @@ def test_serve_refuses_an_audit_database_it_cannot_write(
     folder.mkdir()
     db = folder / "audit.db"
     AuditStore(db).close()
-    port = _free_port()
+    port = free_port()
     base = ["serve", "--seq", SYNTH_SEQ, "--root", str(synth_root), "--port", str(port)]
     before = snapshot(folder)
     with _read_only(folder):
@@ -188,7 +183,7 @@ def test_a_failed_audit_write_stays_pending_until_retry_saves_it(synth_root: Pat
     from sct_viz.app import App, Session
 
     db = tmp_path / "audit.db"
-    app = App(kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ), port=_free_port(), audit_db=db)
+    app = App(kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ), port=free_port(), audit_db=db)
     holder = sqlite3.connect(db, isolation_level=None)
     try:
         assert app.audit is not None

@@ -28,6 +28,7 @@ from sct_viz import DEFAULT_CHECKPOINT
 from sct_viz.cli import run as viz_run
 
 from .conftest import KITTI_SAMPLES
+from .net import free_port, wait_for
 
 SEQ = "0000"
 PGT_FRAMES = "0:4"
@@ -285,21 +286,6 @@ def test_the_run_took(raw_run: dict) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- browser
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait(cond, timeout: float = 30.0) -> None:  # noqa: ANN001
-    end = time.time() + timeout
-    while time.time() < end:
-        if cond():
-            return
-        time.sleep(0.1)
-    raise AssertionError("timed out waiting for the app")
 
 
 def test_the_app_on_an_unlabelled_drive(raw_run: dict, tmp_path: Path) -> None:
@@ -315,7 +301,7 @@ def test_the_app_on_an_unlabelled_drive(raw_run: dict, tmp_path: Path) -> None:
 
     work, seq = raw_run["work"], raw_run["seq"]
     sources = Sources(seq, raw_run["prepared"], work / "pred", DEFAULT_CHECKPOINT, work / "pgt" / "traces")
-    app = App(seq, port=_free_port(), sources=sources, audit_db=tmp_path / "audit.db")
+    app = App(seq, port=free_port(), sources=sources, audit_db=tmp_path / "audit.db")
     stop = threading.Event()
     thread = threading.Thread(target=app.run, args=(stop,), daemon=True)
     thread.start()
@@ -323,9 +309,9 @@ def test_the_app_on_an_unlabelled_drive(raw_run: dict, tmp_path: Path) -> None:
         with playwright.sync_playwright() as p, launch(p) as ctx:
             page = ctx.new_page()
             page.goto(app.url)
-            _wait(lambda: len(app.sessions) == 1)
+            wait_for(lambda: len(app.sessions) == 1)
             session = next(iter(app.sessions.values()))
-            _wait(lambda: session.shown is not None and session.shown.frame == 0)
+            wait_for(lambda: session.shown is not None and session.shown.frame == 0)
             page.get_by_text("This sequence has no labels").wait_for(timeout=20_000)
             assert page.get_by_text("IoU threshold").count() == 0
             for name in ("miss", "false alarm"):
@@ -349,7 +335,7 @@ def test_the_app_on_an_unlabelled_drive(raw_run: dict, tmp_path: Path) -> None:
             for _ in range(3):  # a click can be lost on a loaded machine; the row is written once it arrives
                 button.click()
                 try:
-                    _wait(lambda: len(app.audit.actions(seq=SEQ)) >= 1, timeout=15.0)
+                    wait_for(lambda: len(app.audit.actions(seq=SEQ)) >= 1, timeout=15.0)
                     break
                 except AssertionError:
                     continue

@@ -14,13 +14,12 @@ import inspect
 import ipaddress
 import math
 import os
-import socket
 import sqlite3
 import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -30,24 +29,10 @@ from sct_core import kitti
 from sct_viz.audit import AuditStore
 
 from .conftest import SYNTH_SEQ
+from .net import free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 INJECTION = "x'); DROP TABLE actions; --"
-
-
-def _free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-def _wait(cond: Callable[[], object], timeout: float = 30.0) -> None:
-    end = time.time() + timeout
-    while time.time() < end:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError("timed out waiting for the app")
 
 
 def _listening_addresses(port: int) -> set[str]:
@@ -89,7 +74,7 @@ def test_the_bound_socket_is_the_host_asked_for(
 
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
     seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
-    port = _free_port()
+    port = free_port()
     try:
         app = App(seq, port=port) if host is None else App(seq, host=host, port=port)
     except PortInUseError:
@@ -109,7 +94,7 @@ def test_the_static_file_server_serves_only_its_folder(
     from sct_viz.app import App
 
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
-    app = App(kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ), port=_free_port())
+    app = App(kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ), port=free_port())
     try:
         port = app.server.get_port()
 
@@ -411,7 +396,7 @@ def test_the_viewer_refuses_a_hostile_checkpoint(
     torch.save({"model": _RunsShell(f"touch {marker}"), "model_config": {}}, evil)
     monkeypatch.setenv("SCT_CACHE", str(tmp_path / "cache"))
     args = ["serve", "--seq", SYNTH_SEQ, "--root", str(synth_root), "--checkpoint", str(evil)]
-    assert run([*args, "--port", str(_free_port()), "--audit-db", str(tmp_path / "a.db")]) == 2
+    assert run([*args, "--port", str(free_port()), "--audit-db", str(tmp_path / "a.db")]) == 2
     assert not marker.exists()
 
 
@@ -521,7 +506,7 @@ class _RawClient:
 def _settle(session: object, seconds: float = 0.6) -> None:
     """Let the callbacks of what was sent run (viser's thread pool) and the update loop draw the result."""
     time.sleep(seconds)
-    _wait(lambda: not session.state.dirty)  # type: ignore[attr-defined]
+    wait_for(lambda: not session.state.dirty)  # type: ignore[attr-defined]
     time.sleep(0.2)
 
 
@@ -540,7 +525,7 @@ def test_a_hostile_client_reaches_no_path_sql_or_code(
     monkeypatch.chdir(tmp_path)
     seq = kitti.KittiTracking(synth_root).sequence(SYNTH_SEQ)
     db = tmp_path / "audit.db"
-    app = App(seq, port=_free_port(), audit_db=db)
+    app = App(seq, port=free_port(), audit_db=db)
     spy = _SqlSpy(app.audit._conn)  # type: ignore[union-attr]
     app.audit._conn = spy  # type: ignore[union-attr,assignment]
     stop = threading.Event()
@@ -548,9 +533,9 @@ def test_a_hostile_client_reaches_no_path_sql_or_code(
     thread.start()
     client = _RawClient(app.url)
     try:
-        _wait(lambda: len(app.sessions) == 1)
+        wait_for(lambda: len(app.sessions) == 1)
         session = next(iter(app.sessions.values()))
-        _wait(lambda: session.shown is not None and len(session.shown.gt) > 0, timeout=60)
+        wait_for(lambda: session.shown is not None and len(session.shown.gt) > 0, timeout=60)
         handles = session.client.gui._gui_input_handle_from_uuid  # type: ignore[attr-defined]
         assert len(handles) > 20, "viser's handle registry moved: this test no longer reaches the GUI inputs"
         evil = (
@@ -574,12 +559,12 @@ def test_a_hostile_client_reaches_no_path_sql_or_code(
         # 2. A real box, the hostile note, Save note; then every button, hidden ones included.
         option = next(o for o in session.box_dd.options if o.startswith("gt:"))
         client.send(session.box_dd._impl.uuid, option)
-        _wait(lambda: session.state.selected_box == option.split(" ")[0])
+        wait_for(lambda: session.state.selected_box == option.split(" ")[0])
         client.send(session.note._impl.uuid, evil)
         _settle(session)
         save = next(u for u, h in handles.items() if h._impl.is_button and h.label == "Save note")
         client.send(save, True)
-        _wait(lambda: len(app.audit.actions()) == 1)  # type: ignore[union-attr]
+        wait_for(lambda: len(app.audit.actions()) == 1)  # type: ignore[union-attr]
         for u, h in handles.items():
             if h._impl.is_button and h.label != "Undo my last action":
                 client.send(u, True)
@@ -587,7 +572,7 @@ def test_a_hostile_client_reaches_no_path_sql_or_code(
         # 3. The app still works: a real frame step is drawn.
         target = next(f for f in (1, 2) if f not in (session.state.frame, session.slider.value))
         client.send(session.slider._impl.uuid, target)
-        _wait(lambda: session.shown is not None and session.shown.frame == target)
+        wait_for(lambda: session.shown is not None and session.shown.frame == target)
         rows = app.audit.actions(include_undone=True)  # type: ignore[union-attr]
     finally:
         client.close()
