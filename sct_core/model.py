@@ -283,14 +283,46 @@ class SCTNet(nn.Module):
         nn.init.normal_(self.heads["yaw"].out.weight, std=0.01)
         nn.init.zeros_(self.heads["yaw"].out.bias)
 
-    def forward(self, bev: Tensor) -> Tensor:
+    def forward(self, bev: Tensor, features: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """(B, 8, H/4, W/4) raw output; with ``features``, ``(raw, p2)``: the raw output computed without
+        gradient and the decoder's input P2 (B, F, H/4, W/4), which :meth:`raw_at` turns into the raw output at
+        chosen pixels with gradient (training: the loss reads a few per cent of the pixels)."""
         if bev.ndim != 4 or bev.shape[1] != self.cfg.in_channels:
             raise ValueError(f"bev must be (B, {self.cfg.in_channels}, H, W), got {tuple(bev.shape)}")
         if bev.shape[-2] % 32 or bev.shape[-1] % 32:
             raise ValueError(f"bev H and W must be multiples of 32 (ResNet stride), got {tuple(bev.shape)}")
         feats = self.encoder(bev)  # C2..C5: (B, w, H/4, W/4) .. (B, 8w, H/32, W/32)
         p2 = self.fpn(feats)  # (B, F, H/4, W/4)
-        return torch.cat([self.heads[name](p2) for name in CHANNELS], dim=1)  # (B, 8, H/4, W/4)
+        if not features:
+            return torch.cat([self.heads[name](p2) for name in CHANNELS], dim=1)  # (B, 8, H/4, W/4)
+        with torch.no_grad():
+            raw = torch.cat([self.heads[name](p2) for name in CHANNELS], dim=1)  # (B, 8, H/4, W/4)
+        return raw, p2
+
+    def raw_at(self, p2: Tensor, batch_idx: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
+        """(P, 8) the decoder's raw output at P pixels, as :meth:`forward` computes it there (up to float rounding),
+        differentiable w.r.t. ``p2`` and the decoder's weights.
+
+        Each decoder group is a 3x3 conv (zero padding 1) -> ReLU -> 1x1 conv, so a pixel's output depends on the
+        3x3 patch of P2 about it alone: the convs become matrix products of the P patches. The backward pass then
+        costs P / (B h w) of the dense convs' (the training loss supervises a few per cent of the pixels).
+
+        Args:
+            p2: (B, F, h, w) the decoder's input (``forward(bev, features=True)[1]``).
+            batch_idx, rows, cols: (P,) integer pixel indices (frame, output row, column).
+        """
+        padded = F.pad(p2, (1, 1, 1, 1)).permute(0, 2, 3, 1)  # (B, h + 2, w + 2, F), zeros as the convs pad
+        k = torch.arange(3, device=p2.device)
+        dy, dx = k.repeat_interleave(3), k.repeat(3)  # (9,) kernel taps in (ky, kx) order
+        b, r, c = (t.to(device=p2.device, dtype=torch.long)[:, None] for t in (batch_idx, rows, cols))
+        patches = padded[b, r + dy, c + dx].flatten(1)  # (P, 9 F): tap-major, channels inner
+        heads = [self.heads[name] for name in CHANNELS]
+        # The 3x3 weights (C, F, 3, 3) laid out as the patches: (C, 9 F); the groups' hidden layers in one product.
+        w = torch.cat([h.conv.weight.permute(0, 2, 3, 1).flatten(1) for h in heads])  # (4 C, 9 F)
+        hidden = F.relu(F.linear(patches, w, torch.cat([h.conv.bias for h in heads])))  # (P, 4 C)
+        parts = hidden.split([h.conv.out_channels for h in heads], dim=1)
+        outs = [F.linear(x, h.out.weight.flatten(1), h.out.bias) for x, h in zip(parts, heads, strict=True)]
+        return torch.cat(outs, dim=1)  # (P, 8)
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         """Number of parameters (BatchNorm running statistics are buffers, not counted)."""

@@ -148,6 +148,40 @@ def test_gradient_reaches_first_conv_and_heads() -> None:
         assert grad is not None and grad.abs().sum() > 0, name
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_raw_at_is_the_output_at_those_pixels_with_its_gradient(channels_last: bool) -> None:
+    """raw_at(p2, pixels) equals forward's output there (border pixels read the zero padding as the convs do), and
+    weighting it by a gradient that is zero elsewhere gives every parameter the dense backward's gradient."""
+    torch.manual_seed(0)
+    dense = SCTNet(ModelConfig.tiny()).train()
+    with torch.no_grad():  # non-zero last convs, so that every head passes gradient to the trunk
+        for p in dense.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    sparse = SCTNet(ModelConfig.tiny()).train()
+    sparse.load_state_dict(dense.state_dict())
+    bev = torch.rand(2, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    if channels_last:
+        sparse, bev = sparse.to(memory_format=torch.channels_last), bev.contiguous(memory_format=torch.channels_last)
+    pick = torch.rand(2, 16, 16, generator=torch.Generator().manual_seed(2)) < 0.1
+    pick[0, 0, 0] = pick[1, 15, 15] = pick[0, 0, 15] = pick[1, 15, 0] = True  # corners: padded taps
+    b, r, c = torch.nonzero(pick, as_tuple=True)
+    g = torch.randn(len(b), 8, generator=torch.Generator().manual_seed(3))
+    grad_out = torch.zeros(2, 16, 16, 8)
+    grad_out[b, r, c] = g
+
+    out = dense(bev)  # (2, 8, 16, 16)
+    (out.permute(0, 2, 3, 1) * grad_out).sum().backward()
+    raw, p2 = sparse(bev, features=True)
+    assert not raw.requires_grad and torch.equal(raw, out.detach())
+    at = sparse.raw_at(p2, b, r, c)  # (P, 8)
+    torch.testing.assert_close(at, out.detach().permute(0, 2, 3, 1)[b, r, c], rtol=1e-5, atol=1e-5)
+    (at * g).sum().backward()
+    for (name, pd), ps in zip(dense.named_parameters(), sparse.parameters(), strict=True):
+        scale = pd.grad.abs().max().item()
+        assert scale > 0, name
+        torch.testing.assert_close(ps.grad, pd.grad, rtol=0, atol=1e-5 * scale, msg=name)
+
+
 def test_deterministic_with_seed() -> None:
     x = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(1))
     a, b = tiny(3).eval(), tiny(3).eval()

@@ -246,6 +246,51 @@ def test_loss_static_box_weighs_the_box_terms_of_static_targets(monkeypatch: pyt
         assert got["kappa_pos"] == plain["kappa_pos"] and got["kappa_neg"] == plain["kappa_neg"]
 
 
+def test_training_loss_backward_at_the_read_pixels_gives_the_dense_gradient() -> None:
+    """For SCTNet, training_loss runs the decoder's backward at the pixels the loss reads (SCTNet.raw_at); its
+    loss and the gradient of every parameter are those of the plain dense backward (another module type)."""
+    from sct_core.model import SCTNet
+    from sct_core.train import training_loss
+
+    base = ExperimentConfig.tiny()
+    torch.manual_seed(0)
+    net = SCTNet(base.model).train()
+    with torch.no_grad():  # non-zero last convs: every decoder group passes gradient to the trunk
+        for p in net.parameters():
+            p.add_(0.02 * torch.randn_like(p))
+
+    class Dense(torch.nn.Module):  # not an SCTNet: training_loss takes the plain path
+        def __init__(self, inner: SCTNet) -> None:
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, bev: torch.Tensor) -> torch.Tensor:
+            return self.inner(bev)
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-15, -2, 5], [15, 1.5, 35], (3000, 3)).astype(np.float32)
+    positions = torch.tensor(np.stack([pts + [0.3 * k, 0, 0] for k in range(base.pgt.K + 1)]))
+    T = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    bev = torch.rand(1, 3, 608, 608, generator=torch.Generator().manual_seed(1))
+    batch = {"bev": bev, "positions": [positions], "T_cam_velo": [T], "points_t": [positions[0]]}
+
+    def grads(model: torch.nn.Module) -> tuple[float, dict, list[torch.Tensor]]:
+        net.zero_grad(set_to_none=True)
+        gen = torch.Generator().manual_seed(3)
+        total, stats = training_loss(model, batch, base, gen, torch.device("cpu"), base.model)
+        total.backward()
+        return total.item(), stats, [p.grad.clone() for p in net.parameters()]
+
+    sparse_loss, sparse_stats, sparse_grads = grads(net)
+    dense_loss, dense_stats, dense_grads = grads(Dense(net))
+    assert sparse_stats["n_pos"] > 0 and sparse_stats == dense_stats and sparse_loss == dense_loss
+    for (name, _), gs, gd in zip(net.named_parameters(), sparse_grads, dense_grads, strict=True):
+        scale = gd.abs().max().item()
+        assert scale > 0, name
+        # float32 sums in another order (with cancellation over ~10^3 pixels in the bias gradients)
+        torch.testing.assert_close(gs, gd, rtol=1e-4, atol=1e-4 * scale, msg=name)
+
+
 def test_frames_carry_every_candidate_point_of_frame_t(
     synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
