@@ -294,10 +294,23 @@ class SCTNet(nn.Module):
         feats = self.encoder(bev)  # C2..C5: (B, w, H/4, W/4) .. (B, 8w, H/32, W/32)
         p2 = self.fpn(feats)  # (B, F, H/4, W/4)
         if not features:
-            return torch.cat([self.heads[name](p2) for name in CHANNELS], dim=1)  # (B, 8, H/4, W/4)
+            return self._decoder(p2)  # (B, 8, H/4, W/4)
         with torch.no_grad():
-            raw = torch.cat([self.heads[name](p2) for name in CHANNELS], dim=1)  # (B, 8, H/4, W/4)
+            raw = self._decoder(p2)  # (B, 8, H/4, W/4)
         return raw, p2
+
+    def _decoder(self, p2: Tensor) -> Tensor:
+        """(B, 8, h, w) the decoder groups on P2 (B, F, h, w), in CHANNELS order.
+
+        The groups run as one 3x3 conv (their hidden convs' weights stacked) and one 1x1 conv (their output convs'
+        weights block-diagonal): per output channel the same sums as group by group (bit for bit on CPU), in two
+        convolutions instead of eight, which use the cores better at this width.
+        """
+        heads = [self.heads[name] for name in CHANNELS]
+        w = torch.cat([h.conv.weight for h in heads])  # (4 C, F, 3, 3)
+        hidden = F.relu(F.conv2d(p2, w, torch.cat([h.conv.bias for h in heads]), padding=1))  # (B, 4 C, h, w)
+        w_out = torch.block_diag(*(h.out.weight.flatten(1) for h in heads))  # (8, 4 C)
+        return F.conv2d(hidden, w_out[:, :, None, None], torch.cat([h.out.bias for h in heads]))
 
     def raw_at(self, p2: Tensor, batch_idx: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
         """(P, 8) the decoder's raw output at P pixels, as :meth:`forward` computes it there (up to float rounding),

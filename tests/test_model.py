@@ -173,6 +173,9 @@ def test_raw_at_is_the_output_at_those_pixels_with_its_gradient(channels_last: b
     (out.permute(0, 2, 3, 1) * grad_out).sum().backward()
     raw, p2 = sparse(bev, features=True)
     assert not raw.requires_grad and torch.equal(raw, out.detach())
+    with torch.no_grad():  # the decoder's two fused convolutions are its groups run one by one
+        groups = torch.cat([sparse.heads[name](p2) for name in CHANNELS], dim=1)
+    torch.testing.assert_close(raw, groups, rtol=1e-6, atol=1e-6)
     at = sparse.raw_at(p2, b, r, c)  # (P, 8)
     torch.testing.assert_close(at, out.detach().permute(0, 2, 3, 1)[b, r, c], rtol=1e-5, atol=1e-5)
     (at * g).sum().backward()
