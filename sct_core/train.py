@@ -393,7 +393,8 @@ def train(
 
     torch.manual_seed(cfg.train.seed)
     model = SCTNet(cfg.model).to(dev)
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    # foreach: one kernel per operation over all tensors (the same numbers as the per-tensor loop, bit for bit).
+    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, foreach=True)
     dataset = FrameDataset(root, cfg.seqs, cfg)
     if rank == 0:
         for s, gaps in dataset.skipped.items():
