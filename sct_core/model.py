@@ -223,11 +223,15 @@ class FPN(nn.Module):
         self.smooth = nn.Conv2d(channels, channels, 3, 1, 1)
 
     def forward(self, feats: list[Tensor]) -> Tensor:
+        return self.smooth(self.top_down(feats))  # (B, F, H/4, W/4)
+
+    def top_down(self, feats: list[Tensor]) -> Tensor:
+        """(B, F, H/4, W/4) the top-down sum at stride 4, before the smoothing conv."""
         p = self.lateral[-1](feats[-1])  # (B, F, H/32, W/32)
         for lateral, c in zip(reversed(self.lateral[:-1]), reversed(feats[:-1]), strict=True):
             lat = lateral(c)  # (B, F, H/16 .. H/4, W/16 .. W/4)
             p = lat + F.interpolate(p, size=lat.shape[-2:], mode="nearest")
-        return self.smooth(p)  # (B, F, H/4, W/4)
+        return p
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -284,20 +288,21 @@ class SCTNet(nn.Module):
         nn.init.zeros_(self.heads["yaw"].out.bias)
 
     def forward(self, bev: Tensor, features: bool = False) -> Tensor | tuple[Tensor, Tensor]:
-        """(B, 8, H/4, W/4) raw output; with ``features``, ``(raw, p2)``: the raw output computed without
-        gradient and the decoder's input P2 (B, F, H/4, W/4), which :meth:`raw_at` turns into the raw output at
-        chosen pixels with gradient (training: the loss reads a few per cent of the pixels)."""
+        """(B, 8, H/4, W/4) raw output; with ``features``, ``(raw, p)``: the raw output computed without
+        gradient and the FPN's top-down sum ``p`` (B, F, H/4, W/4) before its smoothing conv, which
+        :meth:`raw_at` turns into the raw output at chosen pixels with gradient (training: the loss reads a few per
+        cent of the pixels)."""
         if bev.ndim != 4 or bev.shape[1] != self.cfg.in_channels:
             raise ValueError(f"bev must be (B, {self.cfg.in_channels}, H, W), got {tuple(bev.shape)}")
         if bev.shape[-2] % 32 or bev.shape[-1] % 32:
             raise ValueError(f"bev H and W must be multiples of 32 (ResNet stride), got {tuple(bev.shape)}")
         feats = self.encoder(bev)  # C2..C5: (B, w, H/4, W/4) .. (B, 8w, H/32, W/32)
-        p2 = self.fpn(feats)  # (B, F, H/4, W/4)
         if not features:
-            return self._decoder(p2)  # (B, 8, H/4, W/4)
+            return self._decoder(self.fpn(feats))  # (B, 8, H/4, W/4)
+        p = self.fpn.top_down(feats)  # (B, F, H/4, W/4)
         with torch.no_grad():
-            raw = self._decoder(p2)  # (B, 8, H/4, W/4)
-        return raw, p2
+            raw = self._decoder(self.fpn.smooth(p))  # (B, 8, H/4, W/4)
+        return raw, p
 
     def _decoder(self, p2: Tensor) -> Tensor:
         """(B, 8, h, w) the decoder groups on P2 (B, F, h, w), in CHANNELS order.
@@ -312,27 +317,30 @@ class SCTNet(nn.Module):
         w_out = torch.block_diag(*(h.out.weight.flatten(1) for h in heads))  # (8, 4 C)
         return F.conv2d(hidden, w_out[:, :, None, None], torch.cat([h.out.bias for h in heads]))
 
-    def raw_at(self, p2: Tensor, batch_idx: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
-        """(P, 8) the decoder's raw output at P pixels, as :meth:`forward` computes it there (up to float rounding),
-        differentiable w.r.t. ``p2`` and the decoder's weights.
+    def raw_at(self, p: Tensor, batch_idx: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
+        """(P, 8) the raw output at P pixels, as :meth:`forward` computes it there (up to float rounding),
+        differentiable w.r.t. ``p`` and the weights of the FPN's smoothing conv and the decoder.
 
-        Each decoder group is a 3x3 conv (zero padding 1) -> ReLU -> 1x1 conv, so a pixel's output depends on the
-        3x3 patch of P2 about it alone: the convs become matrix products of the P patches. The backward pass then
-        costs P / (B h w) of the dense convs' (the training loss supervises a few per cent of the pixels).
+        After ``p`` every layer is a 3x3 conv (zero padding 1) or works pixel by pixel, so a pixel's output depends
+        on the 5x5 patch of ``p`` about it alone: the smoothing conv is evaluated at the pixels and their 8
+        neighbours, the decoder at the pixels, each conv as a matrix product of 3x3 patches. The backward pass then
+        costs a share of the dense convs' as small as the share of pixels (the training loss reads a few per cent).
 
         Args:
-            p2: (B, F, h, w) the decoder's input (``forward(bev, features=True)[1]``).
+            p: (B, F, h, w) the FPN's top-down sum (``forward(bev, features=True)[1]``).
             batch_idx, rows, cols: (P,) integer pixel indices (frame, output row, column).
         """
-        padded = F.pad(p2, (1, 1, 1, 1)).permute(0, 2, 3, 1)  # (B, h + 2, w + 2, F), zeros as the convs pad
-        k = torch.arange(3, device=p2.device)
-        dy, dx = k.repeat_interleave(3), k.repeat(3)  # (9,) kernel taps in (ky, kx) order
-        b, r, c = (t.to(device=p2.device, dtype=torch.long)[:, None] for t in (batch_idx, rows, cols))
-        patches = padded[b, r + dy, c + dx].flatten(1)  # (P, 9 F): tap-major, channels inner
+        b, r, c = (t.to(device=p.device, dtype=torch.long) for t in (batch_idx, rows, cols))
+        near = _taps(p.shape, b, r, c)  # (B, h, w): where the decoder reads P2
+        nb, nr, nc = torch.nonzero(near, as_tuple=True)  # (Q,)
+        pb, pr, pc = torch.nonzero(_taps(p.shape, nb, nr, nc), as_tuple=True)  # (R,): where the smoothing reads p
+        p_rows = p.permute(0, 2, 3, 1)[pb, pr, pc]  # (R, F)
+        smooth = self.fpn.smooth
+        p2_near = _conv3x3_at(p_rows, p.shape, (pb, pr, pc), smooth.weight, smooth.bias, (nb, nr, nc))  # (Q, F)
         heads = [self.heads[name] for name in CHANNELS]
-        # The 3x3 weights (C, F, 3, 3) laid out as the patches: (C, 9 F); the groups' hidden layers in one product.
-        w = torch.cat([h.conv.weight.permute(0, 2, 3, 1).flatten(1) for h in heads])  # (4 C, 9 F)
-        hidden = F.relu(F.linear(patches, w, torch.cat([h.conv.bias for h in heads])))  # (P, 4 C)
+        w3 = torch.cat([h.conv.weight for h in heads])  # (4 C, F, 3, 3): the groups' hidden layers in one product
+        b3 = torch.cat([h.conv.bias for h in heads])
+        hidden = F.relu(_conv3x3_at(p2_near, p.shape, (nb, nr, nc), w3, b3, (b, r, c)))  # (P, 4 C)
         parts = hidden.split([h.conv.out_channels for h in heads], dim=1)
         outs = [F.linear(x, h.out.weight.flatten(1), h.out.bias) for x, h in zip(parts, heads, strict=True)]
         return torch.cat(outs, dim=1)  # (P, 8)
@@ -340,6 +348,48 @@ class SCTNet(nn.Module):
     def num_parameters(self, trainable_only: bool = False) -> int:
         """Number of parameters (BatchNorm running statistics are buffers, not counted)."""
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+_TAP_OFFSETS = ((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2))
+"""The taps (ky, kx) of a 3x3 kernel in weight order; on a grid padded by 1 the tap of pixel (y, x) is (y + ky,
+x + kx)."""
+
+
+def _taps(shape: torch.Size, b: Tensor, r: Tensor, c: Tensor) -> Tensor:
+    """(B, h, w) bool: the pixels of a (B, C, h, w) grid that the 3x3 taps of pixels (b, r, c) read (the padding
+    they read is no pixel)."""
+    B, _, h, w = shape
+    read = torch.zeros(B, h + 2, w + 2, dtype=torch.bool, device=b.device)
+    for ky, kx in _TAP_OFFSETS:
+        read[b, r + ky, c + kx] = True
+    return read[:, 1:-1, 1:-1]
+
+
+def _conv3x3_at(
+    x_rows: Tensor,
+    shape: torch.Size,
+    at: tuple[Tensor, Tensor, Tensor],
+    weight: Tensor,
+    bias: Tensor | None,
+    out: tuple[Tensor, Tensor, Tensor],
+) -> Tensor:
+    """(P, C_out) a 3x3 conv (stride 1, zero padding 1) of a (B, C_in, h, w) grid at P pixels ``out``, given the
+    grid only at the pixels ``at`` it reads (``x_rows`` (R, C_in), one row per pixel of ``at``, which holds every
+    tap of ``out`` that is no padding).
+
+    The product of the pixels' 3x3 patches (P, 9 C_in) with the weights (C_out, C_in, 3, 3) laid out alike. Each
+    patch column is gathered on its own: a tap's P pixels are distinct rows, so the backward pass adds each
+    gradient once per row and gives the same numbers every run (gathering all 9 P rows at once accumulates
+    overlapping patches in an order that varies between runs on a multi-core CPU).
+    """
+    B, _, h, w = shape
+    R = x_rows.shape[0]
+    row = torch.full((B, h + 2, w + 2), R, dtype=torch.long, device=x_rows.device)  # R: the padding's zero row
+    row[at[0], at[1] + 1, at[2] + 1] = torch.arange(R, device=x_rows.device)
+    table = torch.cat([x_rows, x_rows.new_zeros(1, x_rows.shape[1])])  # (R + 1, C_in)
+    b, r, c = out
+    patches = torch.cat([table[row[b, r + ky, c + kx]] for ky, kx in _TAP_OFFSETS], dim=1)  # (P, 9 C_in)
+    return F.linear(patches, weight.permute(0, 2, 3, 1).flatten(1), bias)  # weights tap-major, channels inner
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -172,12 +172,13 @@ def training_loss(
     bev = batch["bev"].to(device, non_blocking=True)
     use_amp = cfg.train.amp and device.type == "cuda"
     net = model.module if isinstance(model, torch.nn.parallel.DistributedDataParallel) else model
-    # The loss reads the raw output at a few per cent of the pixels; for SCTNet the decoder's backward runs at
-    # those pixels alone (:meth:`SCTNet.raw_at`) instead of over the whole image: see the end of this function.
+    # The loss reads the raw output at a few per cent of the pixels; for SCTNet the backward of the layers after
+    # the FPN's top-down sum runs at those pixels alone (:meth:`SCTNet.raw_at`) instead of over the whole image:
+    # see the end of this function.
     sparse = isinstance(net, SCTNet) and torch.is_grad_enabled()
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
         if sparse:
-            raw, p2 = model(bev, features=True)  # (B, 8, 152, 152) without gradient, (B, F, 152, 152)
+            raw, top_down = model(bev, features=True)  # (B, 8, 152, 152) without gradient, (B, F, 152, 152)
             raw.requires_grad_(True)
         else:
             raw = model(bev)  # (B, 8, 152, 152)
@@ -237,12 +238,12 @@ def training_loss(
         total = total + cfg.loss.footprint * parts["footprint"]
     if sparse:
         # d total / d raw is zero but at the pixels the loss reads (drawn, footprint, 8-NN of the confidence):
-        # the decoder recomputed there with gradient, weighted by it, has the dense backward's gradient (up to
-        # float rounding). The value returned stays ``total``'s.
+        # the smoothing conv and the decoder recomputed there with gradient, weighted by it, give every parameter
+        # the dense backward's gradient (up to float rounding). The value returned stays ``total``'s.
         (grad_raw,) = torch.autograd.grad(total, raw)  # (B, 8, h, w)
         b, r, c = torch.nonzero((grad_raw != 0).any(dim=1), as_tuple=True)
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
-            at = net.raw_at(p2, b, r, c)  # (P, 8)
+            at = net.raw_at(top_down, b, r, c)  # (P, 8)
         surrogate = (at.float() * grad_raw.permute(0, 2, 3, 1)[b, r, c].float()).sum()
         total = total.detach() + (surrogate - surrogate.detach())
     stats = {k: float(v.detach()) for k, v in parts.items()}

@@ -150,7 +150,7 @@ def test_gradient_reaches_first_conv_and_heads() -> None:
 
 @pytest.mark.parametrize("channels_last", [False, True])
 def test_raw_at_is_the_output_at_those_pixels_with_its_gradient(channels_last: bool) -> None:
-    """raw_at(p2, pixels) equals forward's output there (border pixels read the zero padding as the convs do), and
+    """raw_at(p, pixels) equals forward's output there (border pixels read the zero padding as the convs do), and
     weighting it by a gradient that is zero elsewhere gives every parameter the dense backward's gradient."""
     torch.manual_seed(0)
     dense = SCTNet(ModelConfig.tiny()).train()
@@ -171,12 +171,13 @@ def test_raw_at_is_the_output_at_those_pixels_with_its_gradient(channels_last: b
 
     out = dense(bev)  # (2, 8, 16, 16)
     (out.permute(0, 2, 3, 1) * grad_out).sum().backward()
-    raw, p2 = sparse(bev, features=True)
+    raw, p = sparse(bev, features=True)
     assert not raw.requires_grad and torch.equal(raw, out.detach())
     with torch.no_grad():  # the decoder's two fused convolutions are its groups run one by one
+        p2 = sparse.fpn.smooth(p)
         groups = torch.cat([sparse.heads[name](p2) for name in CHANNELS], dim=1)
     torch.testing.assert_close(raw, groups, rtol=1e-6, atol=1e-6)
-    at = sparse.raw_at(p2, b, r, c)  # (P, 8)
+    at = sparse.raw_at(p, b, r, c)  # (P, 8)
     torch.testing.assert_close(at, out.detach().permute(0, 2, 3, 1)[b, r, c], rtol=1e-5, atol=1e-5)
     (at * g).sum().backward()
     for (name, pd), ps in zip(dense.named_parameters(), sparse.parameters(), strict=True):
