@@ -169,7 +169,8 @@ def training_loss(
     model_cfg: ModelConfig,
 ) -> tuple[torch.Tensor, dict]:
     """One batch: forward, online pseudo-GT per frame, loss. Returns (loss, statistics)."""
-    bev = batch["bev"].to(device, non_blocking=True)
+    # channels_last, as the model's weights (train): the convolutions run without reordering their inputs.
+    bev = batch["bev"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
     use_amp = cfg.train.amp and device.type == "cuda"
     net = model.module if isinstance(model, torch.nn.parallel.DistributedDataParallel) else model
     # The loss reads the raw output at a few per cent of the pixels; for SCTNet the backward of the layers after
@@ -393,7 +394,9 @@ def train(
         check_resume_settings(cfg, state, ckpt_path)
 
     torch.manual_seed(cfg.train.seed)
-    model = SCTNet(cfg.model).to(dev)
+    # channels_last (NHWC) weights and activations: the convolutions of the tiny preset ran ~30% faster forward on
+    # a 2-core CPU (oneDNN reorders NCHW tensors to its own layout at every call); cuDNN prefers it under bf16.
+    model = SCTNet(cfg.model).to(dev, memory_format=torch.channels_last)
     # foreach: one kernel per operation over all tensors (the same numbers as the per-tensor loop, bit for bit).
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, foreach=True)
     dataset = FrameDataset(root, cfg.seqs, cfg)
