@@ -172,9 +172,18 @@ def training_loss(
     bev = batch["bev"].to(device, non_blocking=True)
     use_amp = cfg.train.amp and device.type == "cuda"
     sync = torch.cuda.synchronize if device.type == "cuda" else lambda _dev: None  # CUDA runs ahead of the host
+    net = model.module if isinstance(model, torch.nn.parallel.DistributedDataParallel) else model
+    # The loss reads the raw output at a few per cent of the pixels; for SCTNet the backward of the layers after
+    # the FPN's top-down sum runs at those pixels alone (:meth:`SCTNet.raw_at`) instead of over the whole image:
+    # see the end of this function.
+    sparse = isinstance(net, SCTNet) and torch.is_grad_enabled()
     t_forward = time.perf_counter()
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
-        raw = model(bev)  # (B, 8, 152, 152)
+        if sparse:
+            raw, top_down = model(bev, features=True)  # (B, 8, 152, 152) without gradient, (B, F, 152, 152)
+            raw.requires_grad_(True)
+        else:
+            raw = model(bev)  # (B, 8, 152, 152)
     sync(device)
     forward_seconds, pgt_seconds = time.perf_counter() - t_forward, 0.0
     decoded = decode(raw.float(), model_cfg, cfg.bev)
@@ -234,6 +243,16 @@ def training_loss(
     if cfg.loss.footprint > 0:
         parts["footprint"] = footprint / max(pred["kappa"].numel(), 1)  # normalised as sct_loss's terms
         total = total + cfg.loss.footprint * parts["footprint"]
+    if sparse:
+        # d total / d raw is zero but at the pixels the loss reads (drawn, footprint, 8-NN of the confidence):
+        # the smoothing conv and the decoder recomputed there with gradient, weighted by it, give every parameter
+        # the dense backward's gradient (up to float rounding). The value returned stays ``total``'s.
+        (grad_raw,) = torch.autograd.grad(total, raw)  # (B, 8, h, w)
+        b, r, c = torch.nonzero((grad_raw != 0).any(dim=1), as_tuple=True)
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
+            at = net.raw_at(top_down, b, r, c)  # (P, 8)
+        surrogate = (at.float() * grad_raw.permute(0, 2, 3, 1)[b, r, c].float()).sum()
+        total = total.detach() + (surrogate - surrogate.detach())
     stats = {k: float(v.detach()) for k, v in parts.items()}
     stats.update(
         loss=float(total.detach()),
@@ -385,7 +404,8 @@ def train(
 
     torch.manual_seed(cfg.train.seed)
     model = SCTNet(cfg.model).to(dev)
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+    # foreach: one kernel per operation over all tensors (the same numbers as the per-tensor loop, bit for bit).
+    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, foreach=True)
     dataset = FrameDataset(root, cfg.seqs, cfg)
     if rank == 0:
         for s, gaps in dataset.skipped.items():
