@@ -14,6 +14,7 @@ anchor) crops 23,104 x 3 cylinders per frame.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,6 +69,23 @@ class PointGrid:
         order = torch.argsort(key)
         starts = torch.searchsorted(key[order], torch.arange(n_cx * n_cz + 1, device=pts.device))
         return PointGrid(pts, cell_m, origin, n_cx, n_cz, order, starts, pts.index_select(0, order))
+
+
+@functools.lru_cache(maxsize=64)
+def _offset_table(radii: tuple[float, ...], cell_m: float, device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(T, 2) cell offsets and (T,) their anchor: anchor a's block holds the cells within ``radii[a]`` of some point
+    of the centre's cell, in increasing cell order. The same few anchors are cropped many times a frame (re-crops,
+    static crops), so the table is kept; callers never write to it."""
+    blocks, owners = [], []
+    for a, r in enumerate(radii):
+        m = int(np.ceil(r / cell_m))
+        steps = torch.arange(-m, m + 1)
+        ij = torch.stack(torch.meshgrid(steps, steps, indexing="ij"), dim=-1).reshape(-1, 2)
+        gap = (ij.abs() - 1).clamp(min=0).float() * cell_m  # distance between the centre's cell and cell ij
+        ij = ij[(gap**2).sum(dim=1) <= r**2]
+        blocks.append(ij)
+        owners.append(torch.full((ij.shape[0],), a, dtype=torch.long))
+    return torch.cat(blocks).to(device), torch.cat(owners).to(device)
 
 
 def crop_cylinders(
@@ -125,16 +143,7 @@ def crop_cylinders(
     # One table of cell offsets for all anchors, relative to the cell holding the centre: anchor a's block holds the
     # cells within radius_a of some point of that cell (a disc of cells, not its bounding square: ~20 % fewer
     # candidates). Every (centre, table row) pair is then one (set, cell) candidate, all anchors in one pass.
-    blocks, owners = [], []
-    for a in range(anc.shape[0]):  # builds the small offset table only; no per-pixel work
-        m = int(np.ceil(float(radius[a]) / cell_m))
-        steps = torch.arange(-m, m + 1, device=device)
-        ij = torch.stack(torch.meshgrid(steps, steps, indexing="ij"), dim=-1).reshape(-1, 2)
-        gap = (ij.abs() - 1).clamp(min=0).float() * cell_m  # distance between the centre's cell and cell ij
-        ij = ij[(gap**2).sum(dim=1) <= float(radius[a]) ** 2]
-        blocks.append(ij)
-        owners.append(torch.full((ij.shape[0],), a, device=device, dtype=torch.long))
-    off, off_anchor = torch.cat(blocks), torch.cat(owners)  # (T, 2), (T,)
+    off, off_anchor = _offset_table(tuple(radius.tolist()), float(cell_m), str(device))  # (T, 2), (T,)
     off_cell = off[:, 0] * n_cz + off[:, 1]  # (T,) the offsets as steps of the flat cell id
     radius2 = radius**2
     one_anchor = anc.shape[0] == 1  # thresholds are then scalars, not gathered per candidate
