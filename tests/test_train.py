@@ -283,7 +283,9 @@ def test_training_loss_backward_at_the_read_pixels_gives_the_dense_gradient() ->
 
     sparse_loss, sparse_stats, sparse_grads = grads(net)
     dense_loss, dense_stats, dense_grads = grads(Dense(net))
-    assert sparse_stats["n_pos"] > 0 and sparse_stats == dense_stats and sparse_loss == dense_loss
+    timing = ("forward_seconds", "pgt_seconds")  # clocks, not values
+    untimed = lambda stats: {k: v for k, v in stats.items() if k not in timing}  # noqa: E731
+    assert sparse_stats["n_pos"] > 0 and untimed(sparse_stats) == untimed(dense_stats) and sparse_loss == dense_loss
     for (name, _), gs, gd in zip(net.named_parameters(), sparse_grads, dense_grads, strict=True):
         scale = gd.abs().max().item()
         assert scale > 0, name
