@@ -3,7 +3,8 @@ each preset on the embedded synthetic sequence 0010 (tracks prepared beforehand,
 is its compute (``seconds`` in metrics.jsonl) and its wait for the batch (``data_seconds``: scans, BEV, tracks).
 
     .venv/bin/python benchmarks/bench_train.py [--steps 6] [--device cpu|cuda] [--presets tiny,kitti]
-        [--pgt cluster_m=None --pgt recentre=0]   (PseudoGTConfig fields set for every preset)
+        [--pgt static.cluster_m=null --pgt complete.recentre=0]   (pseudo-GT settings for every preset, as
+        `sct-core train --set pgt.KEY=VALUE` takes them)
         [--against OLD_CHECKOUT] [--rounds 2]
 
 ``--against`` runs this benchmark and the older checkout's own copy of it (a clone at another commit), turn
@@ -13,7 +14,6 @@ about, ``--rounds`` times each, and prints the ratio of their median seconds per
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import json
 import subprocess
@@ -26,22 +26,7 @@ from _common import emit, emit_machine
 
 from sct_core.config import PRESETS
 from sct_core.data import ensure_sequences, resolve_root
-from sct_core.pseudo_gt import PseudoGTConfig
 from sct_core.train import train
-
-
-def pgt_overrides(items: list[str]) -> dict:
-    """``--pgt KEY=VALUE`` items as PseudoGTConfig fields (values as Python literals, else strings)."""
-    out = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or key not in PseudoGTConfig.__dataclass_fields__:
-            raise SystemExit(f"--pgt {item!r}: expected FIELD=VALUE with a PseudoGTConfig field")
-        try:
-            out[key] = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            out[key] = text
-    return out
 
 
 def _steps_seconds(checkout: Path, argv: list[str]) -> dict[str, float]:
@@ -82,7 +67,12 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--presets", default="tiny,kitti")
     parser.add_argument("--batch", type=int, default=0, help="batch size (0: the preset's)")
-    parser.add_argument("--pgt", action="append", default=[], help="PseudoGTConfig FIELD=VALUE (repeatable)")
+    parser.add_argument(
+        "--pgt",
+        action="append",
+        default=[],
+        help="pseudo-GT setting KEY=VALUE, e.g. static.cluster_m=null (repeatable)",
+    )
     parser.add_argument("--against", type=Path, default=None, help="an older checkout to compare with, turn about")
     parser.add_argument("--rounds", type=int, default=2, help="runs of each checkout with --against")
     args = parser.parse_args()
@@ -91,7 +81,7 @@ def main() -> None:
         argv += ["--batch", str(args.batch), *(x for item in args.pgt for x in ("--pgt", item))]
         compare(args.against.resolve(), argv, args.rounds)
         return
-    pgt = pgt_overrides(args.pgt)
+    pgt = [f"pgt.{item}" for item in args.pgt]
     emit_machine()
     root = ensure_sequences(resolve_root(None), ["0010"]).path
     summary = []
@@ -102,8 +92,7 @@ def main() -> None:
             cfg,
             seqs=("0010",),
             train=dataclasses.replace(cfg.train, epochs=1, batch_size=batch, frame_stride=1, log_every=1),
-            pgt=dataclasses.replace(cfg.pgt, **pgt),
-        )
+        ).with_overrides(pgt)
         with tempfile.TemporaryDirectory() as tmp:
             if args.device == "cuda":
                 torch.cuda.reset_peak_memory_stats()
