@@ -15,11 +15,13 @@ anchor) crops 23,104 x 3 cylinders per frame.
 from __future__ import annotations
 
 import functools
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy import ndimage
+from scipy import sparse
+from scipy.sparse import csgraph
 
 
 @dataclass(frozen=True)
@@ -217,7 +219,8 @@ def point_clusters(points_cam: torch.Tensor, voxel_m: float) -> torch.Tensor:
     """Connected clusters of a frame's points: (M,) int64 label of each of ``points_cam`` (M, 3), any frame.
 
     The points are binned into cubic voxels of side ``voxel_m`` and the occupied voxels that touch (26-connected:
-    faces, edges or corners) form one cluster (``scipy.ndimage.label``). Two points less than ``voxel_m`` apart
+    faces, edges or corners) form one cluster (connected components of the occupied voxels, numbered as
+    ``scipy.ndimage.label`` numbers those of the dense grid). Two points less than ``voxel_m`` apart
     always share a cluster, and a gap of ``2 * voxel_m`` or more along some axis always separates two clusters: the
     ground is not among the candidate points (track.candidate_points), so two cars parked bumper to bumper with a
     0.6 m gap, or a car under a tree's crown, fall apart at 0.3 m, while a car's own scan lines, about 0.3 m apart
@@ -230,13 +233,32 @@ def point_clusters(points_cam: torch.Tensor, voxel_m: float) -> torch.Tensor:
         return torch.zeros(0, dtype=torch.long, device=points_cam.device)
     p = points_cam.detach().to("cpu", torch.float64).numpy()
     cell = np.floor((p - p.min(axis=0)) / voxel_m).astype(np.int64)
-    shape = tuple(int(s) for s in cell.max(axis=0) + 1)
-    if np.prod(shape, dtype=np.float64) > 2e8:
+    shape = tuple(int(s) for s in cell.max(axis=0) + 2)  # one empty layer beyond the last: no neighbour wraps
+    if np.prod(shape, dtype=np.float64) > 2**62:
         raise ValueError(f"point_clusters: {n} points span {shape} voxels of {voxel_m} m; use a larger voxel_m")
-    occupied = np.zeros(shape, dtype=bool)
-    occupied[cell[:, 0], cell[:, 1], cell[:, 2]] = True
-    labels, _ = ndimage.label(occupied, structure=np.ones((3, 3, 3), dtype=bool))
-    return torch.from_numpy(labels[cell[:, 0], cell[:, 1], cell[:, 2]].astype(np.int64)).to(points_cam.device)
+    # The occupied voxels alone, as a graph (a dense grid of a real scan's 160 x 160 m is tens of millions of
+    # voxels): an edge to each of the 13 neighbours after a voxel in raster order, found among the sorted keys.
+    key = np.ravel_multi_index(tuple(cell.T), shape)
+    voxels, of_point = np.unique(key, return_inverse=True)  # sorted: raster order
+    steps = np.array([d for d in itertools.product((-1, 0, 1), repeat=3) if d > (0, 0, 0)])  # (13, 3)
+    vcell = np.stack(np.unravel_index(voxels, shape), axis=1)  # (V, 3)
+    src, dst = [], []
+    for d in steps:
+        nb = vcell + d
+        ok = (nb >= 0).all(axis=1)  # the upper side has its empty layer
+        nkey = np.ravel_multi_index(tuple(nb[ok].T), shape)
+        at = np.searchsorted(voxels, nkey)
+        hit = (at < len(voxels)) & (voxels[np.minimum(at, len(voxels) - 1)] == nkey)
+        src.append(np.nonzero(ok)[0][hit])
+        dst.append(at[hit])
+    i, j = np.concatenate(src), np.concatenate(dst)
+    graph = sparse.coo_matrix((np.ones(len(i), dtype=np.int8), (i, j)), shape=(len(voxels), len(voxels)))
+    _, comp = csgraph.connected_components(graph, directed=False)
+    # Numbered 1, 2, ... in the raster order of each cluster's first voxel, as scipy.ndimage.label numbers them.
+    _, first = np.unique(comp, return_index=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(1, len(first) + 1)
+    return torch.from_numpy(rank[comp][of_point]).to(points_cam.device)
 
 
 def nearest_cluster(crops: Crops, points_cam: torch.Tensor, centres_cam: torch.Tensor, labels: torch.Tensor) -> Crops:

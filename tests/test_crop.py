@@ -99,3 +99,21 @@ def test_crops_left_in_grid_order_hold_the_same_members_sorted_by_set() -> None:
     assert not torch.equal(loose.point, sorted_crops.point)
     key = lambda c: torch.sort(c.set_id * (len(pts) + 1) + c.point).values  # noqa: E731
     assert torch.equal(key(loose), key(sorted_crops))
+
+
+def test_point_clusters_number_the_clusters_as_the_dense_grid_labelling_does() -> None:
+    """The occupied-voxel graph gives the labels (and numbers) of scipy.ndimage.label on the dense voxel grid, for
+    clumps that touch along faces, edges and corners only."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(5)
+    centres = rng.uniform([-30, -2, 0], [30, 2, 60], (40, 3))
+    pts = np.concatenate([c + rng.normal(0, 0.4, (150, 3)) for c in centres] + [rng.uniform(-30, 30, (500, 3))])
+    for voxel in (0.3, 0.7):
+        cell = np.floor((pts - pts.min(axis=0)) / voxel).astype(np.int64)
+        grid = np.zeros(tuple(cell.max(axis=0) + 1), dtype=bool)
+        grid[tuple(cell.T)] = True
+        dense, n = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+        got = point_clusters(torch.tensor(pts, dtype=torch.float32).double(), voxel).numpy()
+        np.testing.assert_array_equal(got, dense[tuple(cell.T)])
+        assert 1 < n < len(pts)
