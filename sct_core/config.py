@@ -78,7 +78,8 @@ REMOVED_LOSS_SETTINGS: dict[str, object] = {"offset_prior_on": "all"}
 
 def without_removed(d: object, source: str) -> object:
     """A stored experiment config (:meth:`ExperimentConfig.to_json` form) without the settings this version removed,
-    where it names them with the value they always have now (a checkpoint saved before they went does).
+    where it names them with the value they always have now (a checkpoint saved before they went does), and with a
+    flat pseudo-GT section moved into its steps' sections (:func:`sct_core.pseudo_gt.nested_settings`).
 
     Raises:
         ValueError naming ``source`` and the setting when one holds another value: the run used an alternative

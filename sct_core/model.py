@@ -308,10 +308,15 @@ class SCTNet(nn.Module):
         convolutions instead of eight, which use the cores better at this width.
         """
         heads = [self.heads[name] for name in CHANNELS]
-        w = torch.cat([h.conv.weight for h in heads])  # (4 C, F, 3, 3)
-        hidden = F.relu(F.conv2d(p2, w, torch.cat([h.conv.bias for h in heads]), padding=1))  # (B, 4 C, h, w)
+        w, b = self._hidden_weights()
+        hidden = F.relu(F.conv2d(p2, w, b, padding=1))  # (B, 4 C, h, w)
         w_out = torch.block_diag(*(h.out.weight.flatten(1) for h in heads))  # (8, 4 C)
         return F.conv2d(hidden, w_out[:, :, None, None], torch.cat([h.out.bias for h in heads]))
+
+    def _hidden_weights(self) -> tuple[Tensor, Tensor]:
+        """(4 C, F, 3, 3) and (4 C,): the decoder groups' hidden 3x3 convs stacked in CHANNELS order."""
+        heads = [self.heads[name] for name in CHANNELS]
+        return torch.cat([h.conv.weight for h in heads]), torch.cat([h.conv.bias for h in heads])
 
     def raw_at(self, p: Tensor, batch_idx: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
         """(P, 8) the raw output at P pixels, as :meth:`forward` computes it there (up to float rounding),
@@ -334,8 +339,7 @@ class SCTNet(nn.Module):
         smooth = self.fpn.smooth
         p2_near = _conv3x3_at(p_rows, p.shape, (pb, pr, pc), smooth.weight, smooth.bias, (nb, nr, nc))  # (Q, F)
         heads = [self.heads[name] for name in CHANNELS]
-        w3 = torch.cat([h.conv.weight for h in heads])  # (4 C, F, 3, 3): the groups' hidden layers in one product
-        b3 = torch.cat([h.conv.bias for h in heads])
+        w3, b3 = self._hidden_weights()  # the groups' hidden layers in one product
         hidden = F.relu(_conv3x3_at(p2_near, p.shape, (nb, nr, nc), w3, b3, (b, r, c)))  # (P, 4 C)
         parts = hidden.split([h.conv.out_channels for h in heads], dim=1)
         outs = [F.linear(x, h.out.weight.flatten(1), h.out.bias) for x, h in zip(parts, heads, strict=True)]
