@@ -206,23 +206,37 @@ def lshape_yaw(
     dev = points.device
     set_id, point = _sorted_by_set(set_id, point)
     theta = torch.arange(steps, device=dev, dtype=torch.float32) * (torch.pi / 2 / steps)  # (T,)
-    xz = points.to(torch.float32)[point][:, [0, 2]]  # (P, 2)
-    c1 = xz[:, :1] * torch.cos(theta) + xz[:, 1:] * torch.sin(theta)  # (P, T) along the edge
-    c2 = -xz[:, :1] * torch.sin(theta) + xz[:, 1:] * torch.cos(theta)  # (P, T) across it
     lengths = torch.bincount(set_id, minlength=n_sets)
     if not bool((lengths > 0).any()):
         return torch.zeros(n_sets, device=dev)
-    # Distance of each point to its nearest rectangle edge, min over the four edges; computed in place (the same
-    # arithmetic as out of place, without a (P, T) allocation per step).
-    d: torch.Tensor | None = None
-    for c in (c1, c2):
-        hi = _segment_extreme(c, lengths, "max")[set_id]  # (P, T) the set's extent, per pair
-        lo = _segment_extreme(c, lengths, "min")[set_id]
-        near = torch.minimum(hi.sub_(c), torch.sub(c, lo, out=lo), out=hi)
-        d = near if d is None else torch.minimum(d, near, out=d)
-    assert d is not None
-    score = _segment_sum(d.clamp_(min=0.01).reciprocal_(), lengths)  # (S, T)
+    xz = points.to(torch.float32).index_select(0, point)[:, [0, 2]]  # (P, 2)
+    x, z = xz[:, :1], xz[:, 1:]
+    # Blocks of angles: each angle's score is computed on its own (the same arithmetic in any block), and the
+    # (P, block) temporaries of the dense mode's hundreds of thousands of pairs stay a few tens of MB (all 90
+    # angles of 300k pairs: 108 MB apiece, mapped afresh for every operation; 1.6x slower, 2-core CPU).
+    block = max(1, _LSHAPE_ELEMENTS // max(1, point.numel()))
+    scores = []
+    for a in range(0, steps, block):
+        th = theta[a : a + block]
+        cos, sin = torch.cos(th), torch.sin(th)
+        c1 = x * cos + z * sin  # (P, t) along the edge
+        c2 = -x * sin + z * cos  # (P, t) across it
+        # Distance of each point to its nearest rectangle edge, min over the four edges; computed in place (the
+        # same arithmetic as out of place, without a (P, t) allocation per step).
+        d: torch.Tensor | None = None
+        for c in (c1, c2):
+            hi = _segment_extreme(c, lengths, "max").index_select(0, set_id)  # (P, t) the set's extent, per pair
+            lo = _segment_extreme(c, lengths, "min").index_select(0, set_id)
+            near = torch.minimum(hi.sub_(c), torch.sub(c, lo, out=lo), out=hi)
+            d = near if d is None else torch.minimum(d, near, out=d)
+        assert d is not None
+        scores.append(_segment_sum(d.clamp_(min=0.01).reciprocal_(), lengths))  # (S, t)
+    score = torch.cat(scores, dim=1)  # (S, T)
     return theta[score.argmax(dim=1)] * (lengths > 0)
+
+
+_LSHAPE_ELEMENTS = 1 << 23
+"""Pairs x angles that :func:`lshape_yaw` holds at once (32 MB per temporary)."""
 
 
 GROUND_GAP_M = 0.2

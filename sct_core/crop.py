@@ -231,25 +231,25 @@ def point_clusters(points_cam: torch.Tensor, voxel_m: float) -> torch.Tensor:
     n = points_cam.shape[0]
     if n == 0:
         return torch.zeros(0, dtype=torch.long, device=points_cam.device)
-    p = points_cam.detach().to("cpu", torch.float64).numpy()
-    cell = np.floor((p - p.min(axis=0)) / voxel_m).astype(np.int64)
-    shape = tuple(int(s) for s in cell.max(axis=0) + 2)  # one empty layer beyond the last: no neighbour wraps
+    p = points_cam.detach().to("cpu", torch.float64)
+    # One empty layer of voxels on each side: a neighbour's key is then the voxel's key plus a constant step, and
+    # no step wraps from one row of the raster to the next. (torch for the arithmetic: numpy's reductions along
+    # the rows of an (M, 3) array are ten times slower.)
+    cell_t = torch.floor((p - p.min(dim=0).values) / voxel_m).long() + 1
+    shape = tuple(int(s) for s in cell_t.max(dim=0).values + 2)
     if np.prod(shape, dtype=np.float64) > 2**62:
         raise ValueError(f"point_clusters: {n} points span {shape} voxels of {voxel_m} m; use a larger voxel_m")
     # The occupied voxels alone, as a graph (a dense grid of a real scan's 160 x 160 m is tens of millions of
     # voxels): an edge to each of the 13 neighbours after a voxel in raster order, found among the sorted keys.
-    key = np.ravel_multi_index(tuple(cell.T), shape)
-    voxels, of_point = np.unique(key, return_inverse=True)  # sorted: raster order
-    steps = np.array([d for d in itertools.product((-1, 0, 1), repeat=3) if d > (0, 0, 0)])  # (13, 3)
-    vcell = np.stack(np.unravel_index(voxels, shape), axis=1)  # (V, 3)
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    voxels, of_point = np.unique(cell_t.numpy() @ strides, return_inverse=True)  # raster keys, sorted
+    steps = [int(np.dot(d, strides)) for d in itertools.product((-1, 0, 1), repeat=3) if d > (0, 0, 0)]
     src, dst = [], []
-    for d in steps:
-        nb = vcell + d
-        ok = (nb >= 0).all(axis=1)  # the upper side has its empty layer
-        nkey = np.ravel_multi_index(tuple(nb[ok].T), shape)
-        at = np.searchsorted(voxels, nkey)
-        hit = (at < len(voxels)) & (voxels[np.minimum(at, len(voxels) - 1)] == nkey)
-        src.append(np.nonzero(ok)[0][hit])
+    last = len(voxels) - 1
+    for step in steps:
+        at = np.searchsorted(voxels, voxels + step)  # the shifted keys are sorted too
+        hit = voxels[np.minimum(at, last)] == voxels + step
+        src.append(np.nonzero(hit)[0])
         dst.append(at[hit])
     i, j = np.concatenate(src), np.concatenate(dst)
     graph = sparse.coo_matrix((np.ones(len(i), dtype=np.int8), (i, j)), shape=(len(voxels), len(voxels)))

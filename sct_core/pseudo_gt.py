@@ -884,72 +884,77 @@ def pseudo_gt_frame(
     if positions.shape[0] != cfg.K + 1:
         raise ValueError(f"positions hold {positions.shape[0] - 1} tracked frames, the config says K = {cfg.K}")
     frame_points = points_t.to(device=device, dtype=torch.float32)
-    labels = point_clusters(frame_points, cfg.static.cluster_m) if cfg.static.cluster_m is not None else None
     T_cam_velo = T_cam_velo.to(device=device, dtype=torch.float32)
     T_velo_cam = torch.linalg.inv(T_cam_velo)
     anchors = cfg.anchors(device)
 
+    # The draw keeps kappa's graph (the robust confidence is what the loss compares); every step after it makes
+    # targets, without autograd's bookkeeping (a tenth of a sampled frame's time).
     draw = sample_step(centres_velo, kappa, T_cam_velo, cfg, dense, generator)
-    # A few drawn pixels: one grid per point set, searched by all of its crops (the frame's, the re-crops, the
-    # static ones), as building it is most of a small crop's cost. Many (the dense mode): each crop builds its own
-    # over the points in its centres' height band, which is faster there (2.64 s a frame against 2.85, 2 cores).
-    few = draw.index.numel() <= _CROP_EACH_ANCHOR_FROM
-    tracked_grid = PointGrid.build(positions[0]) if few and positions.shape[1] else None
-    frame_grid = PointGrid.build(frame_points) if few and frame_points.shape[0] else None
-
-    tracked = crop_and_track_step(positions, draw.centres_cam, anchors, cfg, tracked_grid)
-    scores = score_step(tracked, anchors, cfg)
-    ignore, held, like = static_pixels_step(frame_points, labels, draw, scores.positive, anchors, cfg, frame_grid)
-    centre, dims, ry, completed_by = refit_step(positions, draw, tracked, scores, anchors, cfg, tracked_grid)
-    empty = torch.zeros(0, dtype=torch.long, device=device)
-    targets = _Targets(
-        positive=scores.positive.clone(),
-        ignore=ignore,
-        held=held,
-        anchor=scores.anchor.clone(),
-        centre=centre.clone(),
-        dims=dims.clone(),
-        ry=ry.clone(),
-        completed_by=completed_by,
-        static=torch.zeros_like(scores.positive),
-        short_face=torch.zeros_like(scores.positive),
-        static_row=empty,
-        static_point=empty,
-    )
-    static_targets_step(frame_points, labels, draw, targets, like, anchors, cfg, frame_grid)
-
-    pos = targets.positive
-    velo = boxes_fit_to_velo(targets.centre, targets.dims, targets.ry, T_velo_cam)
+    with torch.inference_mode():
+        labels = point_clusters(frame_points, cfg.static.cluster_m) if cfg.static.cluster_m is not None else None
+        # A few drawn pixels: one grid per point set, searched by all of its crops (the frame's, the re-crops, the
+        # static ones), as building it is most of a small crop's cost. Many (the dense mode): each crop builds its
+        # own over the points in its centres' height band, which is faster there (2.64 s a frame against 2.85).
+        few = draw.index.numel() <= _CROP_EACH_ANCHOR_FROM
+        tracked_grid = PointGrid.build(positions[0]) if few and positions.shape[1] else None
+        frame_grid = PointGrid.build(frame_points) if few and frame_points.shape[0] else None
+        tracked = crop_and_track_step(positions, draw.centres_cam, anchors, cfg, tracked_grid)
+        scores = score_step(tracked, anchors, cfg)
+        ignore, held, like = static_pixels_step(frame_points, labels, draw, scores.positive, anchors, cfg, frame_grid)
+        centre, dims, ry, completed_by = refit_step(positions, draw, tracked, scores, anchors, cfg, tracked_grid)
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        targets = _Targets(
+            positive=scores.positive.clone(),
+            ignore=ignore,
+            held=held,
+            anchor=scores.anchor.clone(),
+            centre=centre.clone(),
+            dims=dims.clone(),
+            ry=ry.clone(),
+            completed_by=completed_by,
+            static=torch.zeros_like(scores.positive),
+            short_face=torch.zeros_like(scores.positive),
+            static_row=empty,
+            static_point=empty,
+        )
+        static_targets_step(frame_points, labels, draw, targets, like, anchors, cfg, frame_grid)
+        pos = targets.positive
+        velo = boxes_fit_to_velo(targets.centre, targets.dims, targets.ry, T_velo_cam)
+        trace = (
+            _trace(
+                draw,
+                tracked,
+                scores,
+                targets,
+                velo,
+                kappa,
+                centres_velo,
+                positions,
+                frame_points,
+                anchors,
+                cfg,
+                dense,
+                point_index,
+                meta,
+            )
+            if with_trace
+            else None
+        )
+    # Normal tensors again (clones): the loss saves its targets for the backward, which inference tensors refuse.
     result = PseudoGT(
         pixel_index=draw.index,
-        positive=pos,
-        ignore=targets.ignore,
-        centre_velo=velo[:, :3],
-        dims_lwh=velo[:, 3:6],
-        yaw_velo=velo[:, 6],
+        positive=pos.clone(),
+        ignore=targets.ignore.clone(),
+        centre_velo=velo[:, :3].clone(),
+        dims_lwh=velo[:, 3:6].clone(),
+        yaw_velo=velo[:, 6].clone(),
         kappa=(pos | held).float(),
         kappa_robust_pred=draw.robust,
-        anchor=targets.anchor,
-        static=targets.static,
+        anchor=targets.anchor.clone(),
+        static=targets.static.clone(),
     )
-    if not with_trace:
-        return result, None
-    return result, _trace(
-        draw,
-        tracked,
-        scores,
-        targets,
-        velo,
-        kappa,
-        centres_velo,
-        positions,
-        frame_points,
-        anchors,
-        cfg,
-        dense,
-        point_index,
-        meta,
-    )
+    return result, trace
 
 
 def _trace(

@@ -165,7 +165,9 @@ def robust_confidence(kappa: torch.Tensor, centres: torch.Tensor, index: torch.T
     """
     if index.numel() == 0:
         return kappa[:0]
-    nn = knn_indices(centres[index].detach(), centres.detach(), k + 1)  # k + 2 boxes: itself and k + 1 others
+    with torch.inference_mode():  # the neighbours are chosen, not differentiated: no autograd bookkeeping
+        nn = knn_indices(centres[index].detach(), centres.detach(), k + 1)  # k + 2 boxes: itself and k + 1 others
+    nn = nn.clone()  # a normal tensor: the gather below saves it for the backward
     # Drop the box itself from its neighbour list (wherever it appears), keep its k nearest others.
     is_self = nn == index[:, None]
     order = torch.argsort(is_self.to(torch.int8), dim=1, stable=True)

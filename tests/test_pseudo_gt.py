@@ -75,6 +75,24 @@ def test_pseudo_gt_frame_finds_the_moving_car(tmp_path: Path) -> None:
     assert set(members.tolist()) == set(range(800))
 
 
+def test_the_targets_are_ordinary_tensors_a_loss_saves_for_its_backward() -> None:
+    """The steps after the draw run in inference mode; what they return must still enter an autograd graph."""
+    rng = np.random.default_rng(4)
+    car = box_surface_points(np.array([1.0, 0.9, 12.0]), np.array([4.2, 1.5, 1.8]), 0.0, 800, rng)
+    positions = torch.tensor(np.stack([car + [0.8 * k, 0.0, 0.0] for k in range(4)]), dtype=torch.float32)
+    T_cam_velo = torch.tensor([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    centres_velo = torch.tensor([[1.0, 0.9, 12.0], [10.0, 0.0, 30.0]]) @ torch.linalg.inv(T_cam_velo)[:3, :3].T
+    kappa = torch.tensor([0.5, 0.01], requires_grad=True)
+    target, _ = frame_targets(centres_velo, kappa, positions, T_cam_velo, PseudoGTConfig(), dense=True)
+    fields = {f.name: getattr(target, f.name) for f in dataclasses.fields(target)}
+    assert [name for name, t in fields.items() if t.is_inference()] == []
+    assert target.positive.tolist() == [True, False]
+    # Products save both factors for the backward: an inference tensor among them would raise here.
+    loss = (target.kappa * target.kappa_robust_pred).sum() + (target.centre_velo * kappa[:, None]).sum()
+    loss.backward()
+    assert kappa.grad is not None and bool((kappa.grad != 0).all())
+
+
 def test_boxes_fit_to_velo_with_an_axis_permutation() -> None:
     T_velo_cam = torch.tensor([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0, 0, 0, 1.0]])
     b = boxes_fit_to_velo(
