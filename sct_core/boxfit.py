@@ -19,11 +19,12 @@ zero dims and yaw 0, collinear or coincident points a defined yaw (atan2(0, 0) =
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
+
+from sct_core.segments import CHUNK_VALUES, segment_extreme, segment_sum, set_ranges, sorted_by_set
 
 
 @dataclass(frozen=True)
@@ -35,34 +36,6 @@ class FittedBoxes:
     dims: torch.Tensor
     ry: torch.Tensor
     n_points: torch.Tensor
-
-
-def _segment_sum(values: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
-    """Sum of ``values`` (P, ...) over consecutive segments of ``lengths`` (S,) -> (S, ...); empty segments 0."""
-    return torch.segment_reduce(values, "sum", lengths=lengths, axis=0, unsafe=True)
-
-
-def _segment_extreme(values: torch.Tensor, lengths: torch.Tensor, reduce: str) -> torch.Tensor:
-    """Max or min of ``values`` (P, ...) over consecutive segments -> (S, ...); empty segments 0."""
-    # Both ways give the same extremes (a max is exact). Measured on a 2-core CPU (torch 2.13): for rows of a few
-    # values (a box's K+1 x 3 extents) segment_reduce is 4-7 times faster than scatter_reduce; for wide rows (the
-    # 90 angles of lshape_yaw) scatter_reduce is 1.5 times faster.
-    if math.prod(values.shape[1:]) <= 16:
-        out = torch.segment_reduce(values, reduce, lengths=lengths, axis=0, unsafe=True)
-        empty = (lengths == 0).view(-1, *([1] * (values.dim() - 1)))
-        return out.masked_fill(empty, 0.0)
-    seg = torch.repeat_interleave(torch.arange(len(lengths), device=values.device), lengths)
-    index = seg.view(-1, *([1] * (values.dim() - 1))).expand_as(values)
-    out = torch.zeros((len(lengths), *values.shape[1:]), dtype=values.dtype, device=values.device)
-    return out.scatter_reduce(0, index, values, {"max": "amax", "min": "amin"}[reduce], include_self=False)
-
-
-def _sorted_by_set(set_id: torch.Tensor, point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Membership pairs (P,) sorted by set (stable), as the segment reductions need; already sorted pairs pass."""
-    if set_id.numel() > 1 and bool((set_id[1:] < set_id[:-1]).any()):
-        order = torch.argsort(set_id, stable=True)
-        set_id, point = set_id[order], point[order]
-    return set_id, point
 
 
 def fit_boxes(
@@ -88,32 +61,75 @@ def fit_boxes(
     Returns:
         :class:`FittedBoxes`.
     """
-    k1 = positions.shape[0]
-    dev = positions.device
-    # (P, K+1, 3); float32 is enough: moments are taken about each set's mean (two passes), never raw squares.
-    set_id, point = _sorted_by_set(set_id, point)
-    q = positions.permute(1, 0, 2).to(torch.float32).contiguous().index_select(0, point)  # (P, K+1, 3), one gather
+    if pca not in ("ground", "3d"):
+        raise ValueError(f"pca must be 'ground' or '3d', got {pca!r}")
+    if centre not in ("mean", "extent"):
+        raise ValueError(f"centre must be 'mean' or 'extent', got {centre!r}")
+    set_id, point = sorted_by_set(set_id, point)
     lengths = torch.bincount(set_id, minlength=n_sets)  # (S,)
+    by_point = positions.permute(1, 0, 2).to(torch.float32).contiguous()  # (M, K+1, 3): a pair's frames in one row
+    # Two passes over runs of sets (the pairs' temporaries of a run stay in the cache): each set's mean and second
+    # moments, then its extents about the mean at the yaw found in between. The yaw is computed for all sets at
+    # once: a vectorised atan2 or cos and its scalar tail differ in the last bit, so each set's yaw must not
+    # depend on where a run cut the array.
+    ranges = set_ranges(lengths, CHUNK_VALUES // (3 * positions.shape[0]), positions.device)
+    moments = [_set_moments(by_point, point[p0:p1], lengths[s0:s1], pca) for s0, s1, p0, p1 in ranges]
+    mean = torch.cat([m for m, _ in moments])  # (S, K+1, 3)
+    second = torch.cat([m for _, m in moments])  # (S, K+1, 3) sxx, szz, sxz, or (S, K+1, 3, 3) covariance
+    phi = _principal_yaw(second, pca)  # (S, K+1)
+    cos, sin = torch.cos(phi), torch.sin(phi)
+    extents = [
+        _set_extents(by_point, point[p0:p1], lengths[s0:s1], mean[s0:s1], cos[s0:s1], sin[s0:s1])
+        for s0, s1, p0, p1 in ranges
+    ]
+    hi = torch.cat([e for e, _ in extents])  # (S, K+1, 3) in the box frame, about the mean
+    lo = torch.cat([e for _, e in extents])
+    dims = hi - lo
+    ctr = mean
+    if centre == "extent":
+        mid = (hi + lo) / 2  # in the rotated frame: rotate back and add to the mean
+        ctr = mean + torch.stack(
+            [cos * mid[..., 0] - sin * mid[..., 2], mid[..., 1], sin * mid[..., 0] + cos * mid[..., 2]], dim=-1
+        )
     n = lengths.to(torch.float32)
-    n_safe = n.clamp(min=1.0)[:, None, None]
-    mean = _segment_sum(q, lengths) / n_safe  # (S, K+1, 3)
-    # In place, and into preallocated outputs below: the same arithmetic with fewer passes over (P, K+1, 3).
+    empty = n == 0
+    ctr = torch.where(empty[:, None, None], fallback_centre.to(ctr.dtype)[:, None, :].expand_as(ctr), ctr)
+    return FittedBoxes(centre=ctr.float(), dims=dims.float(), ry=(-phi).float(), n_points=n.long())
+
+
+def _set_moments(
+    by_point: torch.Tensor, point: torch.Tensor, lengths: torch.Tensor, pca: str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean (S, K+1, 3) of each set's positions ``by_point`` (M, K+1, 3) at its pairs' ``point`` (P,) (sorted by
+    set, ``lengths`` (S,) each), and the second moments about it: (S, K+1, 3) sxx, szz, sxz in the ground plane,
+    or (S, K+1, 3, 3) with ``pca="3d"``. float32 is enough: the moments are taken about the mean (two passes),
+    never as raw squares."""
+    k1 = by_point.shape[1]
+    q = by_point.index_select(0, point)  # (P, K+1, 3), one gather
+    n_safe = lengths.to(torch.float32).clamp(min=1.0)[:, None, None]
+    mean = segment_sum(q, lengths) / n_safe
+    # In place, and into preallocated outputs: the same arithmetic with fewer passes over (P, K+1, 3).
     d = q.sub_(torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0]))  # pairs are sorted by set
-    if pca == "ground":
-        # The three second moments in one reduction (each column is summed on its own, in the same order).
-        dx, dz = d[..., 0], d[..., 2]
-        moments = torch.empty_like(d)
-        torch.mul(dx, dx, out=moments[..., 0])
-        torch.mul(dz, dz, out=moments[..., 1])
-        torch.mul(dx, dz, out=moments[..., 2])
-        sxx, szz, sxz = _segment_sum(moments, lengths).unbind(-1)
-        del moments
-        # Angle of the first principal axis in the x-z plane; atan2(0, 0) = 0 for degenerate sets.
-        phi = 0.5 * torch.atan2(2.0 * sxz, sxx - szz)
-    elif pca == "3d":
+    if pca == "3d":
         outer = d[..., :, None] * d[..., None, :]  # (P, K+1, 3, 3)
-        cov = _segment_sum(outer.reshape(outer.shape[0], k1, 9), lengths).reshape(n_sets, k1, 3, 3)
-        cov = cov + torch.eye(3, dtype=cov.dtype, device=dev) * 1e-12
+        return mean, segment_sum(outer.reshape(outer.shape[0], k1, 9), lengths).reshape(-1, k1, 3, 3)
+    # The three second moments in one reduction (each column is summed on its own, in the same order).
+    dx, dz = d[..., 0], d[..., 2]
+    moments = torch.empty_like(d)
+    torch.mul(dx, dx, out=moments[..., 0])
+    torch.mul(dz, dz, out=moments[..., 1])
+    torch.mul(dx, dz, out=moments[..., 2])
+    return mean, segment_sum(moments, lengths)
+
+
+def _principal_yaw(second: torch.Tensor, pca: str) -> torch.Tensor:
+    """(S, K+1) angle phi of each set's first principal axis in the x-z plane, in (-pi/2, pi/2], from its second
+    moments (:func:`_set_moments`); atan2(0, 0) = 0 for degenerate sets."""
+    if pca == "ground":
+        sxx, szz, sxz = second.unbind(-1)
+        phi = 0.5 * torch.atan2(2.0 * sxz, sxx - szz)
+    else:
+        cov = second + torch.eye(3, dtype=second.dtype, device=second.device) * 1e-12
         _, vecs = torch.linalg.eigh(cov)
         e = vecs[..., :, 2]  # eigenvector of the largest eigenvalue
         ex = torch.where(e[..., 0] < 0, -e[..., 0], e[..., 0])
@@ -121,32 +137,29 @@ def fit_boxes(
         phi = torch.atan2(ez, ex)
         phi = torch.where(phi > torch.pi / 2, phi - torch.pi, phi)
         phi = torch.where(phi <= -torch.pi / 2, phi + torch.pi, phi)
-    else:
-        raise ValueError(f"pca must be 'ground' or '3d', got {pca!r}")
     # Keep yaw in (-pi/2, pi/2]: a box is the same under a half turn.
-    phi = torch.where(phi <= -torch.pi / 2, phi + torch.pi, phi)
-    # Rotate by -r about y: the principal axis maps onto +x.
-    c = torch.repeat_interleave(torch.cos(phi), lengths, dim=0, output_size=q.shape[0])  # (P, K+1)
-    s = torch.repeat_interleave(torch.sin(phi), lengths, dim=0, output_size=q.shape[0])
+    return torch.where(phi <= -torch.pi / 2, phi + torch.pi, phi)
+
+
+def _set_extents(
+    by_point: torch.Tensor,
+    point: torch.Tensor,
+    lengths: torch.Tensor,
+    mean: torch.Tensor,
+    cos: torch.Tensor,
+    sin: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Largest and smallest (S, K+1, 3) offsets of each set's points from its ``mean`` (S, K+1, 3) in its box
+    frame, rotated by -phi about y (``cos``, ``sin`` (S, K+1) of phi) so that the principal axis maps onto +x."""
+    q = by_point.index_select(0, point)
+    d = q.sub_(torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0]))
+    c = torch.repeat_interleave(cos, lengths, dim=0, output_size=q.shape[0])  # (P, K+1)
+    s = torch.repeat_interleave(sin, lengths, dim=0, output_size=q.shape[0])
     local = torch.empty_like(d)  # (c dx + s dz, dy, c dz - s dx)
     torch.mul(c, d[..., 0], out=local[..., 0]).add_(s * d[..., 2])
     local[..., 1] = d[..., 1]
     torch.mul(c, d[..., 2], out=local[..., 2]).sub_(s * d[..., 0])
-    hi = _segment_extreme(local, lengths, "max")
-    lo = _segment_extreme(local, lengths, "min")
-    dims = hi - lo
-    ctr = mean
-    if centre == "extent":
-        mid = (hi + lo) / 2  # in the rotated frame: rotate back and add to the mean
-        cphi, sphi = torch.cos(phi), torch.sin(phi)
-        ctr = mean + torch.stack(
-            [cphi * mid[..., 0] - sphi * mid[..., 2], mid[..., 1], sphi * mid[..., 0] + cphi * mid[..., 2]], dim=-1
-        )
-    elif centre != "mean":
-        raise ValueError(f"centre must be 'mean' or 'extent', got {centre!r}")
-    empty = n == 0
-    ctr = torch.where(empty[:, None, None], fallback_centre.to(ctr.dtype)[:, None, :].expand_as(ctr), ctr)
-    return FittedBoxes(centre=ctr.float(), dims=dims.float(), ry=(-phi).float(), n_points=n.long())
+    return segment_extreme(local, lengths, "max"), segment_extreme(local, lengths, "min")
 
 
 def set_means(
@@ -162,10 +175,10 @@ def set_means(
         n_sets: S.
         frames: which of the K+1 frames, e.g. [0, K] for the motion of each set.
     """
-    set_id, point = _sorted_by_set(set_id, point)
+    set_id, point = sorted_by_set(set_id, point)
     q = positions[frames].permute(1, 0, 2).to(torch.float32)[point]  # (P, F, 3)
     lengths = torch.bincount(set_id, minlength=n_sets)
-    mean = _segment_sum(q, lengths) / lengths.to(torch.float32).clamp(min=1.0)[:, None, None]
+    mean = segment_sum(q, lengths) / lengths.to(torch.float32).clamp(min=1.0)[:, None, None]
     return mean, lengths
 
 
@@ -204,7 +217,7 @@ def lshape_yaw(
         (S,) phi, edge axis (cos phi, 0, sin phi); 0 for empty sets.
     """
     dev = points.device
-    set_id, point = _sorted_by_set(set_id, point)
+    set_id, point = sorted_by_set(set_id, point)
     theta = torch.arange(steps, device=dev, dtype=torch.float32) * (torch.pi / 2 / steps)  # (T,)
     lengths = torch.bincount(set_id, minlength=n_sets)
     if not bool((lengths > 0).any()):
@@ -225,12 +238,12 @@ def lshape_yaw(
         # same arithmetic as out of place, without a (P, t) allocation per step).
         d: torch.Tensor | None = None
         for c in (c1, c2):
-            hi = _segment_extreme(c, lengths, "max").index_select(0, set_id)  # (P, t) the set's extent, per pair
-            lo = _segment_extreme(c, lengths, "min").index_select(0, set_id)
+            hi = segment_extreme(c, lengths, "max").index_select(0, set_id)  # (P, t) the set's extent, per pair
+            lo = segment_extreme(c, lengths, "min").index_select(0, set_id)
             near = torch.minimum(hi.sub_(c), torch.sub(c, lo, out=lo), out=hi)
             d = near if d is None else torch.minimum(d, near, out=d)
         assert d is not None
-        scores.append(_segment_sum(d.clamp_(min=0.01).reciprocal_(), lengths))  # (S, t)
+        scores.append(segment_sum(d.clamp_(min=0.01).reciprocal_(), lengths))  # (S, t)
     score = torch.cat(scores, dim=1)  # (S, T)
     return theta[score.argmax(dim=1)] * (lengths > 0)
 
@@ -306,11 +319,11 @@ def fit_amodal(
         :class:`AmodalBoxes`; empty sets get zero dims at the origin.
     """
     dev = points.device
-    set_id, point = _sorted_by_set(set_id, point)
+    set_id, point = sorted_by_set(set_id, point)
     q = points.to(torch.float32).index_select(0, point)  # (P, 3)
     lengths = torch.bincount(set_id, minlength=n_sets)
     n_safe = lengths.clamp(min=1).to(torch.float32)[:, None]
-    mean = _segment_sum(q, lengths) / n_safe  # (S, 3)
+    mean = segment_sum(q, lengths) / n_safe  # (S, 3)
     d = q.sub_(torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0]))
     c, s = torch.cos(phi), torch.sin(phi)
     cp, sp = c.index_select(0, set_id), s.index_select(0, set_id)
@@ -318,8 +331,8 @@ def fit_amodal(
     torch.mul(cp, d[:, 0], out=local[:, 0]).add_(sp * d[:, 2])
     local[:, 1] = d[:, 1]
     torch.mul(cp, d[:, 2], out=local[:, 2]).sub_(sp * d[:, 0])
-    hi = _segment_extreme(local, lengths, "max")  # (S, 3) in the box frame, about the mean
-    lo = _segment_extreme(local, lengths, "min")
+    hi = segment_extreme(local, lengths, "max")  # (S, 3) in the box frame, about the mean
+    lo = segment_extreme(local, lengths, "min")
     visible = hi - lo
 
     def to_camera(local: torch.Tensor) -> torch.Tensor:  # (S, 3) box-frame offsets about the mean -> camera
@@ -390,8 +403,8 @@ def consistent_members(
     for _ in range(2):
         w = keep.to(torch.float32)
         lengths = torch.bincount(set_id, minlength=n_sets)
-        total = _segment_sum(disp * w[:, None], lengths)
-        count = _segment_sum(w, lengths).clamp(min=1.0)
+        total = segment_sum(disp * w[:, None], lengths)
+        count = segment_sum(w, lengths).clamp(min=1.0)
         mean = (total / count[:, None])[set_id]
         keep = torch.linalg.norm(disp - mean, dim=1) <= max_residual_m
     return keep

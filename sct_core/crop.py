@@ -23,6 +23,8 @@ import torch
 from scipy import sparse
 from scipy.sparse import csgraph
 
+from sct_core.segments import CHUNK_VALUES, set_ranges
+
 
 @dataclass(frozen=True)
 class Crops:
@@ -95,7 +97,7 @@ def crop_cylinders(
     centres_cam: torch.Tensor,
     anchors: torch.Tensor,
     cell_m: float = 0.5,
-    max_pairs_per_chunk: int = 4_000_000,
+    max_pairs_per_chunk: int = 1_000_000,
     grid: PointGrid | None = None,
     by_point: bool = True,
 ) -> Crops:
@@ -106,7 +108,9 @@ def crop_cylinders(
         centres_cam: (S, 3) predicted box centres, same frame.
         anchors: (A, 3) anchor sizes (a_x, a_y, a_z) in metres, camera axes.
         cell_m: grid cell of the candidate search (any positive value gives the same result).
-        max_pairs_per_chunk: bound on the candidate pairs materialised at once (memory).
+        max_pairs_per_chunk: bound on the candidate pairs materialised at once (memory; small enough for the
+            temporaries to stay in the cache and in memory the allocator reuses: 1.2 to 1.5 times faster than 4 M
+            in the dense mode, 2-core CPU).
         grid: :meth:`PointGrid.build` of ``points_cam``, when the caller crops the same points again (its
             ``cell_m`` is used); None: built here over the points within the centres' height band.
         by_point: sort each set's members by point, so that they come in the same order whichever grid found
@@ -276,16 +280,22 @@ def nearest_cluster(crops: Crops, points_cam: torch.Tensor, centres_cam: torch.T
     A = crops.n_sets // max(1, centres_cam.shape[0])
     # index_select on the x-z columns taken first: a third of the data of gathering whole points (hot in the dense
     # mode, millions of pairs).
-    xz = points_cam[:, [0, 2]].float().index_select(0, crops.point)
-    d = xz - centres_cam[:, [0, 2]].float().index_select(0, crops.set_id // A)
-    dist = d.pow_(2).sum(dim=1)
-    nearest = torch.full((crops.n_sets,), float("inf"), device=dist.device).scatter_reduce(
-        0, crops.set_id, dist, reduce="amin"
-    )
-    lab = labels.index_select(0, crops.point)
-    # The nearest member's label (the largest among ties, so that the choice does not depend on the order).
-    own = torch.full((crops.n_sets,), -1, dtype=torch.long, device=dist.device).scatter_reduce(
-        0, crops.set_id, torch.where(dist == nearest.index_select(0, crops.set_id), lab, -1), reduce="amax"
-    )
-    keep = torch.nonzero(lab == own.index_select(0, crops.set_id), as_tuple=True)[0]
+    xz_points, xz_centres = points_cam[:, [0, 2]].float(), centres_cam[:, [0, 2]].float()
+    # A set's cut depends on its own members alone: runs of sets whose temporaries stay in the cache (the dense
+    # mode's 5.8 M context pairs at once: 1.5 times slower on a 2-core CPU).
+    lengths = torch.bincount(crops.set_id, minlength=crops.n_sets)
+    kept = []
+    for s0, s1, p0, p1 in set_ranges(lengths, CHUNK_VALUES // 4, crops.set_id.device):
+        set_id, point = crops.set_id[p0:p1], crops.point[p0:p1]
+        local = set_id - s0
+        d = xz_points.index_select(0, point) - xz_centres.index_select(0, set_id // A)
+        dist = d.pow_(2).sum(dim=1)
+        nearest = torch.full((s1 - s0,), float("inf"), device=dist.device).scatter_reduce(0, local, dist, reduce="amin")
+        lab = labels.index_select(0, point)
+        # The nearest member's label (the largest among ties, so that the choice does not depend on the order).
+        own = torch.full((s1 - s0,), -1, dtype=torch.long, device=dist.device).scatter_reduce(
+            0, local, torch.where(dist == nearest.index_select(0, local), lab, -1), reduce="amax"
+        )
+        kept.append(torch.nonzero(lab == own.index_select(0, local), as_tuple=True)[0] + p0)
+    keep = torch.cat(kept)
     return Crops(crops.set_id.index_select(0, keep), crops.point.index_select(0, keep), crops.n_sets)

@@ -221,12 +221,12 @@ def test_lshape_yaw_finds_the_edges_of_an_l_where_the_principal_axis_runs_betwee
 
 @pytest.mark.parametrize("seed", range(5))
 def test_segment_extremes_equal_a_loop_over_segments_and_zero_the_empty_ones(seed: int) -> None:
-    from sct_core.boxfit import _segment_extreme
+    from sct_core.segments import segment_extreme
 
     g = torch.Generator().manual_seed(seed)
     lengths = torch.randint(0, 4, (9,), generator=g)
     values = torch.randn(int(lengths.sum()), 5, generator=g)
     for reduce, fn in (("max", torch.amax), ("min", torch.amin)):
-        out = _segment_extreme(values, lengths, reduce)
+        out = segment_extreme(values, lengths, reduce)
         want = torch.stack([fn(v, 0) if len(v) else torch.zeros(5) for v in torch.split(values, lengths.tolist())])
         assert torch.equal(out, want), reduce
