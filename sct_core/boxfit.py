@@ -73,17 +73,23 @@ def fit_boxes(
     # once: a vectorised atan2 or cos and its scalar tail differ in the last bit, so each set's yaw must not
     # depend on where a run cut the array.
     ranges = set_ranges(lengths, CHUNK_VALUES // (3 * positions.shape[0]), positions.device)
-    moments = [_set_moments(by_point, point[p0:p1], lengths[s0:s1], pca) for s0, s1, p0, p1 in ranges]
-    mean = torch.cat([m for m, _ in moments])  # (S, K+1, 3)
-    second = torch.cat([m for _, m in moments])  # (S, K+1, 3) sxx, szz, sxz, or (S, K+1, 3, 3) covariance
-    phi = _principal_yaw(second, pca)  # (S, K+1)
+    means, seconds, kept = [], [], None
+    for s0, s1, p0, p1 in ranges:
+        m, second, d = _set_moments(by_point, point[p0:p1], lengths[s0:s1], pca)
+        means.append(m)
+        seconds.append(second)
+        kept = d if len(ranges) == 1 else None  # more runs take their offsets again below, in the cache
+    mean = _cat(means)  # (S, K+1, 3)
+    phi = _principal_yaw(_cat(seconds), pca)  # (S, K+1)
     cos, sin = torch.cos(phi), torch.sin(phi)
-    extents = [
-        _set_extents(by_point, point[p0:p1], lengths[s0:s1], mean[s0:s1], cos[s0:s1], sin[s0:s1])
-        for s0, s1, p0, p1 in ranges
-    ]
-    hi = torch.cat([e for e, _ in extents])  # (S, K+1, 3) in the box frame, about the mean
-    lo = torch.cat([e for _, e in extents])
+    his, los = [], []
+    for s0, s1, p0, p1 in ranges:
+        n = lengths[s0:s1]
+        d = kept if kept is not None else _offsets(by_point.index_select(0, point[p0:p1]), mean[s0:s1], n)
+        hi, lo = _set_extents(d, n, cos[s0:s1], sin[s0:s1])
+        his.append(hi)
+        los.append(lo)
+    hi, lo = _cat(his), _cat(los)  # (S, K+1, 3) in the box frame, about the mean
     dims = hi - lo
     ctr = mean
     if centre == "extent":
@@ -97,29 +103,37 @@ def fit_boxes(
     return FittedBoxes(centre=ctr.float(), dims=dims.float(), ry=(-phi).float(), n_points=n.long())
 
 
+def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
+def _offsets(q: torch.Tensor, mean: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """The pairs' positions ``q`` (P, K+1, 3), sorted by set, less their set's ``mean`` (S, K+1, 3), in place."""
+    return q.sub_(torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0]))
+
+
 def _set_moments(
     by_point: torch.Tensor, point: torch.Tensor, lengths: torch.Tensor, pca: str
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Mean (S, K+1, 3) of each set's positions ``by_point`` (M, K+1, 3) at its pairs' ``point`` (P,) (sorted by
-    set, ``lengths`` (S,) each), and the second moments about it: (S, K+1, 3) sxx, szz, sxz in the ground plane,
-    or (S, K+1, 3, 3) with ``pca="3d"``. float32 is enough: the moments are taken about the mean (two passes),
-    never as raw squares."""
+    set, ``lengths`` (S,) each), the second moments about it: (S, K+1, 3) sxx, szz, sxz in the ground plane, or
+    (S, K+1, 3, 3) with ``pca="3d"``, and the pairs' offsets from it (P, K+1, 3). float32 is enough: the moments
+    are taken about the mean (two passes), never as raw squares."""
     k1 = by_point.shape[1]
     q = by_point.index_select(0, point)  # (P, K+1, 3), one gather
     n_safe = lengths.to(torch.float32).clamp(min=1.0)[:, None, None]
     mean = segment_sum(q, lengths) / n_safe
-    # In place, and into preallocated outputs: the same arithmetic with fewer passes over (P, K+1, 3).
-    d = q.sub_(torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0]))  # pairs are sorted by set
+    d = _offsets(q, mean, lengths)  # in place, and into preallocated outputs: fewer passes over (P, K+1, 3)
     if pca == "3d":
         outer = d[..., :, None] * d[..., None, :]  # (P, K+1, 3, 3)
-        return mean, segment_sum(outer.reshape(outer.shape[0], k1, 9), lengths).reshape(-1, k1, 3, 3)
+        return mean, segment_sum(outer.reshape(outer.shape[0], k1, 9), lengths).reshape(-1, k1, 3, 3), d
     # The three second moments in one reduction (each column is summed on its own, in the same order).
     dx, dz = d[..., 0], d[..., 2]
     moments = torch.empty_like(d)
     torch.mul(dx, dx, out=moments[..., 0])
     torch.mul(dz, dz, out=moments[..., 1])
     torch.mul(dx, dz, out=moments[..., 2])
-    return mean, segment_sum(moments, lengths)
+    return mean, segment_sum(moments, lengths), d
 
 
 def _principal_yaw(second: torch.Tensor, pca: str) -> torch.Tensor:
@@ -142,19 +156,12 @@ def _principal_yaw(second: torch.Tensor, pca: str) -> torch.Tensor:
 
 
 def _set_extents(
-    by_point: torch.Tensor,
-    point: torch.Tensor,
-    lengths: torch.Tensor,
-    mean: torch.Tensor,
-    cos: torch.Tensor,
-    sin: torch.Tensor,
+    d: torch.Tensor, lengths: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Largest and smallest (S, K+1, 3) offsets of each set's points from its ``mean`` (S, K+1, 3) in its box
+    """Largest and smallest (S, K+1, 3) offsets ``d`` (P, K+1, 3) of each set's points from its mean in its box
     frame, rotated by -phi about y (``cos``, ``sin`` (S, K+1) of phi) so that the principal axis maps onto +x."""
-    q = by_point.index_select(0, point)
-    d = q.sub_(torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0]))
-    c = torch.repeat_interleave(cos, lengths, dim=0, output_size=q.shape[0])  # (P, K+1)
-    s = torch.repeat_interleave(sin, lengths, dim=0, output_size=q.shape[0])
+    c = torch.repeat_interleave(cos, lengths, dim=0, output_size=d.shape[0])  # (P, K+1)
+    s = torch.repeat_interleave(sin, lengths, dim=0, output_size=d.shape[0])
     local = torch.empty_like(d)  # (c dx + s dz, dy, c dz - s dx)
     torch.mul(c, d[..., 0], out=local[..., 0]).add_(s * d[..., 2])
     local[..., 1] = d[..., 1]
