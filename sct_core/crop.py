@@ -270,7 +270,7 @@ def nearest_cluster(crops: Crops, points_cam: torch.Tensor, centres_cam: torch.T
     to the set's centre, so that a crop centred on a car drops the neighbour its cylinder also caught.
 
     Args:
-        crops: memberships of S * A sets (:func:`crop_cylinders`).
+        crops: memberships of S * A sets, sorted by set (:func:`crop_cylinders`).
         points_cam: (M, 3) the cropped points, rectified camera frame.
         centres_cam: (S, 3) the crops' centres, same frame.
         labels: (M,) cluster of each point (:func:`point_clusters`).
@@ -285,7 +285,7 @@ def nearest_cluster(crops: Crops, points_cam: torch.Tensor, centres_cam: torch.T
     # mode's 5.8 M context pairs at once: 1.5 times slower on a 2-core CPU).
     lengths = torch.bincount(crops.set_id, minlength=crops.n_sets)
     kept = []
-    for s0, s1, p0, p1 in set_ranges(lengths, CHUNK_VALUES // 4, crops.set_id.device):
+    for s0, s1, p0, p1 in set_ranges(lengths, CHUNK_VALUES // 4, crops.set_id.device):  # ~4 values a pair
         set_id, point = crops.set_id[p0:p1], crops.point[p0:p1]
         local = set_id - s0
         d = xz_points.index_select(0, point) - xz_centres.index_select(0, set_id // A)

@@ -590,6 +590,34 @@ class _Targets:
     static_row: torch.Tensor  # (E',) pixel row of each final static crop member
     static_point: torch.Tensor  # (E',) its row of the frame points
 
+    @staticmethod
+    def of(
+        scores: Scores,
+        ignore: torch.Tensor,
+        held: torch.Tensor,
+        centre: torch.Tensor,
+        dims: torch.Tensor,
+        ry: torch.Tensor,
+        completed_by: torch.Tensor,
+    ) -> _Targets:
+        """The targets after scoring, the static pixels and the refit, before the static targets (copies: the
+        static targets step updates them in place)."""
+        empty = torch.zeros(0, dtype=torch.long, device=centre.device)
+        return _Targets(
+            positive=scores.positive.clone(),
+            ignore=ignore,
+            held=held,
+            anchor=scores.anchor.clone(),
+            centre=centre.clone(),
+            dims=dims.clone(),
+            ry=ry.clone(),
+            completed_by=completed_by,
+            static=torch.zeros_like(scores.positive),
+            short_face=torch.zeros_like(scores.positive),
+            static_row=empty,
+            static_point=empty.clone(),
+        )
+
 
 def sample_step(
     centres_velo: torch.Tensor,
@@ -903,44 +931,10 @@ def pseudo_gt_frame(
         scores = score_step(tracked, anchors, cfg)
         ignore, held, like = static_pixels_step(frame_points, labels, draw, scores.positive, anchors, cfg, frame_grid)
         centre, dims, ry, completed_by = refit_step(positions, draw, tracked, scores, anchors, cfg, tracked_grid)
-        empty = torch.zeros(0, dtype=torch.long, device=device)
-        targets = _Targets(
-            positive=scores.positive.clone(),
-            ignore=ignore,
-            held=held,
-            anchor=scores.anchor.clone(),
-            centre=centre.clone(),
-            dims=dims.clone(),
-            ry=ry.clone(),
-            completed_by=completed_by,
-            static=torch.zeros_like(scores.positive),
-            short_face=torch.zeros_like(scores.positive),
-            static_row=empty,
-            static_point=empty,
-        )
+        targets = _Targets.of(scores, ignore, held, centre, dims, ry, completed_by)
         static_targets_step(frame_points, labels, draw, targets, like, anchors, cfg, frame_grid)
         pos = targets.positive
         velo = boxes_fit_to_velo(targets.centre, targets.dims, targets.ry, T_velo_cam)
-        trace = (
-            _trace(
-                draw,
-                tracked,
-                scores,
-                targets,
-                velo,
-                kappa,
-                centres_velo,
-                positions,
-                frame_points,
-                anchors,
-                cfg,
-                dense,
-                point_index,
-                meta,
-            )
-            if with_trace
-            else None
-        )
     # Normal tensors again (clones): the loss saves its targets for the backward, which inference tensors refuse.
     result = PseudoGT(
         pixel_index=draw.index,
@@ -954,7 +948,24 @@ def pseudo_gt_frame(
         anchor=targets.anchor.clone(),
         static=targets.static.clone(),
     )
-    return result, trace
+    if not with_trace:
+        return result, None
+    return result, _trace(
+        draw,
+        tracked,
+        scores,
+        targets,
+        velo,
+        kappa,
+        centres_velo,
+        positions,
+        frame_points,
+        anchors,
+        cfg,
+        dense,
+        point_index,
+        meta,
+    )
 
 
 def _trace(
