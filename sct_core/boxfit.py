@@ -183,7 +183,7 @@ def set_means(
         frames: which of the K+1 frames, e.g. [0, K] for the motion of each set.
     """
     set_id, point = sorted_by_set(set_id, point)
-    q = positions[frames].permute(1, 0, 2).to(torch.float32)[point]  # (P, F, 3)
+    q = positions[frames].permute(1, 0, 2).to(torch.float32).contiguous().index_select(0, point)  # (P, F, 3)
     lengths = torch.bincount(set_id, minlength=n_sets)
     mean = segment_sum(q, lengths) / lengths.to(torch.float32).clamp(min=1.0)[:, None, None]
     return mean, lengths
@@ -405,13 +405,13 @@ def consistent_members(
         n_sets: S.
         max_residual_m: largest distance between a point's and its set's displacement over the K frames.
     """
-    disp = (positions[-1] - positions[0]).to(torch.float32)[point]  # (P, 3)
+    disp = (positions[-1] - positions[0]).to(torch.float32).index_select(0, point)  # (P, 3)
     keep = torch.ones_like(set_id, dtype=torch.bool)
     for _ in range(2):
         w = keep.to(torch.float32)
         lengths = torch.bincount(set_id, minlength=n_sets)
         total = segment_sum(disp * w[:, None], lengths)
         count = segment_sum(w, lengths).clamp(min=1.0)
-        mean = (total / count[:, None])[set_id]
+        mean = (total / count[:, None]).index_select(0, set_id)
         keep = torch.linalg.norm(disp - mean, dim=1) <= max_residual_m
     return keep

@@ -730,14 +730,14 @@ def crop_chosen(
     A = anchors.shape[0]
     if grid is not None and centres_cam.shape[0] <= _CROP_EACH_ANCHOR_FROM:
         crops = crop_cylinders(points, centres_cam, anchors, grid=grid)
-        own = (crops.set_id % A) == anchor_row[crops.set_id // A]
+        own = (crops.set_id % A) == anchor_row.index_select(0, crops.set_id // A)
         return crops.set_id[own] // A, crops.point[own]
     sets, pts = [], []
     for a in range(anchors.shape[0]):
         rows = torch.nonzero(anchor_row == a, as_tuple=True)[0]
         if rows.numel():
             crops = crop_cylinders(points, centres_cam[rows], anchors[a : a + 1], grid=grid)
-            sets.append(rows[crops.set_id])
+            sets.append(rows.index_select(0, crops.set_id))
             pts.append(crops.point)
     if not sets:
         empty = torch.zeros(0, dtype=torch.long, device=points.device)
@@ -785,7 +785,7 @@ def refit_step(
     def completing(rows: torch.Tensor) -> torch.Tensor | None:  # (R, 1, 3): each row's chosen anchor
         return lwh[chosen[rows]][:, None, :] if cfg.refit.amodal else None
 
-    keep = (tracked.set_id % A) == chosen[tracked.set_id // A]
+    keep = (tracked.set_id % A) == chosen.index_select(0, tracked.set_id // A)
     refit = fit_amodal(
         frame_pts,
         tracked.set_id[keep] // A,
