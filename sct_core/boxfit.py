@@ -235,10 +235,11 @@ def lshape_yaw(
     # (P, block) temporaries of the dense mode's hundreds of thousands of pairs stay a few tens of MB (all 90
     # angles of 300k pairs: 108 MB apiece, mapped afresh for every operation; 1.6x slower, 2-core CPU).
     block = max(1, _LSHAPE_ELEMENTS // max(1, point.numel()))
+    # cos and sin of every angle at once (a vectorised cos and its scalar tail differ in the last bit).
+    cos_all, sin_all = torch.cos(theta), torch.sin(theta)
     scores = []
     for a in range(0, steps, block):
-        th = theta[a : a + block]
-        cos, sin = torch.cos(th), torch.sin(th)
+        cos, sin = cos_all[a : a + block], sin_all[a : a + block]
         c1 = x * cos + z * sin  # (P, t) along the edge
         c2 = -x * sin + z * cos  # (P, t) across it
         # Distance of each point to its nearest rectangle edge, min over the four edges; computed in place (the
