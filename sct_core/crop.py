@@ -100,6 +100,7 @@ def crop_cylinders(
     max_pairs_per_chunk: int = 1_000_000,
     grid: PointGrid | None = None,
     by_point: bool = True,
+    anchor_of: torch.Tensor | None = None,
 ) -> Crops:
     """All (set, point) memberships of equation 1.
 
@@ -116,6 +117,8 @@ def crop_cylinders(
         by_point: sort each set's members by point, so that they come in the same order whichever grid found
             them; False leaves them in the grid's cell order and saves a sort of every pair, for callers that the
             order of a set's members changes by float rounding at most.
+        anchor_of: (S,) one anchor row per centre: each centre is cropped with that anchor alone (its other sets
+            stay empty), the candidates of the others never formed.
 
     Returns:
         :class:`Crops` with set ids ``s * A + a``, sorted by set (and then point with ``by_point``).
@@ -163,6 +166,8 @@ def crop_cylinders(
         cx = base[:, None, 0] + off[None, :, 0]  # (s, T)
         cz = base[:, None, 1] + off[None, :, 1]
         ok = (cx >= 0) & (cx < n_cx) & (cz >= 0) & (cz < n_cz)
+        if anchor_of is not None:
+            ok &= off_anchor[None, :] == anchor_of[s0 : s0 + s_idx.numel(), None]
         cell_id = ((base[:, 0] * n_cz + base[:, 1])[:, None] + off_cell[None, :]).masked_fill_(~ok, 0).reshape(-1)
         lo = starts.index_select(0, cell_id)
         flat_cnt = (starts.index_select(0, cell_id + 1) - lo).masked_fill_(~ok.reshape(-1), 0)

@@ -726,12 +726,12 @@ def crop_chosen(
     """The cylinder of each centre's own anchor alone (equation 1): (E,) pairs (row of ``centres_cam`` (R, 3), row of
     ``points`` (M, 3)), sorted by row then point, as the crop of every anchor restricted to ``anchor_row`` (R,) gives
     them. Many centres (the dense mode) are cropped anchor by anchor, at a third of the cost; a few over a shared
-    ``grid`` (the sampled mode) in one crop of every anchor, whose fixed cost is then the larger part."""
+    ``grid`` (the sampled mode) in one crop whose candidates are each centre's own anchor's alone (one call: its
+    fixed cost is then the larger part)."""
     A = anchors.shape[0]
     if grid is not None and centres_cam.shape[0] <= _CROP_EACH_ANCHOR_FROM:
-        crops = crop_cylinders(points, centres_cam, anchors, grid=grid)
-        own = (crops.set_id % A) == anchor_row.index_select(0, crops.set_id // A)
-        return crops.set_id[own] // A, crops.point[own]
+        crops = crop_cylinders(points, centres_cam, anchors, grid=grid, anchor_of=anchor_row)
+        return crops.set_id // A, crops.point
     sets, pts = [], []
     for a in range(anchors.shape[0]):
         rows = torch.nonzero(anchor_row == a, as_tuple=True)[0]

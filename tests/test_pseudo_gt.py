@@ -12,7 +12,7 @@ import torch
 import sct_core.pseudo_gt as pg
 from sct_core.anchors import ANCHORS_CAM
 from sct_core.boxfit import fit_boxes
-from sct_core.crop import crop_cylinders, point_clusters
+from sct_core.crop import PointGrid, crop_cylinders, point_clusters
 from sct_core.pseudo_gt import (
     CompletionConfig,
     PseudoGTConfig,
@@ -449,6 +449,9 @@ def test_crop_of_each_centres_own_anchor_is_the_full_crop_kept_to_it() -> None:
     own = (full.set_id % 3) == row[full.set_id // 3]
     sid, pid = crop_chosen(pts, centres, row, anchors)
     assert torch.equal(sid, full.set_id[own] // 3) and torch.equal(pid, full.point[own])
+    # A few centres over a shared grid: one crop forming each centre's own anchor's candidates alone.
+    sid_g, pid_g = crop_chosen(pts, centres, row, anchors, PointGrid.build(pts))
+    assert torch.equal(sid_g, sid) and torch.equal(pid_g, pid)
     assert sid.numel() > 1000 and torch.unique(sid).numel() > 200
     positions = torch.stack([pts + k * torch.tensor([0.5, 0.0, 0.2]) for k in range(4)])
     mean, n = set_means(positions, sid, pid, 300, [0, 3])
