@@ -923,7 +923,7 @@ def pseudo_gt_frame(
         labels = point_clusters(frame_points, cfg.static.cluster_m) if cfg.static.cluster_m is not None else None
         # A few drawn pixels: one grid per point set, searched by all of its crops (the frame's, the re-crops, the
         # static ones), as building it is most of a small crop's cost. Many (the dense mode): each crop builds its
-        # own over the points in its centres' height band, which is faster there (2.64 s a frame against 2.85).
+        # own over the points in its centres' height band, which is faster there.
         few = draw.index.numel() <= _CROP_EACH_ANCHOR_FROM
         tracked_grid = PointGrid.build(positions[0]) if few and positions.shape[1] else None
         frame_grid = PointGrid.build(frame_points) if few and frame_points.shape[0] else None

@@ -637,16 +637,13 @@ def run_render(
 
     metrics = None
     metrics_html = pr_png = None
-    if pred_dir is not None:
-        if sequence.has_labels:
-            metrics = evaluate_sequences(root, [name], pred_dir, cfg=EvalConfig(), split=split)
-            metrics_html = markdown_to_html(markdown_table(metrics))
-            plot_pr_curves(metrics, out / "pr_curves.png")
-            pr_png = "pr_curves.png"
-        else:
-            metrics_html = f"<p>{html.escape(no_labels_note(sequence.label_path))}</p>"
-    elif not sequence.has_labels:
+    if not sequence.has_labels:
         metrics_html = f"<p>{html.escape(no_labels_note(sequence.label_path))}</p>"
+    elif pred_dir is not None:
+        metrics = evaluate_sequences(root, [name], pred_dir, cfg=EvalConfig(), split=split)
+        metrics_html = markdown_to_html(markdown_table(metrics))
+        plot_pr_curves(metrics, out / "pr_curves.png")
+        pr_png = "pr_curves.png"
     _write_html(out / "index.html", name, root, records, metrics_html, pr_png, audit, notes)
 
     all_views = [s for v in view_seconds.values() for s in v]
