@@ -172,6 +172,39 @@ class BasicBlock(nn.Module):
         return F.relu(y + self.shortcut(x))
 
 
+class _StemPool(torch.autograd.Function):
+    """3x3 / stride-2 / pad-1 max pooling whose forward runs on a channels-last copy of the input.
+
+    PyTorch's CPU kernel for NCHW max pooling is about three times slower than its NHWC one at the stem's size
+    (16 x 304 x 304 per frame: 14 ms against 5 ms for two frames, conversions included); both scan each window in
+    the same order, so values and argmax indices (ties included) are the same bits. The backward is the NCHW kernel
+    on those indices, as ``nn.MaxPool2d``'s own.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:  # noqa: ANN001 - autograd's context
+        out, idx = F.max_pool2d(x.contiguous(memory_format=torch.channels_last), 3, 2, 1, return_indices=True)
+        idx = idx.contiguous()
+        ctx.save_for_backward(x, idx)
+        return out.contiguous()
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # noqa: ANN001
+        x, idx = ctx.saved_tensors
+        return torch.ops.aten.max_pool2d_with_indices_backward(
+            grad.contiguous(), x, [3, 3], [2, 2], [1, 1], [1, 1], False, idx
+        )
+
+
+class StemPool(nn.Module):
+    """The stem's 3x3 / stride-2 max pooling (ResNet's), through :class:`_StemPool` on a CPU."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.device.type != "cpu" or not x.is_contiguous():
+            return F.max_pool2d(x, 3, 2, 1)
+        return _StemPool.apply(x)
+
+
 class ResNet18(nn.Module):
     """ResNet-18 trunk without the classifier; returns the four stage outputs C2..C5 (strides 4, 8, 16, 32)."""
 
@@ -181,7 +214,7 @@ class ResNet18(nn.Module):
             nn.Conv2d(in_channels, width, 7, 2, 3, bias=False),
             nn.BatchNorm2d(width),
             nn.ReLU(inplace=True),
-            nn.MaxPool2d(3, 2, 1),
+            StemPool(),
         )
         chans = [width, 2 * width, 4 * width, 8 * width]
         self.stages = nn.ModuleList()

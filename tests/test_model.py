@@ -10,7 +10,7 @@ import torch
 
 from sct_core.bev import BevConfig, pillar_centres
 from sct_core.loss import gather_pixels, sct_loss
-from sct_core.model import CHANNELS, PAPER_ANCHORS_LWH, ModelConfig, SCTNet, boxes_velo_from, decode
+from sct_core.model import CHANNELS, PAPER_ANCHORS_LWH, ModelConfig, SCTNet, StemPool, boxes_velo_from, decode
 
 SMALL_BEV = BevConfig(size=(256, 256))  # same volume, coarser pillars: (64, 64) outputs
 
@@ -184,6 +184,21 @@ def test_raw_at_is_the_output_at_those_pixels_with_its_gradient(channels_last: b
         scale = pd.grad.abs().max().item()
         assert scale > 0, name
         torch.testing.assert_close(ps.grad, pd.grad, rtol=0, atol=1e-5 * scale, msg=name)
+
+
+def test_stem_pool_is_max_pooling_to_the_bit() -> None:
+    """The stem's pooling gives nn.MaxPool2d(3, 2, 1)'s values and input gradient bit for bit, ties included (the
+    ReLU before it leaves many zeros in a window), on even and odd sizes."""
+    for shape in ((2, 16, 40, 40), (1, 3, 33, 17)):
+        x = torch.relu(torch.randn(shape, generator=torch.Generator().manual_seed(0))).round(decimals=1)
+        a, b = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+        ya, yb = StemPool()(a), torch.nn.MaxPool2d(3, 2, 1)(b)
+        assert ya.is_contiguous() and torch.equal(ya, yb)
+        g = torch.randn(ya.shape, generator=torch.Generator().manual_seed(1))
+        ya.backward(g)
+        yb.backward(g)
+        assert torch.equal(a.grad, b.grad)
+        assert (a.grad != 0).sum() > 0
 
 
 def test_deterministic_with_seed() -> None:
