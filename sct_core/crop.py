@@ -76,20 +76,28 @@ class PointGrid:
 
 
 @functools.lru_cache(maxsize=64)
-def _offset_table(radii: tuple[float, ...], cell_m: float, device: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """(T, 2) cell offsets and (T,) their anchor: anchor a's block holds the cells within ``radii[a]`` of some point
-    of the centre's cell, in increasing cell order. The same few anchors are cropped many times a frame (re-crops,
-    static crops), so the table is kept; callers never write to it."""
-    blocks, owners = [], []
+def _span_table(radii: tuple[float, ...], cell_m: float, device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(T, 3) spans of cells ``(dx, dz_first, dz_last)`` about the centre's cell and (T,) their anchor: anchor a's
+    spans cover the cells within ``radii[a]`` of some point of the centre's cell, one span per column offset dx in
+    increasing order. A span's cells are consecutive in the grid's cell order (cell id ``cx * n_cz + cz``), so its
+    points are one contiguous run of :attr:`PointGrid.order`, in the order the cells one by one would give them. The
+    same few anchors are cropped many times a frame (re-crops, static crops), so the table is kept; callers never
+    write to it."""
+    spans, owners = [], []
     for a, r in enumerate(radii):
         m = int(np.ceil(r / cell_m))
-        steps = torch.arange(-m, m + 1)
-        ij = torch.stack(torch.meshgrid(steps, steps, indexing="ij"), dim=-1).reshape(-1, 2)
-        gap = (ij.abs() - 1).clamp(min=0).float() * cell_m  # distance between the centre's cell and cell ij
-        ij = ij[(gap**2).sum(dim=1) <= r**2]
-        blocks.append(ij)
-        owners.append(torch.full((ij.shape[0],), a, dtype=torch.long))
-    return torch.cat(blocks).to(device), torch.cat(owners).to(device)
+        for i in range(-m, m + 1):
+            gap_x = max(abs(i) - 1, 0) * cell_m  # distance between the centre's column of cells and column i
+            if gap_x**2 > r**2:
+                continue
+            # the largest |j| with ((|j| - 1)+ * cell)^2 + gap_x^2 <= r^2: the disc's cells in column i are -w .. w
+            w = max(j for j in range(m + 1) if (max(j - 1, 0) * cell_m) ** 2 + gap_x**2 <= r**2)
+            spans.append((i, -w, w))
+            owners.append(a)
+    return (
+        torch.tensor(spans, dtype=torch.long, device=device).reshape(-1, 3),
+        torch.tensor(owners, dtype=torch.long, device=device),
+    )
 
 
 def crop_cylinders(
@@ -149,47 +157,50 @@ def crop_cylinders(
     cell_m, sorted_pts = grid.cell_m, grid.sorted_points
     origin, n_cx, n_cz, order, starts = grid.origin, grid.n_cx, grid.n_cz, grid.order, grid.starts
 
-    # One table of cell offsets for all anchors, relative to the cell holding the centre: anchor a's block holds the
+    # One table of cell spans for all anchors, relative to the cell holding the centre: anchor a's spans cover the
     # cells within radius_a of some point of that cell (a disc of cells, not its bounding square: ~20 % fewer
-    # candidates). Every (centre, table row) pair is then one (set, cell) candidate, all anchors in one pass.
-    off, off_anchor = _offset_table(tuple(radius.tolist()), float(cell_m), str(device))  # (T, 2), (T,)
-    off_cell = off[:, 0] * n_cz + off[:, 1]  # (T,) the offsets as steps of the flat cell id
+    # candidates), one run of consecutive cells per column. Every (centre, span) pair is then one run of candidates,
+    # all anchors in one pass; a run per span rather than per cell makes these rows seven times fewer.
+    span, off_anchor = _span_table(tuple(radius.tolist()), float(cell_m), str(device))  # (T, 3), (T,)
     radius2 = radius**2
     one_anchor = anc.shape[0] == 1  # thresholds are then scalars, not gathered per candidate
-    n_rows = off.shape[0]
+    n_rows = span.shape[0]
     set_chunks, point_chunks = [], []
-    s_per_chunk = max(1, max_pairs_per_chunk // max(1, n_rows * 8))
+    s_per_chunk = max(1, max_pairs_per_chunk // max(1, n_rows * 8 * 7))  # ~7 cells a span
     centre_cell = torch.floor((cen[:, [0, 2]] - origin) / cell_m).long()  # (S, 2)
     for s0 in range(0, cen.shape[0], s_per_chunk):  # memory bound on the candidates, not a loop over pixels
         s_idx = torch.arange(s0, min(s0 + s_per_chunk, cen.shape[0]), device=device)
         base = centre_cell[s0 : s0 + s_idx.numel()]
-        cx = base[:, None, 0] + off[None, :, 0]  # (s, T)
-        cz = base[:, None, 1] + off[None, :, 1]
-        ok = (cx >= 0) & (cx < n_cx) & (cz >= 0) & (cz < n_cz)
+        cx = base[:, None, 0] + span[None, :, 0]  # (s, T)
+        z_first = (base[:, None, 1] + span[None, :, 1]).clamp_(min=0)  # the grid's cells alone: outside, none
+        z_last = (base[:, None, 1] + span[None, :, 2]).clamp_(max=n_cz - 1)
+        ok = (cx >= 0) & (cx < n_cx) & (z_first <= z_last)
         if anchor_of is not None:
             ok &= off_anchor[None, :] == anchor_of[s0 : s0 + s_idx.numel(), None]
-        cell_id = ((base[:, 0] * n_cz + base[:, 1])[:, None] + off_cell[None, :]).masked_fill_(~ok, 0).reshape(-1)
-        lo = starts.index_select(0, cell_id)
-        flat_cnt = (starts.index_select(0, cell_id + 1) - lo).masked_fill_(~ok.reshape(-1), 0)
+        first = (cx * n_cz + z_first).masked_fill_(~ok, 0).reshape(-1)
+        lo = starts.index_select(0, first)
+        flat_cnt = starts.index_select(0, (cx * n_cz + z_last + 1).masked_fill_(~ok, 0).reshape(-1)) - lo
+        flat_cnt.masked_fill_(~ok.reshape(-1), 0)
         total = int(flat_cnt.sum())
         if total == 0:
             continue
-        # Per (centre, row) values, expanded to that row's candidates: the set id s * A + a, and the candidate's row
-        # of ``sorted_pts`` as a running index shifted by its run's start.
-        set_row = (s_idx[:, None] * anc.shape[0] + off_anchor[None, :]).reshape(-1)
-        owner = torch.repeat_interleave(set_row, flat_cnt, output_size=total)
+        # Each candidate's row (centre, span), from which it takes its set id s * A + a, its centre and its anchor's
+        # bounds, and its row of ``sorted_pts``: a running index shifted by its run's start.
+        row = torch.repeat_interleave(torch.arange(flat_cnt.numel(), device=device), flat_cnt, output_size=total)
         shift = lo - (torch.cumsum(flat_cnt, 0) - flat_cnt)
-        cand = torch.arange(total, device=device) + torch.repeat_interleave(shift, flat_cnt, output_size=total)
-        d = sorted_pts.index_select(0, cand) - cen.index_select(0, owner // anc.shape[0] if not one_anchor else owner)
+        cand = torch.arange(total, device=device) + shift.index_select(0, row)
+        row_centre = cen[s0 : s0 + s_idx.numel()].repeat_interleave(n_rows, dim=0)  # (s * T, 3)
+        d = sorted_pts.index_select(0, cand) - row_centre.index_select(0, row)
         if one_anchor:
             inside = (d[:, 1].abs() < half_h[0]) & (d[:, 0].square() + d[:, 2].square() < radius2[0])
         else:
-            anchor = owner % anc.shape[0]
-            inside = (d[:, 1].abs() < half_h.index_select(0, anchor)) & (
-                d[:, 0].square() + d[:, 2].square() < radius2.index_select(0, anchor)
+            row_anchor = off_anchor.repeat(s_idx.numel())  # (s * T,)
+            inside = (d[:, 1].abs() < half_h.index_select(0, row_anchor).index_select(0, row)) & (
+                d[:, 0].square() + d[:, 2].square() < radius2.index_select(0, row_anchor).index_select(0, row)
             )
         hit = torch.nonzero(inside, as_tuple=True)[0]
-        set_chunks.append(owner.index_select(0, hit))
+        set_row = (s_idx[:, None] * anc.shape[0] + off_anchor[None, :]).reshape(-1)  # (s * T,) set id of each row
+        set_chunks.append(set_row.index_select(0, row.index_select(0, hit)))
         point_chunks.append(order.index_select(0, cand.index_select(0, hit)))
     if not set_chunks:
         return Crops(empty, empty.clone(), n_sets)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from sct_core.anchors import ANCHORS_CAM
-from sct_core.crop import crop_cylinders, crop_cylinders_bruteforce, nearest_cluster, point_clusters
+from sct_core.crop import PointGrid, crop_cylinders, crop_cylinders_bruteforce, nearest_cluster, point_clusters
 
 from .scenes import ANCHORS, box_surface_points
 
@@ -16,11 +16,15 @@ def test_crop_grid_equals_bruteforce() -> None:
     g = torch.Generator().manual_seed(0)
     pts = torch.rand(3000, 3, generator=g) * torch.tensor([20.0, 3.0, 30.0]) - torch.tensor([10.0, 1.5, 0.0])
     centres = torch.rand(40, 3, generator=g) * torch.tensor([20.0, 1.0, 30.0]) - torch.tensor([10.0, 0.5, 0.0])
+    # centres beyond the points on every side, some close enough that a crop reaches the edge of the points' grid
+    beyond = torch.tensor([[-11.5, 0.0, 5.0], [11.0, 0.0, 5.0], [0.0, 0.0, -2.0], [0.0, 0.0, 31.5], [-40, 0, -40]])
+    centres = torch.cat([centres, beyond])
     for cell in (0.3, 0.5, 2.0):
         fast = crop_cylinders(pts, centres, ANCHORS, cell_m=cell, max_pairs_per_chunk=5000)
         ref = crop_cylinders_bruteforce(pts, centres, ANCHORS)
         assert torch.equal(fast.set_id, ref.set_id) and torch.equal(fast.point, ref.point)
-    assert ref.n_sets == 120 and len(ref.set_id) > 100
+    assert ref.n_sets == 135 and len(ref.set_id) > 100
+    assert ref.counts[120:132].sum() > 0 and ref.counts[132:].sum() == 0
 
 
 def test_crop_is_the_cylinder_of_equation_1() -> None:
@@ -71,8 +75,6 @@ def test_a_grid_built_once_crops_exactly_what_each_crop_finds_alone() -> None:
     """PointGrid.build of a frame's points, passed to crop_cylinders, gives the same pairs in the same order as the
     crop that bins the points itself (over its centres' height band only), for many centres and for a few; a
     grid of other points is refused."""
-    from sct_core.crop import PointGrid
-
     g = torch.Generator().manual_seed(2)
     pts = torch.rand(5000, 3, generator=g) * torch.tensor([40.0, 6.0, 40.0]) - torch.tensor([20.0, 3.0, 0.0])
     anchors = torch.tensor([[0.45, 1.70, 0.27], [0.54, 1.90, 1.75], [1.88, 1.63, 4.58]])
@@ -99,6 +101,13 @@ def test_crops_left_in_grid_order_hold_the_same_members_sorted_by_set() -> None:
     assert not torch.equal(loose.point, sorted_crops.point)
     key = lambda c: torch.sort(c.set_id * (len(pts) + 1) + c.point).values  # noqa: E731
     assert torch.equal(key(loose), key(sorted_crops))
+    # The grid's order is cell by cell in increasing cell id, each cell's points as PointGrid.order holds them.
+    grid = PointGrid.build(pts)
+    in_grid = crop_cylinders(pts, cen, ANCHORS, grid=grid, by_point=False)
+    rank = torch.empty_like(grid.order)
+    rank[grid.order] = torch.arange(len(pts))
+    walk = in_grid.set_id * len(pts) + rank[in_grid.point]
+    assert bool((walk[1:] > walk[:-1]).all()) and torch.equal(key(in_grid), key(sorted_crops))
 
 
 def test_point_clusters_number_the_clusters_as_the_dense_grid_labelling_does() -> None:
