@@ -711,11 +711,6 @@ def static_pixels_step(
     return ignore, held, like
 
 
-_CROP_EACH_ANCHOR_FROM = 512
-"""Centres from which :func:`crop_chosen` crops anchor by anchor over a shared grid (measured on a 2-core CPU:
-below, one crop of every anchor is faster). Without a shared grid it always crops anchor by anchor."""
-
-
 def crop_chosen(
     points: torch.Tensor,
     centres_cam: torch.Tensor,
@@ -725,26 +720,9 @@ def crop_chosen(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The cylinder of each centre's own anchor alone (equation 1): (E,) pairs (row of ``centres_cam`` (R, 3), row of
     ``points`` (M, 3)), sorted by row then point, as the crop of every anchor restricted to ``anchor_row`` (R,) gives
-    them. Many centres (the dense mode) are cropped anchor by anchor, at a third of the cost; a few over a shared
-    ``grid`` (the sampled mode) in one crop whose candidates are each centre's own anchor's alone (one call: its
-    fixed cost is then the larger part)."""
-    A = anchors.shape[0]
-    if grid is not None and centres_cam.shape[0] <= _CROP_EACH_ANCHOR_FROM:
-        crops = crop_cylinders(points, centres_cam, anchors, grid=grid, anchor_of=anchor_row)
-        return crops.set_id // A, crops.point
-    sets, pts = [], []
-    for a in range(anchors.shape[0]):
-        rows = torch.nonzero(anchor_row == a, as_tuple=True)[0]
-        if rows.numel():
-            crops = crop_cylinders(points, centres_cam[rows], anchors[a : a + 1], grid=grid)
-            sets.append(rows.index_select(0, crops.set_id))
-            pts.append(crops.point)
-    if not sets:
-        empty = torch.zeros(0, dtype=torch.long, device=points.device)
-        return empty, empty.clone()
-    set_id, point = torch.cat(sets), torch.cat(pts)
-    order = torch.argsort(set_id * (points.shape[0] + 1) + point)
-    return set_id[order], point[order]
+    them; one crop whose candidates are each centre's own anchor's alone."""
+    crops = crop_cylinders(points, centres_cam, anchors, grid=grid, anchor_of=anchor_row)
+    return crops.set_id // anchors.shape[0], crops.point
 
 
 def refit_step(
@@ -921,12 +899,11 @@ def pseudo_gt_frame(
     draw = sample_step(centres_velo, kappa, T_cam_velo, cfg, dense, generator)
     with torch.inference_mode():
         labels = point_clusters(frame_points, cfg.static.cluster_m) if cfg.static.cluster_m is not None else None
-        # A few drawn pixels: one grid per point set, searched by all of its crops (the frame's, the re-crops, the
-        # static ones), as building it is most of a small crop's cost. Many (the dense mode): each crop builds its
-        # own over the points in its centres' height band, which is faster there.
-        few = draw.index.numel() <= _CROP_EACH_ANCHOR_FROM
-        tracked_grid = PointGrid.build(positions[0]) if few and positions.shape[1] else None
-        frame_grid = PointGrid.build(frame_points) if few and frame_points.shape[0] else None
+        # One grid per point set, searched by all of its crops (the frame's, the re-crops, the static ones): building
+        # it is most of a small crop's cost, and over all the points it serves the dense mode's crops as fast as
+        # one built over each crop's height band.
+        tracked_grid = PointGrid.build(positions[0]) if positions.shape[1] else None
+        frame_grid = PointGrid.build(frame_points) if frame_points.shape[0] else None
         tracked = crop_and_track_step(positions, draw.centres_cam, anchors, cfg, tracked_grid)
         scores = score_step(tracked, anchors, cfg)
         ignore, held, like = static_pixels_step(frame_points, labels, draw, scores.positive, anchors, cfg, frame_grid)

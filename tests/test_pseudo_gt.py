@@ -449,7 +449,7 @@ def test_crop_of_each_centres_own_anchor_is_the_full_crop_kept_to_it() -> None:
     own = (full.set_id % 3) == row[full.set_id // 3]
     sid, pid = crop_chosen(pts, centres, row, anchors)
     assert torch.equal(sid, full.set_id[own] // 3) and torch.equal(pid, full.point[own])
-    # A few centres over a shared grid: one crop forming each centre's own anchor's candidates alone.
+    # Over a grid built once for the points: the same pairs.
     sid_g, pid_g = crop_chosen(pts, centres, row, anchors, PointGrid.build(pts))
     assert torch.equal(sid_g, sid) and torch.equal(pid_g, pid)
     assert sid.numel() > 1000 and torch.unique(sid).numel() > 200
