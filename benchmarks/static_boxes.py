@@ -31,11 +31,12 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sct_core import kitti  # noqa: E402
+from sct_core.boxfit import fit_to_boxes_cam  # noqa: E402
 from sct_core.config import ExperimentConfig  # noqa: E402
 from sct_core.crop import point_clusters  # noqa: E402
 from sct_core.data import resolve_root  # noqa: E402
 from sct_core.geometry import bev_iou_cam  # noqa: E402
-from sct_core.pseudo_gt import PseudoGTConfig, Trace, boxes_fit_to_kitti, static_boxes  # noqa: E402
+from sct_core.pseudo_gt import PseudoGTConfig, Trace, static_boxes  # noqa: E402
 from sct_core.pseudo_gt_job import CLASS_OF_TYPE, gt_by_frame  # noqa: E402
 
 TURNED_RAD = 1.2
@@ -68,7 +69,7 @@ def frame_rows(trace: Trace, gt: kitti.Labels) -> list[dict]:
         point_clusters(points, cfg.static.cluster_m) if cfg.static.cluster_m is not None else None,
     )
     stored = a["pgt_boxes_cam"][boxed]
-    if not np.allclose(boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy(), stored, atol=1e-3):
+    if not np.allclose(fit_to_boxes_cam(box.centre, box.dims, box.ry).numpy(), stored, atol=1e-3):
         raise ValueError(f"frame {trace.meta.get('frame')}: the static boxes recomputed differ from the trace's")
     out = []
     iou = bev_iou_cam(stored, gt.boxes_cam) if len(gt) else np.zeros((len(stored), 0))

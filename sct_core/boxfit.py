@@ -10,7 +10,10 @@ For each point set Q (rectified camera frame: x right, y down, z forward):
 - dims = extents of the points after translating c to the origin and rotating by -r about y.
 
 Yaw is reported in KITTI's convention, ``ry = -r`` (the box's length axis is (cos ry, 0, -sin ry)), in
-(-pi/2, pi/2]; dims are (length along the principal axis, height, width) = (d_x, d_y, d_z) of the paper.
+(-pi/2, pi/2]; dims are (length along the principal axis, height, width) = (d_x, d_y, d_z) of the paper. The
+fitted boxes stay in that form, the paper's (c, d, r) of equations 3-5, as long as they are scored, completed and
+refitted; everything that leaves the fit (targets, traces, predictions) is in one of the two layouts of
+:mod:`sct_core.geometry`, by :func:`fit_to_boxes_cam` and :func:`fit_to_boxes_velo`.
 
 Batched over all sets (segment reductions over the sorted (set, point) pairs of :mod:`sct_core.crop`) and all K+1
 frames at once, on whatever device the inputs are. Sets with 0 points get the crop centre and zero dims, 1 point
@@ -36,6 +39,29 @@ class FittedBoxes:
     dims: torch.Tensor
     ry: torch.Tensor
     n_points: torch.Tensor
+
+
+def fit_to_boxes_cam(centre_cam: torch.Tensor, dims: torch.Tensor, ry: torch.Tensor) -> torch.Tensor:
+    """Fitted boxes (centre (..., 3), dims (length, height, width) (..., 3), ry (...)) -> (..., 7) ``boxes_cam``
+    ``x, y, z, h, w, l, ry`` of :mod:`sct_core.geometry`: y at the bottom face (camera y points down)."""
+    x, y, z = centre_cam.unbind(-1)
+    length, height, width = dims.unbind(-1)
+    return torch.stack([x, y + height / 2, z, height, width, length, ry], dim=-1)
+
+
+def fit_to_boxes_velo(
+    centre_cam: torch.Tensor, dims: torch.Tensor, ry: torch.Tensor, T_velo_cam: torch.Tensor
+) -> torch.Tensor:
+    """Fitted boxes (centre (U, 3), dims (U, 3), ry (U,), camera frame) -> (U, 7) ``boxes_velo`` x, y, z, l, w, h,
+    yaw of :mod:`sct_core.geometry` (geometric centre) by ``T_velo_cam`` (4, 4), yaw wrapped to [-pi/2, pi/2)
+    since a fitted box has no front."""
+    centre = centre_cam @ T_velo_cam[:3, :3].T + T_velo_cam[:3, 3]
+    heading_cam = torch.stack([torch.cos(ry), torch.zeros_like(ry), -torch.sin(ry)], dim=-1)
+    heading = heading_cam @ T_velo_cam[:3, :3].T
+    yaw = torch.atan2(heading[:, 1], heading[:, 0])
+    yaw = torch.remainder(yaw + torch.pi / 2, torch.pi) - torch.pi / 2
+    length, height, width = dims.unbind(-1)
+    return torch.cat([centre, torch.stack([length, width, height, yaw], dim=-1)], dim=-1)
 
 
 def fit_boxes(

@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 from sct_core import kitti
 from sct_core.anchors import fit_lhw
 from sct_core.bev import BevConfig, encode_bev
-from sct_core.boxfit import fit_amodal, lshape_yaw
+from sct_core.boxfit import fit_amodal, fit_to_boxes_velo, lshape_yaw
 from sct_core.crop import point_clusters
 from sct_core.decoding import DecodeConfig
 from sct_core.geometry import (
@@ -43,7 +43,7 @@ from sct_core.geometry import (
 )
 from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_of_looks, mirror_y_raw, unturn_raw
 from sct_core.outputs import atomic_write, check_output, file_sha256, write_json_atomic
-from sct_core.pseudo_gt import PseudoGTConfig, boxes_fit_to_velo, static_boxes
+from sct_core.pseudo_gt import PseudoGTConfig, static_boxes
 from sct_core.track import candidate_points
 
 ANCHOR_TYPES = ("Pedestrian", "Cyclist", "Car")
@@ -234,7 +234,7 @@ def refine_boxes(
     else:
         clusters = point_clusters(pts, pgt.static.cluster_m)
     box, n_pts, short, _, _ = static_boxes(pts, centres, torch.from_numpy(row), anchors, pgt, clusters)
-    fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.linalg.inv(T)).double().numpy()
+    fit = fit_to_boxes_velo(box.centre, box.dims, box.ry, torch.linalg.inv(T)).double().numpy()
     ok = ((box.completed_by >= 0) & (n_pts >= pgt.min_points) & ~short).numpy()
     iou = bev_iou_pairs(boxes_velo_to_bev(boxes), boxes_velo_to_bev(fit))
     refined = ok & (iou >= min_iou)
@@ -319,7 +319,7 @@ def extend_boxes(
     ok = (length > a[0] * pgt.complete.margin) & (length <= max_lw_m[0]) & (width <= max_lw_m[1])
     want = torch.stack([length, a[1].expand_as(length), torch.maximum(width, a[2])], dim=-1)
     box = fit_amodal(tp, sid, pid, C, phi, want[:, None, :] * 1.001, min_seen=pgt.complete.min_seen)
-    fit = boxes_fit_to_velo(box.centre, box.dims, box.ry, torch.from_numpy(T_velo_cam).float()).double()
+    fit = fit_to_boxes_velo(box.centre, box.dims, box.ry, torch.from_numpy(T_velo_cam).float()).double()
     fit, ok = fit.numpy()[of_row], ok.numpy()[of_row]  # (len(rows), ...) per box
     # The box it replaces must lie on the refitted one (its centre inside it), or the cluster is another's.
     ok &= points_in_boxes_velo(boxes[rows, :3], fit).diagonal()

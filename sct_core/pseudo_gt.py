@@ -29,7 +29,8 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
     member_set (E,), member_point (E,) int32   cropped sets: set s * A + a holds positions[:, member_point]
     member_consistent (E,) bool  the member moved with its set (PseudoGTConfig.fit.max_track_residual_m); boxes are
                                  fitted to these only
-    box_centre (P, A, K+1, 3), box_dims (P, A, K+1, 3) (length, height, width), box_ry (P, A, K+1), n_points (P, A)
+    box_cam (P, A, K+1, 7)       the box fitted to each set in each frame, ``boxes_cam`` (x, y, z, h, w, l, ry)
+    n_points (P, A)              the set's consistent members
     moving (P, A), inconsistency (P, A), kappa (P, A) (-inf: not a candidate)
     chosen_anchor (P,) int64 (-1: U-), positive (P,) bool (U+)
     ignored (P,) bool            pixels left out of the confidence loss (PseudoGTConfig.static.ignore)
@@ -47,7 +48,8 @@ Trace file (``.npz``, one per frame; P drawn pixels, A anchors, M candidate poin
     meta: JSON string (seq, frame, mode, K, config)
 
 Older traces lack ``frame_points``, ``static_member_row`` and ``static_member_point`` (and some ``ignored``,
-``held``, ``short_face``): readers take those keys as optional.
+``held``, ``short_face``): readers take those keys as optional. Older ones still hold the fitted boxes as
+``box_centre``, ``box_dims`` (length, height, width) and ``box_ry``: :meth:`Trace.load` turns them into ``box_cam``.
 """
 
 from __future__ import annotations
@@ -68,6 +70,8 @@ from sct_core.boxfit import (
     consistent_members,
     fit_amodal,
     fit_boxes,
+    fit_to_boxes_cam,
+    fit_to_boxes_velo,
     lshape_yaw,
     motion_yaw,
     set_means,
@@ -338,33 +342,15 @@ class Trace:
             ) from None
         if not isinstance(meta, dict):
             raise ValueError(f"{path}: not a pseudo-GT trace (its 'meta' entry is not a JSON object)")
+        parts = ("box_centre", "box_dims", "box_ry")
+        if "box_cam" not in arrays and all(k in arrays for k in parts):  # older traces: the fit's own form
+            c, d, ry = (torch.from_numpy(arrays.pop(k)) for k in parts)
+            arrays["box_cam"] = fit_to_boxes_cam(c, d, ry).numpy()
         return Trace(arrays, meta)
 
 
 def _transform(T: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     return p @ T[:3, :3].T + T[:3, 3]
-
-
-def boxes_fit_to_kitti(centre_cam: torch.Tensor, dims: torch.Tensor, ry: torch.Tensor) -> torch.Tensor:
-    """Fitted boxes (centre (U, 3), dims (length, height, width) (U, 3), ry (U,)) -> (U, 7) KITTI boxes_cam
-    ``x, y, z, h, w, l, ry`` with y at the bottom face (camera y points down)."""
-    x, y, z = centre_cam.unbind(-1)
-    length, height, width = dims.unbind(-1)
-    return torch.stack([x, y + height / 2, z, height, width, length, ry], dim=-1)
-
-
-def boxes_fit_to_velo(
-    centre_cam: torch.Tensor, dims: torch.Tensor, ry: torch.Tensor, T_velo_cam: torch.Tensor
-) -> torch.Tensor:
-    """Fitted boxes -> (U, 7) ``boxes_velo`` x, y, z, l, w, h, yaw (geometric centre), yaw wrapped to
-    [-pi/2, pi/2) since a fitted box has no front."""
-    centre = _transform(T_velo_cam, centre_cam)
-    heading_cam = torch.stack([torch.cos(ry), torch.zeros_like(ry), -torch.sin(ry)], dim=-1)
-    heading = heading_cam @ T_velo_cam[:3, :3].T
-    yaw = torch.atan2(heading[:, 1], heading[:, 0])
-    yaw = torch.remainder(yaw + torch.pi / 2, torch.pi) - torch.pi / 2
-    length, height, width = dims.unbind(-1)
-    return torch.cat([centre, torch.stack([length, width, height, yaw], dim=-1)], dim=-1)
 
 
 def context_anchors(anchors_cam: torch.Tensor, cfg: PseudoGTConfig) -> torch.Tensor:
@@ -911,7 +897,7 @@ def pseudo_gt_frame(
         targets = _Targets.of(scores, ignore, held, centre, dims, ry, completed_by)
         static_targets_step(frame_points, labels, draw, targets, like, anchors, cfg, frame_grid)
         pos = targets.positive
-        velo = boxes_fit_to_velo(targets.centre, targets.dims, targets.ry, T_velo_cam)
+        velo = fit_to_boxes_velo(targets.centre, targets.dims, targets.ry, T_velo_cam)
     # Normal tensors again (clones): the loss saves its targets for the backward, which inference tensors refuse.
     result = PseudoGT(
         pixel_index=draw.index,
@@ -980,9 +966,7 @@ def _trace(
         "member_set": n(tracked.crops.set_id).astype(np.int32),
         "member_point": n(tracked.crops.point).astype(np.int32),
         "member_consistent": n(tracked.consistent),
-        "box_centre": n(boxes.centre).reshape(P, A, -1, 3),
-        "box_dims": n(boxes.dims).reshape(P, A, -1, 3),
-        "box_ry": n(boxes.ry).reshape(P, A, -1),
+        "box_cam": n(fit_to_boxes_cam(boxes.centre, boxes.dims, boxes.ry)).reshape(P, A, -1, 7),
         "n_points": n(boxes.n_points).reshape(P, A),
         "moving": n(scores.moving),
         "inconsistency": n(scores.inconsistency),
@@ -994,7 +978,7 @@ def _trace(
         "held": n(targets.held),
         "short_face": n(targets.short_face),
         "pgt_pixel": n(u),
-        "pgt_boxes_cam": n(boxes_fit_to_kitti(targets.centre[u], targets.dims[u], targets.ry[u])),
+        "pgt_boxes_cam": n(fit_to_boxes_cam(targets.centre[u], targets.dims[u], targets.ry[u])),
         "pgt_boxes_velo": n(velo[u]),
         "frame_points": n(frame_points).astype(np.float32),
         "static_member_row": n(targets.static_row).astype(np.int32),

@@ -358,8 +358,7 @@ def pixel_detail(trace_arrays: dict, row: int, T_velo_cam: np.ndarray, output_wi
         )
         members = a["member_point"][a["member_set"] == row * A + an]
         tracked.append([to_velo(a["positions"][k, members]) for k in range(K1)])
-        c, d, ry = a["box_centre"][row, an], a["box_dims"][row, an], a["box_ry"][row, an]
-        boxes_cam = np.column_stack([c[:, 0], c[:, 1] + d[:, 1] / 2, c[:, 2], d[:, 1], d[:, 2], d[:, 0], ry])
+        boxes_cam = a["box_cam"][row, an]  # (K+1, 7)
         corners = box_corners_velo(boxes_cam_to_velo(boxes_cam, T_velo_cam))
         boxes.append(
             Boxes(

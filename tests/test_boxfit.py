@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from sct_core.boxfit import consistent_members, fit_amodal, fit_boxes, lshape_yaw, motion_yaw
+from sct_core.boxfit import (
+    consistent_members,
+    fit_amodal,
+    fit_boxes,
+    fit_to_boxes_cam,
+    fit_to_boxes_velo,
+    lshape_yaw,
+    motion_yaw,
+)
 
 from .scenes import box_surface_points
 
@@ -230,3 +238,15 @@ def test_segment_extremes_equal_a_loop_over_segments_and_zero_the_empty_ones(see
         out = segment_extreme(values, lengths, reduce)
         want = torch.stack([fn(v, 0) if len(v) else torch.zeros(5) for v in torch.split(values, lengths.tolist())])
         assert torch.equal(out, want), reduce
+
+
+def test_fitted_boxes_in_geometry_s_two_layouts() -> None:
+    """(centre, (length, height, width), ry) -> boxes_cam x, y at the bottom face, z, h, w, l, ry; -> boxes_velo by
+    an axis permutation (velo x = cam z, y = -cam x, z = -cam y), the yaw wrapped to [-pi/2, pi/2)."""
+    centre, dims, ry = torch.tensor([[1.0, 2.0, 10.0]]), torch.tensor([[4.0, 1.5, 1.8]]), torch.tensor([0.0])
+    cam = fit_to_boxes_cam(centre, dims, ry)
+    np.testing.assert_allclose(cam[0].numpy(), [1.0, 2.75, 10.0, 1.5, 1.8, 4.0, 0.0])
+    assert fit_to_boxes_cam(centre[None], dims[None], ry[None]).shape == (1, 1, 7)  # any leading shape
+    T_velo_cam = torch.tensor([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    velo = fit_to_boxes_velo(centre, dims, ry, T_velo_cam)
+    np.testing.assert_allclose(velo[0].numpy(), [10.0, -1.0, -2.0, 4.0, 1.8, 1.5, -np.pi / 2], atol=1e-6)

@@ -161,7 +161,7 @@ def test_pseudo_gt_command_writes_results_traces_and_summary(
         assert 0.0 <= ig["precision_static"] <= ig["precision"] <= 1.0
     trace = traces[0]
     assert trace.meta["frame"] == 0 and trace.arrays["pixel_index"].shape == (60,)
-    assert trace.arrays["box_centre"].shape == (60, 3, 4, 3)
+    assert trace.arrays["box_cam"].shape == (60, 3, 4, 7)
     labels = kitti.read_labels(out / f"{SYNTH_SEQ}.txt")
     assert len(labels) == summary["n_positive"]
     assert run(["pseudo-gt", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--out", str(out), "--frames", "5:9"]) == 2

@@ -11,7 +11,7 @@ import torch
 
 import sct_core.pseudo_gt as pg
 from sct_core.anchors import ANCHORS_CAM
-from sct_core.boxfit import fit_boxes
+from sct_core.boxfit import fit_boxes, fit_to_boxes_cam
 from sct_core.crop import PointGrid, crop_cylinders, point_clusters
 from sct_core.pseudo_gt import (
     CompletionConfig,
@@ -20,8 +20,6 @@ from sct_core.pseudo_gt import (
     ScoreConfig,
     StaticConfig,
     Trace,
-    boxes_fit_to_kitti,
-    boxes_fit_to_velo,
     pgt_scores,
     pseudo_gt_frame,
     static_boxes,
@@ -91,14 +89,6 @@ def test_the_targets_are_ordinary_tensors_a_loss_saves_for_its_backward() -> Non
     loss = (target.kappa * target.kappa_robust_pred).sum() + (target.centre_velo * kappa[:, None]).sum()
     loss.backward()
     assert kappa.grad is not None and bool((kappa.grad != 0).all())
-
-
-def test_boxes_fit_to_velo_with_an_axis_permutation() -> None:
-    T_velo_cam = torch.tensor([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0, 0, 0, 1.0]])
-    b = boxes_fit_to_velo(
-        torch.tensor([[1.0, 2.0, 10.0]]), torch.tensor([[4.0, 1.5, 1.8]]), torch.tensor([0.0]), T_velo_cam
-    )
-    np.testing.assert_allclose(b[0].numpy(), [10.0, -1.0, -2.0, 4.0, 1.8, 1.5, -np.pi / 2], atol=1e-6)
 
 
 def test_gt_speeds_from_world_tracks_and_the_gt_of_each_frame() -> None:
@@ -358,7 +348,7 @@ def test_the_trace_keeps_the_points_and_the_final_crop_each_static_box_was_fitte
     np.testing.assert_array_equal(held[sid.numpy()], a["static_member_row"])
     np.testing.assert_array_equal(pid.numpy(), a["static_member_point"])
     assert n_pts.tolist() == [1500]
-    np.testing.assert_allclose(boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy(), a["pgt_boxes_cam"], atol=1e-5)
+    np.testing.assert_allclose(fit_to_boxes_cam(box.centre, box.dims, box.ry).numpy(), a["pgt_boxes_cam"], atol=1e-5)
     first = static_boxes(
         fp,
         *args,
@@ -369,7 +359,7 @@ def test_the_trace_keeps_the_points_and_the_final_crop_each_static_box_was_fitte
     # The stored member points alone give the same box.
     members = fp[a["static_member_point"]]
     box, *_ = static_boxes(members, *args, cfg)
-    np.testing.assert_allclose(boxes_fit_to_kitti(box.centre, box.dims, box.ry).numpy(), a["pgt_boxes_cam"], atol=1e-4)
+    np.testing.assert_allclose(fit_to_boxes_cam(box.centre, box.dims, box.ry).numpy(), a["pgt_boxes_cam"], atol=1e-4)
     # With only the tracked points as frame t's, the short face they show gets no box, but the crop it would be
     # fitted to is kept.
     _, trace = pseudo_gt_frame(centre_velo, kappa, positions, T_cam_velo, cfg, dense=True, points_t=positions[0])
@@ -575,3 +565,16 @@ def test_static_boxes_of_rows_sharing_a_centre_are_those_of_one_row_alone() -> N
         assert n_pts[r] == n_one[0] and short[r] == short_one[0] and n_one[0] > 0
         assert torch.equal(pid[sid == r], pid_one)
     assert torch.equal(box.centre[0], box.centre[1]) and not torch.equal(box.centre[0], box.centre[3])
+
+
+def test_an_older_trace_s_fitted_boxes_load_as_boxes_cam(tmp_path: Path) -> None:
+    """A trace holding the fit's own form (box_centre, box_dims (length, height, width), box_ry) loads with box_cam
+    in geometry's boxes_cam layout (bottom-face centre, h, w, l) and without the old keys."""
+    centre = np.array([[[[1.0, 1.2, 10.0], [1.5, 1.2, 11.0]]]], np.float32)  # (P=1, A=1, K+1=2, 3)
+    dims = np.array([[[[4.0, 1.6, 1.8], [4.2, 1.5, 1.7]]]], np.float32)
+    ry = np.array([[[0.3, -0.2]]], np.float32)
+    Trace({"box_centre": centre, "box_dims": dims, "box_ry": ry}, {"frame": 0}).save(tmp_path / "old.npz")
+    arrays = Trace.load(tmp_path / "old.npz").arrays
+    assert set(arrays) == {"box_cam"} and arrays["box_cam"].dtype == np.float32
+    expected = [[1.0, 1.2 + 0.8, 10.0, 1.6, 1.8, 4.0, 0.3], [1.5, 1.2 + 0.75, 11.0, 1.5, 1.7, 4.2, -0.2]]
+    np.testing.assert_allclose(arrays["box_cam"][0, 0], expected, rtol=1e-6)
