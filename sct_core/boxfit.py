@@ -433,12 +433,11 @@ def consistent_members(
         max_residual_m: largest distance between a point's and its set's displacement over the K frames.
     """
     disp = (positions[-1] - positions[0]).to(torch.float32).index_select(0, point)  # (P, 3)
-    keep = torch.ones_like(set_id, dtype=torch.bool)
-    for _ in range(2):
-        w = keep.to(torch.float32)
-        lengths = torch.bincount(set_id, minlength=n_sets)
-        total = segment_sum(disp * w[:, None], lengths)
-        count = segment_sum(w, lengths).clamp(min=1.0)
-        mean = (total / count[:, None]).index_select(0, set_id)
-        keep = torch.linalg.norm(disp - mean, dim=1) <= max_residual_m
-    return keep
+    lengths = torch.bincount(set_id, minlength=n_sets)
+    # Round one over every member: the sums of the weighted form with weights of one, without the weights.
+    total, count = segment_sum(disp, lengths), lengths.to(torch.float32).clamp(min=1.0)
+    keep = torch.linalg.norm(disp - (total / count[:, None]).index_select(0, set_id), dim=1) <= max_residual_m
+    w = keep.to(torch.float32)
+    total = segment_sum(disp * w[:, None], lengths)
+    count = segment_sum(w, lengths).clamp(min=1.0)
+    return torch.linalg.norm(disp - (total / count[:, None]).index_select(0, set_id), dim=1) <= max_residual_m
