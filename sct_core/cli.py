@@ -25,6 +25,7 @@ from sct_core import kitti
 from sct_core.data import cache_dir, ensure_sequences, parse_frames, resolve_root
 from sct_core.decoding import DecodeConfig
 from sct_core.outputs import check_output
+from sct_core.workers import INTERRUPTS, is_interrupt
 
 RootArg = Annotated[
     Path | None,
@@ -554,9 +555,9 @@ COMMANDS = {
 }
 
 
-def _interrupted(exc: KeyboardInterrupt) -> str:
+def _interrupted(exc: BaseException) -> str:
     """The message a command attached to its KeyboardInterrupt (one line), else a generic one."""
-    msg = " ".join(str(exc).split()) if exc.args else ""
+    msg = " ".join(str(exc).split()) if exc.args and isinstance(exc, KeyboardInterrupt) else ""
     return msg or "interrupted; finished work is kept"
 
 
@@ -569,7 +570,9 @@ def run(argv: list[str] | None = None) -> int:
             description="Sample, Crop, Track: self-supervised mobile 3D object detection.",
             args=argv,
         )
-    except KeyboardInterrupt as exc:
+    except INTERRUPTS as exc:
+        if not is_interrupt(exc):
+            raise
         # Long-running commands re-raise Ctrl-C with a one-line account of what was kept (see _interrupted).
         print(f"sct-core: {_interrupted(exc)}", file=sys.stderr, flush=True)
         return 130

@@ -45,6 +45,7 @@ from sct_core.model import ModelConfig, boxes_velo_from, decode, mean_of_looks, 
 from sct_core.outputs import atomic_write, check_output, file_sha256, write_json_atomic
 from sct_core.pseudo_gt import PseudoGTConfig, static_boxes
 from sct_core.track import candidate_points
+from sct_core.workers import INTERRUPTS, is_interrupt
 
 ANCHOR_TYPES = ("Pedestrian", "Cyclist", "Car")
 
@@ -495,7 +496,9 @@ def run_predict(
             for t in bar:
                 points = seq.velodyne(t).points
                 rows.append(predict_frame(model, points, seq.calib, t, bev_cfg, cfg, dev, image_size, run.pgt))
-    except KeyboardInterrupt:
+    except INTERRUPTS as exc:
+        if not is_interrupt(exc):
+            raise
         before = "the earlier one is unchanged" if path.is_file() else "nothing was written"
         raise KeyboardInterrupt(
             f"interrupted after {len(rows)} of {len(frames)} frames of {seq_name}: {path} is written only once the "

@@ -68,7 +68,7 @@ from sct_core.flow import (
 )
 from sct_core.outputs import atomic_write
 from sct_core.track import Tracks, candidate_points, track_points, velo_rows_to_cam
-from sct_core.workers import die_with_parent, sigint_ignored
+from sct_core.workers import INTERRUPTS, die_with_parent, is_interrupt, sigint_ignored
 
 _PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # a PNG's last 12 bytes: the empty IEND chunk and its CRC
 
@@ -564,7 +564,9 @@ def prepare_sequence(
         if tracks_todo:
             jobs = [(t, K) for t in tracks_todo]
             _run_jobs(prepared, _tracks_job, jobs, workers, f"tracks {seq.name}", len(track_frames), progress)
-    except KeyboardInterrupt:
+    except INTERRUPTS as exc:
+        if not is_interrupt(exc):
+            raise
         kept = sum(done(t) for t in frames)
         kept_tracks = sum(tracked(t) for t in track_frames)
         raise KeyboardInterrupt(

@@ -46,7 +46,7 @@ from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.outputs import atomic_write, check_output, file_sha256
 from sct_core.prepare import PreparedSequence
 from sct_core.pseudo_gt import PseudoGTConfig, Trace, pgt_scores, pseudo_gt_frame
-from sct_core.workers import sigint_deferred
+from sct_core.workers import INTERRUPTS, is_interrupt, sigint_deferred
 
 if TYPE_CHECKING:
     from sct_core.config import ExperimentConfig
@@ -268,7 +268,9 @@ def run_pseudo_gt(
                     )
                     if static.any():
                         static_rows.append(rows[-1].select(np.nonzero(static)[0]))
-    except KeyboardInterrupt:
+    except INTERRUPTS as exc:
+        if not is_interrupt(exc):
+            raise
         raise KeyboardInterrupt(
             f"interrupted: traces of {len(times)} of {len(usable)} frames kept in {trace_dir}; {seq_name}.txt and "
             "summary.json are written at the end: run the same command again to continue from the kept traces"

@@ -1,5 +1,6 @@
-"""Signal helpers: worker processes for the commands that fan frames out (``synth``, ``prepare``), and a Ctrl-C held
-back over writes that must finish together (``train``'s epoch end, ``sct-viz render``'s frames)."""
+"""Signal helpers: worker processes for the commands that fan frames out (``synth``, ``prepare``), a Ctrl-C held
+back over writes that must finish together (``train``'s epoch end, ``sct-viz render``'s frames), and the test of
+what counts as a Ctrl-C (:data:`INTERRUPTS`, :func:`is_interrupt`)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,23 @@ import threading
 from collections.abc import Iterator
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+INTERRUPTS = (KeyboardInterrupt, SystemError)
+"""What a command's ``except`` takes for a Ctrl-C, to be confirmed by :func:`is_interrupt` (re-raise otherwise)."""
+
+
+def is_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` is a Ctrl-C: a KeyboardInterrupt, or the SystemError CPython raises in its place when the
+    interrupt lands in Python code that C code called (``os.fspath`` of a ``Path`` inside ``np.fromfile``: "returned a
+    result with an exception set"), which chains the KeyboardInterrupt as its cause."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, KeyboardInterrupt):
+            return True
+        if not isinstance(seen, SystemError):
+            return False
+        seen = seen.__cause__ or seen.__context__
+    return False
 
 
 def die_with_parent() -> None:

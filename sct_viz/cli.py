@@ -10,6 +10,7 @@ import tyro
 
 from sct_core import kitti
 from sct_core.data import cache_dir, data_dir, ensure_sequences, resolve_root
+from sct_core.workers import INTERRUPTS, is_interrupt
 from sct_viz import DEFAULT_CHECKPOINT
 from sct_viz.audit import ExportFormat
 
@@ -152,9 +153,11 @@ def run(argv: list[str] | None = None) -> int:
             tyro.extras.subcommand_cli_from_dict(
                 commands, prog="sct-viz", args=args, description="Debugging and annotation-audit tool for SCT."
             )
-    except KeyboardInterrupt as exc:
+    except INTERRUPTS as exc:
+        if not is_interrupt(exc):
+            raise
         # render re-raises Ctrl-C with a one-line account of what was kept; serve just stops.
-        msg = " ".join(str(exc).split()) if exc.args else ""
+        msg = " ".join(str(exc).split()) if exc.args and isinstance(exc, KeyboardInterrupt) else ""
         print(f"sct-viz: {msg or 'stopped'}", file=sys.stderr, flush=True)
         return 130
     except (

@@ -51,6 +51,7 @@ import numpy as np
 
 from sct_core import data, kitti
 from sct_core.outputs import atomic_write, file_sha256, write_json_atomic
+from sct_core.workers import INTERRUPTS, is_interrupt
 
 VIEWS = ("3d", "bev", "camera", "trace")
 AUDIT_COLUMNS = ("seq", "frame", "box", "action", "note", "time", "client")
@@ -624,7 +625,9 @@ def run_render(
                         if audit is not None:
                             rec["audit"] = [r for r in audit["rows"] if str(r["frame"]) == str(t)]
                         records.append(rec)
-    except KeyboardInterrupt:
+    except INTERRUPTS as exc:
+        if not is_interrupt(exc):
+            raise
         bar.close()  # end the bar's line before the message
         raise KeyboardInterrupt(
             f"interrupted: {len(records)} of {len(frame_list)} frames rendered into {out / 'frames'}; index.html and "

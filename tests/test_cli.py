@@ -177,3 +177,34 @@ def test_frame_ranges_open_and_closed() -> None:
     for bad, open_end in (("5:", False), ("4:2", True), ("x:3", True), ("1:2:0", False)):
         with pytest.raises(ValueError, match="--frames must be"):
             parse_frames(bad, open_end=open_end)
+
+
+def test_a_ctrl_c_that_surfaces_as_a_system_error_is_an_interruption(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A Ctrl-C landing in Python code that C code called (os.fspath of a Path inside np.fromfile) reaches the
+    command as a SystemError caused by the KeyboardInterrupt: pseudo-gt still stops with status 130 and its one-line
+    account of the traces kept; any other SystemError is not taken for one."""
+    import sct_core.pseudo_gt_job as job
+    from sct_core.workers import is_interrupt
+
+    def interrupted(*_args: object, **_kwargs: object) -> None:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("<function PurePath.__str__> returned a result with an exception set") from exc
+
+    monkeypatch.setattr(job, "_frame_trace", interrupted)
+    out = tmp_path / "pgt"
+    assert run(["pseudo-gt", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--out", str(out)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("sct-core: interrupted: traces of 0 of 1 frames kept in "), err
+    assert "SystemError" not in err
+
+    def broken(*_args: object, **_kwargs: object) -> None:
+        raise SystemError("a bug, not a Ctrl-C")
+
+    monkeypatch.setattr(job, "_frame_trace", broken)
+    with pytest.raises(SystemError, match="a bug"):
+        run(["pseudo-gt", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--out", str(tmp_path / "pgt2")])
+    assert is_interrupt(KeyboardInterrupt()) and not is_interrupt(SystemError("x")) and not is_interrupt(ValueError())

@@ -53,7 +53,7 @@ from sct_core.synth.render import (
     render_frame,
 )
 from sct_core.synth.scene import Scene, make_scene
-from sct_core.workers import die_with_parent, sigint_ignored
+from sct_core.workers import INTERRUPTS, die_with_parent, is_interrupt, sigint_ignored
 
 #: Frame counts of the KITTI tracking training sequences 0000-0011 (0010 and 0011 are the paper's test split).
 KITTI_TRACKING_FRAMES = {
@@ -557,7 +557,9 @@ def generate(
                 (root / "training" / "synth" / f"{seq}.json").unlink(missing_ok=True)
                 generate_sequence(root, seq, cfg, on_frame=lambda _f: bar.update(1), resume=not force)
                 finished.append(seq)
-    except KeyboardInterrupt:
+    except INTERRUPTS as exc:
+        if not is_interrupt(exc):
+            raise
         kept = len(_read_records(root, seq, _record_key(cfg, seq)))
         names = f" ({', '.join(finished)})" if finished else ""
         raise KeyboardInterrupt(
