@@ -184,8 +184,8 @@ def _principal_yaw(second: torch.Tensor, pca: str) -> torch.Tensor:
 def _set_extents(
     d: torch.Tensor, lengths: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Largest and smallest (S, K+1, 3) offsets ``d`` (P, K+1, 3) of each set's points from its mean in its box
-    frame, rotated by -phi about y (``cos``, ``sin`` (S, K+1) of phi) so that the principal axis maps onto +x."""
+    """Largest and smallest (S, [K+1,] 3) offsets ``d`` (P, [K+1,] 3) of each set's points from its mean in its box
+    frame, rotated by -phi about y (``cos``, ``sin`` (S, [K+1]) of phi) so that the principal axis maps onto +x."""
     c = torch.repeat_interleave(cos, lengths, dim=0, output_size=d.shape[0])  # (P, K+1)
     s = torch.repeat_interleave(sin, lengths, dim=0, output_size=d.shape[0])
     local = torch.empty_like(d)  # (c dx + s dz, dy, c dz - s dx)
@@ -358,15 +358,8 @@ def fit_amodal(
     lengths = torch.bincount(set_id, minlength=n_sets)
     n_safe = lengths.clamp(min=1).to(torch.float32)[:, None]
     mean = segment_sum(q, lengths) / n_safe  # (S, 3)
-    d = q.sub_(torch.repeat_interleave(mean, lengths, dim=0, output_size=q.shape[0]))
     c, s = torch.cos(phi), torch.sin(phi)
-    cp, sp = c.index_select(0, set_id), s.index_select(0, set_id)
-    local = torch.empty_like(d)  # (c dx + s dz, dy, c dz - s dx), as in fit_boxes
-    torch.mul(cp, d[:, 0], out=local[:, 0]).add_(sp * d[:, 2])
-    local[:, 1] = d[:, 1]
-    torch.mul(cp, d[:, 2], out=local[:, 2]).sub_(sp * d[:, 0])
-    hi = segment_extreme(local, lengths, "max")  # (S, 3) in the box frame, about the mean
-    lo = segment_extreme(local, lengths, "min")
+    hi, lo = _set_extents(_offsets(q, mean, lengths), lengths, c, s)  # (S, 3) in the box frame, about the mean
     visible = hi - lo
 
     def to_camera(local: torch.Tensor) -> torch.Tensor:  # (S, 3) box-frame offsets about the mean -> camera
@@ -434,10 +427,11 @@ def consistent_members(
     """
     disp = (positions[-1] - positions[0]).to(torch.float32).index_select(0, point)  # (P, 3)
     lengths = torch.bincount(set_id, minlength=n_sets)
+
+    def near_mean(total: torch.Tensor, count: torch.Tensor) -> torch.Tensor:  # (S, 3) sums, (S,) counts -> (P,)
+        mean = (total / count.clamp(min=1.0)[:, None]).index_select(0, set_id)
+        return torch.linalg.norm(disp - mean, dim=1) <= max_residual_m
+
     # Round one over every member: the sums of the weighted form with weights of one, without the weights.
-    total, count = segment_sum(disp, lengths), lengths.to(torch.float32).clamp(min=1.0)
-    keep = torch.linalg.norm(disp - (total / count[:, None]).index_select(0, set_id), dim=1) <= max_residual_m
-    w = keep.to(torch.float32)
-    total = segment_sum(disp * w[:, None], lengths)
-    count = segment_sum(w, lengths).clamp(min=1.0)
-    return torch.linalg.norm(disp - (total / count[:, None]).index_select(0, set_id), dim=1) <= max_residual_m
+    w = near_mean(segment_sum(disp, lengths), lengths.to(torch.float32)).to(torch.float32)
+    return near_mean(segment_sum(disp * w[:, None], lengths), segment_sum(w, lengths))
