@@ -20,6 +20,11 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a plain script from anywhere, without installing the package
     sys.path.insert(0, str(REPO))
 
+from sct_core.workers import keep_freed_memory  # noqa: E402 - after the path above
+
+FREED_MEMORY_KEPT = keep_freed_memory()
+"""Benchmarks run under the allocator setting of the ``sct-core`` and ``sct-viz`` commands."""
+
 KITTI_SAMPLES = REPO.parent / "shared" / "data" / "kitti_samples"
 """Real KITTI files, kept outside the repository; benchmarks fall back to synthetic data without them."""
 
@@ -67,6 +72,7 @@ def machine() -> dict[str, object]:
         "scipy": scipy.__version__,
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
+        "freed_memory_kept": FREED_MEMORY_KEPT,
         "opencv": cv2.__version__,
         "opencv_threads": cv2.getNumThreads(),
     }

@@ -27,7 +27,7 @@ from typing import Literal
 
 import torch
 
-from sct_core.segments import CHUNK_VALUES, segment_extreme, segment_sum, set_ranges, sorted_by_set
+from sct_core.segments import CHUNK_VALUES, segment_bounds, segment_sum, set_ranges, sorted_by_set
 
 
 @dataclass(frozen=True)
@@ -192,7 +192,8 @@ def _set_extents(
     torch.mul(c, d[..., 0], out=local[..., 0]).add_(s * d[..., 2])
     local[..., 1] = d[..., 1]
     torch.mul(c, d[..., 2], out=local[..., 2]).sub_(s * d[..., 0])
-    return segment_extreme(local, lengths, "max"), segment_extreme(local, lengths, "min")
+    lo, hi = segment_bounds(local, lengths)
+    return hi, lo
 
 
 def set_means(
@@ -272,8 +273,7 @@ def lshape_yaw(
         # same arithmetic as out of place, without a (P, t) allocation per step).
         d: torch.Tensor | None = None
         for c in (c1, c2):
-            hi = segment_extreme(c, lengths, "max").index_select(0, set_id)  # (P, t) the set's extent, per pair
-            lo = segment_extreme(c, lengths, "min").index_select(0, set_id)
+            lo, hi = (b.index_select(0, set_id) for b in segment_bounds(c, lengths))  # (P, t) the set's extent
             near = torch.minimum(hi.sub_(c), torch.sub(c, lo, out=lo), out=hi)
             d = near if d is None else torch.minimum(d, near, out=d)
         assert d is not None

@@ -25,7 +25,7 @@ from sct_core import kitti
 from sct_core.data import cache_dir, ensure_sequences, parse_frames, resolve_root
 from sct_core.decoding import DecodeConfig
 from sct_core.outputs import check_output
-from sct_core.workers import INTERRUPTS, is_interrupt
+from sct_core.workers import INTERRUPTS, is_interrupt, keep_freed_memory
 
 RootArg = Annotated[
     Path | None,
@@ -583,4 +583,5 @@ def run(argv: list[str] | None = None) -> int:
 
 
 def entrypoint() -> None:
+    keep_freed_memory()  # the process is this command's alone: freed tensors stay for reuse
     sys.exit(run())

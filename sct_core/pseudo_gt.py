@@ -80,6 +80,7 @@ from sct_core.crop import Crops, PointGrid, crop_band_y, crop_cylinders, nearest
 from sct_core.outputs import atomic_write
 from sct_core.sampling import robust_confidence, sample_pixels
 from sct_core.score import Scores, score_boxes
+from sct_core.segments import segment_bounds
 
 #: Settings removed from PseudoGTConfig, with the one value each now always has (docs/experiments.md says why). A
 #: stored config (a checkpoint's) may still name them with that value; any other value is an error
@@ -405,13 +406,40 @@ def object_like(
         cfg: the stage's settings.
     """
     A = lwh.shape[0]
-    fit = fit_boxes(points[None], set_id, point, n_sets, points.new_zeros(n_sets, 3), cfg.fit.yaw_pca, "extent")
-    d = fit.dims[:, 0]  # (S, 3) length, height, width
+    a = lwh.to(points.device, torch.float32).repeat(n_sets // A, 1)  # (S, 3)
+    # A box's height is its points' extent in camera y at any yaw, so the sets with too few points, or too short or
+    # too tall for their anchor, fail before the fit, which then takes the others alone: a dense frame's context
+    # crops lose a third of their pairs. The test's margin (a millimetre) covers the rounding of an extent taken
+    # about the mean, as the fit takes it; the fit then decides.
+    lengths = torch.bincount(set_id, minlength=n_sets)
+    y_lo, y_hi = segment_bounds(points[:, 1].index_select(0, point)[:, None], lengths)
+    height = (y_hi - y_lo)[:, 0]
+    maybe = (lengths >= cfg.min_points) & (height <= a[:, 1] * cfg.complete.margin + _HEIGHT_SLACK_M)
+    maybe &= height >= cfg.static.min_height * a[:, 1] - _HEIGHT_SLACK_M
+    rows = torch.nonzero(maybe, as_tuple=True)[0]  # (R,) the sets fitted
+    pairs = torch.nonzero(maybe.index_select(0, set_id), as_tuple=True)[0]
+    renumber = torch.cumsum(maybe, 0) - 1  # a fitted set's row among the R
+    sid = renumber.index_select(0, set_id.index_select(0, pairs))
+    fit = fit_boxes(
+        points[None],
+        sid,
+        point.index_select(0, pairs),
+        rows.numel(),
+        points.new_zeros(rows.numel(), 3),
+        cfg.fit.yaw_pca,
+        "extent",
+    )
+    d = fit.dims[:, 0]  # (R, 3) length, height, width
     # Longer and shorter horizontal side: the principal axis is the one of most variance, not of most extent.
     dims = torch.stack([d[:, [0, 2]].amax(1), d[:, 1], d[:, [0, 2]].amin(1)], dim=-1)
-    a = lwh.to(points.device, torch.float32).repeat(n_sets // A, 1)
-    part = (fit.n_points >= cfg.min_points) & (dims <= a * cfg.complete.margin).all(dim=1)
-    return part & (dims[:, 0] >= cfg.static.min_side * a[:, 2]) & (dims[:, 1] >= cfg.static.min_height * a[:, 1])
+    a = a.index_select(0, rows)
+    like = (fit.n_points >= cfg.min_points) & (dims <= a * cfg.complete.margin).all(dim=1)
+    like &= (dims[:, 0] >= cfg.static.min_side * a[:, 2]) & (dims[:, 1] >= cfg.static.min_height * a[:, 1])
+    return torch.zeros_like(maybe).index_put_((rows,), like)
+
+
+_HEIGHT_SLACK_M = 1e-3
+"""How far past its bounds :func:`object_like`'s early height test lets a set through to the fit (metres)."""
 
 
 def pgt_scores(arrays: dict) -> np.ndarray:

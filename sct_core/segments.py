@@ -8,16 +8,71 @@ number of pairs of each set (``torch.bincount(set_id, minlength=S)``); every fun
 from __future__ import annotations
 
 import math
+import os
+import warnings
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
 
 def segment_sum(values: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
-    """Sum of ``values`` (P, ...) over consecutive segments of ``lengths`` (S,) -> (S, ...); empty segments 0."""
-    return torch.segment_reduce(values, "sum", lengths=lengths, axis=0, unsafe=True)
+    """Sum of ``values`` (P, ...) over consecutive segments of ``lengths`` (S,) -> (S, ...); empty segments 0.
+
+    Floats are summed as the product of the (S, P) 0/1 CSR matrix of the segments with the (P, ...) values: its
+    kernels add each segment's rows in order, from 0, as ``torch.segment_reduce`` does (the same bits: tests), but
+    over all the cores and vector lanes, where segment_reduce's CPU kernel runs one element at a time on one core
+    (1.9 ms against 0.3 for 173 k pairs x 12 values, 2-core CPU). Small inputs (the product's set-up costs
+    ~70 us), other dtypes and empty ones go through segment_reduce.
+    """
+    P, S = values.shape[0], lengths.numel()
+    if not values.is_floating_point() or values.numel() < _CSR_FROM or S == 0:
+        return torch.segment_reduce(values, "sum", lengths=lengths, axis=0, unsafe=True)
+    rows = lengths.new_zeros(S + 1)
+    torch.cumsum(lengths, 0, out=rows[1:])
+    ones = torch.ones(P, dtype=values.dtype, device=values.device)
+    with warnings.catch_warnings():  # torch's note that its CSR tensors are in beta: only their product is used
+        warnings.simplefilter("ignore", UserWarning)
+        members = torch.sparse_csr_tensor(
+            rows, torch.arange(P, device=values.device), ones, size=(S, P), check_invariants=False
+        )  # valid by construction: rows ascend from 0 to P, columns ascend
+    return (members @ values.reshape(P, -1)).view(S, *values.shape[1:])
 
 
-def segment_extreme(values: torch.Tensor, lengths: torch.Tensor, reduce: str) -> torch.Tensor:
+_CSR_FROM = 1 << 17
+"""Values from which :func:`segment_sum` takes the CSR product (as fast as segment_reduce at ~10 k pairs x 12)."""
+
+
+def segment_bounds(values: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Min and max of ``values`` (P, ...) over consecutive segments of ``lengths`` (S,) -> two (S, ...); empty
+    segments 0.
+
+    On a CPU the two reductions run at once, the max on a helper thread: segment_reduce's CPU kernel runs on one
+    core, and torch releases the GIL inside it, so the other core would otherwise wait. A min or max is exact:
+    the values are those of one reduction after the other (tests). 4.4 against 7.9 ms for 173 k pairs x 12 values,
+    2-core CPU.
+    """
+    if values.device.type != "cpu" or values.numel() < _THREADED_FROM:
+        return _segment_extreme(values, lengths, "min"), _segment_extreme(values, lengths, "max")
+    hi = _helper().submit(_segment_extreme, values, lengths, "max")
+    lo = _segment_extreme(values, lengths, "min")
+    return lo, hi.result()
+
+
+_THREADED_FROM = 1 << 17
+"""Values from which :func:`segment_bounds` runs its max on the helper thread (below, the hand-off costs more)."""
+
+_HELPER: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _helper() -> ThreadPoolExecutor:
+    """The process's helper thread (a forked child starts its own: its parent's thread is not in it)."""
+    global _HELPER
+    if _HELPER is None or _HELPER[0] != os.getpid():
+        _HELPER = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="sct-segments"))
+    return _HELPER[1]
+
+
+def _segment_extreme(values: torch.Tensor, lengths: torch.Tensor, reduce: str) -> torch.Tensor:
     """Max or min of ``values`` (P, ...) over consecutive segments -> (S, ...); empty segments 0."""
     # Both ways give the same extremes (a max is exact). Measured on a 2-core CPU (torch 2.13): for rows of a few
     # values (a box's K+1 x 3 extents) segment_reduce is 4-7 times faster than scatter_reduce; for wide rows (the

@@ -1,6 +1,7 @@
-"""Signal helpers: worker processes for the commands that fan frames out (``synth``, ``prepare``), a Ctrl-C held
-back over writes that must finish together (``train``'s epoch end, ``sct-viz render``'s frames), and the test of
-what counts as a Ctrl-C (:data:`INTERRUPTS`, :func:`is_interrupt`)."""
+"""Process helpers: worker processes for the commands that fan frames out (``synth``, ``prepare``), a Ctrl-C held
+back over writes that must finish together (``train``'s epoch end, ``sct-viz render``'s frames), the test of what
+counts as a Ctrl-C (:data:`INTERRUPTS`, :func:`is_interrupt`), and the allocator setting every command runs under
+(:func:`keep_freed_memory`)."""
 
 from __future__ import annotations
 
@@ -8,12 +9,15 @@ import contextlib
 import ctypes
 import multiprocessing
 import os
+import platform
 import signal
 import sys
 import threading
 from collections.abc import Iterator
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4  # <malloc.h>
+_TRIM_ABOVE = 2**31 - 1  # bytes of free heap top that glibc may hand back (mallopt takes an int)
 
 INTERRUPTS = (KeyboardInterrupt, SystemError)
 """What a command's ``except`` takes for a Ctrl-C, to be confirmed by :func:`is_interrupt` (re-raise otherwise)."""
@@ -31,6 +35,27 @@ def is_interrupt(exc: BaseException) -> bool:
             return False
         seen = seen.__cause__ or seen.__context__
     return False
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed memory for the next allocation instead of handing it back to the kernel.
+
+    glibc serves each block above its mmap threshold (128 KiB, rising to at most 32 MiB) with a fresh ``mmap``,
+    unmaps it when freed, and trims its heap's free top beyond 128 KiB: the next tensor of that size page-faults
+    each of its 4 KiB pages in again, and the kernel zeroes every one. A training step or a dense pseudo-GT frame
+    allocates and frees tensors of 1 to 200 MB by the dozen, so these faults were an eighth of a tiny-preset training
+    step on a CPU (docs/experiments.md). With ``mmap`` off and trimming only above 2 GiB of free top, freed blocks
+    go back to malloc's free lists and the next step reuses them: the process holds its peak footprint, as
+    PyTorch's CUDA caching allocator does. The commands' entry points call this once; the values computed do not
+    change. Returns whether the setting took (False off glibc: other allocators keep their own policy).
+    """
+    if platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL(None)  # the running program's symbols, libc's among them
+        return bool(libc.mallopt(_M_MMAP_MAX, 0)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, _TRIM_ABOVE))
+    except (OSError, AttributeError):
+        return False
 
 
 def die_with_parent() -> None:

@@ -10,7 +10,7 @@ import tyro
 
 from sct_core import kitti
 from sct_core.data import cache_dir, data_dir, ensure_sequences, resolve_root
-from sct_core.workers import INTERRUPTS, is_interrupt
+from sct_core.workers import INTERRUPTS, is_interrupt, keep_freed_memory
 from sct_viz import DEFAULT_CHECKPOINT
 from sct_viz.audit import ExportFormat
 
@@ -174,4 +174,5 @@ def run(argv: list[str] | None = None) -> int:
 
 
 def entrypoint() -> None:
+    keep_freed_memory()  # the process is this command's alone: freed tensors stay for reuse
     sys.exit(run())

@@ -227,19 +227,6 @@ def test_lshape_yaw_finds_the_edges_of_an_l_where_the_principal_axis_runs_betwee
     assert two[0].item() == pytest.approx(got) and two[2].item() == 0.0
 
 
-@pytest.mark.parametrize("seed", range(5))
-def test_segment_extremes_equal_a_loop_over_segments_and_zero_the_empty_ones(seed: int) -> None:
-    from sct_core.segments import segment_extreme
-
-    g = torch.Generator().manual_seed(seed)
-    lengths = torch.randint(0, 4, (9,), generator=g)
-    values = torch.randn(int(lengths.sum()), 5, generator=g)
-    for reduce, fn in (("max", torch.amax), ("min", torch.amin)):
-        out = segment_extreme(values, lengths, reduce)
-        want = torch.stack([fn(v, 0) if len(v) else torch.zeros(5) for v in torch.split(values, lengths.tolist())])
-        assert torch.equal(out, want), reduce
-
-
 def test_fitted_boxes_in_geometry_s_two_layouts() -> None:
     """(centre, (length, height, width), ry) -> boxes_cam x, y at the bottom face, z, h, w, l, ry; -> boxes_velo by
     an axis permutation (velo x = cam z, y = -cam x, z = -cam y), the yaw wrapped to [-pi/2, pi/2)."""

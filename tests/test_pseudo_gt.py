@@ -295,6 +295,42 @@ def test_clusters_let_a_car_parked_in_a_row_pass_the_object_like_test_and_get_it
         )
 
 
+def test_object_like_s_early_height_test_decides_as_the_fit_of_every_set() -> None:
+    """Sets of a car's width and length whose heights run from far too short to far too tall for the car anchor, and
+    some with too few points: the early test on the y extent rejects before the fit only sets that the full fit
+    rejects too, and the sets at its bounds (heights within a few millimetres of margin x anchor and
+    min_height x anchor) are decided by the fit, as when every set is fitted."""
+    cfg = PseudoGTConfig()
+    lwh = pg.fit_lhw(torch.tensor(ANCHORS_CAM))
+    car = lwh[-1]  # length, height, width of the largest anchor
+    g = torch.Generator().manual_seed(5)
+    bounds = [float(cfg.static.min_height * car[1]), float(cfg.complete.margin * car[1])]
+    heights = [0.2, 3.5, *[b + e for b in bounds for e in (-2e-3, -2e-4, 0.0, 2e-4, 2e-3)], 1.2, 1.5]
+    sets, points = [], []
+    for k, h in enumerate(heights):
+        n = 3 if k == len(heights) - 1 else 60  # the last set has too few points
+        p = torch.rand(n, 3, generator=g) * torch.stack([car[0] * 0.9, torch.tensor(1.0), car[2] * 0.9])
+        p[:, 1] = torch.linspace(0.0, h, n)  # its y extent is h exactly at both ends
+        points.append(p + torch.tensor([4.0 * k, 0.0, 20.0]))
+        sets.append(torch.full((n,), k * 3 + 2))  # anchor row 2 (the car) of crop k
+    pts = torch.cat(points)
+    set_id, point = torch.cat(sets), torch.arange(pts.shape[0])
+    n_sets = len(heights) * 3
+    got = pg.object_like(pts, set_id, point, n_sets, lwh, cfg)
+    # The decision of the fit of every set, without the early test.
+    fit = fit_boxes(pts[None], set_id, point, n_sets, pts.new_zeros(n_sets, 3), cfg.fit.yaw_pca, "extent")
+    d = fit.dims[:, 0]
+    dims = torch.stack([d[:, [0, 2]].amax(1), d[:, 1], d[:, [0, 2]].amin(1)], dim=-1)
+    a = lwh.repeat(len(heights), 1)
+    want = (fit.n_points >= cfg.min_points) & (dims <= a * cfg.complete.margin).all(dim=1)
+    want &= (dims[:, 0] >= cfg.static.min_side * a[:, 2]) & (dims[:, 1] >= cfg.static.min_height * a[:, 1])
+    assert torch.equal(got, want)
+    car_rows = got.view(-1, 3)[:, 2].tolist()
+    assert car_rows[:2] == [False, False] and car_rows[-2:] == [True, False]  # too short, too tall; 1.2 m; 3 points
+    # Each bound: 2 mm and 0.2 mm either side of it, and at it; within the early test's 1 mm slack the fit decides.
+    assert car_rows[2:7] == [False, False, True, True, True] and car_rows[7:12] == [True, True, True, False, False]
+
+
 def test_static_boxes_use_every_point_of_frame_t_a_parked_car_whose_tracks_were_mostly_lost() -> None:
     """Only a 1.5 m stretch of the middle car's side kept its tracks. A static box of the tracked points alone would
     see a face no longer than a width, which gets no box; from every point of frame t (``points_t``) the car is

@@ -1,5 +1,5 @@
-"""Runs of sets (sct_core.segments.set_ranges) and the reductions that use them: cut into runs or not, the same
-bits."""
+"""The segment reductions (sct_core.segments) against plain loops and torch.segment_reduce, and runs of sets
+(set_ranges) with the reductions that use them: cut into runs or not, the same bits."""
 
 from __future__ import annotations
 
@@ -8,14 +8,55 @@ import torch
 
 import sct_core.boxfit as boxfit
 import sct_core.crop as crop
+import sct_core.segments as segments
 from sct_core.crop import Crops, nearest_cluster, point_clusters
-from sct_core.segments import set_ranges
+from sct_core.segments import segment_bounds, segment_sum, set_ranges
 
 
 def _pairs(lengths: list[int], n_points: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     set_id = torch.repeat_interleave(torch.arange(len(lengths)), torch.tensor(lengths))
     return set_id, torch.randint(0, n_points, (set_id.numel(),), generator=g)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize(
+    ("n_sets", "most", "inner"), [(9, 4, (5,)), (2000, 60, (4, 3)), (3, 20000, ()), (40, 500, (90,))]
+)
+def test_segment_sums_are_segment_reduce_s_bits(
+    monkeypatch: pytest.MonkeyPatch, n_sets: int, most: int, inner: tuple[int, ...], dtype: torch.dtype
+) -> None:
+    """The CSR product adds each segment's rows in order from 0, as segment_reduce does: equal bit for bit, on values
+    over six orders of magnitude (where another order of the additions would round differently)."""
+    monkeypatch.setattr(segments, "_CSR_FROM", 1)  # the product at every size
+    g = torch.Generator().manual_seed(n_sets)
+    lengths = torch.randint(0, most, (n_sets,), generator=g)
+    lengths[0] = 0  # an empty segment sums to 0
+    n = int(lengths.sum())
+    scale = torch.logspace(-3, 3, n, dtype=dtype)[torch.randperm(n, generator=g)]
+    values = torch.randn(n, *inner, generator=g, dtype=dtype) * scale.view(-1, *[1] * len(inner))
+    want = torch.segment_reduce(values, "sum", lengths=lengths, axis=0, unsafe=True)
+    got = segment_sum(values, lengths)
+    assert got.shape == (n_sets, *inner) and got.dtype == dtype
+    assert torch.equal(got, want)
+    assert torch.equal(got[0], torch.zeros(inner, dtype=dtype))
+    assert torch.equal(segment_sum(values[:0], torch.zeros(3, dtype=torch.long)), torch.zeros(3, *inner, dtype=dtype))
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("inner", [(5,), (4, 3), (90,)])
+def test_segment_bounds_equal_a_loop_over_segments_on_the_helper_thread_or_not(
+    monkeypatch: pytest.MonkeyPatch, seed: int, inner: tuple[int, ...]
+) -> None:
+    g = torch.Generator().manual_seed(seed)
+    lengths = torch.randint(0, 6, (40,), generator=g)
+    values = torch.randn(int(lengths.sum()), *inner, generator=g)
+    want_lo = torch.stack([v.amin(0) if len(v) else torch.zeros(inner) for v in torch.split(values, lengths.tolist())])
+    want_hi = torch.stack([v.amax(0) if len(v) else torch.zeros(inner) for v in torch.split(values, lengths.tolist())])
+    for threaded_from in (1 << 30, 1):  # one reduction after the other; the max on the helper thread
+        monkeypatch.setattr(segments, "_THREADED_FROM", threaded_from)
+        lo, hi = segment_bounds(values, lengths)
+        assert torch.equal(lo, want_lo) and torch.equal(hi, want_hi), threaded_from
 
 
 def test_set_ranges_cut_consecutive_whole_sets_of_at_most_max_pairs() -> None:
