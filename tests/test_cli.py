@@ -208,3 +208,33 @@ def test_a_ctrl_c_that_surfaces_as_a_system_error_is_an_interruption(
     with pytest.raises(SystemError, match="a bug"):
         run(["pseudo-gt", "--root", str(synth_root), "--seq", SYNTH_SEQ, "--out", str(tmp_path / "pgt2")])
     assert is_interrupt(KeyboardInterrupt()) and not is_interrupt(SystemError("x")) and not is_interrupt(ValueError())
+
+
+_HELD_AFTER_A_FREED_TENSOR = """
+import ctypes, sys
+import torch
+from sct_core.workers import keep_freed_memory
+kept = keep_freed_memory() if sys.argv[1] == "keep" else False
+class MallInfo2(ctypes.Structure):  # <malloc.h>, glibc 2.33 and later
+    names = "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost"
+    _fields_ = [(name, ctypes.c_size_t) for name in names.split()]
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
+torch.empty(16 << 20).fill_(1.0)  # 64 MB, freed at once
+print(kept, libc.mallinfo2().fordblks)  # the bytes malloc holds free for the next allocation
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc is Linux's")
+def test_commands_keep_a_freed_tensor_s_memory_for_the_next_one() -> None:
+    """Under the commands' allocator setting a freed 64 MB tensor's memory stays in malloc's free lists for the next
+    tensor; by default glibc unmaps it (it was mapped on its own) and the next one faults its pages in afresh."""
+    got = {}
+    for mode in ("keep", "default"):
+        out = subprocess.run(
+            [sys.executable, "-c", _HELD_AFTER_A_FREED_TENSOR, mode], capture_output=True, text=True, check=True
+        )
+        kept, free_bytes = out.stdout.split()
+        got[mode] = (kept == "True", int(free_bytes))
+    assert got["keep"][0] and got["keep"][1] >= 64 << 20, got
+    assert not got["default"][0] and got["default"][1] < 32 << 20, got
