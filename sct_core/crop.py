@@ -105,7 +105,7 @@ def crop_cylinders(
     centres_cam: torch.Tensor,
     anchors: torch.Tensor,
     cell_m: float = 0.5,
-    max_pairs_per_chunk: int = 1_000_000,
+    max_pairs_per_chunk: int = 4_000_000,
     grid: PointGrid | None = None,
     by_point: bool = True,
     anchor_of: torch.Tensor | None = None,
@@ -117,9 +117,9 @@ def crop_cylinders(
         centres_cam: (S, 3) predicted box centres, same frame.
         anchors: (A, 3) anchor sizes (a_x, a_y, a_z) in metres, camera axes.
         cell_m: grid cell of the candidate search (any positive value gives the same result).
-        max_pairs_per_chunk: bound on the candidate pairs materialised at once (memory; small enough for the
-            temporaries to stay in the cache and in memory the allocator reuses: 1.2 to 1.5 times faster than 4 M
-            in the dense mode, 2-core CPU).
+        max_pairs_per_chunk: bound on the candidate pairs materialised at once (memory: a few tens of MB; the
+            dense mode's two large crops are 1.1 times faster than with 1 M and 1.4 times than with 250 k, 2-core
+            CPU, freed memory kept for reuse as the commands run).
         grid: :meth:`PointGrid.build` of ``points_cam``, when the caller crops the same points again (its
             ``cell_m`` is used); None: built here over the points within the centres' height band.
         by_point: sort each set's members by point, so that they come in the same order whichever grid found
@@ -210,7 +210,12 @@ def crop_cylinders(
         point = keep.index_select(0, point)
     if not by_point:  # the candidates come centre by centre, anchor by anchor: already sorted by set
         return Crops(set_id, point, n_sets)
-    perm = torch.argsort(set_id * (points_cam.shape[0] + 1) + point)  # by set, then point: deterministic order
+    # By set, then point: a deterministic order. The keys are distinct, so any sort gives this permutation; int32
+    # keys, where they fit, sort twice as fast as int64 (the dense mode's 1.9 M pairs: 25 against 49 ms).
+    key = set_id * (points_cam.shape[0] + 1) + point
+    if n_sets * (points_cam.shape[0] + 1) < 2**31:
+        key = key.to(torch.int32)
+    perm = torch.argsort(key, stable=True)
     return Crops(set_id.index_select(0, perm), point.index_select(0, perm), n_sets)
 
 
