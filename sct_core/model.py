@@ -74,6 +74,19 @@ CHANNELS: dict[str, slice] = {
 }
 """Channel slices of the raw (B, 8, h, w) output, one per decoder group, in output order."""
 
+DENSE_GROUPS: tuple[str, ...] = ("offset", "kappa")
+"""The decoder groups a training step needs at every pixel: the pseudo-GT reads every box centre and confidence; the
+sizes and yaws are read at the few per cent of pixels the loss reads (:meth:`SCTNet.complete_at`), which halves
+the dense decoder's work."""
+
+
+def _channel_index(groups: tuple[str, ...], device: torch.device) -> Tensor:
+    """(C,) the raw output's channels of ``groups``, in CHANNELS order."""
+    return torch.tensor(
+        [k for name, sl in CHANNELS.items() if name in groups for k in range(sl.start, sl.stop)], device=device
+    )
+
+
 DIMS_LOG_CLAMP = 8.0
 """``|raw dims|`` is clamped to this before ``exp`` (factor e^8 ~ 3000 either way): dims stay finite and > 0."""
 
@@ -316,11 +329,12 @@ class SCTNet(nn.Module):
         nn.init.normal_(self.heads["yaw"].out.weight, std=0.01)
         nn.init.zeros_(self.heads["yaw"].out.bias)
 
-    def forward(self, bev: Tensor, features: bool = False) -> Tensor | tuple[Tensor, Tensor]:
-        """(B, 8, H/4, W/4) raw output; with ``features``, ``(raw, p)``: the raw output computed without
-        gradient and the FPN's top-down sum ``p`` (B, F, H/4, W/4) before its smoothing conv, which
-        :meth:`raw_at` turns into the raw output at chosen pixels with gradient (training: the loss reads a few per
-        cent of the pixels)."""
+    def forward(self, bev: Tensor, features: bool = False) -> Tensor | tuple[Tensor, Tensor, Tensor]:
+        """(B, 8, H/4, W/4) raw output; with ``features``, what a training step reads: ``(raw, p, p2)``, the raw
+        output without gradient and with only the :data:`DENSE_GROUPS` computed (the other channels NaN until
+        :meth:`complete_at` fills them at the pixels the loss reads), the FPN's top-down sum ``p`` (B, F, H/4, W/4)
+        before its smoothing conv, which :meth:`raw_at` turns into the raw output at chosen pixels with gradient,
+        and the smoothed ``p2`` (B, F, H/4, W/4) without gradient."""
         if bev.ndim != 4 or bev.shape[1] != self.cfg.in_channels:
             raise ValueError(f"bev must be (B, {self.cfg.in_channels}, H, W), got {tuple(bev.shape)}")
         if bev.shape[-2] % 32 or bev.shape[-1] % 32:
@@ -330,26 +344,59 @@ class SCTNet(nn.Module):
             return self._decoder(self.fpn(feats))  # (B, 8, H/4, W/4)
         p = self.fpn.top_down(feats)  # (B, F, H/4, W/4)
         with torch.no_grad():
-            raw = self._decoder(self.fpn.smooth(p))  # (B, 8, H/4, W/4)
-        return raw, p
+            p2 = self.fpn.smooth(p)
+            dense = self._decoder(p2, DENSE_GROUPS)  # (B, 4, H/4, W/4)
+            raw = dense.new_full((dense.shape[0], 8, *dense.shape[2:]), float("nan"))
+            raw[:, _channel_index(DENSE_GROUPS, dense.device)] = dense
+        return raw, p, p2
 
-    def _decoder(self, p2: Tensor) -> Tensor:
-        """(B, 8, h, w) the decoder groups on P2 (B, F, h, w), in CHANNELS order.
+    def _decoder(self, p2: Tensor, groups: tuple[str, ...] = tuple(CHANNELS)) -> Tensor:
+        """(B, C, h, w) the decoder ``groups`` (their channels, in CHANNELS order) on P2 (B, F, h, w).
 
         The groups run as one 3x3 conv (their hidden convs' weights stacked) and one 1x1 conv (their output convs'
         weights block-diagonal): per output channel the same sums as group by group (bit for bit on CPU), in two
         convolutions instead of eight, which use the cores better at this width.
         """
-        heads = [self.heads[name] for name in CHANNELS]
-        w, b = self._hidden_weights()
-        hidden = F.relu(F.conv2d(p2, w, b, padding=1))  # (B, 4 C, h, w)
-        w_out = torch.block_diag(*(h.out.weight.flatten(1) for h in heads))  # (8, 4 C)
-        return F.conv2d(hidden, w_out[:, :, None, None], torch.cat([h.out.bias for h in heads]))
+        w, b, w_out, b_out = self._group_weights(groups)
+        hidden = F.relu(F.conv2d(p2, w, b, padding=1))  # (B, n C, h, w)
+        return F.conv2d(hidden, w_out[:, :, None, None], b_out)
 
-    def _hidden_weights(self) -> tuple[Tensor, Tensor]:
-        """(4 C, F, 3, 3) and (4 C,): the decoder groups' hidden 3x3 convs stacked in CHANNELS order."""
-        heads = [self.heads[name] for name in CHANNELS]
-        return torch.cat([h.conv.weight for h in heads]), torch.cat([h.conv.bias for h in heads])
+    def _group_weights(self, groups: tuple[str, ...]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The decoder ``groups``' convs as one: hidden (n C, F, 3, 3) and (n C,) stacked, output (channels, n C)
+        block-diagonal and (channels,), in CHANNELS order."""
+        heads = [self.heads[name] for name in CHANNELS if name in groups]
+        w, b = torch.cat([h.conv.weight for h in heads]), torch.cat([h.conv.bias for h in heads])
+        w_out = torch.block_diag(*(h.out.weight.flatten(1) for h in heads))
+        return w, b, w_out, torch.cat([h.out.bias for h in heads])
+
+    @torch.no_grad()
+    def complete_at(self, raw: Tensor, p2: Tensor, batch_idx: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
+        """``raw`` (B, 8, h, w) of :meth:`forward` with ``features`` with the other groups' channels than
+        :data:`DENSE_GROUPS` filled in at P pixels (in place; returned), from ``p2`` (B, F, h, w).
+
+        The decoder's convs run on the pixels' 3x3 patches of ``p2`` (zero-padded at the border), stacked as a
+        batch: per pixel the sums of the dense convolution, whose values it gives bit for bit on a CPU in the
+        default (NCHW) layout (tests; up to rounding in others). One patch alone would run another kernel whose
+        rounding differs, so a single pixel is taken twice.
+        """
+        groups = tuple(name for name in CHANNELS if name not in DENSE_GROUPS)
+        b, r, c = (t.to(device=p2.device, dtype=torch.long) for t in (batch_idx, rows, cols))
+        if b.numel() == 0:
+            return raw
+        one = b.numel() == 1
+        if one:
+            b, r, c = b.repeat(2), r.repeat(2), c.repeat(2)
+        padded = F.pad(p2, (1, 1, 1, 1)).permute(0, 2, 3, 1)  # (B, h + 2, w + 2, F)
+        taps = torch.arange(3, device=p2.device)
+        patches = padded[b[:, None, None], (r[:, None] + taps)[:, :, None], (c[:, None] + taps)[:, None, :]]
+        w, bias, w_out, b_out = self._group_weights(groups)
+        hidden = F.relu(F.conv2d(patches.permute(0, 3, 1, 2).contiguous(), w, bias))  # (P, n C, 1, 1)
+        out = F.conv2d(hidden, w_out[:, :, None, None], b_out)[:, :, 0, 0]  # (P, channels)
+        if one:
+            b, r, c, out = b[:1], r[:1], c[:1], out[:1]
+        chans = _channel_index(groups, raw.device)
+        raw[b[:, None], chans[None, :], r[:, None], c[:, None]] = out.to(raw.dtype)
+        return raw
 
     def raw_at(self, p: Tensor, batch_idx: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
         """(P, 8) the raw output at P pixels, as :meth:`forward` computes it there (up to float rounding),
@@ -372,7 +419,7 @@ class SCTNet(nn.Module):
         smooth = self.fpn.smooth
         p2_near = _conv3x3_at(p_rows, p.shape, (pb, pr, pc), smooth.weight, smooth.bias, (nb, nr, nc))  # (Q, F)
         heads = [self.heads[name] for name in CHANNELS]
-        w3, b3 = self._hidden_weights()  # the groups' hidden layers in one product
+        w3, b3, _, _ = self._group_weights(tuple(CHANNELS))  # the groups' hidden layers in one product
         hidden = F.relu(_conv3x3_at(p2_near, p.shape, (nb, nr, nc), w3, b3, (b, r, c)))  # (P, 4 C)
         parts = hidden.split([h.conv.out_channels for h in heads], dim=1)
         outs = [F.linear(x, h.out.weight.flatten(1), h.out.bias) for x, h in zip(parts, heads, strict=True)]

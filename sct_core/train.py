@@ -64,7 +64,7 @@ from sct_core.loss import (
 from sct_core.model import ModelConfig, SCTNet, decode
 from sct_core.outputs import atomic_write
 from sct_core.prepare import PreparedSequence, prepare_sequence
-from sct_core.pseudo_gt import pseudo_gt_frame
+from sct_core.pseudo_gt import PseudoGT, pseudo_gt_frame
 from sct_core.workers import sigint_deferred
 
 
@@ -160,6 +160,11 @@ def collate(items: list[dict]) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------------- steps
+def _read(target: PseudoGT, footprint: tuple[torch.Tensor, ...] | None) -> list[torch.Tensor]:
+    """The flat pixel indices at which the loss reads a frame's raw output: its drawn pixels, its footprints'."""
+    return [target.pixel_index] if footprint is None else [target.pixel_index, footprint[3]]
+
+
 def training_loss(
     model: torch.nn.Module,
     batch: dict,
@@ -180,7 +185,8 @@ def training_loss(
     t_forward = time.perf_counter()
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
         if sparse:
-            raw, top_down = model(bev, features=True)  # (B, 8, 152, 152) without gradient, (B, F, 152, 152)
+            # (B, 8, 152, 152) without gradient, its sizes and yaws left to complete_at; (B, F, 152, 152) twice
+            raw, top_down, p2 = model(bev, features=True)
             raw.requires_grad_(True)
         else:
             raw = model(bev)  # (B, 8, 152, 152)
@@ -189,10 +195,8 @@ def training_loss(
     decoded = decode(raw.float(), model_cfg, cfg.bev)
     B = raw.shape[0]
     w = raw.shape[-1]
-    preds, targets, positives, ignores, statics = [], [], [], [], []
-    footprint = raw.new_zeros(())
-    n_pos = n_neg = 0
-    anchors = torch.zeros(len(cfg.pgt.anchor_names), dtype=torch.long)
+    # The pseudo-GT of each frame, and the pixels the loss reads there (drawn; the footprints of U+ boxes).
+    frames: list[tuple[PseudoGT, tuple[torch.Tensor, ...] | None]] = []  # (u, boxes, box, pixel) of the footprints
     for b in range(B):
         t_pgt = time.perf_counter()
         target, _ = pseudo_gt_frame(
@@ -207,20 +211,38 @@ def training_loss(
         )
         sync(device)
         pgt_seconds += time.perf_counter() - t_pgt
+        fp = None
+        if cfg.loss.footprint > 0 and bool(target.positive.any()):
+            u = torch.nonzero(target.positive, as_tuple=True)[0]
+            boxes = torch.cat([target.centre_velo[u], target.dims_lwh[u], target.yaw_velo[u, None]], dim=1)
+            fp = (u, boxes, *footprint_pixels(boxes, decoded["centre_velo"][b] - decoded["offset"][b]))
+        frames.append((target, fp))
+    read, read_decoded = raw, decoded
+    if sparse:
+        # The sizes and yaws at the pixels read, in a copy: the robust confidences keep ``raw``'s graph.
+        b_read = torch.cat([torch.full_like(x, b) for b, (t, fp) in enumerate(frames) for x in _read(t, fp)])
+        i_read = torch.cat([x for t, fp in frames for x in _read(t, fp)])
+        read = raw.detach().clone()
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
+            net.complete_at(read, p2, b_read, i_read // w, i_read % w)
+        read.requires_grad_(True)
+        read_decoded = decode(read.float(), model_cfg, cfg.bev)
+    preds, targets, positives, ignores, statics = [], [], [], [], []
+    footprint = raw.new_zeros(())
+    n_pos = n_neg = 0
+    anchors = torch.zeros(len(cfg.pgt.anchor_names), dtype=torch.long)
+    for b, (target, fp) in enumerate(frames):
         idx = target.pixel_index
-        rows, cols = idx // w, idx % w
-        pred = gather_pixels(raw.float(), decoded, torch.full_like(idx, b), rows, cols)
+        pred = gather_pixels(read.float(), read_decoded, torch.full_like(idx, b), idx // w, idx % w)
         pred["kappa"] = target.kappa_robust_pred  # the 8-NN robust confidence is what the loss sees
         preds.append(pred)
         targets.append(
             {"centre": target.centre_velo, "dims": target.dims_lwh, "yaw": target.yaw_velo, "kappa": target.kappa}
         )
         positives.append(target.positive)
-        if cfg.loss.footprint > 0 and bool(target.positive.any()):
-            u = torch.nonzero(target.positive, as_tuple=True)[0]
-            boxes = torch.cat([target.centre_velo[u], target.dims_lwh[u], target.yaw_velo[u, None]], dim=1)
-            box, pix = footprint_pixels(boxes, decoded["centre_velo"][b] - decoded["offset"][b])
-            at = gather_pixels(raw.float(), decoded, torch.full_like(pix, b), pix // w, pix % w)
+        if fp is not None:
+            u, boxes, box, pix = fp
+            at = gather_pixels(read.float(), read_decoded, torch.full_like(pix, b), pix // w, pix % w)
             fp_target = {"centre": boxes[box, :3], "dims": boxes[box, 3:6], "yaw": boxes[box, 6]}
             weight = None if cfg.loss.static_box == 1.0 else torch.where(target.static[u], cfg.loss.static_box, 1.0)
             footprint = footprint + footprint_box_loss(at, fp_target, box, weight)
@@ -247,7 +269,10 @@ def training_loss(
         # d total / d raw is zero but at the pixels the loss reads (drawn, footprint, 8-NN of the confidence):
         # the smoothing conv and the decoder recomputed there with gradient, weighted by it, give every parameter
         # the dense backward's gradient (up to float rounding). The value returned stays ``total``'s.
-        (grad_raw,) = torch.autograd.grad(total, raw)  # (B, 8, h, w)
+        # The two copies' gradients never meet at a pixel's channel: the confidences reach ``raw`` by the robust
+        # confidence alone, every channel read reaches ``read``.
+        grads = torch.autograd.grad(total, [raw, read], allow_unused=True)
+        grad_raw = sum(g for g in grads if g is not None)  # (B, 8, h, w)
         b, r, c = torch.nonzero((grad_raw != 0).any(dim=1), as_tuple=True)
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
             at = net.raw_at(top_down, b, r, c)  # (P, 8)

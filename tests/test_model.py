@@ -10,7 +10,16 @@ import torch
 
 from sct_core.bev import BevConfig, pillar_centres
 from sct_core.loss import gather_pixels, sct_loss
-from sct_core.model import CHANNELS, PAPER_ANCHORS_LWH, ModelConfig, SCTNet, StemPool, boxes_velo_from, decode
+from sct_core.model import (
+    CHANNELS,
+    DENSE_GROUPS,
+    PAPER_ANCHORS_LWH,
+    ModelConfig,
+    SCTNet,
+    StemPool,
+    boxes_velo_from,
+    decode,
+)
 
 SMALL_BEV = BevConfig(size=(256, 256))  # same volume, coarser pillars: (64, 64) outputs
 
@@ -171,12 +180,19 @@ def test_raw_at_is_the_output_at_those_pixels_with_its_gradient(channels_last: b
 
     out = dense(bev)  # (2, 8, 16, 16)
     (out.permute(0, 2, 3, 1) * grad_out).sum().backward()
-    raw, p = sparse(bev, features=True)
-    assert not raw.requires_grad and torch.equal(raw, out.detach())
+    raw, p, p2 = sparse(bev, features=True)
+    dense_channels = torch.cat([torch.arange(CHANNELS[n].start, CHANNELS[n].stop) for n in DENSE_GROUPS])
+    assert not raw.requires_grad and torch.equal(raw[:, dense_channels], out.detach()[:, dense_channels])
+    assert torch.isnan(raw).sum() == raw.numel() - raw[:, dense_channels].numel()  # the rest: complete_at's
+    sparse.complete_at(raw, p2, b, r, c)
+    want = out.detach().permute(0, 2, 3, 1)[b, r, c]
+    if channels_last:  # the dense convs ran on another kernel than the patches' (NCHW)
+        torch.testing.assert_close(raw.permute(0, 2, 3, 1)[b, r, c], want, rtol=1e-5, atol=1e-5)
+    else:
+        assert torch.equal(raw.permute(0, 2, 3, 1)[b, r, c], want)
     with torch.no_grad():  # the decoder's two fused convolutions are its groups run one by one
-        p2 = sparse.fpn.smooth(p)
         groups = torch.cat([sparse.heads[name](p2) for name in CHANNELS], dim=1)
-    torch.testing.assert_close(raw, groups, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(out.detach(), groups, rtol=1e-6, atol=1e-6)
     at = sparse.raw_at(p, b, r, c)  # (P, 8)
     torch.testing.assert_close(at, out.detach().permute(0, 2, 3, 1)[b, r, c], rtol=1e-5, atol=1e-5)
     (at * g).sum().backward()
@@ -184,6 +200,28 @@ def test_raw_at_is_the_output_at_those_pixels_with_its_gradient(channels_last: b
         scale = pd.grad.abs().max().item()
         assert scale > 0, name
         torch.testing.assert_close(ps.grad, pd.grad, rtol=0, atol=1e-5 * scale, msg=name)
+
+
+@pytest.mark.parametrize("n_pixels", [1, 2, 60, 700])
+def test_complete_at_gives_the_dense_decoder_s_sizes_and_yaws_to_the_bit(n_pixels: int) -> None:
+    """The sizes and yaws complete_at computes from the pixels' patches are the dense decoder's bits there, border
+    pixels (zero padding) and a single pixel included; the pixels not asked for stay NaN."""
+    torch.manual_seed(0)
+    net = SCTNet(ModelConfig.tiny()).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        bev = torch.rand(2, 3, 608, 608, generator=torch.Generator().manual_seed(1))
+        out = net(bev)  # (2, 8, 152, 152)
+        raw, _, p2 = net(bev, features=True)
+    g = torch.Generator().manual_seed(n_pixels)
+    b, r, c = (torch.randint(0, n, (n_pixels,), generator=g) for n in (2, 152, 152))
+    r[0], c[0] = 0, 151  # a corner: two padded sides
+    got = net.complete_at(raw, p2, b, r, c)
+    assert got is raw and torch.equal(raw[b, :, r, c], out[b, :, r, c])
+    asked = torch.zeros(2, 152, 152, dtype=torch.bool)
+    asked[b, r, c] = True
+    assert torch.isnan(raw.permute(0, 2, 3, 1)[~asked][:, 3:7]).all()
 
 
 def test_stem_pool_is_max_pooling_to_the_bit() -> None:
