@@ -386,11 +386,17 @@ class SCTNet(nn.Module):
         one = b.numel() == 1
         if one:
             b, r, c = b.repeat(2), r.repeat(2), c.repeat(2)
-        padded = F.pad(p2, (1, 1, 1, 1)).permute(0, 2, 3, 1)  # (B, h + 2, w + 2, F)
-        taps = torch.arange(3, device=p2.device)
-        patches = padded[b[:, None, None], (r[:, None] + taps)[:, :, None], (c[:, None] + taps)[:, None, :]]
-        w, bias, w_out, b_out = self._group_weights(groups)
-        hidden = F.relu(F.conv2d(patches.permute(0, 3, 1, 2).contiguous(), w, bias))  # (P, n C, 1, 1)
+        h, w = p2.shape[-2:]
+        pixels = p2.permute(0, 2, 3, 1)  # (B, h, w, F), a view
+        taps = []
+        for ky, kx in _TAP_OFFSETS:  # the padding read as zeros, without a padded copy of the whole image
+            tr, tc = r + ky - 1, c + kx - 1
+            inside = (tr >= 0) & (tr < h) & (tc >= 0) & (tc < w)
+            tap = pixels[b, tr.clamp(0, h - 1), tc.clamp(0, w - 1)]  # (P, F)
+            taps.append(torch.where(inside[:, None], tap, torch.zeros((), dtype=tap.dtype, device=tap.device)))
+        patches = torch.stack(taps, dim=2).view(b.numel(), -1, 3, 3)  # (P, F, 3, 3)
+        w_h, bias, w_out, b_out = self._group_weights(groups)
+        hidden = F.relu(F.conv2d(patches, w_h, bias))  # (P, n C, 1, 1)
         out = F.conv2d(hidden, w_out[:, :, None, None], b_out)[:, :, 0, 0]  # (P, channels)
         if one:
             b, r, c, out = b[:1], r[:1], c[:1], out[:1]
