@@ -220,8 +220,9 @@ def training_loss(
     read, read_decoded = raw, decoded
     if sparse:
         # The sizes and yaws at the pixels read, in a copy: the robust confidences keep ``raw``'s graph.
-        b_read = torch.cat([torch.full_like(x, b) for b, (t, fp) in enumerate(frames) for x in _read(t, fp)])
-        i_read = torch.cat([x for t, fp in frames for x in _read(t, fp)])
+        reads = [(b, pixels) for b, (t, fp) in enumerate(frames) for pixels in _read(t, fp)]
+        b_read = torch.cat([torch.full_like(pixels, b) for b, pixels in reads])
+        i_read = torch.cat([pixels for _, pixels in reads])
         read = raw.detach().clone()
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
             net.complete_at(read, p2, b_read, i_read // w, i_read % w)
@@ -269,8 +270,8 @@ def training_loss(
         # d total / d raw is zero but at the pixels the loss reads (drawn, footprint, 8-NN of the confidence):
         # the smoothing conv and the decoder recomputed there with gradient, weighted by it, give every parameter
         # the dense backward's gradient (up to float rounding). The value returned stays ``total``'s.
-        # The two copies' gradients never meet at a pixel's channel: the confidences reach ``raw`` by the robust
-        # confidence alone, every channel read reaches ``read``.
+        # The two gradients share no element, so their sum is exact: the confidences reach ``raw`` through the
+        # robust confidence alone, the centres, sizes and yaws gathered at the pixels read reach ``read``.
         grads = torch.autograd.grad(total, [raw, read], allow_unused=True)
         grad_raw = sum(g for g in grads if g is not None)  # (B, 8, h, w)
         b, r, c = torch.nonzero((grad_raw != 0).any(dim=1), as_tuple=True)
