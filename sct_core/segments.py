@@ -58,8 +58,9 @@ def segment_bounds(values: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.T
     return lo, hi.result()
 
 
-_THREADED_FROM = 1 << 17
-"""Values from which :func:`segment_bounds` runs its max on the helper thread (below, the hand-off costs more)."""
+_THREADED_FROM = 1 << 20
+"""Values from which :func:`segment_bounds` runs its max on the helper thread: the dense mode's reductions (2 M values
+a run of sets) gain; the sampled mode's of a trained model (up to 0.4 M) lose, a frame 48 against 63 ms."""
 
 _HELPER: tuple[int, ThreadPoolExecutor] | None = None
 
