@@ -409,34 +409,33 @@ def object_like(
     a = lwh.to(points.device, torch.float32).repeat(n_sets // A, 1)  # (S, 3)
     # A box's height is its points' extent in camera y at any yaw, so the sets with too few points, or too short or
     # too tall for their anchor, fail before the fit, which then takes the others alone: a dense frame's context
-    # crops lose a third of their pairs. The test's margin (a millimetre) covers the rounding of an extent taken
-    # about the mean, as the fit takes it; the fit then decides.
-    lengths = torch.bincount(set_id, minlength=n_sets)
-    y_lo, y_hi = segment_bounds(points[:, 1].index_select(0, point)[:, None], lengths)
-    height = (y_hi - y_lo)[:, 0]
-    maybe = (lengths >= cfg.min_points) & (height <= a[:, 1] * cfg.complete.margin + _HEIGHT_SLACK_M)
-    maybe &= height >= cfg.static.min_height * a[:, 1] - _HEIGHT_SLACK_M
-    rows = torch.nonzero(maybe, as_tuple=True)[0]  # (R,) the sets fitted
-    pairs = torch.nonzero(maybe.index_select(0, set_id), as_tuple=True)[0]
-    renumber = torch.cumsum(maybe, 0) - 1  # a fitted set's row among the R
-    sid = renumber.index_select(0, set_id.index_select(0, pairs))
-    fit = fit_boxes(
-        points[None],
-        sid,
-        point.index_select(0, pairs),
-        rows.numel(),
-        points.new_zeros(rows.numel(), 3),
-        cfg.fit.yaw_pca,
-        "extent",
-    )
+    # crops lose a third of their pairs (a sampled frame's few thousand pairs are fitted whole, faster than
+    # sorted out). The test's margin (a millimetre) covers the rounding of an extent taken about the mean, as the
+    # fit takes it; the fit then decides.
+    rows = torch.arange(n_sets, device=points.device)  # the sets fitted
+    sid, pid = set_id, point
+    if point.numel() >= _EARLY_TEST_FROM:
+        lengths = torch.bincount(set_id, minlength=n_sets)
+        y_lo, y_hi = segment_bounds(points[:, 1].index_select(0, point)[:, None], lengths)
+        height = (y_hi - y_lo)[:, 0]
+        maybe = (lengths >= cfg.min_points) & (height <= a[:, 1] * cfg.complete.margin + _HEIGHT_SLACK_M)
+        maybe &= height >= cfg.static.min_height * a[:, 1] - _HEIGHT_SLACK_M
+        rows = torch.nonzero(maybe, as_tuple=True)[0]
+        pairs = torch.nonzero(maybe.index_select(0, set_id), as_tuple=True)[0]
+        renumber = torch.cumsum(maybe, 0) - 1  # a fitted set's row among the R
+        sid, pid = renumber.index_select(0, set_id.index_select(0, pairs)), point.index_select(0, pairs)
+    fit = fit_boxes(points[None], sid, pid, rows.numel(), points.new_zeros(rows.numel(), 3), cfg.fit.yaw_pca, "extent")
     d = fit.dims[:, 0]  # (R, 3) length, height, width
     # Longer and shorter horizontal side: the principal axis is the one of most variance, not of most extent.
     dims = torch.stack([d[:, [0, 2]].amax(1), d[:, 1], d[:, [0, 2]].amin(1)], dim=-1)
     a = a.index_select(0, rows)
     like = (fit.n_points >= cfg.min_points) & (dims <= a * cfg.complete.margin).all(dim=1)
     like &= (dims[:, 0] >= cfg.static.min_side * a[:, 2]) & (dims[:, 1] >= cfg.static.min_height * a[:, 1])
-    return torch.zeros_like(maybe).index_put_((rows,), like)
+    return torch.zeros(n_sets, dtype=torch.bool, device=points.device).index_put_((rows,), like)
 
+
+_EARLY_TEST_FROM = 1 << 17
+"""Pairs from which :func:`object_like` rejects sets before its fit (below, the whole fit is faster)."""
 
 _HEIGHT_SLACK_M = 1e-3
 """How far past its bounds :func:`object_like`'s early height test lets a set through to the fit (metres)."""

@@ -295,7 +295,7 @@ def test_clusters_let_a_car_parked_in_a_row_pass_the_object_like_test_and_get_it
         )
 
 
-def test_object_like_s_early_height_test_decides_as_the_fit_of_every_set() -> None:
+def test_object_like_s_early_height_test_decides_as_the_fit_of_every_set(monkeypatch: pytest.MonkeyPatch) -> None:
     """Sets of a car's width and length whose heights run from far too short to far too tall for the car anchor, and
     some with too few points: the early test on the y extent rejects before the fit only sets that the full fit
     rejects too, and the sets at its bounds (heights within a few millimetres of margin x anchor and
@@ -316,7 +316,10 @@ def test_object_like_s_early_height_test_decides_as_the_fit_of_every_set() -> No
     pts = torch.cat(points)
     set_id, point = torch.cat(sets), torch.arange(pts.shape[0])
     n_sets = len(heights) * 3
+    monkeypatch.setattr(pg, "_EARLY_TEST_FROM", 1)  # the early test at every size
     got = pg.object_like(pts, set_id, point, n_sets, lwh, cfg)
+    monkeypatch.setattr(pg, "_EARLY_TEST_FROM", 1 << 40)
+    assert torch.equal(pg.object_like(pts, set_id, point, n_sets, lwh, cfg), got)  # every set fitted
     # The decision of the fit of every set, without the early test.
     fit = fit_boxes(pts[None], set_id, point, n_sets, pts.new_zeros(n_sets, 3), cfg.fit.yaw_pca, "extent")
     d = fit.dims[:, 0]
