@@ -25,7 +25,7 @@ from sct_core import kitti
 from sct_core.data import cache_dir, ensure_sequences, parse_frames, resolve_root
 from sct_core.decoding import DecodeConfig
 from sct_core.outputs import check_output
-from sct_core.workers import INTERRUPTS, is_interrupt, keep_freed_memory
+from sct_core.workers import INTERRUPTS, interrupt_message, is_interrupt, keep_freed_memory
 
 RootArg = Annotated[
     Path | None,
@@ -557,8 +557,7 @@ COMMANDS = {
 
 def _interrupted(exc: BaseException) -> str:
     """The message a command attached to its KeyboardInterrupt (one line), else a generic one."""
-    msg = " ".join(str(exc).split()) if exc.args and isinstance(exc, KeyboardInterrupt) else ""
-    return msg or "interrupted; finished work is kept"
+    return interrupt_message(exc) or "interrupted; finished work is kept"
 
 
 def run(argv: list[str] | None = None) -> int:

@@ -1,6 +1,7 @@
 """Process helpers: worker processes for the commands that fan frames out (``synth``, ``prepare``), a Ctrl-C held
 back over writes that must finish together (``train``'s epoch end, ``sct-viz render``'s frames), the test of what
-counts as a Ctrl-C (:data:`INTERRUPTS`, :func:`is_interrupt`), and the allocator setting every command runs under
+counts as a Ctrl-C and its account (:data:`INTERRUPTS`, :func:`is_interrupt`, :func:`interrupt_message`), and the
+allocator setting every command runs under
 (:func:`keep_freed_memory`)."""
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ def is_interrupt(exc: BaseException) -> bool:
             return False
         seen = seen.__cause__ or seen.__context__
     return False
+
+
+def interrupt_message(exc: BaseException) -> str:
+    """The one-line account a command attached to the KeyboardInterrupt it re-raised (what it kept), else ""."""
+    return " ".join(str(exc).split()) if exc.args and isinstance(exc, KeyboardInterrupt) else ""
 
 
 def keep_freed_memory() -> bool:

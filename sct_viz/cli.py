@@ -10,7 +10,7 @@ import tyro
 
 from sct_core import kitti
 from sct_core.data import cache_dir, data_dir, ensure_sequences, resolve_root
-from sct_core.workers import INTERRUPTS, is_interrupt, keep_freed_memory
+from sct_core.workers import INTERRUPTS, interrupt_message, is_interrupt, keep_freed_memory
 from sct_viz import DEFAULT_CHECKPOINT
 from sct_viz.audit import ExportFormat
 
@@ -157,8 +157,7 @@ def run(argv: list[str] | None = None) -> int:
         if not is_interrupt(exc):
             raise
         # render re-raises Ctrl-C with a one-line account of what was kept; serve just stops.
-        msg = " ".join(str(exc).split()) if exc.args and isinstance(exc, KeyboardInterrupt) else ""
-        print(f"sct-viz: {msg or 'stopped'}", file=sys.stderr, flush=True)
+        print(f"sct-viz: {interrupt_message(exc) or 'stopped'}", file=sys.stderr, flush=True)
         return 130
     except (
         kitti.KittiFormatError,
