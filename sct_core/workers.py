@@ -1,8 +1,7 @@
 """Process helpers: worker processes for the commands that fan frames out (``synth``, ``prepare``), a Ctrl-C held
 back over writes that must finish together (``train``'s epoch end, ``sct-viz render``'s frames), the test of what
 counts as a Ctrl-C and its account (:data:`INTERRUPTS`, :func:`is_interrupt`, :func:`interrupt_message`), and the
-allocator setting every command runs under
-(:func:`keep_freed_memory`)."""
+allocator setting every command runs under (:func:`keep_freed_memory`)."""
 
 from __future__ import annotations
 
